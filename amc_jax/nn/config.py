@@ -1,0 +1,170 @@
+"""Backbone configuration: SigLIP, the two Gemma experts, and the pi0.5 model (SPEC section 1).
+
+Three variants:
+  paper  pi0.5 as released by openpi: SigLIP So400m/14 at 224 px (256 tokens per image), gemma_2b prefix expert,
+         gemma_300m action expert, vocab 257152; 3.353B parameters.
+  small  GPU simulation experiments (~80M): ViT 384/6 at 112 px patch 16, Gemma 512/8 + 256/8, our SentencePiece vocab.
+  tiny   CPU unit tests: compiles in seconds.
+
+All experts share depth, num_heads, num_kv_heads and head_dim (the attention is joint over the experts' tokens).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+CAMERA_NAMES = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+PALIGEMMA_VOCAB_SIZE = 257_152
+# Size of the committed SentencePiece model amc_jax/assets/amc_sp.model (tests check the two agree).
+SIM_VOCAB_SIZE = 512
+
+RematPolicy = Literal["nothing_saveable", "dots_saveable", "none"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SiglipConfig:
+    """A ViT in big_vision's SigLIP layout; tokens per image = (image_size // patch_size) ** 2."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    patch_size: int
+    image_size: int
+
+    def __post_init__(self):
+        if self.width % self.num_heads:
+            raise ValueError(f"SiglipConfig: width {self.width} is not divisible by num_heads {self.num_heads}")
+        if self.image_size % self.patch_size:
+            raise ValueError(f"SiglipConfig: image_size {self.image_size} is not a multiple of patch {self.patch_size}")
+
+    @property
+    def num_patches(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmaConfig:
+    """One Gemma expert (openpi `gemma.get_config` fields)."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+
+    def __post_init__(self):
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(f"GemmaConfig: num_heads {self.num_heads} not divisible by kv heads {self.num_kv_heads}")
+        if self.head_dim % 2:
+            raise ValueError(f"GemmaConfig: head_dim {self.head_dim} must be even for RoPE")
+
+
+SIGLIP_VARIANTS: dict[str, SiglipConfig] = {
+    "So400m/14": SiglipConfig(width=1152, depth=27, mlp_dim=4304, num_heads=16, patch_size=14, image_size=224),
+    "B/16": SiglipConfig(width=768, depth=12, mlp_dim=3072, num_heads=12, patch_size=16, image_size=224),
+    "S/16-112": SiglipConfig(width=384, depth=6, mlp_dim=1536, num_heads=6, patch_size=16, image_size=112),
+    "mu/8-32": SiglipConfig(width=32, depth=1, mlp_dim=64, num_heads=2, patch_size=8, image_size=32),
+}
+
+GEMMA_VARIANTS: dict[str, GemmaConfig] = {
+    "gemma_2b": GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256),
+    "gemma_300m": GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256),
+    "small_llm": GemmaConfig(width=512, depth=8, mlp_dim=4096, num_heads=4, num_kv_heads=1, head_dim=128),
+    "small_expert": GemmaConfig(width=256, depth=8, mlp_dim=1024, num_heads=4, num_kv_heads=1, head_dim=128),
+    "tiny_llm": GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=2, num_kv_heads=1, head_dim=16),
+    "tiny_expert": GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The pi0.5 backbone (+ the switch for the AMC cross-attention residual built into the action expert)."""
+
+    variant: str
+    siglip: SiglipConfig
+    llm: GemmaConfig  # expert 0 (PaliGemma)
+    expert: GemmaConfig  # expert 1 (action expert)
+    vocab_size: int
+    action_dim: int = 32
+    action_horizon: int = 50
+    max_token_len: int = 200
+    num_cameras: int = 3
+    camera_names: tuple[str, ...] = CAMERA_NAMES
+    dtype: str = "bfloat16"
+    param_dtype: str = "float32"
+    remat_policy: RematPolicy = "nothing_saveable"
+    scan: bool = True  # False keeps the stacked parameter layout but unrolls the layer loop
+    amc_xattn: bool = False
+    amc_xattn_heads: int = 2
+    amc_xattn_head_dim: int = 256
+    amc_latent_dim: int = 512
+
+    def __post_init__(self):
+        a, b = self.llm, self.expert
+        for field in ("depth", "num_heads", "num_kv_heads", "head_dim"):
+            if getattr(a, field) != getattr(b, field):
+                raise ValueError(
+                    f"ModelConfig {self.variant!r}: experts must share {field} (llm {getattr(a, field)} vs "
+                    f"expert {getattr(b, field)})"
+                )
+        if len(self.camera_names) != self.num_cameras:
+            raise ValueError(f"ModelConfig: {len(self.camera_names)} camera names for num_cameras={self.num_cameras}")
+        if self.remat_policy not in ("nothing_saveable", "dots_saveable", "none"):
+            raise ValueError(f"ModelConfig: unknown remat_policy {self.remat_policy!r}")
+        if self.dtype not in ("bfloat16", "float32", "float16") or self.param_dtype not in ("bfloat16", "float32"):
+            raise ValueError(f"ModelConfig: unsupported dtype {self.dtype!r} / param_dtype {self.param_dtype!r}")
+
+    @property
+    def image_size(self) -> int:
+        return self.siglip.image_size
+
+    @property
+    def tokens_per_image(self) -> int:
+        return self.siglip.num_patches
+
+    @property
+    def prefix_len(self) -> int:
+        return self.num_cameras * self.tokens_per_image + self.max_token_len
+
+    def replace(self, **kw) -> ModelConfig:
+        return dataclasses.replace(self, **kw)
+
+
+def get_variant(name: str, **overrides) -> ModelConfig:
+    """`paper` | `small` | `tiny`, with optional field overrides (e.g. `amc_xattn=True`, `dtype="float32"`)."""
+    if name == "paper":
+        cfg = ModelConfig(
+            variant="paper",
+            siglip=SIGLIP_VARIANTS["So400m/14"],
+            llm=GEMMA_VARIANTS["gemma_2b"],
+            expert=GEMMA_VARIANTS["gemma_300m"],
+            vocab_size=PALIGEMMA_VOCAB_SIZE,
+            max_token_len=200,
+        )
+    elif name == "small":
+        cfg = ModelConfig(
+            variant="small",
+            siglip=SIGLIP_VARIANTS["S/16-112"],
+            llm=GEMMA_VARIANTS["small_llm"],
+            expert=GEMMA_VARIANTS["small_expert"],
+            vocab_size=SIM_VOCAB_SIZE,
+            max_token_len=96,
+        )
+    elif name == "tiny":
+        cfg = ModelConfig(
+            variant="tiny",
+            siglip=SIGLIP_VARIANTS["mu/8-32"],
+            llm=GEMMA_VARIANTS["tiny_llm"],
+            expert=GEMMA_VARIANTS["tiny_expert"],
+            vocab_size=SIM_VOCAB_SIZE,
+            max_token_len=48,
+            dtype="float32",
+            amc_xattn_head_dim=16,
+            amc_latent_dim=32,
+        )
+    else:
+        raise KeyError(f"unknown model variant {name!r}; known: paper, small, tiny")
+    return dataclasses.replace(cfg, **overrides) if overrides else cfg

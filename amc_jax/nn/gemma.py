@@ -1,0 +1,325 @@
+"""Mixture of Gemma experts sharing one attention per layer (pi0.5's PaliGemma + action expert; openpi.md a-c).
+
+Axis legend (einsum letters): B batch, T query tokens, S key tokens, D width (per expert), F MLP hidden,
+N query heads, K kv heads, G = N / K query heads per kv head, H head dim, L layers, Z AMC latent width.
+
+Per layer, each expert i with input tokens has its own norms, Q/K/V and FFN; the Q/K/V of all present experts
+are concatenated along the sequence, RoPE'd with the shared positions, attended jointly under one mask, split
+back and projected by each expert's own output einsum. Parameters of expert 0 carry no suffix, expert 1 gets
+`_1`, so PaliGemma and openpi pi0.5 weights load unchanged. Layers are `nn.scan`-ned: every layer parameter is
+stacked on axis 0 under `layers/...`.
+
+Action expert (expert 1) specifics:
+  * AdaRMS with a per-token condition c (B, S, D): Dense_0 (zero init) -> scale | shift | gate per token;
+    normed * (1 + scale) + shift; the gate multiplies the residual branch (adaLN-Zero: off at init).
+  * AMC cross-attention residual (paper eq. latent-conditioning), when the model is built with amc_xattn and
+    `xattn_cond` (B, 2, Z) = [z^R, z^L] is given: placed after expert 1's self-attention residual and before its
+    FFN, x <- x + update_mask * W_o softmax(q k^T / sqrt(Hd)) v with q = W_q LN(x), k, v = W_k, W_v xattn_cond,
+    2 heads, zero-initialized W_o. Parameters: `layers/amc_xattn/{ln,q,k,v,out}`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from amc_jax.nn.config import GemmaConfig
+from amc_jax.nn.posemb import apply_rope
+from amc_jax.nn.siglip import remat_policy
+
+# openpi's mask fill value: large negative but finite in bfloat16 and float32.
+MASK_FILL = -2.3819763e38
+
+
+def _name(name: str, i: int) -> str:
+    return name if i == 0 else f"{name}_{i}"
+
+
+def _fan_in_init(in_axis, out_axis, batch_axis=()):
+    return nn.initializers.variance_scaling(
+        1.0, "fan_in", "truncated_normal", in_axis=in_axis, out_axis=out_axis, batch_axis=batch_axis
+    )
+
+
+class Einsum(nn.Module):
+    """A single weight `w` applied with an einsum; weights cast to the activation dtype (mixed precision)."""
+
+    shape: tuple[int, ...]
+    init_fn: nn.initializers.Initializer = nn.initializers.zeros
+    param_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, eqn: str, x):
+        w = self.param("w", self.init_fn, self.shape, self.param_dtype)
+        return jnp.einsum(eqn, x, w.astype(x.dtype))
+
+
+class RMSNorm(nn.Module):
+    """RMSNorm (1 + scale), eps 1e-6, variance in float32; AdaRMS when `cond` is given (then returns a gate)."""
+
+    param_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x, cond=None):
+        dtype = x.dtype
+        var = jnp.mean(jnp.square(x.astype(jnp.float32)), axis=-1, keepdims=True)
+        normed = x.astype(jnp.float32) * jax.lax.rsqrt(var + 1e-6)
+        if cond is None:
+            scale = self.param("scale", nn.initializers.zeros, (x.shape[-1],), self.param_dtype)
+            return (normed * (1 + scale.astype(jnp.float32))).astype(dtype), None
+        if cond.ndim == 2:  # one condition per example -> broadcast over tokens
+            cond = cond[:, None, :]
+        if cond.shape[:-1] != x.shape[:-1]:
+            raise ValueError(f"AdaRMS condition {cond.shape} does not match tokens {x.shape} (want (B, S, D))")
+        modulation = nn.Dense(
+            3 * x.shape[-1], kernel_init=nn.initializers.zeros, dtype=dtype, param_dtype=self.param_dtype
+        )(cond.astype(dtype))
+        scale, shift, gate = jnp.split(modulation.astype(jnp.float32), 3, axis=-1)
+        out = normed * (1 + scale) + shift
+        return out.astype(dtype), gate.astype(dtype)
+
+
+def _gated_residual(x, y, gate):
+    return x + y if gate is None else x + y * gate
+
+
+class Attention(nn.Module):
+    """Joint attention over the concatenated tokens of all present experts (MQA when K = 1)."""
+
+    configs: Sequence[GemmaConfig]
+    param_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, xs, positions, mask, kv_cache):
+        c0 = self.configs[0]
+        n, k_heads, hd = c0.num_heads, c0.num_kv_heads, c0.head_dim
+        qs, ks, vs = [], [], []
+        for i, (x, cfg) in enumerate(zip(xs, self.configs)):
+            if x is None:
+                continue
+            q = Einsum((n, cfg.width, hd), _fan_in_init(-2, -1, (0,)), self.param_dtype, name=_name("q_einsum", i))(
+                "BTD,NDH->BTNH", x
+            )
+            kv = Einsum(
+                (2, k_heads, cfg.width, hd), _fan_in_init(-2, -1, (0, 1)), self.param_dtype, name=_name("kv_einsum", i)
+            )("BSD,CKDH->CBSKH", x)
+            qs.append(q)
+            ks.append(kv[0])
+            vs.append(kv[1])
+        q, k, v = (jnp.concatenate(t, axis=1) for t in (qs, ks, vs))
+        if positions.shape != q.shape[:2]:
+            raise ValueError(f"positions {positions.shape} do not match the present tokens {q.shape[:2]}")
+        q = apply_rope(q, positions)
+        q = q * jnp.asarray(hd**-0.5, q.dtype)
+        k = apply_rope(k, positions)
+        if kv_cache is not None:
+            k_cache, v_cache = kv_cache
+            k = jnp.concatenate([k_cache.astype(k.dtype), k], axis=1)
+            v = jnp.concatenate([v_cache.astype(v.dtype), v], axis=1)
+        b, t = q.shape[:2]
+        s = k.shape[1]
+        if mask.shape != (b, t, s):
+            raise ValueError(f"attention mask {mask.shape} does not match (B, T, S) = {(b, t, s)}")
+        q = q.reshape(b, t, k_heads, n // k_heads, hd)
+        logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
+        logits = jnp.where(mask[:, None, None, :, :], logits, MASK_FILL)
+        probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
+        enc = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, hd)
+        outs, start = [], 0
+        for i, (x, cfg) in enumerate(zip(xs, self.configs)):
+            if x is None:
+                outs.append(None)
+                continue
+            end = start + x.shape[1]
+            proj = Einsum(
+                (n, hd, cfg.width), _fan_in_init((-3, -2), -1), self.param_dtype, name=_name("attn_vec_einsum", i)
+            )
+            outs.append(proj("BTNH,NHD->BTD", enc[:, start:end]))
+            start = end
+        return outs, (k, v)
+
+
+class FeedForward(nn.Module):
+    """GeGLU: gelu_tanh(x W_gate) * (x W_up) W_down; params gating_einsum (2, D, F) and linear (F, D)."""
+
+    features: int
+    hidden_dim: int
+    param_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x):
+        w_gating = self.param(
+            "gating_einsum", _fan_in_init(-2, -1, (0,)), (2, self.features, self.hidden_dim), self.param_dtype
+        ).astype(x.dtype)
+        w_linear = self.param(
+            "linear", _fan_in_init(-2, -1), (self.hidden_dim, self.features), self.param_dtype
+        ).astype(x.dtype)
+        gate = nn.gelu(jnp.dot(x, w_gating[0]), approximate=True)
+        up = jnp.dot(x, w_gating[1])
+        return jnp.dot(gate * up, w_linear)
+
+
+class LatentCrossAttention(nn.Module):
+    """AMC residual cross-attention from expert-1 tokens to the two arm latents (paper eq. latent-conditioning)."""
+
+    width: int
+    num_heads: int
+    head_dim: int
+    param_dtype: str = "float32"
+
+    @nn.compact
+    def __call__(self, x, cond, update_mask):
+        dtype = x.dtype
+        kw = dict(dtype=dtype, param_dtype=self.param_dtype)
+        h = nn.LayerNorm(epsilon=1e-6, name="ln", **kw)(x)
+        q = nn.DenseGeneral((self.num_heads, self.head_dim), name="q", **kw)(h)
+        k = nn.DenseGeneral((self.num_heads, self.head_dim), name="k", **kw)(cond.astype(dtype))
+        v = nn.DenseGeneral((self.num_heads, self.head_dim), name="v", **kw)(cond.astype(dtype))
+        logits = jnp.einsum("BTNH,BSNH->BNTS", q, k, preferred_element_type=jnp.float32) * self.head_dim**-0.5
+        probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
+        enc = jnp.einsum("BNTS,BSNH->BTNH", probs, v)
+        out = nn.DenseGeneral(self.width, axis=(-2, -1), kernel_init=nn.initializers.zeros, name="out", **kw)(enc)
+        return x + out * update_mask[..., None].astype(dtype)
+
+
+class Block(nn.Module):
+    """One transformer layer for all experts; scanned: (carry = xs, kv_cache slice) -> (xs, (k, v))."""
+
+    configs: Sequence[GemmaConfig]
+    param_dtype: str = "float32"
+    amc_xattn: bool = False
+    amc_xattn_heads: int = 2
+    amc_xattn_head_dim: int = 256
+
+    @nn.compact
+    def __call__(self, xs, kv_cache, positions, mask, adarms_cond, xattn_cond, xattn_update_mask):
+        normed, gates = [], []
+        for i, x in enumerate(xs):
+            if x is None:
+                normed.append(None)
+                gates.append(None)
+                continue
+            y, g = RMSNorm(self.param_dtype, name=_name("pre_attention_norm", i))(x, adarms_cond[i])
+            normed.append(y)
+            gates.append(g)
+        attn_out, kv = Attention(self.configs, self.param_dtype, name="attn")(normed, positions, mask, kv_cache)
+        xs = [None if x is None else _gated_residual(x, y, g) for x, y, g in zip(xs, attn_out, gates)]
+
+        # AMC cross-attention: after expert 1's self-attention residual, before its FFN (module docstring).
+        if self.amc_xattn and len(xs) > 1 and xs[1] is not None and xattn_cond is not None:
+            upd = xattn_update_mask
+            if upd is None:
+                upd = jnp.ones(xs[1].shape[:2], xs[1].dtype)
+            xattn = LatentCrossAttention(
+                self.configs[1].width, self.amc_xattn_heads, self.amc_xattn_head_dim, self.param_dtype, name="amc_xattn"
+            )
+            xs[1] = xattn(xs[1], xattn_cond, upd)
+
+        out = []
+        for i, (x, cfg) in enumerate(zip(xs, self.configs)):
+            if x is None:
+                out.append(None)
+                continue
+            y, g = RMSNorm(self.param_dtype, name=_name("pre_ffw_norm", i))(x, adarms_cond[i])
+            y = FeedForward(cfg.width, cfg.mlp_dim, self.param_dtype, name=_name("mlp", i))(y)
+            out.append(_gated_residual(x, y, g))
+        return out, kv
+
+
+class Embedder(nn.Module):
+    vocab_size: int
+    width: int
+    param_dtype: str = "float32"
+
+    def setup(self):
+        self.input_embedding = self.param(
+            "input_embedding",
+            nn.initializers.variance_scaling(1.0, "fan_in", "normal", in_axis=1, out_axis=0),
+            (self.vocab_size, self.width),
+            self.param_dtype,
+        )
+
+    def encode(self, tokens, dtype):
+        x = jnp.take(self.input_embedding, tokens, axis=0).astype(jnp.float32)
+        return (x * jnp.sqrt(jnp.float32(self.width))).astype(dtype)
+
+
+class Gemma(nn.Module):
+    """The expert mixture. `__call__(embedded, positions, mask, adarms_cond, kv_cache)` -> (outs, kv_cache).
+
+    embedded: list over experts of (B, S_i, D_i) or None; positions (B, sum S_i); mask (B, sum S_i, S_cache +
+    sum S_i); adarms_cond: list of (B, S_i, D_i) / (B, D_i) / None; kv_cache: (K, V) each (L, B, S_cache, K, Hd).
+    Outputs are after each expert's final norm; the returned kv_cache holds [cache | present] keys and values.
+    """
+
+    configs: Sequence[GemmaConfig]
+    vocab_size: int
+    dtype: str = "bfloat16"
+    param_dtype: str = "float32"
+    remat: str = "nothing_saveable"
+    unroll: bool = False
+    amc_xattn: bool = False
+    amc_xattn_heads: int = 2
+    amc_xattn_head_dim: int = 256
+
+    def setup(self):
+        self.embedder = Embedder(self.vocab_size, self.configs[0].width, self.param_dtype)
+        block = Block
+        policy = remat_policy(self.remat)
+        if policy is not None:
+            block = nn.remat(block, policy=policy, prevent_cse=False)
+        depth = self.configs[0].depth
+        self.layers = nn.scan(
+            block,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            # carry xs; scanned kv_cache; everything else broadcast to every layer
+            in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast),
+            length=depth,
+            unroll=depth if self.unroll else 1,
+        )(
+            self.configs,
+            self.param_dtype,
+            self.amc_xattn,
+            self.amc_xattn_heads,
+            self.amc_xattn_head_dim,
+        )
+        self.final_norms = [RMSNorm(self.param_dtype, name=_name("final_norm", i)) for i in range(len(self.configs))]
+
+    def embed(self, tokens):
+        """Token embedding of expert 0, scaled by sqrt(width) (image tokens are not scaled)."""
+        return self.embedder.encode(tokens, self.dtype)
+
+    def __call__(
+        self,
+        embedded,
+        positions,
+        mask,
+        adarms_cond=None,
+        kv_cache=None,
+        *,
+        xattn_cond=None,
+        xattn_update_mask=None,
+    ):
+        if len(embedded) != len(self.configs):
+            raise ValueError(f"Gemma: {len(embedded)} inputs for {len(self.configs)} experts")
+        if all(e is None for e in embedded):
+            raise ValueError("Gemma: every expert input is None")
+        if adarms_cond is None:
+            adarms_cond = [None] * len(self.configs)
+        xs = [None if e is None else e.astype(self.dtype) for e in embedded]
+        for x, cfg in zip(xs, self.configs):
+            if x is not None and x.shape[-1] != cfg.width:
+                raise ValueError(f"Gemma: input width {x.shape[-1]} for an expert of width {cfg.width}")
+        if xattn_cond is not None and xattn_update_mask is not None and xs[1] is not None:
+            if xattn_update_mask.shape != xs[1].shape[:2]:
+                raise ValueError(
+                    f"xattn_update_mask {xattn_update_mask.shape} does not match expert-1 tokens {xs[1].shape[:2]}"
+                )
+        mask = jnp.asarray(mask, bool)
+        xs, kv = self.layers(xs, kv_cache, positions, mask, adarms_cond, xattn_cond, xattn_update_mask)
+        outs = [None if x is None else norm(x, c)[0] for x, norm, c in zip(xs, self.final_norms, adarms_cond)]
+        return outs, kv
