@@ -26,10 +26,12 @@ def make_attn_mask(input_mask: Bool[Array, "B S"], ar_mask: Bool[Array, "*B S"])
     return attn & valid
 
 
-def positions_from_mask(input_mask: Bool[Array, "B S"], offset: Int[Array, "B"] | int = 0) -> Int[Array, "B S"]:
+def positions_from_mask(input_mask: Bool[Array, "B S"], offset: Int[Array, " B"] | int = 0) -> Int[Array, "B S"]:
     """RoPE positions: cumsum(input_mask) - 1 (+ offset), so padding does not advance the position."""
     pos = jnp.cumsum(jnp.asarray(input_mask, jnp.int32), axis=-1) - 1
-    return pos + jnp.asarray(offset, jnp.int32).reshape(-1, 1) if not isinstance(offset, int) else pos + offset
+    if isinstance(offset, int):
+        return pos + offset
+    return pos + jnp.asarray(offset, jnp.int32).reshape(-1, 1)
 
 
 def suffix_attn_mask(
