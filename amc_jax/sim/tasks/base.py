@@ -92,6 +92,13 @@ class Task(abc.ABC):
     def progress(self, env: SimEnv, layout: Layout) -> float:
         """Points earned so far (0 .. max_points), from the physics state only."""
 
+    def classify_split(self, layout: Layout) -> str | None:
+        """Which region ("train" / "ood") the layout's params fall in, judged from params alone (not layout.split).
+
+        Tests use it to check that OOD layouts never occur in the train split; None = not implemented.
+        """
+        return None
+
     def task_text(self, layout: Layout) -> str:
         return vocab.TASK_TEXT[self.family]
 
