@@ -1,0 +1,117 @@
+"""Atomic-motion family: FK of the recorded states shows the commanded atom(s) at rates above the SPEC label gate,
+prompts come from amc_jax.atoms, pairs are compatible, the expert reaches its commanded displacement, and OOD
+start poses never occur in the train split."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from amc_jax import atoms
+from amc_jax.sim import scene as sc
+from amc_jax.sim.control import rotation_log
+from amc_jax.sim.env import SimEnv
+from amc_jax.sim.env import seed_streams
+from amc_jax.sim.tasks import make_task
+from amc_jax.sim.tasks.atomic import AtomicTask
+from amc_jax.sim.tasks.atomic import episode_prompt
+
+GATE_LIN, GATE_ANG = 0.02, 0.075  # SPEC section 2 normalizers (m/s, rad/s)
+
+
+def _tcp_from_state(model, data, ids, q):
+    """Independent FK: MuJoCo C kinematics on a fresh MjData, TCP = the MJCF's tcp site, frame = link7."""
+    data.qpos[ids.qpos_adr] = q
+    mujoco.mj_kinematics(model, data)
+    return data.site_xpos[ids.tcp_site].copy(), data.xmat[ids.link7].reshape(3, 3).copy()
+
+
+def _run(seed, split="train"):
+    env = SimEnv.make("atomic", seed, split=split, render=False)
+    states = [env.observe()["state"]]
+    for _, a in env.task.expert(env, env.layout, env.rng_expert):
+        states.append(env.step_action(a, render=False)["state"])
+    return env, np.stack(states)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_fk_of_recorded_state_shows_commanded_atoms(seed):
+    env, states = _run(seed)
+    model, info = env.model, env.info
+    data = mujoco.MjData(model)
+    cmds = env.layout.params["commands"]
+    state_q = {"left": states[:, 0:7], "right": states[:, 8:15]}
+    steps = env.layout.params["steps"]
+    for arm in sc.ARMS:
+        ids = info.arms[arm]
+        p0, R0 = _tcp_from_state(model, data, ids, state_q[arm][0])
+        p1, R1 = _tcp_from_state(model, data, ids, state_q[arm][-1])
+        dp, dr = p1 - p0, rotation_log(R1 @ R0.T)
+        if arm not in cmds:  # a holding arm stays put
+            assert np.linalg.norm(dp) < 0.005 and np.linalg.norm(dr) < np.deg2rad(1.0)
+            continue
+        moved = set()
+        for k in cmds[arm]:
+            kind, axis, sign = atoms.SIGNED_COMPONENTS[k]
+            moved.add((kind, axis))
+            # the dominant sign of the commanded axis is the commanded sign, over the whole episode ...
+            assert sign * (dp if kind == 0 else dr)[axis] > 0.05
+            # ... and over a 50-step horizon in the middle of the motion the rate clears the label gate by 2x
+            t0 = min(5, steps - 50)
+            a0 = _tcp_from_state(model, data, ids, state_q[arm][t0])
+            a1 = _tcp_from_state(model, data, ids, state_q[arm][t0 + 50])
+            rate = (a1[0] - a0[0]) if kind == 0 else rotation_log(a1[1] @ a0[1].T)
+            rate = sign * rate[axis] / (50 / 30)
+            assert rate > 2 * (GATE_LIN if kind == 0 else GATE_ANG)
+        # components that were not commanded stay small relative to the commanded ones
+        for kind in (0, 1):
+            for axis in range(3):
+                if (kind, axis) not in moved:
+                    v = (dp if kind == 0 else dr)[axis]
+                    assert abs(v) < (0.02 if kind == 0 else 0.08), (arm, kind, axis, v)
+    assert env.normalized_progress() > 0.97
+
+
+def test_hold_episode_holds():
+    task = AtomicTask()
+    for seed in range(200):
+        lay = task.sample_layout(seed_streams(seed)["layout"], "train")
+        if lay.params["mode"] == "hold":
+            break
+    else:
+        pytest.fail("no hold layout in 200 seeds")
+    env, states = _run(seed)
+    assert env.layout.params["prompt"] == "hold the right arm still and hold the left arm still"
+    assert np.abs(states - states[0]).max() < 1e-3
+    assert env.normalized_progress() == pytest.approx(1.0)
+
+
+def test_layout_distribution_prompts_and_pairs():
+    task = make_task("atomic")
+    modes = set()
+    for seed in range(40):
+        lay = task.sample_layout(np.random.default_rng(seed), "train")
+        p = lay.params
+        modes.add(p["mode"])
+        for ks in p["commands"].values():
+            assert len(ks) in (1, 2)
+            if len(ks) == 2:
+                assert atoms.compatible(*ks)
+        assert p["prompt"] == episode_prompt(p["commands"])
+        if p["mode"] == "single":
+            ((arm, (k,)),) = p["commands"].items()
+            assert p["prompt"] == atoms.atom_prompt({arm: k})
+        if p["mode"] == "both":
+            assert p["prompt"] == atoms.atom_prompt({a: ks[0] for a, ks in p["commands"].items()})
+        assert lay == type(lay).from_json(lay.to_json())
+    assert modes >= {"single", "both", "single_pair", "both_pair"}
+
+
+def test_ood_start_poses_never_in_train_split():
+    task = make_task("atomic")
+    train = [task.sample_layout(np.random.default_rng(s), "train") for s in range(50)]
+    ood = [task.sample_layout(np.random.default_rng(1000 + s), "ood") for s in range(15)]
+    assert all(task.classify_split(lay) == "train" for lay in train)
+    assert all(task.classify_split(lay) == "ood" for lay in ood)
+    assert all(lay.split == "ood" for lay in ood) and all(lay.split == "train" for lay in train)
