@@ -160,7 +160,7 @@ def get_variant(name: str, **overrides) -> ModelConfig:
             llm=GEMMA_VARIANTS["tiny_llm"],
             expert=GEMMA_VARIANTS["tiny_expert"],
             vocab_size=SIM_VOCAB_SIZE,
-            max_token_len=48,
+            max_token_len=96,
             dtype="float32",
             amc_xattn_head_dim=16,
             amc_latent_dim=32,

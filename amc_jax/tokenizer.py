@@ -1,0 +1,91 @@
+"""SentencePiece tokenization of the pi0.5 prompt with the discretized state (openpi.md section a, item 3).
+
+    "Task: {cleaned}, State: {s_0 s_1 ...};\nAction: "   encoded with BOS, right-padded with 0, mask True on tokens
+
+cleaned = prompt.strip() with "_" and "\n" replaced by spaces (case kept); s_i = digitize(state_i,
+linspace(-1, 1, 257)[:-1]) - 1, i.e. 256 bins over [-1, 1] with -1 below the range and 255 above it; only the
+real (unpadded) state dims are written. The PaliGemma SentencePiece file is a path (real checkpoints); the
+simulation uses the small model committed at `amc_jax/assets/amc_sp.model` (`tools/train_tokenizer.py`).
+
+Axis legend: S max_len tokens; D state dims.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+SIM_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "amc_sp.model"
+_BINS = np.linspace(-1.0, 1.0, 257)[:-1]
+
+log = logging.getLogger(__name__)
+
+
+def clean_text(prompt: str) -> str:
+    return prompt.strip().replace("_", " ").replace("\n", " ")
+
+
+def discretize_state(state) -> np.ndarray:
+    """256-bin indices in -1..255 of a normalized state (D,)."""
+    state = np.asarray(state, np.float64)
+    if state.ndim != 1:
+        raise ValueError(f"discretize_state expects a 1-D state, got shape {state.shape}")
+    if not np.all(np.isfinite(state)):
+        raise ValueError(f"discretize_state: non-finite state {state}")
+    return np.digitize(state, bins=_BINS) - 1
+
+
+def format_prompt(prompt: str, state) -> str:
+    digits = " ".join(str(int(d)) for d in discretize_state(state))
+    return f"Task: {clean_text(prompt)}, State: {digits};\nAction: "
+
+
+class PaligemmaTokenizer:
+    """`tokenize(prompt, state) -> (tokens int32 (S,), mask bool (S,))` for one example."""
+
+    def __init__(self, model_path: str | Path = SIM_MODEL_PATH, max_len: int = 200):
+        import sentencepiece as spm
+
+        path = Path(model_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"SentencePiece model not found: {path}")
+        self._sp = spm.SentencePieceProcessor(model_file=str(path))
+        self.max_len = int(max_len)
+        self.model_path = path
+
+    @property
+    def vocab_size(self) -> int:
+        return int(self._sp.get_piece_size())
+
+    @property
+    def sp(self):
+        return self._sp
+
+    def encode_prompt(self, prompt: str, state) -> list[int]:
+        """Untruncated, unpadded ids (BOS first)."""
+        return self._sp.encode(format_prompt(prompt, state), add_bos=True)
+
+    def tokenize(self, prompt: str, state) -> tuple[np.ndarray, np.ndarray]:
+        ids = self.encode_prompt(prompt, state)
+        n = len(ids)
+        if n > self.max_len:
+            log.warning("prompt of %d tokens truncated to max_len=%d: %r", n, self.max_len, prompt)
+            ids, n = ids[: self.max_len], self.max_len
+        tokens = np.zeros((self.max_len,), np.int32)
+        tokens[:n] = ids
+        mask = np.zeros((self.max_len,), bool)
+        mask[:n] = True
+        return tokens, mask
+
+    def tokenize_batch(self, prompts, states) -> tuple[np.ndarray, np.ndarray]:
+        """(B, S) tokens and mask for B prompts and states (B, D)."""
+        states = np.asarray(states)
+        if len(prompts) != len(states):
+            raise ValueError(f"tokenize_batch: {len(prompts)} prompts for {len(states)} states")
+        out = [self.tokenize(p, s) for p, s in zip(prompts, states)]
+        return np.stack([t for t, _ in out]), np.stack([m for _, m in out])
+
+    def decode(self, ids) -> str:
+        return self._sp.decode([int(i) for i in ids])
