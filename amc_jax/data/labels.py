@@ -1,0 +1,154 @@
+"""FK-derived horizon labels as the data pipeline sees them (SPEC section 2): a per-frame, per-arm table.
+
+The label sidecar `DIR/amc_labels/` is written by `python -m amc_jax.labels`. The pipeline only needs random access
+by global frame index, so it codes against the small `LabelSource` protocol; `load_labels` opens the sidecar.
+
+Per frame and arm (arm axis [right, left]):
+  label_kind     i32 (2,)      0 none, 1 single, 2 dual, 3 drop (Top-5 mixture), 4 hold
+  label_weights  f32 (2, 13)   normalized target weights over the atoms (sum 1 where kind != 0, else 0)
+  label_atoms    i32 (2, 2)    the chosen atom indices (single: [k, -1]; dual: [k1, k2]; else [-1, -1])
+  displacement   f32 (2, 6)    TCP translation (m) and rotation log (rad) over the valid horizon, base frame
+  label_horizon  i32 (2,)      how many of the H steps the label saw (shorter near the episode end)
+
+Axis legend: N frames, M atoms (13), arm axis 2 = [right, left].
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+from typing import Protocol
+from typing import runtime_checkable
+
+import numpy as np
+
+from amc_jax.atoms import NUM_ATOMS
+
+__all__ = ["LABEL_FIELDS", "ArrayLabels", "LabelSource", "NoLabels", "load_labels"]
+
+KIND_NONE, KIND_SINGLE, KIND_DUAL, KIND_DROP, KIND_HOLD = 0, 1, 2, 3, 4
+NUM_KINDS = 5
+
+# field -> (per-frame shape, dtype, fill value for "no label")
+LABEL_FIELDS: dict[str, tuple[tuple[int, ...], np.dtype, float]] = {
+    "label_kind": ((2,), np.dtype(np.int32), 0),
+    "label_weights": ((2, NUM_ATOMS), np.dtype(np.float32), 0.0),
+    "label_atoms": ((2, 2), np.dtype(np.int32), -1),
+    "displacement": ((2, 6), np.dtype(np.float32), 0.0),
+    "label_horizon": ((2,), np.dtype(np.int32), 0),
+}
+REQUIRED_FIELDS = ("label_kind", "label_weights")
+
+
+@runtime_checkable
+class LabelSource(Protocol):
+    """Random access to per-frame labels by global frame index."""
+
+    def __len__(self) -> int: ...
+
+    def get(self, index: int) -> dict[str, np.ndarray]:
+        """All `LABEL_FIELDS` for one frame, with the shapes and dtypes listed there."""
+        ...
+
+
+class ArrayLabels:
+    """Labels held as whole-dataset arrays {field: (N, ...)}; missing optional fields get their fill value."""
+
+    def __init__(self, arrays: dict[str, np.ndarray], num_frames: int | None = None):
+        missing = [f for f in REQUIRED_FIELDS if f not in arrays]
+        if missing:
+            raise KeyError(f"label arrays lack required fields {missing}; have {sorted(arrays)}")
+        n = len(arrays["label_kind"]) if num_frames is None else int(num_frames)
+        self._arrays = {}
+        for field, (shape, dtype, fill) in LABEL_FIELDS.items():
+            if field in arrays:
+                a = np.asarray(arrays[field])
+                if a.shape != (n, *shape):
+                    raise ValueError(f"label field {field!r}: expected shape {(n, *shape)}, found {a.shape}")
+                self._arrays[field] = a.astype(dtype, copy=False)
+            else:
+                self._arrays[field] = np.full((n, *shape), fill, dtype=dtype)
+        kind = self._arrays["label_kind"]
+        if kind.size and (kind.min() < 0 or kind.max() >= NUM_KINDS):
+            raise ValueError(f"label_kind values must lie in [0, {NUM_KINDS}), found [{kind.min()}, {kind.max()}]")
+        self._n = n
+
+    def __len__(self) -> int:
+        return self._n
+
+    def get(self, index: int) -> dict[str, np.ndarray]:
+        return {k: v[index] for k, v in self._arrays.items()}
+
+    def column(self, field: str) -> np.ndarray:
+        return self._arrays[field]
+
+
+class NoLabels:
+    """Every frame unlabeled (kind 0): for datasets without a sidecar, e.g. a user's dataset at z_M / B2."""
+
+    def __init__(self, num_frames: int):
+        self._n = int(num_frames)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def get(self, index: int) -> dict[str, np.ndarray]:
+        return {k: np.full(shape, fill, dtype=dtype) for k, (shape, dtype, fill) in LABEL_FIELDS.items()}
+
+
+def load_labels(root: str | os.PathLike, num_frames: int) -> LabelSource:
+    """Open the label sidecar of the dataset at `root` (`root/amc_labels/`, or `root` itself if it is that folder).
+
+    Prefers the labels package's own reader (`amc_jax.labels.load_sidecar`) when it exists; otherwise reads the
+    sidecar's parquet files (one row per frame in global-index order, one column per field, fixed-size nested
+    lists) or a single `labels.npz`.
+    """
+    root = os.fspath(root)
+    side = root if os.path.basename(os.path.normpath(root)) == "amc_labels" else os.path.join(root, "amc_labels")
+    if not os.path.isdir(side):
+        raise FileNotFoundError(
+            f"no FK label sidecar at {side}; write one with `python -m amc_jax.labels --dataset {root}`"
+        )
+    arrays = _read_with_labels_package(side)
+    if arrays is None:
+        arrays = _read_files(side)
+    labels = ArrayLabels(arrays)
+    if len(labels) != num_frames:
+        raise ValueError(f"label sidecar {side} has {len(labels)} frames, the dataset has {num_frames}")
+    return labels
+
+
+def _read_with_labels_package(side: str):
+    try:
+        from amc_jax import labels as labels_pkg
+    except ImportError:
+        return None
+    reader = getattr(labels_pkg, "load_sidecar", None)
+    if reader is None:
+        return None
+    out = reader(side)
+    return {k: np.asarray(v) for k, v in dict(out).items() if k in LABEL_FIELDS}
+
+
+def _read_files(side: str) -> dict[str, np.ndarray]:
+    npz = os.path.join(side, "labels.npz")
+    if os.path.exists(npz):
+        with np.load(npz) as z:
+            return {k: z[k] for k in z.files if k in LABEL_FIELDS}
+    files = sorted(glob.glob(os.path.join(side, "**", "*.parquet"), recursive=True))
+    if not files:
+        raise FileNotFoundError(f"label sidecar {side} holds neither labels.npz nor parquet files")
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.concat_tables([pq.read_table(f) for f in files])
+    if "index" in table.column_names:
+        order = np.argsort(np.asarray(table.column("index")))
+        table = table.take(pa.array(order))
+    out = {}
+    for field, (shape, dtype, _) in LABEL_FIELDS.items():
+        if field not in table.column_names:
+            continue
+        col = table.column(field).to_pylist()
+        out[field] = np.asarray(col, dtype=dtype).reshape(len(col), *shape)
+    return out

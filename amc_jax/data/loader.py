@@ -1,0 +1,316 @@
+"""The grain pipeline: `DataConfig` -> per-host iterable of training batches -> global jax.Arrays.
+
+    MapDataset.source(LeRobotSource)          anchor frames of the selected episodes (source.py)
+      [shard_index::shard_count]              each host reads a disjoint, equally long slice
+      .shuffle(seed)                          a fresh permutation per epoch
+      .repeat(num_epochs)                     None = forever (training)
+      .random_map(SampleTransform, seed)      per-example rng: RTC offset, augmentation (transforms.py)
+      .batch(global_batch // shard_count, drop_remainder)
+      .to_iter_dataset()  [.mp_prefetch()]    worker processes when num_workers > 0
+
+`iter(make_dataset(...))` is a grain DatasetIterator: `get_state()` / `set_state()` resume exactly at the next batch
+(store it with orbax: `grain.checkpoint.CheckpointSave(iterator)`). `to_global` assembles the per-host batches into
+global arrays sharded over the mesh's data axes. `DataConfig(fake=True)` yields correctly shaped random batches with
+no dataset at all (benchmarks, mesh tests).
+
+Axis legend: B batch (global_batch // shard_count per host), see spec.py for every key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable
+from collections.abc import Sequence
+
+import grain
+import jax
+import numpy as np
+
+from amc_jax.data import chunks
+from amc_jax.data import labels as labels_lib
+from amc_jax.data import norm as norm_lib
+from amc_jax.data import source as source_lib
+from amc_jax.data import spec as spec_lib
+from amc_jax.data import transforms as tf
+
+__all__ = ["DataConfig", "FakeSource", "make_dataset", "make_source", "to_global"]
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Everything the data pipeline needs; a frozen (hashable) part of the training configs."""
+
+    dataset: str | None = None  # LeRobot v3.0 root
+    fake: bool = False  # random batches, no dataset
+    norm_stats: str | None = None  # default DATASET/amc_norm_stats.json
+    labels: str | None = "auto"  # label sidecar dir; "auto": DATASET/amc_labels if present; None: no labels
+    tokenizer: str | None = None  # SentencePiece model path for amc_jax.tokenizer.PaligemmaTokenizer
+    prompt_source: str = "subtask"  # "subtask" | "task"
+    action_mode: str = "delta"  # "absolute" | "delta" (arm joints relative to the anchor state, grippers absolute)
+    action_horizon: int = 50
+    action_dim: int = 32
+    max_token_len: int = 200
+    camera_map: tuple[tuple[str, str | None], ...] = source_lib.DEFAULT_CAMERA_MAP
+    image_size: tuple[int, int] = (224, 224)
+    vision: bool = True  # False: vision-free z_T mode, no images read or yielded
+    augment: bool = True  # only ever applied to the training split
+    wrench_key: str | None = "observation.wrench"  # None: dataset without wrench (zero windows, nothing valid)
+    wrench_channels: int = 22  # 6 (wrench only) or 6 + state dim (wrench + state per 120 Hz sample)
+    normalize_wrench: bool = True
+    rtc_offsets: tuple[int, ...] = (0, 10, 20, 30, 40)
+    flow_mask: str = "labeled_arms"  # "labeled_arms" (z_T) | "action_dims" | "all"
+    dct_k: int = 3
+    dct_label_kinds: tuple[int, ...] = (1, 2, 4)  # label kinds whose arm is "labeled" (single, dual, hold)
+    families: tuple[str, ...] | None = None  # episode family filter (None: all)
+    splits: tuple[str, ...] | None = None  # episode split filter (None: the split passed to make_dataset)
+    num_workers: int = 0  # grain worker processes (mp_prefetch); 0: in-process
+    worker_buffer_size: int = 2
+    state_key: str = "observation.state"
+    action_key: str = "action"
+    fake_len: int = 1 << 20
+
+    def __post_init__(self):
+        chunks.check_action_mode(self.action_mode)
+        if self.prompt_source not in source_lib.PROMPT_SOURCES:
+            raise ValueError(f"DataConfig.prompt_source must be one of {source_lib.PROMPT_SOURCES}")
+        if self.flow_mask not in tf.FLOW_MASK_MODES:
+            raise ValueError(f"DataConfig.flow_mask must be one of {tf.FLOW_MASK_MODES}, got {self.flow_mask!r}")
+        if not self.fake and not self.dataset:
+            raise ValueError("DataConfig needs a dataset path (or fake=True)")
+        if len(self.image_size) != 2 or min(self.image_size) < 1:
+            raise ValueError(f"DataConfig.image_size must be (h, w), got {self.image_size}")
+        if self.wrench_channels < 6:
+            raise ValueError(f"DataConfig.wrench_channels must be 6 or 6 + state dim, got {self.wrench_channels}")
+        for o in self.rtc_offsets:
+            if not 0 <= o <= self.action_horizon:
+                raise ValueError(f"RTC offset {o} outside [0, action_horizon={self.action_horizon}]")
+
+    def replace(self, **kw) -> DataConfig:
+        return dataclasses.replace(self, **kw)
+
+    def spec(self) -> dict:
+        return spec_lib.batch_spec(
+            image_size=tuple(self.image_size), vision=self.vision, max_token_len=self.max_token_len,
+            action_horizon=self.action_horizon, action_dim=self.action_dim, wrench_channels=self.wrench_channels,
+        )  # fmt: skip
+
+    @property
+    def norm_stats_path(self) -> str:
+        if self.norm_stats:
+            return self.norm_stats
+        return os.path.join(self.dataset, norm_lib.STATS_FILENAME)
+
+
+def _splits(cfg: DataConfig, split) -> tuple[str, ...] | None:
+    if cfg.splits is not None:
+        return tuple(cfg.splits)
+    if split is None or split == "all":
+        return None
+    return (split,) if isinstance(split, str) else tuple(split)
+
+
+def make_source(cfg: DataConfig, *, split="train", dataset=None) -> source_lib.LeRobotSource:
+    """The random-access source for `cfg` (opens the dataset unless one is given)."""
+    ds = dataset if dataset is not None else source_lib.open_dataset(cfg.dataset)
+    labels = None
+    if cfg.labels is not None:
+        root = cfg.dataset if cfg.labels == "auto" else cfg.labels
+        side = os.path.join(root, "amc_labels") if cfg.labels == "auto" else root
+        if cfg.labels != "auto" or (root is not None and os.path.isdir(side)):
+            labels = labels_lib.load_labels(side, int(ds.num_frames))
+    src = source_lib.LeRobotSource(
+        ds,
+        splits=_splits(cfg, split),
+        families=cfg.families,
+        camera_map=cfg.camera_map,
+        with_images=cfg.vision,
+        prompt_source=cfg.prompt_source,
+        action_mode=cfg.action_mode,
+        action_horizon=cfg.action_horizon,
+        action_dim=cfg.action_dim,
+        labels=labels,
+        wrench_key=cfg.wrench_key,
+        wrench_with_state=cfg.wrench_channels > 6,
+        rtc_offsets=cfg.rtc_offsets,
+        state_key=cfg.state_key,
+        action_key=cfg.action_key,
+    )
+    if src.wrench_channels != cfg.wrench_channels:
+        raise ValueError(
+            f"DataConfig.wrench_channels={cfg.wrench_channels}, but the dataset gives {src.wrench_channels} "
+            f"(6 wrench + {src.state_dim} state, or 6 without state)"
+        )
+    return src
+
+
+def _default_tokenizer(cfg: DataConfig) -> Callable:
+    if cfg.tokenizer is None:
+        raise ValueError("DataConfig.tokenizer (SentencePiece model path) is required unless a tokenizer is passed")
+    path, max_len = cfg.tokenizer, cfg.max_token_len
+
+    def factory():
+        from amc_jax.tokenizer import PaligemmaTokenizer
+
+        return PaligemmaTokenizer(path, max_len)
+
+    return factory
+
+
+def make_dataset(
+    cfg: DataConfig,
+    *,
+    split="train",
+    seed: int = 0,
+    shard_index: int | None = None,
+    shard_count: int | None = None,
+    global_batch: int,
+    train: bool | None = None,
+    num_epochs: int | None = None,
+    drop_remainder: bool = True,
+    norm_stats: norm_lib.NormStats | None = None,
+    tokenizer=None,
+    dataset=None,
+    rtc_offset: int | None = None,
+) -> grain.IterDataset:
+    """Per-host grain IterDataset of batches (dicts in the spec.py layout, leading axis global_batch // shard_count).
+
+    split: episode split(s) to read ("train", "ood", a tuple, or "all"); cfg.splits overrides it.
+    train: augmentation on (and, by default, repeat forever); defaults to split == "train".
+    num_epochs: None = repeat forever when training, one pass otherwise.
+    tokenizer: an object with .tokenize(prompt, state) or a factory; default PaligemmaTokenizer(cfg.tokenizer).
+    dataset: an already opened LeRobotDataset (else cfg.dataset is opened).
+    rtc_offset: fix the RTC offset (evaluation); None samples one per example.
+    """
+    shard_index = jax.process_index() if shard_index is None else int(shard_index)
+    shard_count = jax.process_count() if shard_count is None else int(shard_count)
+    if not 0 <= shard_index < shard_count:
+        raise ValueError(f"shard_index {shard_index} outside [0, shard_count={shard_count})")
+    if global_batch % shard_count:
+        raise ValueError(f"global_batch {global_batch} is not divisible by the {shard_count} hosts")
+    per_host = global_batch // shard_count
+    train = (split == "train") if train is None else bool(train)
+    epochs = num_epochs if num_epochs is not None else (None if train else 1)
+
+    if cfg.fake:
+        ds = grain.MapDataset.source(FakeSource(cfg, seed=seed, length=cfg.fake_len))
+        ds = ds[shard_index::shard_count]
+    else:
+        src = make_source(cfg, split=split, dataset=dataset)
+        stats = norm_stats if norm_stats is not None else norm_lib.NormStats.load(cfg.norm_stats_path)
+        _check_stats(stats, cfg, src)
+        n = (len(src) // shard_count) * shard_count  # equal length on every host keeps the hosts in lockstep
+        if n == 0:
+            raise ValueError(f"{len(src)} samples cannot be split over {shard_count} hosts")
+        ds = grain.MapDataset.source(src)[shard_index:n:shard_count]
+        transform = tf.SampleTransform(
+            stats=stats,
+            tokenizer=tokenizer if tokenizer is not None else _default_tokenizer(cfg),
+            state_dim=src.state_dim,
+            image_size=tuple(cfg.image_size),
+            vision=cfg.vision,
+            augment=cfg.augment and train,
+            max_token_len=cfg.max_token_len,
+            action_horizon=cfg.action_horizon,
+            action_dim=cfg.action_dim,
+            wrench_channels=cfg.wrench_channels,
+            rtc_offsets=cfg.rtc_offsets,
+            rtc_offset=rtc_offset,
+            normalize_wrench=cfg.normalize_wrench and cfg.wrench_key is not None,
+            flow_mask=cfg.flow_mask,
+            dct_k=cfg.dct_k,
+            dct_label_kinds=cfg.dct_label_kinds,
+        )
+    if len(ds) < per_host and drop_remainder:
+        raise ValueError(f"shard {shard_index} has {len(ds)} samples, fewer than one batch of {per_host}")
+    ds = ds.shuffle(seed=seed)
+    ds = ds.repeat(epochs)
+    if not cfg.fake:
+        ds = ds.random_map(transform, seed=seed + 1)
+    ds = ds.batch(per_host, drop_remainder=drop_remainder, batch_fn=_stack)
+    it = ds.to_iter_dataset()
+    if cfg.num_workers > 0:
+        it = it.mp_prefetch(
+            grain.MultiprocessingOptions(num_workers=cfg.num_workers, per_worker_buffer_size=cfg.worker_buffer_size)
+        )
+    return it
+
+
+def _stack(examples: Sequence[dict]) -> dict:
+    return jax.tree.map(lambda *xs: np.stack(xs), *examples)
+
+
+def _check_stats(stats: norm_lib.NormStats, cfg: DataConfig, src: source_lib.LeRobotSource) -> None:
+    mode = stats.meta.get("action_mode")
+    if mode is not None and mode != cfg.action_mode:
+        raise ValueError(
+            f"norm stats were computed for action_mode={mode!r}, the config uses {cfg.action_mode!r}: recompute "
+            f"them (tools/compute_norm_stats.py --action-mode {cfg.action_mode})"
+        )
+    h = stats.meta.get("action_horizon")
+    if h is not None and int(h) != cfg.action_horizon:
+        raise ValueError(f"norm stats were computed for action_horizon={h}, the config uses {cfg.action_horizon}")
+    need = ["state", "actions"] + (["wrench"] if cfg.normalize_wrench and cfg.wrench_key is not None else [])
+    missing = [k for k in need if k not in stats]
+    if missing:
+        raise KeyError(f"norm stats lack keys {missing}; present: {sorted(stats.stats)}")
+    for k in ("state", "actions"):
+        if stats[k].dim != src.state_dim:
+            raise ValueError(f"norm stats[{k!r}] have width {stats[k].dim}, the dataset's state has {src.state_dim}")
+
+
+class FakeSource:
+    """Random examples in the batch layout, a pure function of (seed, index); no dataset, no tokenizer."""
+
+    def __init__(self, cfg: DataConfig, *, seed: int = 0, length: int = 1 << 20, vocab_size: int = 257_152):
+        self.spec = cfg.spec()
+        self.seed, self.length, self.vocab_size = int(seed), int(length), int(vocab_size)
+        self.offsets = tuple(cfg.rtc_offsets)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, i: int) -> dict:
+        rng = np.random.default_rng((self.seed, int(i)))
+        out = {}
+        for k, s in self.spec.items():
+            if isinstance(s, dict):
+                out[k] = {c: _fake_leaf(rng, shape, dt, k, self.vocab_size) for c, (shape, dt) in s.items()}
+            else:
+                out[k] = _fake_leaf(rng, s[0], s[1], k, self.vocab_size)
+        s_len = out["tokenized_prompt"].shape[0]
+        n_tok = int(rng.integers(1, s_len + 1))
+        out["tokenized_prompt_mask"] = np.arange(s_len) < n_tok
+        out["tokenized_prompt"] = np.where(out["tokenized_prompt_mask"], out["tokenized_prompt"], 0).astype(np.int32)
+        out["label_kind"] = rng.integers(0, labels_lib.NUM_KINDS, size=2).astype(np.int32)
+        w = rng.random(out["label_weights"].shape).astype(np.float32)
+        out["label_weights"] = (w / w.sum(-1, keepdims=True) * (out["label_kind"] > 0)[:, None]).astype(np.float32)
+        off = self.offsets[int(rng.integers(len(self.offsets)))]
+        out["rtc_offset"] = np.int32(off)
+        fv = np.arange(out["fast_valid"].shape[-1]) >= out["fast_valid"].shape[-1] - min(4 * off, 40)
+        out["fast_valid"] = np.broadcast_to(fv, out["fast_valid"].shape).copy()
+        out["frame_index"] = np.int32(i % (1 << 31))
+        return out
+
+
+def _fake_leaf(rng, shape, dtype, key, vocab):
+    dtype = np.dtype(dtype)
+    if dtype == np.uint8:
+        return rng.integers(0, 256, size=shape, dtype=np.uint8)
+    if dtype == np.bool_:
+        return np.ones(shape, bool) if key in ("image_mask", "slow_valid") else rng.random(shape) < 0.9
+    if dtype == np.int32:
+        return rng.integers(0, vocab, size=shape).astype(np.int32)
+    if key == "flow_mask":
+        return np.ones(shape, np.float32)
+    return rng.standard_normal(shape).astype(np.float32)
+
+
+def to_global(batch: dict, mesh: jax.sharding.Mesh, data_sharding) -> dict:
+    """Per-host numpy batch -> global jax.Arrays (leading axis = global batch) via make_array_from_process_local_data.
+
+    data_sharding: a Sharding, or a PartitionSpec over `mesh` (e.g. P(("data", "fsdp"))) for the batch axis.
+    """
+    if isinstance(data_sharding, jax.sharding.PartitionSpec):
+        data_sharding = jax.sharding.NamedSharding(mesh, data_sharding)
+    return jax.tree.map(lambda x: jax.make_array_from_process_local_data(data_sharding, np.asarray(x)), batch)

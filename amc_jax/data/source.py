@@ -1,0 +1,269 @@
+"""grain random-access source: one raw (unnormalized) training sample per anchor frame of a LeRobot dataset.
+
+`LeRobotSource[i]` reads anchor frame `frames[i]` (global frame index) and returns numpy values:
+  image          {slot: uint8 (h, w, 3)}      only cameras present in the dataset (and only if with_images)
+  image_mask     {slot: bool ()}              all three slots; False for a missing camera
+  state          f32 (A,)                     raw state, zero-padded from state_dim (16) to A (32)
+  prompt         str                          subtask text ("subtask"; falls back to the task text when a frame has
+                                              none) or the episode task text ("task"); atomic episodes record
+                                              their templated atomic prompt as the subtask text
+  actions        f32 (H, A)                   chunk from the anchor, absolute or arm-joint deltas to state[anchor]
+  action_is_pad  bool (H,)                    steps past the episode end (they repeat the last action)
+  label_kind, label_weights, label_atoms, displacement, label_horizon   (see `amc_jax.data.labels`)
+  wrench_slow    f32 (2, 120, C), slow_valid bool (2, 120)          C = 6 (+ state_dim when with_state)
+  wrench_fast_all f32 (O, 2, 40, C), fast_valid_all bool (O, 2, 40)  one window per RTC offset in rtc_offsets
+  frame_index, episode_index  i32 ()
+
+The RTC offset is chosen per example later (a seeded grain random_map in `transforms.SelectRtcOffset`), so this
+source stays a pure function of the index. Window definitions: `amc_jax.data.chunks`.
+
+Axis legend: H action horizon, A padded action width (32), O RTC offsets, C force-state channels, arm axis 2 =
+[right, left].
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from collections.abc import Sequence
+
+import numpy as np
+
+from amc_jax.data import chunks
+from amc_jax.data import labels as labels_lib
+from amc_jax.data import norm as norm_lib
+
+__all__ = ["DEFAULT_CAMERA_MAP", "PROMPT_SOURCES", "CAMERA_SLOTS", "LeRobotSource", "open_dataset"]
+
+log = logging.getLogger(__name__)
+
+CAMERA_SLOTS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+WRIST_SLOTS = ("left_wrist_0_rgb", "right_wrist_0_rgb")
+DEFAULT_CAMERA_MAP = (
+    ("base_0_rgb", "observation.images.base"),
+    ("left_wrist_0_rgb", "observation.images.left_wrist"),
+    ("right_wrist_0_rgb", "observation.images.right_wrist"),
+)
+PROMPT_SOURCES = ("subtask", "task")
+
+
+def open_dataset(root, *, image_keys=None):
+    """Open a LeRobot v3.0 dataset with the project reader (`amc_jax.sim.lerobot.LeRobotDataset`)."""
+    from amc_jax.sim.lerobot import LeRobotDataset
+
+    return LeRobotDataset(root, image_keys=image_keys)
+
+
+def _feature_shape(features: Mapping, key: str):
+    f = features.get(key)
+    if f is None:
+        return None
+    shape = f.get("shape") if isinstance(f, Mapping) else None
+    return None if shape is None else tuple(int(s) for s in shape)
+
+
+class LeRobotSource:
+    """Random-access source over the anchor frames of the selected episodes (grain RandomAccessDataSource)."""
+
+    def __init__(
+        self,
+        dataset,
+        *,
+        splits: Sequence[str] | None = ("train",),
+        families: Sequence[str] | None = None,
+        camera_map: Sequence[tuple[str, str | None]] = DEFAULT_CAMERA_MAP,
+        with_images: bool = True,
+        prompt_source: str = "subtask",
+        action_mode: str = "delta",
+        action_horizon: int = 50,
+        action_dim: int = 32,
+        labels: labels_lib.LabelSource | None = None,
+        wrench_key: str | None = "observation.wrench",
+        wrench_with_state: bool = True,
+        slow_samples: int = 120,
+        fast_samples: int = 40,
+        rtc_offsets: Sequence[int] = (0, 10, 20, 30, 40),
+        state_key: str = "observation.state",
+        action_key: str = "action",
+    ):
+        chunks.check_action_mode(action_mode)
+        if prompt_source not in PROMPT_SOURCES:
+            raise ValueError(f"prompt_source must be one of {PROMPT_SOURCES}, got {prompt_source!r}")
+        self.dataset = dataset
+        features = dict(getattr(dataset, "features", {}) or {})
+        self.prompt_source = prompt_source
+        self.action_mode = action_mode
+        self.horizon = int(action_horizon)
+        self.action_dim = int(action_dim)
+        self.rtc_offsets = tuple(int(o) for o in rtc_offsets)
+        self.slow_samples, self.fast_samples = int(slow_samples), int(fast_samples)
+
+        # whole columns in memory: small next to images, and random access into parquet would dominate otherwise
+        self._states = self._load_column(dataset, features, state_key, ndim=2)
+        self.state_dim = self._states.shape[1]
+        if self.state_dim > self.action_dim:
+            raise ValueError(f"{state_key!r}: state width {self.state_dim} exceeds the action width {self.action_dim}")
+        self.layout = chunks.StateLayout(self.state_dim)
+        actions = self._load_column(dataset, features, action_key, ndim=2)
+        if actions.shape[1] < self.state_dim or actions.shape[1] > self.action_dim:
+            raise ValueError(
+                f"{action_key!r}: expected width in [{self.state_dim}, {self.action_dim}] (state layout, padded), "
+                f"found shape {actions.shape}"
+            )
+        self._actions = np.zeros((len(actions), self.action_dim), np.float32)
+        self._actions[:, : actions.shape[1]] = actions
+        self._delta_mask = self.layout.delta_mask() if action_mode == "delta" else None
+
+        self._wrench = None
+        self.wrench_channels = 6 + (self.state_dim if wrench_with_state else 0)
+        self._with_state = bool(wrench_with_state)
+        if wrench_key is not None:
+            w = self._load_column(dataset, features, wrench_key, ndim=4)
+            if w.shape[1:] != (chunks.SAMPLES_PER_FRAME, 2, 6):
+                raise ValueError(
+                    f"{wrench_key!r}: expected shape (N, {chunks.SAMPLES_PER_FRAME}, 2, 6), found {w.shape}"
+                )
+            self._wrench = w
+
+        self.cameras: dict[str, str | None] = {}
+        for slot, key in camera_map:
+            if slot not in CAMERA_SLOTS:
+                raise KeyError(f"camera_map: unknown slot {slot!r}; slots are {CAMERA_SLOTS}")
+            self.cameras[slot] = key
+        for slot in CAMERA_SLOTS:
+            self.cameras.setdefault(slot, None)
+        self.with_images = bool(with_images)
+        if self.with_images and features:
+            absent = {s: k for s, k in self.cameras.items() if k is not None and k not in features}
+            if absent:
+                avail = sorted(k for k, f in features.items() if isinstance(f, Mapping) and f.get("dtype") == "video")
+                log.warning(
+                    "cameras %s not in the dataset (image features: %s): zero images, mask False", absent, avail
+                )
+                for s in absent:
+                    self.cameras[s] = None
+
+        n = int(dataset.num_frames)
+        if len(self._states) != n or len(self._actions) != n:
+            raise ValueError(f"columns have {len(self._states)} / {len(self._actions)} rows, dataset has {n} frames")
+        self.labels = labels if labels is not None else labels_lib.NoLabels(n)
+        if len(self.labels) != n:
+            raise ValueError(f"label source has {len(self.labels)} frames, the dataset has {n}")
+
+        self.episodes = norm_lib.select_episodes(dataset, splits=splits, families=families)
+        if not self.episodes:
+            raise ValueError(f"no episodes with split in {splits} and family in {families}")
+        frames, eps, starts, stops = [], [], [], []
+        for ep in self.episodes:
+            a, b = (int(v) for v in dataset.episode_bounds(ep))
+            frames.append(np.arange(a, b))
+            eps.append(np.full(b - a, ep))
+            starts.append(np.full(b - a, a))
+            stops.append(np.full(b - a, b))
+        self._frames = np.concatenate(frames).astype(np.int64)
+        self._eps = np.concatenate(eps).astype(np.int64)
+        self._starts = np.concatenate(starts).astype(np.int64)
+        self._stops = np.concatenate(stops).astype(np.int64)
+        self._task_text = {ep: self._episode_task(ep) for ep in self.episodes}
+        self._subtasks = self._subtask_table()
+
+    # ---------------------------------------------------------------- construction helpers
+    @staticmethod
+    def _load_column(dataset, features: Mapping, key: str, ndim: int) -> np.ndarray:
+        if features and key not in features:
+            raise KeyError(f"dataset has no feature {key!r}; features: {sorted(features)}")
+        col = np.asarray(dataset.column(key), dtype=np.float32)
+        if col.ndim != ndim:
+            expect = _feature_shape(features, key)
+            raise ValueError(f"{key!r}: expected a {ndim}-D column (N, *{expect}), found shape {col.shape}")
+        return col
+
+    def _episode_task(self, ep: int) -> str:
+        meta = self.dataset.episode_meta(ep)
+        tasks = meta.get("tasks", meta.get("task"))
+        if isinstance(tasks, list | tuple):
+            tasks = tasks[0] if tasks else ""
+        return str(tasks or "")
+
+    def _subtask_table(self):
+        """Per-frame subtask text as (index array, strings), if the dataset exposes them; else None (read lazily)."""
+        ds = self.dataset
+        names = getattr(ds, "subtasks", None)
+        if names is None:
+            return None
+        try:
+            idx = np.asarray(ds.column("subtask_index"), dtype=np.int64)
+        except (KeyError, ValueError):
+            return None
+        return idx, [str(s) for s in names]
+
+    # ---------------------------------------------------------------- access
+    def __len__(self) -> int:
+        return len(self._frames)
+
+    def __repr__(self) -> str:
+        return (
+            f"LeRobotSource({len(self)} frames, {len(self.episodes)} episodes, action_mode={self.action_mode!r}, "
+            f"prompt_source={self.prompt_source!r}, images={self.with_images})"
+        )
+
+    @property
+    def frames(self) -> np.ndarray:
+        """Global frame index of each source index."""
+        return self._frames
+
+    @property
+    def delta_mask(self) -> np.ndarray | None:
+        return self._delta_mask
+
+    def prompt(self, i: int) -> str:
+        f, ep = int(self._frames[i]), int(self._eps[i])
+        task = self._task_text[ep]
+        if self.prompt_source == "task":
+            return task
+        if self._subtasks is not None:
+            idx, names = self._subtasks
+            k = int(idx[f])
+            text = names[k] if 0 <= k < len(names) else ""
+        else:
+            text = str(self.dataset.frame(f, keys=["subtask"]).get("subtask", "") or "")
+        return text if text.strip() else task
+
+    def __getitem__(self, i: int) -> dict:
+        i = int(i)
+        if not 0 <= i < len(self):
+            raise IndexError(f"source index {i} out of range [0, {len(self)})")
+        f, ep, a, b = (int(v[i]) for v in (self._frames, self._eps, self._starts, self._stops))
+        out: dict = {"frame_index": np.int32(f), "episode_index": np.int32(ep)}
+
+        images, masks = {}, {}
+        for slot, key in self.cameras.items():
+            present = self.with_images and key is not None
+            masks[slot] = np.bool_(present)
+            if present:
+                img = np.asarray(self.dataset.images(key, [f])[0])
+                if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
+                    raise ValueError(f"{key!r}: expected a uint8 (h, w, 3) image, found {img.dtype} {img.shape}")
+                images[slot] = img
+        out["image"], out["image_mask"] = images, masks
+
+        state = np.zeros(self.action_dim, np.float32)
+        state[: self.state_dim] = self._states[f]
+        out["state"] = state
+        out["prompt"] = self.prompt(i)
+
+        chunk, is_pad = chunks.action_chunks(self._actions, self._states, np.array([f]), a, b, self.horizon,
+                                             self._delta_mask)  # fmt: skip
+        out["actions"], out["action_is_pad"] = chunk[0], is_pad[0]
+        out.update(self.labels.get(f))
+
+        if self._wrench is not None:
+            ws, vs = chunks.slow_window(self._wrench, self._states, f, a, self.slow_samples, self._with_state)
+            fast = [
+                chunks.fast_window(self._wrench, self._states, f, b, o, self.fast_samples, self._with_state)
+                for o in self.rtc_offsets
+            ]
+            out["wrench_slow"], out["slow_valid"] = ws, vs
+            out["wrench_fast_all"] = np.stack([x for x, _ in fast])
+            out["fast_valid_all"] = np.stack([v for _, v in fast])
+        return out
