@@ -43,7 +43,8 @@ class MemoryDataset:
             "subtask_index": np.array([(f // 5) % 3 for f in range(n)], np.int64),
             "task_index": np.repeat(np.arange(self.num_episodes), self.lengths),
         }
-        self.subtasks = ["pick up the apple with the right arm", "open the drawer", ""]
+        self._subtask_names = ["pick up the apple with the right arm", "open the drawer", ""]
+        self.subtasks = list(self._subtask_names)
         self.image_hw = image_hw
         self.image_keys = tuple(image_keys)
         self.features = {
@@ -83,7 +84,7 @@ class MemoryDataset:
 
     def frame(self, i, keys=None):
         ep = int(np.searchsorted(self._bounds, i, side="right") - 1)
-        out = {"task": f"task of episode {ep}", "subtask": self.subtasks[int(self._cols["subtask_index"][i])]}
+        out = {"task": f"task of episode {ep}", "subtask": self._subtask_names[int(self._cols["subtask_index"][i])]}
         return out if keys is None else {k: out[k] for k in keys}
 
 
