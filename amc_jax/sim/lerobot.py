@@ -556,7 +556,7 @@ def _flatten_to_numpy(col: pa.ChunkedArray | pa.Array, n: int, shape: Sequence[i
     return values.reshape(n, *shape)
 
 
-def _index_table_texts(path: Path, value_name: str, index_name: str) -> dict[int, str]:
+def _index_table_texts(path: Path, value_name: str, index_name: str) -> list[str]:
     table = pq.read_table(path)
     names = table.column_names
     text_col = None
@@ -571,7 +571,10 @@ def _index_table_texts(path: Path, value_name: str, index_name: str) -> dict[int
             text_col = "__index_level_0__"
     if text_col is None or value_name not in names:
         raise DatasetFormatError(f"{path}: expected columns {index_name!r} (or a pandas index) and {value_name!r}")
-    return {int(i): str(t) for i, t in zip(table.column(value_name).to_pylist(), table.column(text_col).to_pylist())}
+    pairs = {int(i): str(t) for i, t in zip(table.column(value_name).to_pylist(), table.column(text_col).to_pylist())}
+    if sorted(pairs) != list(range(len(pairs))):
+        raise DatasetFormatError(f"{path}: {value_name} must be 0..{len(pairs) - 1}, got {sorted(pairs)[:10]}...")
+    return [pairs[i] for i in range(len(pairs))]
 
 
 def _parse_splits(splits: dict[str, str], num_episodes: int) -> dict[int, str]:
@@ -732,7 +735,8 @@ class LeRobotDataset:
                 self._numeric[key] = np.asarray(table.column(key).to_pylist(), dtype=object)
                 continue
             shape = [int(s) for s in spec["shape"]]
-            self._numeric[key] = _flatten_to_numpy(table.column(key), self.num_frames, shape, key)
+            col = _flatten_to_numpy(table.column(key), self.num_frames, shape, key)
+            self._numeric[key] = col.reshape(self.num_frames) if shape == [1] else col  # LeRobot: (1,) is a scalar
 
     def _load_texts(self) -> None:
         path = self.root / TASKS_PATH
@@ -740,7 +744,7 @@ class LeRobotDataset:
             raise DatasetFormatError(f"{self.root}: {TASKS_PATH} is missing")
         self.tasks = _index_table_texts(path, "task_index", "task")
         sub = self.root / SUBTASKS_PATH
-        self.subtasks = _index_table_texts(sub, "subtask_index", "subtask") if sub.exists() else {}
+        self.subtasks = _index_table_texts(sub, "subtask_index", "subtask") if sub.exists() else []
 
     # ---------------------------------------------------------------- metadata
     def __len__(self) -> int:
@@ -797,7 +801,8 @@ class LeRobotDataset:
         raise KeyError(f"{key!r} is not an image key of this dataset; available: {list(self.image_keys)}")
 
     def column(self, key: str) -> np.ndarray:
-        """The whole numeric column (N, *shape), e.g. observation.state, action, observation.wrench."""
+        """The whole numeric column (N, *shape), e.g. observation.state, action, observation.wrench; features of
+        shape (1,) (task_index, subtask_index, timestamp, ...) come back as (N,), as LeRobot treats them as scalars."""
         if key not in self._numeric:
             if key in self.features and self.features[key]["dtype"] in VISUAL_DTYPES:
                 raise KeyError(f"{key!r} is an image feature: use images(key, indices)")
@@ -815,17 +820,16 @@ class LeRobotDataset:
         out: dict[str, Any] = {}
         for key in keys:
             if key == "task":
-                out[key] = self.tasks[int(self._numeric["task_index"][i, 0])]
+                out[key] = self.tasks[int(self._numeric["task_index"][i])]
             elif key == "subtask":
                 if "subtask_index" in self._numeric and self.subtasks:
-                    out[key] = self.subtasks[int(self._numeric["subtask_index"][i, 0])]
+                    out[key] = self.subtasks[int(self._numeric["subtask_index"][i])]
                 else:
-                    out[key] = self.tasks[int(self._numeric["task_index"][i, 0])]
+                    out[key] = self.tasks[int(self._numeric["task_index"][i])]
             elif key in self.image_keys:
                 out[key] = self.images(key, [i])[0]
             elif key in self._numeric:
-                v = self._numeric[key][i]
-                out[key] = v[0] if key in INDEX_FEATURES else v
+                out[key] = self._numeric[key][i]
             else:
                 raise KeyError(f"{key!r} is not a feature of {self.root}; features: {sorted(self.features)}")
         return out
@@ -862,7 +866,7 @@ class LeRobotDataset:
     def _video_frames(self, key: str, idx: np.ndarray) -> np.ndarray:
         out: list[np.ndarray | None] = [None] * len(idx)
         eps = np.searchsorted(self._from, idx, side="right") - 1
-        ts = self._numeric["timestamp"][idx, 0].astype(np.float64) if "timestamp" in self._numeric else None
+        ts = self._numeric["timestamp"][idx].astype(np.float64) if "timestamp" in self._numeric else None
         for ep in np.unique(eps):
             sel = np.nonzero(eps == ep)[0]
             meta = self._episodes[int(ep)]

@@ -134,6 +134,10 @@ def test_png_roundtrip_is_exact_and_layout_is_v3(tmp_path):
     fr = ds.frame(5)
     assert fr["observation.images.base"].dtype == np.uint8 and fr["observation.images.base"].shape == (H, W, 3)
     assert ds.missing_amc_features() == ["observation.images.right_wrist"]
+    # shape-(1,) features are scalars per frame (LeRobot convention); texts are lists indexed by their index
+    assert ds.column("subtask_index").shape == (ds.num_frames,) and ds.column("task_index").shape == (ds.num_frames,)
+    assert ds.tasks == ["task 0", "task 1", "task 2"]
+    assert ds.subtasks[int(ds.column("subtask_index")[5])] == ds.frame(5)["subtask"]
     t, w = ds.wrench_stream(1)
     a, b = ds.episode_bounds(1)
     assert w.shape == (4 * (b - a), 2, 6) and np.all(np.diff(t) > 0)
