@@ -1,0 +1,488 @@
+"""Per-stage training objectives of the AMC recipe (paper Sec. Method, SPEC section 3).
+
+  z_T   eq. (zt):  L_FM^DCT + 0.10 sum_a L_2way^a (eq. twoway) + 0.10 sum_a L_Top2^a (eq. top2-cosine), images dropped
+  z_M   flow loss + 0.05 cos(d_M, sg d_T) + 0.015 Top-5 weighted cosine (drop rows) + 0.005 free-cone hinge on
+        angle(z_M, d_M); final continuation adds 0.10 L_cf (eq. counterfactual); final stabilization conditions
+        on sg(teacher) directions with predicted tangent detail
+  B1    smooth L1 of the force predictor's future 120 Hz wrench increments (Sec. Force-Responsive Latent Modulation)
+  B2    flow loss on the unexecuted suffix at one RTC offset per example, conditioned on z_exec (eq. force),
+        + 0.005 free-cone hinge on angle(z_exec, z_M)
+
+Flow convention (SPEC section 1, openpi): t=1 noise, t=0 data, x_t = t noise + (1 - t) a, target u = noise - a,
+t ~ Beta(1.5, 1) * 0.999 + 0.001.
+
+The network is reached only through the `Policy` protocol below (encode / coordinates / velocity / force_correct /
+force_predict / codebook), so these objectives are independent of how the backbone is built; `LinenPolicy` adapts an
+`amc_jax.nn.policy.AMCPolicy` linen module to it.
+
+Averaging: every term is a mean over the elements (or rows) it is defined on, with an empty set contributing 0;
+per-arm terms are summed over the two arms as in eq. (zt).
+
+Axis legend: B batch, H action horizon, A action dim (32), Z latent width, M atoms (13), W 120 Hz wrench samples,
+C wrench channels; the arm axis (size 2) is ordered [right, left].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+from typing import NamedTuple
+from typing import Protocol
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array
+from jaxtyping import Bool
+from jaxtyping import Float
+
+from amc_jax.ops.sphere import free_cone_hinge
+from amc_jax.ops.sphere import safe_normalize
+from amc_jax.typing import Params
+from amc_jax.typing import PRNGKey
+
+__all__ = [
+    "LABEL_DROP",
+    "LABEL_DUAL",
+    "LABEL_HOLD",
+    "LABEL_NONE",
+    "LABEL_SINGLE",
+    "STAGES",
+    "LinenPolicy",
+    "LossConfig",
+    "Phase",
+    "Policy",
+    "b1_loss",
+    "b2_loss",
+    "cf_hinge",
+    "flow_inputs",
+    "masked_mean",
+    "mixture_direction",
+    "sample_time",
+    "smooth_l1",
+    "stage_loss",
+    "two_way_loss",
+    "weighted_cosine_loss",
+    "zm_loss",
+    "zt_loss",
+]
+
+STAGES = ("zt", "zm", "b1", "b2")
+LABEL_NONE, LABEL_SINGLE, LABEL_DUAL, LABEL_DROP, LABEL_HOLD = 0, 1, 2, 3, 4
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Loss weights and constants; defaults are the paper's (SPEC section 3) or, where it is silent, the authors'."""
+
+    stage: str = "zm"
+    tau: float = 0.10  # codebook temperature, eq. (twoway)
+    w_two_way: float = 0.10
+    w_top2: float = 0.10
+    w_teacher: float = 0.05  # z_M: cosine alignment of d_M to sg(d_T) (authors' code)
+    w_top5: float = 0.015  # z_M: Top-5 weighted cosine on drop rows (authors' code)
+    w_cone: float = 0.005  # free-cone hinge weight (z_M visual update and B2 force update)
+    free_angle_deg: float = 20.0
+    cap_angle_deg: float = 45.0
+    w_cf: float = 0.10  # final continuation, eq. (counterfactual)
+    cf_margin: float = 2e-3
+    # Label kinds that carry an atomic (strict) target: single, dual and hold (a single "hold" atom).
+    atomic_kinds: tuple[int, ...] = (LABEL_SINGLE, LABEL_DUAL, LABEL_HOLD)
+    zt_condition: str = "d"  # z_T conditions the expert on the unit directions d_T ("d") or on S(d_T, r) ("z")
+    # Joint channels of each arm in the action vector, [right, left] (SPEC state layout [q_L, g_L, q_R, g_R]).
+    arm_channels: tuple[tuple[int, int], tuple[int, int]] = ((8, 15), (0, 7))
+    time_beta: tuple[float, float] = (1.5, 1.0)
+    b1_beta: float = 1.0  # smooth-L1 transition point
+    b1_channels: int = 6  # wrench channels [fx fy fz tx ty tz] predicted by B1
+    w_b2_nf_hinge: float = 0.0  # authors' B2 option: relu(l(force) - sg l(no force) + margin), weight 1 there
+    b2_nf_margin: float = 1e-3
+
+    def __post_init__(self):
+        if self.stage not in STAGES:
+            raise ValueError(f"unknown stage {self.stage!r}; expected one of {STAGES}")
+        if self.zt_condition not in ("d", "z"):
+            raise ValueError(f"zt_condition must be 'd' or 'z', got {self.zt_condition!r}")
+        if self.tau <= 0:
+            raise ValueError(f"tau must be > 0, got {self.tau}")
+
+    @property
+    def free_angle(self) -> float:
+        return math.radians(self.free_angle_deg)
+
+    @property
+    def cap_angle(self) -> float:
+        return math.radians(self.cap_angle_deg)
+
+
+@dataclasses.dataclass(frozen=True)
+class Phase:
+    """Sub-phase of z_M: `counterfactual` adds L_cf (final continuation); `stabilize` substitutes sg teachers."""
+
+    counterfactual: bool = False
+    stabilize: bool = False
+
+
+class Policy(Protocol):
+    """What the objectives need from the network (all functions of explicit params; batch is a training batch)."""
+
+    def encode(self, params: Params, batch: dict, *, vision: bool) -> Any: ...
+    def codebook(self, params: Params) -> Float[Array, "2 M Z"]: ...
+    def coordinates(self, params: Params, prefix: Any, d_override: Array | None = None) -> Any: ...
+    def velocity(self, params: Params, prefix: Any, x_t, time, z, update_mask=None) -> Float[Array, "B H A"]: ...
+    def force_correct(self, params: Params, z_m, wrench_slow, wrench_fast, fast_valid, rtc_offset) -> tuple: ...
+    def force_predict(self, params: Params, wrench_slow) -> Float[Array, "B 2 W C"]: ...
+
+
+def _observation_from_batch(batch: dict):
+    from amc_jax.nn.pi05 import Observation
+
+    return Observation.from_batch(batch)
+
+
+@dataclasses.dataclass(frozen=True)
+class LinenPolicy:
+    """Adapts a linen module with the `amc_jax.nn.policy.AMCPolicy` methods to `Policy`.
+
+    `observation_fn` turns a training batch into the module's observation (default `Observation.from_batch`);
+    vision is withheld by `encode(obs, images=vision_free_images)` ("drop": image tokens absent, as the authors'
+    code; "mask": LA4VLA-style masked slots). `codebook_path` is the "/"-joined path of the (2, M, Z) dictionaries.
+    """
+
+    module: Any
+    observation_fn: Callable[[dict], Any] = _observation_from_batch
+    codebook_path: str = "amc/codebook"
+    vision_free_images: str = "drop"
+
+    def _apply(self, params, *args, method, **kw):
+        return self.module.apply({"params": params}, *args, method=method, **kw)
+
+    def encode(self, params, batch, *, vision):
+        obs = self.observation_fn(batch)
+        return self._apply(params, obs, images="full" if vision else self.vision_free_images, method="encode")
+
+    def codebook(self, params):
+        node = params
+        for key in self.codebook_path.split("/"):
+            if not isinstance(node, dict) or key not in node:
+                raise KeyError(f"codebook parameter {self.codebook_path!r} not found (missing {key!r})")
+            node = node[key]
+        return node
+
+    def coordinates(self, params, prefix, d_override=None):
+        return self._apply(params, prefix, d_override=d_override, method="coordinates")
+
+    def velocity(self, params, prefix, x_t, time, z, update_mask=None):
+        return self._apply(params, prefix, x_t, time, z, update_mask, method="velocity")
+
+    def force_correct(self, params, z_m, wrench_slow, wrench_fast, fast_valid, rtc_offset):
+        return self._apply(params, z_m, wrench_slow, wrench_fast, fast_valid, rtc_offset, method="force_correct")
+
+    def force_predict(self, params, wrench_slow):
+        return self._apply(params, wrench_slow, method="force_predict")
+
+
+class FlowInputs(NamedTuple):
+    x_t: Float[Array, "B H A"]
+    time: Float[Array, "B H"]  # per-token flow time
+    target: Float[Array, "B H A"]  # u = noise - a
+
+
+# ---------------------------------------------------------------------------------------------- loss terms
+
+
+def masked_mean(x: Float[Array, "..."], mask: Float[Array, "..."]) -> Float[Array, ""]:
+    """sum(mask * x) / sum(mask), and 0 when the mask is empty (no NaN, zero gradient)."""
+    mask = jnp.broadcast_to(mask, x.shape).astype(jnp.float32)
+    return jnp.sum(mask * x.astype(jnp.float32)) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def _cosines(d: Float[Array, "... Z"], codebook: Float[Array, "... M Z"]) -> Float[Array, "... M"]:
+    d = safe_normalize(d.astype(jnp.float32))
+    e = safe_normalize(codebook.astype(jnp.float32))
+    return jnp.einsum("...z,...mz->...m", d, e)
+
+
+def two_way_loss(
+    d: Float[Array, "... Z"], codebook: Float[Array, "... M Z"], positive: Bool[Array, "... M"], tau: float = 0.10
+) -> Float[Array, "..."]:
+    """Multi-positive Two-Way loss, eq. (twoway): softplus[LSE_{p in P}(-s_p) + LSE_{n in N}(s_n)], s = cos / tau.
+
+    `d` and the codebook rows are normalized first. A row with no positive (or no negative) has that LSE at a large
+    negative constant, so its loss tends to 0 with a finite gradient; such rows are excluded by the caller anyway.
+    """
+    s = _cosines(d, codebook) / tau
+    neg_big = jnp.asarray(-1e9, s.dtype)
+    lse_pos = jax.nn.logsumexp(jnp.where(positive, -s, neg_big), axis=-1)
+    lse_neg = jax.nn.logsumexp(jnp.where(positive, neg_big, s), axis=-1)
+    return jax.nn.softplus(lse_pos + lse_neg)
+
+
+def mixture_direction(codebook: Float[Array, "... M Z"], weights: Float[Array, "... M"]) -> Float[Array, "... Z"]:
+    """u_P = Norm(sum_p w_p e_p) over unit codebook rows, eq. (top2-cosine)."""
+    e = safe_normalize(codebook.astype(jnp.float32))
+    return safe_normalize(jnp.einsum("...m,...mz->...z", weights.astype(jnp.float32), e))
+
+
+def weighted_cosine_loss(
+    d: Float[Array, "... Z"], codebook: Float[Array, "... M Z"], weights: Float[Array, "... M"]
+) -> Float[Array, "..."]:
+    """1 - d^T u_P with u_P the normalized weighted code mixture, eq. (top2-cosine) (Top-2 in z_T, Top-5 in z_M)."""
+    u = mixture_direction(codebook, weights)
+    return 1.0 - jnp.sum(safe_normalize(d.astype(jnp.float32)) * u, axis=-1)
+
+
+def cosine_distance(a: Float[Array, "... Z"], b: Float[Array, "... Z"]) -> Float[Array, "..."]:
+    """1 - cos(a, b)."""
+    return 1.0 - jnp.sum(safe_normalize(a.astype(jnp.float32)) * safe_normalize(b.astype(jnp.float32)), axis=-1)
+
+
+def cf_hinge(l_corr: Float[Array, "..."], l_wrong: Float[Array, "..."], margin: float = 2e-3) -> Float[Array, "..."]:
+    """L_cf = [m + l_corr - l_wrong]_+, eq. (counterfactual)."""
+    return jax.nn.relu(margin + l_corr - l_wrong)
+
+
+def smooth_l1(x: Float[Array, "..."], beta: float = 1.0) -> Float[Array, "..."]:
+    """Smooth L1: 0.5 x^2 / beta for |x| < beta, else |x| - 0.5 beta (the B1 force-increment loss)."""
+    ax = jnp.abs(x)
+    return jnp.where(ax < beta, 0.5 * x * x / beta, ax - 0.5 * beta)
+
+
+def sample_time(rng: PRNGKey, batch_size: int, alpha: float = 1.5, beta: float = 1.0) -> Float[Array, " B"]:
+    """Flow time t ~ Beta(alpha, beta) * 0.999 + 0.001 (SPEC section 1)."""
+    return jax.random.beta(rng, alpha, beta, (batch_size,), jnp.float32) * 0.999 + 0.001
+
+
+def flow_inputs(actions: Float[Array, "B H A"], noise: Float[Array, "B H A"], time: Float[Array, "B H"]) -> FlowInputs:
+    """x_t = t noise + (1 - t) a and u = noise - a with per-token time (t = 0 tokens are the clean actions)."""
+    t = time[..., None]
+    return FlowInputs(t * noise + (1.0 - t) * actions, time, noise - actions)
+
+
+def _arm_channel_mask(cfg: LossConfig, dim: int) -> Float[Array, "2 A"]:
+    m = jnp.zeros((2, dim), jnp.float32)
+    for arm, (lo, hi) in enumerate(cfg.arm_channels):
+        if not 0 <= lo < hi <= dim:
+            raise ValueError(f"arm_channels {cfg.arm_channels} out of range for action dim {dim}")
+        m = m.at[arm, lo:hi].set(1.0)
+    return m
+
+
+def _row_mean_sum_arms(per_row: Float[Array, "B 2"], valid: Bool[Array, "B 2"]) -> Float[Array, ""]:
+    """sum over arms of the mean over that arm's valid rows."""
+    v = valid.astype(jnp.float32)
+    return jnp.sum(jnp.sum(per_row * v, axis=0) / jnp.maximum(jnp.sum(v, axis=0), 1.0))
+
+
+def _check_batch(batch: dict, keys: tuple[str, ...], stage: str) -> None:
+    missing = [k for k in keys if k not in batch]
+    if missing:
+        raise KeyError(f"stage {stage}: the training batch lacks {missing} (has {sorted(batch)})")
+
+
+def _noise_and_time(rng, actions, cfg):
+    k_noise, k_time = jax.random.split(rng)
+    noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
+    t = sample_time(k_time, actions.shape[0], *cfg.time_beta)
+    return noise, t
+
+
+# ---------------------------------------------------------------------------------------------- stage objectives
+
+
+def zt_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: LossConfig) -> tuple[Array, dict]:
+    """z_T grounding with vision withheld, eq. (zt).
+
+    The flow target of the labeled arm's joints is the K=3 DCT-II low-pass reconstruction (`dct_target`), which
+    replaces the actions in both x_t and u on the channels of `flow_mask`; the loss is the mean squared velocity
+    error over `flow_mask` (grippers, unlabeled arm and padding carry 0). The Two-Way and Top-2 terms act on rows
+    with an atomic label (single / dual / hold), positives = atoms with label weight > 0.
+    """
+    _check_batch(batch, ("actions", "dct_target", "flow_mask", "label_kind", "label_weights"), "zt")
+    actions = batch["actions"].astype(jnp.float32)
+    fmask = batch["flow_mask"].astype(jnp.float32)
+    target_actions = jnp.where(fmask > 0, batch["dct_target"].astype(jnp.float32), actions)
+    noise, t = _noise_and_time(rng, actions, cfg)
+    fi = flow_inputs(target_actions, noise, jnp.broadcast_to(t[:, None], actions.shape[:2]))
+
+    prefix = policy.encode(params, batch, vision=False)
+    coords = policy.coordinates(params, prefix)
+    z = coords.d if cfg.zt_condition == "d" else coords.z_M
+    v = policy.velocity(params, prefix, fi.x_t, fi.time, z)
+    l_fm = masked_mean(jnp.square(v.astype(jnp.float32) - fi.target), fmask)
+
+    codebook = policy.codebook(params)
+    weights = batch["label_weights"].astype(jnp.float32)
+    valid = jnp.isin(batch["label_kind"], jnp.asarray(cfg.atomic_kinds))
+    l_2way = _row_mean_sum_arms(two_way_loss(coords.d, codebook[None], weights > 0, cfg.tau), valid)
+    l_top2 = _row_mean_sum_arms(weighted_cosine_loss(coords.d, codebook[None], weights), valid)
+    loss = l_fm + cfg.w_two_way * l_2way + cfg.w_top2 * l_top2
+    return loss, {"loss": loss, "flow_dct": l_fm, "two_way": l_2way, "top2": l_top2, "rows_atomic": jnp.sum(valid)}
+
+
+def _per_arm_flow(err: Float[Array, "B H A"], fmask, arm_mask: Float[Array, "B A"]) -> Float[Array, " B"]:
+    m = fmask * arm_mask[:, None, :]
+    return jnp.sum(err * m, axis=(1, 2)) / jnp.maximum(jnp.sum(m, axis=(1, 2)), 1.0)
+
+
+def zm_loss(
+    policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: LossConfig, phase: Phase = Phase()
+) -> tuple[Array, dict]:
+    """z_M full observation (paper Sec. Full-Observation Motion Latent).
+
+    teacher d_T = sg(vision-free direction of the same model on the same prompt/state); atomic rows align d_M to it,
+    drop rows to their frozen Top-5 mixture u_P; the free-cone hinge bounds angle(z_M, d_M). With
+    `phase.stabilize` the expert is conditioned on S(teacher, r_M) (teacher d_T on atomic rows, u_P on drop rows,
+    d_M elsewhere) with the tangent detail still predicted. With `phase.counterfactual` a second velocity pass, same
+    prefix, noise and time, replaces one supervised arm's direction (chosen at random among the row's atomic arms)
+    by its hardest negative atom (highest cosine to d_M outside the positives), and adds L_cf on that arm's flow
+    losses.
+    """
+    _check_batch(batch, ("actions", "flow_mask", "label_kind", "label_weights"), "zm")
+    actions = batch["actions"].astype(jnp.float32)
+    fmask = batch["flow_mask"].astype(jnp.float32)
+    k_flow, k_arm = jax.random.split(rng)
+    noise, t = _noise_and_time(k_flow, actions, cfg)
+    fi = flow_inputs(actions, noise, jnp.broadcast_to(t[:, None], actions.shape[:2]))
+
+    prefix = policy.encode(params, batch, vision=True)
+    coords = policy.coordinates(params, prefix)
+    d_m = coords.d
+    teacher_prefix = policy.encode(params, batch, vision=False)
+    d_t = jax.lax.stop_gradient(policy.coordinates(params, teacher_prefix).d)
+    codebook = jax.lax.stop_gradient(policy.codebook(params))
+    weights = batch["label_weights"].astype(jnp.float32)
+    kind = batch["label_kind"]
+    atomic = jnp.isin(kind, jnp.asarray(cfg.atomic_kinds))
+    drop = kind == LABEL_DROP
+
+    l_teacher = _row_mean_sum_arms(cosine_distance(d_m, d_t), atomic)
+    l_top5 = _row_mean_sum_arms(weighted_cosine_loss(d_m, codebook[None], weights), drop)
+    all_rows = jnp.ones(kind.shape, bool)
+    l_cone = _row_mean_sum_arms(free_cone_hinge(coords.z_M, d_m, cfg.free_angle, cfg.cap_angle), all_rows)
+
+    base_d = d_m
+    if phase.stabilize:
+        u_p = jax.lax.stop_gradient(mixture_direction(codebook[None], weights))
+        base_d = jnp.where(atomic[..., None], d_t, jnp.where(drop[..., None], u_p, d_m))
+        z = policy.coordinates(params, prefix, d_override=base_d).z_M
+    else:
+        z = coords.z_M
+    v = policy.velocity(params, prefix, fi.x_t, fi.time, z)
+    err = jnp.square(v.astype(jnp.float32) - fi.target)
+    l_flow = masked_mean(err, fmask)
+    loss = l_flow + cfg.w_teacher * l_teacher + cfg.w_top5 * l_top5 + cfg.w_cone * l_cone
+    metrics = {"flow": l_flow, "teacher_cos": l_teacher, "top5": l_top5, "cone": l_cone}
+
+    if phase.counterfactual:
+        score = jnp.where(atomic, jax.random.uniform(k_arm, atomic.shape), -1.0)
+        arm = jnp.argmax(score, axis=-1)  # (B,)
+        has = jnp.any(atomic, axis=-1)
+        arm_onehot = jax.nn.one_hot(arm, 2, dtype=jnp.float32)  # (B, 2)
+        sims = _cosines(jax.lax.stop_gradient(base_d), codebook[None])  # (B, 2, M)
+        sims = jnp.where(weights > 0, -jnp.inf, sims)
+        neg = jnp.argmax(sims, axis=-1)  # (B, 2): hardest non-positive atom per arm
+        e_neg = safe_normalize(codebook)[jnp.arange(2)[None, :], neg]  # (B, 2, Z)
+        d_cf = jnp.where(arm_onehot[..., None] > 0, e_neg, base_d)
+        z_cf = policy.coordinates(params, prefix, d_override=d_cf).z_M
+        v_cf = policy.velocity(params, prefix, fi.x_t, fi.time, z_cf)
+        err_cf = jnp.square(v_cf.astype(jnp.float32) - fi.target)
+        arm_mask = arm_onehot @ _arm_channel_mask(cfg, actions.shape[-1])  # (B, A)
+        l_corr = _per_arm_flow(err, fmask, arm_mask)
+        l_wrong = _per_arm_flow(err_cf, fmask, arm_mask)
+        l_cf = masked_mean(cf_hinge(l_corr, l_wrong, cfg.cf_margin), has.astype(jnp.float32))
+        loss = loss + cfg.w_cf * l_cf
+        metrics.update(cf=l_cf, cf_gap=masked_mean(l_wrong - l_corr, has.astype(jnp.float32)))
+    metrics["loss"] = loss
+    return loss, metrics
+
+
+def b1_future_target(batch: dict, cfg: LossConfig) -> tuple[Float[Array, "B 2 W C"], Float[Array, "B 2 W"]]:
+    """Future 120 Hz wrench increments relative to the newest slow sample, and their validity.
+
+    Uses `wrench_future` / `future_valid` when the batch has them, else the post-anchor window `wrench_fast` /
+    `fast_valid`. Only the first `cfg.b1_channels` channels (the wrench) are predicted.
+    """
+    if "wrench_future" in batch:
+        future, valid = batch["wrench_future"], batch["future_valid"]
+    else:
+        _check_batch(batch, ("wrench_slow", "wrench_fast", "fast_valid"), "b1")
+        future, valid = batch["wrench_fast"], batch["fast_valid"]
+    c = cfg.b1_channels
+    current = batch["wrench_slow"][:, :, -1:, :c].astype(jnp.float32)
+    return future[..., :c].astype(jnp.float32) - current, valid.astype(jnp.float32)
+
+
+def b1_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: LossConfig) -> tuple[Array, dict]:
+    """B1: smooth L1 between predicted and measured future wrench increments over the valid future samples.
+
+    The predictor's horizon may exceed the batch's future window (paper: 200 samples; the post-anchor window has
+    40): the loss covers the samples the batch has.
+    """
+    del rng
+    target, valid = b1_future_target(batch, cfg)
+    pred = policy.force_predict(params, batch["wrench_slow"])
+    n = target.shape[2]
+    if pred.ndim != 4 or pred.shape[:2] != target.shape[:2] or pred.shape[3] != target.shape[3] or pred.shape[2] < n:
+        raise ValueError(
+            f"force_predict returned {pred.shape}; need (B, 2, >= {n}, {target.shape[3]}) for the future target "
+            f"{target.shape}"
+        )
+    err = smooth_l1(pred[:, :, :n].astype(jnp.float32) - target, cfg.b1_beta)
+    loss = masked_mean(err, valid[..., None])
+    return loss, {"loss": loss, "force_l1": loss}
+
+
+def b2_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: LossConfig) -> tuple[Array, dict]:
+    """B2: training-time RTC flow loss at one offset per example, conditioned on z_exec = S(z_M, z_F; pi/4).
+
+    Tokens h < rtc_offset are the executed prefix: time 0, clean actions, zero loss, update_mask False; the suffix
+    carries the sampled t and is uniformly supervised on `flow_mask`.
+    """
+    _check_batch(batch, ("actions", "flow_mask", "rtc_offset", "wrench_slow", "wrench_fast", "fast_valid"), "b2")
+    actions = batch["actions"].astype(jnp.float32)
+    fmask = batch["flow_mask"].astype(jnp.float32)
+    noise, t = _noise_and_time(rng, actions, cfg)
+    horizon = actions.shape[1]
+    suffix = jnp.arange(horizon)[None, :] >= batch["rtc_offset"][:, None]  # (B, H)
+    fi = flow_inputs(actions, noise, jnp.where(suffix, t[:, None], 0.0))
+
+    prefix = policy.encode(params, batch, vision=True)
+    z_m = policy.coordinates(params, prefix).z_M
+    _, z_exec = policy.force_correct(
+        params, z_m, batch["wrench_slow"], batch["wrench_fast"], batch["fast_valid"], batch["rtc_offset"]
+    )
+    v = policy.velocity(params, prefix, fi.x_t, fi.time, z_exec, suffix)
+    loss_mask = fmask * suffix[..., None].astype(jnp.float32)
+    err = jnp.square(v.astype(jnp.float32) - fi.target)
+    l_flow = masked_mean(err, loss_mask)
+    all_rows = jnp.ones(z_m.shape[:2], bool)
+    l_cone = _row_mean_sum_arms(free_cone_hinge(z_exec, z_m, cfg.free_angle, cfg.cap_angle), all_rows)
+    loss = l_flow + cfg.w_cone * l_cone
+    metrics = {"flow_suffix": l_flow, "force_cone": l_cone}
+    if cfg.w_b2_nf_hinge > 0:
+        v_nf = policy.velocity(params, prefix, fi.x_t, fi.time, z_m, suffix)
+        l_nf = jax.lax.stop_gradient(masked_mean(jnp.square(v_nf.astype(jnp.float32) - fi.target), loss_mask))
+        l_h = jax.nn.relu(l_flow - l_nf + cfg.b2_nf_margin)
+        loss = loss + cfg.w_b2_nf_hinge * l_h
+        metrics["nf_hinge"] = l_h
+    metrics["loss"] = loss
+    return loss, metrics
+
+
+def stage_loss(
+    policy: Policy,
+    params: Params,
+    batch: dict,
+    rng: PRNGKey,
+    cfg: LossConfig,
+    phase: Phase = Phase(),
+) -> tuple[Array, dict]:
+    """Dispatch to the objective of `cfg.stage`; returns (scalar loss, metrics)."""
+    if cfg.stage == "zt":
+        return zt_loss(policy, params, batch, rng, cfg)
+    if cfg.stage == "zm":
+        return zm_loss(policy, params, batch, rng, cfg, phase)
+    if cfg.stage == "b1":
+        return b1_loss(policy, params, batch, rng, cfg)
+    return b2_loss(policy, params, batch, rng, cfg)

@@ -1,0 +1,127 @@
+"""AdamW with per-stage warmup-cosine schedules and mask-based freezing (SPEC section 3, paper Sec. Training).
+
+Paper schedules (peak -> minimum, warmup steps): z_T / z_M 2.5e-5 -> 2.5e-6, 1000; B1 1e-4 -> 1e-5, 300;
+B2 5e-6 -> 1e-6, 200; cosine annealing over the stage's steps. AdamW constants follow openpi's pi0.5 fine-tuning
+defaults (b1 0.9, b2 0.95, eps 1e-8, weight decay 1e-10, global-norm clip 1.0).
+
+Freezing (stack.md "optax: freezing"): the optimizer is an `optax.multi_transform` over the labels "trainable" /
+"frozen" with `optax.set_to_zero()` for frozen leaves, so frozen leaves carry no Adam moments and no weight decay
+touches them (`chain(freeze, adamw)` would decay them; `optax.masked` alone would pass raw gradients through). The
+gradient clip sits inside the trainable branch, so the global norm is that of the trainable gradients only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from amc_jax.typing import Params
+from amc_jax.typing import PyTree
+
+__all__ = [
+    "PAPER_SCHEDULES",
+    "OptimConfig",
+    "ScheduleConfig",
+    "count_state_leaves",
+    "ema_update",
+    "make_optimizer",
+    "make_schedule",
+]
+
+TRAINABLE = "trainable"
+FROZEN = "frozen"
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleConfig:
+    """Linear warmup from peak/(warmup+1) to `peak_lr`, then cosine decay to `min_lr` at `decay_steps`."""
+
+    peak_lr: float = 2.5e-5
+    min_lr: float = 2.5e-6
+    warmup_steps: int = 1000
+    decay_steps: int = 25_000  # usually the stage's number of steps
+
+    def __post_init__(self):
+        if not (self.peak_lr > 0 and self.min_lr >= 0):
+            raise ValueError(f"need peak_lr > 0 and min_lr >= 0, got {self.peak_lr}, {self.min_lr}")
+        if self.warmup_steps < 0 or self.decay_steps <= self.warmup_steps:
+            raise ValueError(
+                f"need 0 <= warmup_steps < decay_steps, got warmup_steps={self.warmup_steps}, "
+                f"decay_steps={self.decay_steps}"
+            )
+
+
+# Paper Sec. "Training and Model Size": per-stage (peak, min, warmup, steps).
+PAPER_SCHEDULES: dict[str, ScheduleConfig] = {
+    "zt": ScheduleConfig(2.5e-5, 2.5e-6, 1000, 25_000),
+    "zm": ScheduleConfig(2.5e-5, 2.5e-6, 1000, 25_000),
+    "b1": ScheduleConfig(1e-4, 1e-5, 300, 5_000),
+    "b2": ScheduleConfig(5e-6, 1e-6, 200, 5_000),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """AdamW constants (openpi pi0.5 defaults) and an optional EMA of all parameters."""
+
+    b1: float = 0.9
+    b2: float = 0.95
+    eps: float = 1e-8
+    weight_decay: float = 1e-10
+    clip_norm: float = 1.0
+    ema_decay: float | None = None
+
+
+def make_schedule(cfg: ScheduleConfig) -> optax.Schedule:
+    """Warmup-cosine learning-rate schedule (paper: cosine annealing with the per-stage warmup)."""
+    return optax.warmup_cosine_decay_schedule(
+        init_value=cfg.peak_lr / (cfg.warmup_steps + 1),
+        peak_value=cfg.peak_lr,
+        warmup_steps=cfg.warmup_steps,
+        decay_steps=cfg.decay_steps,
+        end_value=cfg.min_lr,
+    )
+
+
+def make_optimizer(
+    schedule: optax.Schedule | float, mask: PyTree, cfg: OptimConfig = OptimConfig()
+) -> optax.GradientTransformation:
+    """AdamW over the leaves where `mask` is True; leaves where it is False are frozen and carry no state.
+
+    `mask` is a pytree of Python bools with the structure of the parameters (e.g. `stages.trainable_mask`).
+    The gradient-norm clip is applied to the trainable gradients only.
+    """
+    leaves = jax.tree.leaves(mask)
+    if not leaves:
+        raise ValueError("the trainable mask is empty (no parameters)")
+    if not all(isinstance(m, bool | jnp.bool_) for m in leaves):
+        raise TypeError("the trainable mask must hold Python bools (one per parameter leaf)")
+    if not any(bool(m) for m in leaves):
+        raise ValueError("the trainable mask selects no parameter: nothing would be trained")
+    inner = optax.chain(
+        optax.clip_by_global_norm(cfg.clip_norm),
+        optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay),
+    )
+    labels = jax.tree.map(lambda m: TRAINABLE if m else FROZEN, mask)
+    return optax.multi_transform({TRAINABLE: inner, FROZEN: optax.set_to_zero()}, labels)
+
+
+def count_state_leaves(opt_state: PyTree) -> int:
+    """Number of array leaves in an optimizer state that have the size of a parameter (ignores scalar counters)."""
+    return sum(1 for x in jax.tree.leaves(opt_state) if hasattr(x, "shape") and x.ndim > 0)
+
+
+def ema_update(ema: Params, new: Params, decay: float | jax.Array) -> Params:
+    """ema <- decay * ema + (1 - decay) * new, leaf-wise (float leaves only)."""
+    return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, new)
+
+
+def learning_rate_fn(schedule: optax.Schedule | float) -> Callable[[jax.Array], jax.Array]:
+    """A callable step -> lr for logging, also for a constant learning rate."""
+    if callable(schedule):
+        return schedule
+    return lambda step: jnp.asarray(schedule, jnp.float32)

@@ -1,0 +1,122 @@
+"""TrainState and its sharded initialization, with an optional partial load of earlier parameters.
+
+`init_train_state`: `jax.eval_shape(init)` gives the state's shapes without allocating, `fsdp_sharding` turns them
+into shardings, and `jax.jit(init, out_shardings=...)` materializes every leaf directly in its shard. A partial
+parameter tree (`init_from`: the previous stage's params, or openpi params loaded by `amc_jax.weights`) replaces the
+matching leaves inside the same jit, so replaced random inits are dead code; every loaded leaf must match the
+model's shape (a mismatch names the path and both shapes), loaded leaves are cast to the model's dtype, and paths
+the model does not have are reported as an error unless `allow_unused=True`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from amc_jax.training import sharding as shd
+from amc_jax.typing import Params
+from amc_jax.typing import PRNGKey
+from amc_jax.typing import PyTree
+
+__all__ = ["TrainState", "flatten_params", "init_train_state", "unflatten_params"]
+
+
+@struct.dataclass
+class TrainState:
+    step: jax.Array
+    params: Params
+    opt_state: optax.OptState
+    ema_params: Params | None
+    tx: optax.GradientTransformation = struct.field(pytree_node=False)
+    ema_decay: float | None = struct.field(pytree_node=False, default=None)
+
+
+def _key_str(k) -> str:
+    for attr in ("key", "name", "idx"):
+        if hasattr(k, attr):
+            return str(getattr(k, attr))
+    return str(k)
+
+
+def flatten_params(tree: PyTree) -> dict[str, object]:
+    """{"a/b/c": leaf} for a nested dict of arrays."""
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {"/".join(_key_str(k) for k in path): leaf for path, leaf in flat}
+
+
+def unflatten_params(flat: dict[str, object]) -> Params:
+    out: dict = {}
+    for path, leaf in flat.items():
+        node = out
+        *parents, last = path.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[last] = leaf
+    return out
+
+
+def _check_partial(shapes: dict, loaded: dict, allow_unused: bool, source: str) -> dict:
+    unused = sorted(set(loaded) - set(shapes))
+    if unused and not allow_unused:
+        raise ValueError(
+            f"{source}: {len(unused)} parameter(s) not in the model, e.g. {unused[:5]} "
+            "(pass allow_unused=True to ignore them)"
+        )
+    used = {}
+    for path, x in loaded.items():
+        if path not in shapes:
+            continue
+        if tuple(np.shape(x)) != tuple(shapes[path].shape):
+            raise ValueError(
+                f"{source}: parameter {path!r} has shape {tuple(np.shape(x))}, the model expects "
+                f"{tuple(shapes[path].shape)}"
+            )
+        used[path] = x
+    return used
+
+
+def init_train_state(
+    init_params: Callable[[PRNGKey], Params],
+    tx: optax.GradientTransformation,
+    rng: PRNGKey,
+    mesh: jax.sharding.Mesh,
+    *,
+    ema_decay: float | None = None,
+    init_from: Params | None = None,
+    allow_unused: bool = False,
+    init_from_name: str = "init_from",
+    min_fsdp_bytes: int = shd.MIN_FSDP_BYTES,
+) -> tuple[TrainState, TrainState]:
+    """Build the sharded TrainState; returns (state, state_sharding) (the latter a TrainState of NamedShardings)."""
+    param_shapes = jax.eval_shape(init_params, rng)
+    flat_shapes = flatten_params(param_shapes)
+    partial = _check_partial(flat_shapes, flatten_params(init_from), allow_unused, init_from_name) if init_from else {}
+
+    def init(rng, partial):
+        flat = flatten_params(init_params(rng))
+        for path, x in partial.items():
+            flat[path] = jnp.asarray(x, flat_shapes[path].dtype)
+        params = unflatten_params(flat)
+        return TrainState(
+            step=jnp.zeros((), jnp.int32),
+            params=params,
+            opt_state=tx.init(params),
+            ema_params=jax.tree.map(jnp.copy, params) if ema_decay is not None else None,
+            tx=tx,
+            ema_decay=ema_decay,
+        )
+
+    state_shape = jax.eval_shape(init, rng, {k: flat_shapes[k] for k in partial})
+    state_sharding = shd.fsdp_sharding(state_shape, mesh, min_fsdp_bytes)
+    flat_sharding = flatten_params(state_sharding.params)
+    partial_sharding = {k: flat_sharding[k] for k in partial}
+    partial = {k: jax.device_put(np.asarray(v), partial_sharding[k]) for k, v in partial.items()}
+    jinit = jax.jit(init, in_shardings=(shd.replicated(mesh), partial_sharding), out_shardings=state_sharding)
+    with jax.set_mesh(mesh):
+        state = jinit(rng, partial)
+    return state, state_sharding

@@ -1,0 +1,104 @@
+"""The pure training step and its jitted, sharded form.
+
+`train_step(state, batch, rng, *, model, stage_cfg)` differentiates the stage objective with respect to the trainable
+leaves only (the frozen ones enter as constants, so no gradient memory is spent on them), applies the masked AdamW
+(frozen leaves get a zero update and, to keep them bit-identical, are taken from the old state), updates the EMA and
+returns metrics: loss and each term, gradient / parameter / update global norms (trainable leaves) and the
+learning rate of this step. The rng is folded with the step, so a resumed run draws the same noise as an
+uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from amc_jax.training import losses
+from amc_jax.training import sharding as shd
+from amc_jax.training.state import TrainState
+from amc_jax.typing import PRNGKey
+from amc_jax.typing import PyTree
+
+__all__ = ["StageStep", "jit_train_step", "train_step"]
+
+
+@dataclasses.dataclass(frozen=True)
+class StageStep:
+    """What one stage's step needs besides the state: objective, trainable mask, lr for logging, z_M sub-phase."""
+
+    loss: losses.LossConfig
+    mask: PyTree = dataclasses.field(compare=False)  # bool pytree with the params' structure
+    lr_fn: Callable[[jax.Array], jax.Array] = dataclasses.field(compare=False, default=lambda step: jnp.zeros(()))
+    phase: losses.Phase = losses.Phase()
+
+
+def _split(params, mask):
+    leaves, treedef = jax.tree.flatten(params)
+    mleaves = jax.tree.leaves(mask)
+    if len(mleaves) != len(leaves):
+        raise ValueError(f"the trainable mask has {len(mleaves)} leaves, the params {len(leaves)}")
+    return leaves, [bool(m) for m in mleaves], treedef
+
+
+def train_step(
+    state: TrainState, batch: dict, rng: PRNGKey, *, model: losses.Policy, stage_cfg: StageStep
+) -> tuple[TrainState, dict]:
+    """One optimizer update of the stage objective (pure; jit it with `jit_train_step`)."""
+    rng = jax.random.fold_in(rng, state.step)
+    leaves, mleaves, treedef = _split(state.params, stage_cfg.mask)
+    trainable = [x for x, m in zip(leaves, mleaves) if m]
+
+    def merge(train_leaves):
+        it = iter(train_leaves)
+        return jax.tree.unflatten(treedef, [next(it) if m else x for x, m in zip(leaves, mleaves)])
+
+    def loss_fn(train_leaves):
+        return losses.stage_loss(model, merge(train_leaves), batch, rng, stage_cfg.loss, stage_cfg.phase)
+
+    (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable)
+    git = iter(grads)
+    full_grads = jax.tree.unflatten(treedef, [next(git) if m else jnp.zeros_like(x) for x, m in zip(leaves, mleaves)])
+    updates, opt_state = state.tx.update(full_grads, state.opt_state, state.params)
+    new_params = optax.apply_updates(state.params, updates)
+    new_leaves = jax.tree.leaves(new_params)
+    new_params = jax.tree.unflatten(treedef, [n if m else x for n, x, m in zip(new_leaves, leaves, mleaves)])
+
+    ema = state.ema_params
+    if state.ema_decay is not None:
+        ema = jax.tree.map(lambda e, p: state.ema_decay * e + (1.0 - state.ema_decay) * p, ema, new_params)
+
+    upd_train = [u for u, m in zip(jax.tree.leaves(updates), mleaves) if m]
+    metrics = dict(metrics)
+    metrics.update(
+        loss=loss,
+        grad_norm=optax.global_norm(grads),
+        param_norm=optax.global_norm([x for x, m in zip(new_leaves, mleaves) if m]),
+        update_norm=optax.global_norm(upd_train),
+        lr=jnp.asarray(stage_cfg.lr_fn(state.step), jnp.float32),
+    )
+    new_state = state.replace(step=state.step + 1, params=new_params, opt_state=opt_state, ema_params=ema)
+    return new_state, metrics
+
+
+def jit_train_step(
+    model: losses.Policy,
+    stage_cfg: StageStep,
+    mesh: jax.sharding.Mesh,
+    state_sharding: TrainState,
+    batch_example: dict | None = None,
+):
+    """`train_step` jitted with the state's shardings in and out, the batch over ('data', 'fsdp'), the rng
+    replicated, and the state donated. Call it inside `jax.set_mesh(mesh)`."""
+    step = functools.partial(train_step, model=model, stage_cfg=stage_cfg)
+    data_sharding = shd.batch_sharding(mesh, batch_example) if batch_example is not None else shd.batch_sharding(mesh)
+    return jax.jit(
+        step,
+        in_shardings=(state_sharding, data_sharding, shd.replicated(mesh)),
+        out_shardings=(state_sharding, shd.replicated(mesh)),
+        donate_argnums=(0,),
+    )

@@ -1,0 +1,305 @@
+"""Each stage objective against a float64 numpy computation by hand on tiny inputs.
+
+A probe policy returns parameter arrays directly (d, r, v, codebook, force predictions) and records the flow inputs
+it is given, so the expected loss can be recomputed independently: the noise is recovered from the recorded x_t.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from amc_jax.ops.sphere import safe_normalize
+from amc_jax.ops.sphere import spherical_update
+from amc_jax.training import losses
+
+B, H, A, Z, M = 4, 6, 32, 5, 13
+RIGHT, LEFT = slice(8, 15), slice(0, 7)
+
+
+def np_normalize(x):
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+def np_two_way(d, e, pos, tau):
+    s = np_normalize(d) @ np_normalize(e).T / tau
+    lse_p = np.log(np.sum(np.exp(-s[pos])))
+    lse_n = np.log(np.sum(np.exp(s[~pos])))
+    return np.log1p(np.exp(lse_p + lse_n))
+
+
+def np_weighted_cos(d, e, w):
+    u = np_normalize(np.sum(w[:, None] * np_normalize(e), 0))
+    return 1.0 - np_normalize(d) @ u
+
+
+def np_spherical_update(b, r, tmax):
+    b = np_normalize(b)
+    rp = r - np.sum(r * b, -1, keepdims=True) * b
+    n = np.linalg.norm(rp, axis=-1, keepdims=True)
+    th = tmax * np.tanh(n / tmax)
+    return np_normalize(np.cos(th) * b + np.sin(th) * rp / n)
+
+
+def np_angle(a, b):
+    c = np.clip(np.sum(np_normalize(a) * np_normalize(b), -1), -1, 1)
+    return np.arccos(c)
+
+
+FREE, CAP = math.radians(20), math.radians(45)
+
+
+def np_hinge(z, d, free=FREE, cap=CAP):
+    return (np.maximum(np_angle(z, d) - free, 0) / cap) ** 2
+
+
+class Probe:
+    """Policy whose outputs are parameters: prefix is the vision flag; z enters v linearly via params['w']."""
+
+    def __init__(self):
+        self.calls = []
+
+    def encode(self, params, batch, *, vision):
+        return "full" if vision else "drop"
+
+    def codebook(self, params):
+        return params["cb"]
+
+    def coordinates(self, params, prefix, d_override=None):
+        d = safe_normalize(params["d_full"] if prefix == "full" else params["d_free"])
+        base = d if d_override is None else d_override
+        return SimpleNamespace(d=d, z_M=spherical_update(base, params["r"], math.pi / 4))
+
+    def velocity(self, params, prefix, x_t, time, z, update_mask=None):
+        self.calls.append({"x_t": np.asarray(x_t, np.float64), "time": np.asarray(time, np.float64), "z": z})
+        return params["v"] + jnp.einsum("brz,rzhc->bhc", z, params["w"])
+
+    def force_correct(self, params, z_m, ws, wf, fv, off):
+        return params["zf"], spherical_update(z_m, params["zf"], math.pi / 4)
+
+    def force_predict(self, params, wrench_slow):
+        return params["pred"]
+
+
+def make_case(seed=0):
+    rs = np.random.default_rng(seed)
+    params = {
+        "cb": rs.standard_normal((2, M, Z)),
+        "d_full": rs.standard_normal((B, 2, Z)),
+        "d_free": rs.standard_normal((B, 2, Z)),
+        "r": 0.6 * rs.standard_normal((B, 2, Z)),
+        "v": rs.standard_normal((B, H, A)),
+        "w": 0.5 * rs.standard_normal((2, Z, H, A)),
+        "zf": 0.3 * rs.standard_normal((B, 2, Z)),
+        "pred": rs.standard_normal((B, 2, 7, 6)),
+    }
+    kind = np.array([[1, 0], [2, 3], [0, 4], [3, 1]], np.int32)
+    w = np.zeros((B, 2, M))
+    w[0, 0, 2] = 1
+    w[1, 0, [0, 4]] = [0.6, 0.4]
+    w[1, 1, [1, 3, 5, 7, 9]] = [0.4, 0.2, 0.2, 0.1, 0.1]
+    w[2, 1, 12] = 1
+    w[3, 0, [2, 6, 8, 10, 11]] = [0.3, 0.3, 0.2, 0.1, 0.1]
+    w[3, 1, 5] = 1
+    fmask = np.zeros((B, H, A))
+    fmask[0, :, RIGHT] = 1
+    fmask[1, :, :16] = 1
+    fmask[2, :, LEFT] = 1
+    fmask[3, :, :16] = 1
+    fmask[3, :2] = 0
+    batch = {
+        "actions": rs.standard_normal((B, H, A)),
+        "dct_target": rs.standard_normal((B, H, A)) * fmask,
+        "flow_mask": fmask,
+        "label_kind": kind,
+        "label_weights": w,
+        "wrench_slow": rs.standard_normal((B, 2, 8, 10)),
+        "wrench_fast": rs.standard_normal((B, 2, 5, 10)),
+        "fast_valid": rs.random((B, 2, 5)) > 0.3,
+        "rtc_offset": np.array([0, 2, 4, 5], np.int32),
+    }
+    return params, batch
+
+
+def to_jax(tree):
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if x.dtype == np.float64 else jnp.asarray(x), tree)
+
+
+def recorded_noise(call, clean):
+    t = call["time"][..., None]
+    return (call["x_t"] - (1 - t) * clean) / np.maximum(t, 1e-12)
+
+
+def np_v(params, z):
+    return params["v"] + np.einsum("brz,rzhc->bhc", z, params["w"])
+
+
+def test_two_way_and_weighted_cosine_terms():
+    rs = np.random.default_rng(3)
+    for npos in (1, 2, 5):
+        d = rs.standard_normal(Z)
+        e = rs.standard_normal((M, Z))
+        pos = np.zeros(M, bool)
+        pos[rs.choice(M, npos, replace=False)] = True
+        w = np.where(pos, rs.random(M), 0.0)
+        w /= w.sum()
+        got = losses.two_way_loss(jnp.asarray(d), jnp.asarray(e), jnp.asarray(pos), 0.1)
+        np.testing.assert_allclose(float(got), np_two_way(d, e, pos, 0.1), rtol=1e-5)
+        got = losses.weighted_cosine_loss(jnp.asarray(d), jnp.asarray(e), jnp.asarray(w))
+        np.testing.assert_allclose(float(got), np_weighted_cos(d, e, w), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(losses.cf_hinge(jnp.array([0.1, 0.2]), jnp.array([0.3, 0.1]), 2e-3), [0.0, 0.102])
+    x = np.array([-3.0, -0.5, 0.0, 0.2, 2.0])
+    np.testing.assert_allclose(losses.smooth_l1(jnp.asarray(x), 1.0), [2.5, 0.125, 0.0, 0.02, 1.5], rtol=1e-6)
+
+
+def test_masked_mean_empty_is_zero_with_finite_grad():
+    g = jax.grad(lambda x: losses.masked_mean(x**2, jnp.zeros(3)))(jnp.ones(3))
+    assert float(losses.masked_mean(jnp.ones(3), jnp.zeros(3))) == 0.0
+    assert np.all(np.isfinite(g)) and np.all(g == 0)
+
+
+def test_zt_loss_by_hand():
+    params, batch = make_case(0)
+    probe = Probe()
+    cfg = losses.LossConfig(stage="zt")
+    loss, m = losses.zt_loss(probe, to_jax(params), to_jax(batch), jax.random.key(1), cfg)
+    (call,) = probe.calls
+    fmask = batch["flow_mask"]
+    clean = np.where(fmask > 0, batch["dct_target"], batch["actions"])
+    noise = recorded_noise(call, clean)
+    assert np.all(call["time"] == call["time"][:, :1]) and np.all((call["time"] > 0) & (call["time"] <= 1))
+    d = np_normalize(params["d_free"])  # vision withheld: the drop-images direction conditions the expert
+    np.testing.assert_allclose(np.asarray(call["z"]), d, atol=1e-6)
+    v = np_v(params, d)
+    l_fm = np.sum(fmask * (v - (noise - clean)) ** 2) / np.sum(fmask)
+    tw, t2 = 0.0, 0.0
+    for a in range(2):
+        rows = [i for i in range(B) if batch["label_kind"][i, a] in (1, 2, 4)]
+        w = batch["label_weights"]
+        tw += np.mean([np_two_way(d[i, a], params["cb"][a], w[i, a] > 0, 0.1) for i in rows])
+        t2 += np.mean([np_weighted_cos(d[i, a], params["cb"][a], w[i, a]) for i in rows])
+    np.testing.assert_allclose(float(m["flow_dct"]), l_fm, rtol=2e-4)
+    np.testing.assert_allclose(float(m["two_way"]), tw, rtol=1e-4)
+    np.testing.assert_allclose(float(m["top2"]), t2, rtol=1e-4)
+    np.testing.assert_allclose(float(loss), l_fm + 0.1 * tw + 0.1 * t2, rtol=2e-4)
+
+
+@pytest.mark.parametrize("stabilize", [False, True])
+def test_zm_loss_by_hand(stabilize):
+    params, batch = make_case(1)
+    probe = Probe()
+    cfg = losses.LossConfig(stage="zm")
+    phase = losses.Phase(counterfactual=True, stabilize=stabilize)
+    loss, m = losses.zm_loss(probe, to_jax(params), to_jax(batch), jax.random.key(2), cfg, phase)
+    call, call_cf = probe.calls
+    fmask, acts, w, kind = batch["flow_mask"], batch["actions"], batch["label_weights"], batch["label_kind"]
+    noise = recorded_noise(call, acts)
+    np.testing.assert_allclose(call_cf["x_t"], call["x_t"])  # same noise and time in the counterfactual pass
+    d_m, d_t = np_normalize(params["d_full"]), np_normalize(params["d_free"])
+    atomic, drop = np.isin(kind, (1, 2, 4)), kind == 3
+    e = np_normalize(params["cb"])
+    mix = np.einsum("bam,amz->baz", w, e)
+    u_p = mix / np.maximum(np.linalg.norm(mix, axis=-1, keepdims=True), 1e-300)
+    base = d_m
+    if stabilize:
+        base = np.where(atomic[..., None], d_t, np.where(drop[..., None], u_p, d_m))
+    z = np_spherical_update(base, params["r"], math.pi / 4)
+    z_pred = np_spherical_update(d_m, params["r"], math.pi / 4)
+    np.testing.assert_allclose(np.asarray(call["z"]), z, atol=1e-5)
+    err = (np_v(params, z) - (noise - acts)) ** 2
+    l_flow = np.sum(fmask * err) / np.sum(fmask)
+
+    def arm_mean(per, valid):
+        return sum(per[valid[:, a], a].mean() if valid[:, a].any() else 0.0 for a in range(2))
+
+    l_teacher = arm_mean(1 - np.sum(d_m * d_t, -1), atomic)
+    top5 = np.array([[np_weighted_cos(d_m[i, a], params["cb"][a], w[i, a]) for a in range(2)] for i in range(B)])
+    l_top5 = arm_mean(top5, drop)
+    l_cone = arm_mean(np_hinge(z_pred, d_m), np.ones_like(atomic))
+    # Every row with an atomic arm has exactly one, so the counterfactual arm is determined.
+    l_cf = []
+    z_cf = z.copy()
+    for i in range(B):
+        arms = np.flatnonzero(atomic[i])
+        if len(arms) == 0:
+            continue
+        a = int(arms[0])
+        sims = np.where(w[i, a] > 0, -np.inf, e[a] @ base[i, a])
+        bd = base[i].copy()
+        bd[a] = e[a, int(np.argmax(sims))]
+        z_cf[i] = np_spherical_update(bd, params["r"][i], math.pi / 4)
+    err_cf = (np_v(params, z_cf) - (noise - acts)) ** 2
+    for i in range(B):
+        arms = np.flatnonzero(atomic[i])
+        if len(arms) == 0:
+            continue
+        ch = RIGHT if arms[0] == 0 else LEFT
+        lc = np.sum((fmask * err)[i, :, ch]) / np.sum(fmask[i, :, ch])
+        lw = np.sum((fmask * err_cf)[i, :, ch]) / np.sum(fmask[i, :, ch])
+        l_cf.append(max(2e-3 + lc - lw, 0.0))
+    l_cf = np.mean(l_cf)
+    np.testing.assert_allclose(np.asarray(call_cf["z"]), z_cf, atol=1e-5)
+    for key, want in [("flow", l_flow), ("teacher_cos", l_teacher), ("top5", l_top5), ("cone", l_cone), ("cf", l_cf)]:
+        np.testing.assert_allclose(float(m[key]), want, rtol=2e-4, atol=1e-6, err_msg=key)
+    want = l_flow + 0.05 * l_teacher + 0.015 * l_top5 + 0.005 * l_cone + 0.1 * l_cf
+    np.testing.assert_allclose(float(loss), want, rtol=2e-4)
+
+
+def test_zm_teacher_is_stop_gradient():
+    params, batch = make_case(2)
+    cfg = losses.LossConfig(stage="zm", w_teacher=1.0)
+    g = jax.grad(lambda p: losses.zm_loss(Probe(), p, to_jax(batch), jax.random.key(0), cfg)[0])(to_jax(params))
+    assert float(jnp.abs(g["d_free"]).max()) == 0.0  # the vision-free teacher gets no gradient
+    assert float(jnp.abs(g["cb"]).max()) == 0.0  # codebooks receive no z_M gradient
+    assert float(jnp.abs(g["d_full"]).max()) > 0.0
+
+
+def test_b1_loss_by_hand():
+    params, batch = make_case(3)
+    cfg = losses.LossConfig(stage="b1")
+    loss, _ = losses.b1_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(0), cfg)
+    target = batch["wrench_fast"][..., :6] - batch["wrench_slow"][:, :, -1:, :6]
+    x = params["pred"][:, :, :5] - target
+    sl1 = np.where(np.abs(x) < 1, 0.5 * x**2, np.abs(x) - 0.5)
+    valid = np.broadcast_to(batch["fast_valid"][..., None], sl1.shape)
+    np.testing.assert_allclose(float(loss), sl1[valid].mean(), rtol=1e-5)
+    batch["wrench_future"] = np.zeros((B, 2, 9, 10))
+    batch["future_valid"] = np.ones((B, 2, 9), bool)
+    with pytest.raises(ValueError, match="force_predict returned"):
+        losses.b1_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(0), cfg)
+
+
+def test_b2_loss_by_hand():
+    params, batch = make_case(4)
+    probe = Probe()
+    cfg = losses.LossConfig(stage="b2")
+    loss, m = losses.b2_loss(probe, to_jax(params), to_jax(batch), jax.random.key(5), cfg)
+    (call,) = probe.calls
+    acts, fmask, off = batch["actions"], batch["flow_mask"], batch["rtc_offset"]
+    suffix = np.arange(H)[None] >= off[:, None]
+    assert np.all(call["time"][~suffix] == 0.0)  # executed prefix: flow time 0 ...
+    np.testing.assert_allclose(call["x_t"][~suffix], acts[~suffix], atol=1e-6)  # ... and clean actions
+    assert np.all(call["time"][suffix] > 0)
+    noise = np.where(suffix[..., None], recorded_noise(call, acts), 0.0)
+    z_m = np_spherical_update(np_normalize(params["d_full"]), params["r"], math.pi / 4)
+    z_exec = np_spherical_update(z_m, params["zf"], math.pi / 4)
+    np.testing.assert_allclose(np.asarray(call["z"]), z_exec, atol=1e-5)
+    lm = fmask * suffix[..., None]
+    l_flow = np.sum(lm * (np_v(params, z_exec) - (noise - acts)) ** 2) / np.sum(lm)
+    l_cone = np_hinge(z_exec, z_m).mean(0).sum()
+    np.testing.assert_allclose(float(m["flow_suffix"]), l_flow, rtol=2e-4)
+    np.testing.assert_allclose(float(loss), l_flow + 0.005 * l_cone, rtol=2e-4)
+
+
+def test_missing_batch_field_is_named():
+    params, batch = make_case(0)
+    del batch["dct_target"]
+    with pytest.raises(KeyError, match="dct_target"):
+        losses.zt_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(0), losses.LossConfig(stage="zt"))
+    with pytest.raises(ValueError, match="unknown stage"):
+        losses.LossConfig(stage="zq")
