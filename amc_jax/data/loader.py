@@ -66,6 +66,8 @@ class DataConfig:
     splits: tuple[str, ...] | None = None  # episode split filter (None: the split passed to make_dataset)
     num_workers: int = 0  # grain worker processes (mp_prefetch); 0: in-process
     worker_buffer_size: int = 2
+    read_threads: int = 8  # grain ReadOptions: threads reading/transforming elements in each process
+    read_buffer: int = 128  # grain ReadOptions: elements prefetched ahead (per process)
     state_key: str = "observation.state"
     action_key: str = "action"
     fake_len: int = 1 << 20
@@ -228,7 +230,7 @@ def make_dataset(
     if not cfg.fake:
         ds = ds.random_map(transform, seed=seed + 1)
     ds = ds.batch(per_host, drop_remainder=drop_remainder, batch_fn=_stack)
-    it = ds.to_iter_dataset()
+    it = ds.to_iter_dataset(grain.ReadOptions(num_threads=cfg.read_threads, prefetch_buffer_size=cfg.read_buffer))
     if cfg.num_workers > 0:
         it = it.mp_prefetch(
             grain.MultiprocessingOptions(num_workers=cfg.num_workers, per_worker_buffer_size=cfg.worker_buffer_size)
