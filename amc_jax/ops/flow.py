@@ -20,8 +20,14 @@ __all__ = ["euler_step", "interpolate", "masked_flow_loss", "sample_time", "velo
 
 
 def sample_time(rng: PRNGKeyArray, shape: tuple[int, ...], dtype=jnp.float32) -> Float[Array, "..."]:
-    """Flow times t ~ Beta(1.5, 1) * 0.999 + 0.001, in [0.001, 1] (biased toward the noise end t = 1)."""
-    return (jax.random.beta(rng, 1.5, 1.0, shape, dtype=dtype) * 0.999 + 0.001).astype(dtype)
+    """Flow times t ~ Beta(1.5, 1) * 0.999 + 0.001, in [0.001, 1] (biased toward the noise end t = 1).
+
+    Beta(a, 1) has CDF x^a, so it is sampled exactly by inverse transform, U^(1/a) with U ~ Uniform(0, 1): the same
+    distribution as `jax.random.beta(rng, 1.5, 1)`, without its gamma rejection loop (slow to compile, variable
+    cost). Drawn in float32 and cast to `dtype`.
+    """
+    u = jax.random.uniform(rng, shape, dtype=jnp.float32)
+    return (u ** (1.0 / 1.5) * 0.999 + 0.001).astype(dtype)
 
 
 def _expand_time(t, x):
