@@ -1,4 +1,4 @@
-"""make_dataset: batch layout, exact resume from iterator state, per-host sharding, determinism, fake mode, to_global."""
+"""make_dataset: batch layout, exact resume, per-host sharding, determinism, fake mode, to_global."""
 
 from __future__ import annotations
 
