@@ -19,6 +19,7 @@ Axis legend: B batch (global_batch // shard_count per host), see spec.py for eve
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from collections.abc import Callable
 from collections.abc import Sequence
@@ -45,7 +46,7 @@ class DataConfig:
     fake: bool = False  # random batches, no dataset
     norm_stats: str | None = None  # default DATASET/amc_norm_stats.json
     labels: str | None = "auto"  # label sidecar dir; "auto": DATASET/amc_labels if present; None: no labels
-    tokenizer: str | None = None  # SentencePiece model path for amc_jax.tokenizer.PaligemmaTokenizer
+    tokenizer: str | None = None  # SentencePiece model path (PaligemmaTokenizer); None: the simulation vocabulary
     prompt_source: str = "subtask"  # "subtask" | "task"
     action_mode: str = "delta"  # "absolute" | "delta" (arm joints relative to the anchor state, grippers absolute)
     action_horizon: int = 50
@@ -147,16 +148,13 @@ def make_source(cfg: DataConfig, *, split="train", dataset=None) -> source_lib.L
 
 
 def _default_tokenizer(cfg: DataConfig) -> Callable:
-    if cfg.tokenizer is None:
-        raise ValueError("DataConfig.tokenizer (SentencePiece model path) is required unless a tokenizer is passed")
-    path, max_len = cfg.tokenizer, cfg.max_token_len
+    """A picklable factory of PaligemmaTokenizer(cfg.tokenizer or the simulation model, cfg.max_token_len)."""
+    from amc_jax import tokenizer as tok_lib
 
-    def factory():
-        from amc_jax.tokenizer import PaligemmaTokenizer
-
-        return PaligemmaTokenizer(path, max_len)
-
-    return factory
+    path = cfg.tokenizer if cfg.tokenizer is not None else tok_lib.SIM_MODEL_PATH
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"DataConfig.tokenizer: SentencePiece model not found at {path}")
+    return functools.partial(tok_lib.PaligemmaTokenizer, path, cfg.max_token_len)
 
 
 def make_dataset(
@@ -180,7 +178,8 @@ def make_dataset(
     split: episode split(s) to read ("train", "ood", a tuple, or "all"); cfg.splits overrides it.
     train: augmentation on (and, by default, repeat forever); defaults to split == "train".
     num_epochs: None = repeat forever when training, one pass otherwise.
-    tokenizer: an object with .tokenize(prompt, state) or a factory; default PaligemmaTokenizer(cfg.tokenizer).
+    tokenizer: an object with .tokenize(prompt, state) or a factory; default PaligemmaTokenizer(cfg.tokenizer or the
+        simulation SentencePiece model, cfg.max_token_len), built lazily in each worker.
     dataset: an already opened LeRobotDataset (else cfg.dataset is opened).
     rtc_offset: fix the RTC offset (evaluation); None samples one per example.
     """
