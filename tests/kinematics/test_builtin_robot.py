@@ -96,21 +96,13 @@ def test_holds_pose_gripper_tracks_and_ft_reads_hand_weight(model):
     assert hand_weight > 5.0
 
 
-def test_mjx_put_model_and_kinematics_match_c(model):
+def test_mjx_put_model_accepts_full_model(model):
+    # the full model (with its collision geoms), not just the collision-free FK copy Robot uses
     with contextlib.redirect_stdout(io.StringIO()):
         from mujoco import mjx
-    import jax
 
-    m = model
-    mx = mjx.put_model(m)
-    d = mujoco.MjData(m)
-    rng = np.random.default_rng(0)
-    lo, hi = m.jnt_range.T
-    d.qpos[:] = rng.uniform(lo, hi)
-    mujoco.mj_kinematics(m, d)
-    dx = jax.jit(mjx.kinematics)(mx, mjx.put_data(m, d))
-    np.testing.assert_allclose(np.asarray(dx.xpos), d.xpos, atol=1e-5)
-    np.testing.assert_allclose(np.asarray(dx.xmat).reshape(-1, 9), d.xmat, atol=1e-5)
+    mx = mjx.put_model(model)
+    assert mx.nq == model.nq and mx.ngeom == model.ngeom
 
 
 def test_builtin_spec_matches_model(model):

@@ -1,0 +1,386 @@
+"""`Robot`: an MJCF or URDF model checked against a `RobotSpec`, with MJX forward kinematics to the TCP.
+
+FK (SPEC section 1, paper Sec. "An Atomic Vocabulary Fixed by Forward Kinematics"): for each arm,
+  p_tcp = p_link + R_link @ offset,   R_tcp = R_link,
+expressed in the base body's frame: p_b = R_base^T (p_tcp - p_base), R_b = R_base^T R_tcp. Arms are ordered
+[right, left].
+
+Axis legend: `...` arbitrary leading axes (batch, horizon, ...); Q = nq of the model; A = number of arms
+(1 or 2); S = the spec's state dim ([q_L, g_L, q_R, g_R] layout); J = summed arm DoF.
+
+Compilation: the mjx.Model is a closure constant of the jitted FK (never a pytree argument). Called eagerly,
+`fk` flattens the leading axes to N rows and pads N up to a bucket (powers of two from 64, then multiples
+of 4096), so batch sizes within one bucket share one compiled executable; called under an outer `jit` it
+runs on the traced shape directly (that trace is the caller's).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import functools
+import hashlib
+import io
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from jaxtyping import Array
+from jaxtyping import Float
+
+from amc_jax.kinematics.builtin import builtin_robot_xml
+from amc_jax.kinematics.builtin import builtin_spec
+from amc_jax.kinematics.spec import RobotSpec
+from amc_jax.kinematics.spec import SpecError
+
+__all__ = ["Robot", "load_model", "fk_bucket"]
+
+_BUCKET_MIN = 64
+_BUCKET_STEP = 4096
+
+
+def fk_bucket(n: int) -> int:
+    """Padded row count for an eager FK call on n rows (powers of two >= 64 up to 4096, then multiples of 4096)."""
+    if n <= _BUCKET_MIN:
+        return _BUCKET_MIN
+    if n <= _BUCKET_STEP:
+        return 1 << (n - 1).bit_length()
+    return -(-n // _BUCKET_STEP) * _BUCKET_STEP
+
+
+def _import_mjx():
+    # mujoco.mjx prints "Failed to import warp" lines from its optional backend.
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx
+    return mjx
+
+
+def _urdf_for_mujoco(text: str) -> str:
+    """URDF text MuJoCo can compile without its meshes: mesh geometry is dropped, static links are kept
+    (fusestatic off, so a fixed TCP/flange link stays a body), massless links get a small bound mass."""
+    root = ET.fromstring(text)
+    if root.tag != "robot":
+        raise SpecError(f"not a URDF: root element is <{root.tag}>, expected <robot>")
+    for link in root.iter("link"):
+        for kind in ("visual", "collision"):
+            for el in list(link.findall(kind)):
+                if el.find("geometry/mesh") is not None:
+                    link.remove(el)
+    for el in list(root.findall("mujoco")):
+        root.remove(el)
+    mj = ET.SubElement(root, "mujoco")
+    ET.SubElement(
+        mj,
+        "compiler",
+        {"discardvisual": "true", "fusestatic": "false", "boundmass": "1e-4", "boundinertia": "1e-8"},
+    )
+    return ET.tostring(root, encoding="unicode")
+
+
+def load_model(path: str | Path) -> tuple[mujoco.MjModel, str]:
+    """Load an MJCF (.xml) or URDF (.urdf) file; returns the model and the sha256 of the file's bytes."""
+    path = Path(path)
+    if not path.is_file():
+        raise SpecError(f"robot model file {str(path)!r} does not exist")
+    data = path.read_bytes()
+    digest = hashlib.sha256(data).hexdigest()
+    text = data.decode()
+    is_urdf = path.suffix.lower() == ".urdf" or re.search(r"<robot[\s>]", text) is not None
+    try:
+        if is_urdf:
+            model = mujoco.MjModel.from_xml_string(_urdf_for_mujoco(text))
+        else:
+            model = mujoco.MjModel.from_xml_path(str(path))
+    except ValueError as e:  # mujoco raises ValueError with the compiler's message
+        raise SpecError(f"MuJoCo could not compile {path}: {e}") from e
+    return model, digest
+
+
+def _names(m: mujoco.MjModel, obj, count: int) -> list[str]:
+    return [mujoco.mj_id2name(m, obj, i) or f"<unnamed {i}>" for i in range(count)]
+
+
+def _listing(names: list[str], limit: int = 60) -> str:
+    shown = ", ".join(names[:limit])
+    return shown + (f", ... ({len(names)} in all)" if len(names) > limit else "")
+
+
+class Robot:
+    """A kinematic model plus spec. Build with `Robot.from_file(path, spec)`, `Robot(model, spec)` or
+    `Robot.builtin()`; `Robot.from_spec_arg("builtin" | "spec.json" | "spec.py", model=None)` serves CLIs."""
+
+    def __init__(self, model: mujoco.MjModel, spec: RobotSpec, model_hash: str | None = None):
+        self.model = model
+        self.spec = spec
+        self.model_hash = model_hash
+        self._validate()
+        self._mjx_model = None
+        self._mjx_data = None
+        self._fk_flat_jit = None
+        self.trace_count = 0  # times the FK body was traced (tests use it to check retracing)
+
+    # ---- construction --------------------------------------------------------------------------------------
+    @classmethod
+    def from_file(cls, path: str | Path, spec: RobotSpec) -> Robot:
+        model, digest = load_model(path)
+        return cls(model, spec, model_hash=digest)
+
+    @classmethod
+    def builtin(cls, shared: bool = True) -> Robot:
+        """The built-in robot. shared=True returns one process-wide instance, so every caller reuses its
+        compiled FK (do not mutate its `.model`; take `shared=False` for a private copy)."""
+        if shared:
+            return _builtin_shared()
+        return cls.from_file(builtin_robot_xml(), builtin_spec())
+
+    @classmethod
+    def from_spec_arg(cls, arg: str, model: str | Path | None = None) -> Robot:
+        """ "builtin", or a spec file (.json / .py) that names its model (or pass `model`)."""
+        from amc_jax.kinematics.spec import load_spec_and_model
+
+        if arg == "builtin":
+            if model is not None:
+                return cls.from_file(model, builtin_spec())
+            return cls.builtin()
+        spec, spec_model = load_spec_and_model(arg)
+        model = model if model is not None else spec_model
+        if model is None:
+            raise SpecError(f'robot spec {arg!r} names no model file: add "model": "path.xml" or pass a model')
+        return cls.from_file(model, spec)
+
+    def _validate(self) -> None:
+        m, spec = self.model, self.spec
+        joints = _names(m, mujoco.mjtObj.mjOBJ_JOINT, m.njnt)
+        bodies = _names(m, mujoco.mjtObj.mjOBJ_BODY, m.nbody)
+        if spec.base_body not in bodies:
+            raise SpecError(f"base body {spec.base_body!r} not in the model; the model has bodies: {_listing(bodies)}")
+        self._base_id = bodies.index(spec.base_body)
+        one_dof = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+        self._arm_qadr: dict[str, np.ndarray] = {}
+        self._grip_qadr: dict[str, np.ndarray] = {}
+        self._grip_range: dict[str, tuple[float, float]] = {}
+        self._tcp_ids = []
+        for arm in spec.arms:
+            for role, names in (("joint", arm.joints), ("gripper joint", arm.gripper_joints)):
+                for j in names:
+                    if j not in joints:
+                        raise SpecError(
+                            f"unknown {role} {j!r} for arm {arm.name!r}; the model has joints: {_listing(joints)}"
+                        )
+                    if int(m.jnt_type[joints.index(j)]) not in one_dof:
+                        raise SpecError(f"{role} {j!r} for arm {arm.name!r} is not a hinge or slide joint")
+            if arm.tcp_body not in bodies:
+                raise SpecError(
+                    f"missing link: TCP body {arm.tcp_body!r} for arm {arm.name!r} is not in the model; "
+                    f"the model has bodies: {_listing(bodies)}"
+                )
+            tcp = bodies.index(arm.tcp_body)
+            ancestors = set()
+            b = tcp
+            while b > 0:
+                ancestors.add(b)
+                b = m.body_parentid[b]
+            for j in arm.joints:
+                jb = m.jnt_bodyid[joints.index(j)]
+                if jb not in ancestors:
+                    raise SpecError(
+                        f"joint {j!r} of arm {arm.name!r} does not move its TCP body {arm.tcp_body!r} "
+                        f"(it sits on body {bodies[jb]!r}, not on the chain to the TCP)"
+                    )
+            if self._base_id in ancestors:
+                # base upstream of the TCP is the normal case; base *below* an arm joint is not.
+                b = self._base_id
+                while b > 0:
+                    if any(m.jnt_bodyid[joints.index(j)] == b for j in arm.joints):
+                        raise SpecError(f"base body {spec.base_body!r} is moved by arm {arm.name!r}'s joint")
+                    b = m.body_parentid[b]
+            self._tcp_ids.append(tcp)
+            self._arm_qadr[arm.name] = np.array([m.jnt_qposadr[joints.index(j)] for j in arm.joints])
+            if arm.has_gripper:
+                gid = [joints.index(j) for j in arm.gripper_joints]
+                self._grip_qadr[arm.name] = np.array([m.jnt_qposadr[i] for i in gid])
+                if arm.gripper_range is not None:
+                    self._grip_range[arm.name] = arm.gripper_range
+                elif m.jnt_limited[gid[0]]:
+                    lo, hi = m.jnt_range[gid[0]]
+                    self._grip_range[arm.name] = (float(lo), float(hi))
+                else:
+                    raise SpecError(
+                        f"gripper joint {arm.gripper_joints[0]!r} of arm {arm.name!r} has no range; "
+                        "give gripper_range=(closed, open) in the spec"
+                    )
+        self._tcp_ids = np.array(self._tcp_ids)
+        self._offsets = np.array([a.tcp_offset for a in spec.arms], dtype=np.float64)
+
+    # ---- layout helpers ------------------------------------------------------------------------------------
+    @property
+    def nq(self) -> int:
+        return int(self.model.nq)
+
+    @property
+    def arm_names(self) -> tuple[str, ...]:
+        return self.spec.arm_names
+
+    def arm_qpos_indices(self, arm: str) -> np.ndarray:
+        """qpos addresses of one arm's joints, proximal to distal."""
+        return self._arm_qadr[self.spec.arm(arm).name].copy()
+
+    def arm_joint_slices(self) -> dict[str, slice]:
+        return self.spec.arm_joint_slices()
+
+    def qpos_from_state(self, state: Float[Array, "... S"], qpos0=None) -> Float[Array, "... Q"]:
+        """Model qpos from a state vector [q_L, g_L, q_R, g_R]; other joints keep `qpos0` (default model qpos0).
+
+        Each gripper joint gets closed + g * (open - closed)."""
+        state = jnp.asarray(state)
+        self._check_last(state, self.spec.state_dim, "state")
+        base = jnp.asarray(self.model.qpos0 if qpos0 is None else qpos0, dtype=state.dtype)
+        qpos = jnp.broadcast_to(base, state.shape[:-1] + (self.nq,))
+        for name, (qs, gs) in self.spec.state_slices().items():
+            qpos = qpos.at[..., self._arm_qadr[name]].set(state[..., qs])
+            if gs is not None:
+                lo, hi = self._grip_range[name]
+                g = lo + state[..., gs] * (hi - lo)
+                qpos = qpos.at[..., self._grip_qadr[name]].set(
+                    jnp.broadcast_to(g, g.shape[:-1] + (len(self._grip_qadr[name]),))
+                )
+        return qpos
+
+    def qpos_from_arm_joints(self, q: Float[Array, "... J"], qpos0=None) -> Float[Array, "... Q"]:
+        """Model qpos from arm joints only, in state order without grippers ([q_L, q_R])."""
+        q = jnp.asarray(q)
+        self._check_last(q, self.spec.arm_joints_dim, "arm-joint vector")
+        base = jnp.asarray(self.model.qpos0 if qpos0 is None else qpos0, dtype=q.dtype)
+        qpos = jnp.broadcast_to(base, q.shape[:-1] + (self.nq,))
+        i = 0
+        for name in self.spec.state_order:
+            n = len(self._arm_qadr[name])
+            qpos = qpos.at[..., self._arm_qadr[name]].set(q[..., i : i + n])
+            i += n
+        return qpos
+
+    def state_from_qpos(self, qpos: Float[Array, "... Q"]) -> Float[Array, "... S"]:
+        """Inverse of `qpos_from_state` (g read from the first gripper joint)."""
+        qpos = jnp.asarray(qpos)
+        self._check_last(qpos, self.nq, "qpos")
+        parts = []
+        for name, (_, gs) in self.spec.state_slices().items():
+            parts.append(qpos[..., self._arm_qadr[name]])
+            if gs is not None:
+                lo, hi = self._grip_range[name]
+                parts.append((qpos[..., self._grip_qadr[name][:1]] - lo) / (hi - lo))
+        return jnp.concatenate(parts, axis=-1)
+
+    def qpos_from_any(self, x: Float[Array, "... D"]) -> Float[Array, "... Q"]:
+        """qpos from a state vector (S), an arm-joint vector (J) or a full qpos (Q), chosen by the last dim."""
+        x = jnp.asarray(x)
+        d = x.shape[-1] if x.ndim else None
+        if d == self.spec.state_dim:
+            return self.qpos_from_state(x)
+        if d == self.spec.arm_joints_dim:
+            return self.qpos_from_arm_joints(x)
+        if d == self.nq:
+            return x
+        raise SpecError(
+            f"last dim {d} matches neither the state ({self.spec.state_dim}: [q_L, g_L, q_R, g_R]), the arm "
+            f"joints ({self.spec.arm_joints_dim}) nor qpos ({self.nq}) of this robot"
+        )
+
+    @staticmethod
+    def _check_last(x, n: int, what: str) -> None:
+        if x.ndim == 0 or x.shape[-1] != n:
+            raise SpecError(f"{what} must have last dim {n} for this robot, got shape {tuple(x.shape)}")
+
+    # ---- FK ------------------------------------------------------------------------------------------------
+    @property
+    def mjx_model(self):
+        if self._mjx_model is None:
+            mjx = _import_mjx()
+            # FK needs no contacts; a collision-free copy lets put_model accept any geometry pairs.
+            m = copy.deepcopy(self.model)
+            m.geom_contype[:] = 0
+            m.geom_conaffinity[:] = 0
+            # Built concretely even when first touched inside a trace, so the cached arrays never hold tracers.
+            with jax.ensure_compile_time_eval():
+                self._mjx_model = mjx.put_model(m, impl="jax")
+                self._mjx_data = mjx.make_data(self._mjx_model, impl="jax")
+        return self._mjx_model
+
+    def _fk_rows(self, qpos: Float[Array, "N Q"]) -> tuple[Float[Array, "N A 3"], Float[Array, "N A 3 3"]]:
+        self.trace_count += 1
+        mjx = _import_mjx()
+        mx = self.mjx_model
+        d0 = self._mjx_data
+        tcp_ids = jnp.asarray(self._tcp_ids)
+        base_id = self._base_id
+
+        def one(q):
+            d = mjx.kinematics(mx, d0.replace(qpos=q.astype(d0.qpos.dtype)))
+            return d.xpos, d.xmat
+
+        xpos, xmat = jax.vmap(one)(qpos)
+        offsets = jnp.asarray(self._offsets, dtype=xpos.dtype)
+        p_link, r_link = xpos[:, tcp_ids], xmat[:, tcp_ids]
+        p_tcp = p_link + jnp.einsum("naij,aj->nai", r_link, offsets)
+        p_base, r_base = xpos[:, base_id], xmat[:, base_id]
+        pos = jnp.einsum("nji,naj->nai", r_base, p_tcp - p_base[:, None])
+        rot = jnp.einsum("nji,najk->naik", r_base, r_link)
+        return pos, rot
+
+    def _compiled(self):
+        if self._fk_flat_jit is None:
+            self._fk_flat_jit = jax.jit(self._fk_rows)
+        return self._fk_flat_jit
+
+    def fk(self, qpos: Float[Array, "... Q"]) -> tuple[Float[Array, "... A 3"], Float[Array, "... A 3 3"]]:
+        """TCP position and rotation per arm in the base frame, arms [right, left]; any leading axes.
+
+        Accepts full qpos (Q), a state vector (S) or an arm-joint vector (J), chosen by the last dim."""
+        qpos = self.qpos_from_any(qpos)
+        lead = qpos.shape[:-1]
+        flat = qpos.reshape((-1, self.nq))
+        n = flat.shape[0]
+        if isinstance(flat, jax.core.Tracer):
+            pos, rot = self._fk_rows(flat)
+        else:
+            nb = fk_bucket(n)
+            if nb != n:
+                flat = jnp.concatenate([flat, jnp.broadcast_to(flat[:1], (nb - n, self.nq))], axis=0)
+            pos, rot = self._compiled()(flat)
+            pos, rot = pos[:n], rot[:n]
+        a = self.spec.n_arms
+        return pos.reshape(lead + (a, 3)), rot.reshape(lead + (a, 3, 3))
+
+    def fk_numpy(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Reference FK from full qpos with MuJoCo's C `mj_kinematics` and float64 numpy (same outputs as `fk`)."""
+        qpos = np.asarray(qpos, dtype=np.float64)
+        self._check_last(qpos, self.nq, "qpos")
+        lead = qpos.shape[:-1]
+        flat = qpos.reshape(-1, self.nq).astype(np.float64)
+        d = mujoco.MjData(self.model)
+        a = self.spec.n_arms
+        pos = np.zeros((flat.shape[0], a, 3))
+        rot = np.zeros((flat.shape[0], a, 3, 3))
+        for i, q in enumerate(flat):
+            d.qpos[:] = q
+            mujoco.mj_kinematics(self.model, d)
+            rb = d.xmat[self._base_id].reshape(3, 3)
+            pb = d.xpos[self._base_id]
+            for k, b in enumerate(self._tcp_ids):
+                r = d.xmat[b].reshape(3, 3)
+                pos[i, k] = rb.T @ (d.xpos[b] + r @ self._offsets[k] - pb)
+                rot[i, k] = rb.T @ r
+        return pos.reshape(lead + (a, 3)), rot.reshape(lead + (a, 3, 3))
+
+    def __repr__(self) -> str:
+        arms = ", ".join(f"{a.name}: {a.dof} DoF -> {a.tcp_body}" for a in self.spec.arms)
+        return f"Robot(nq={self.nq}, base={self.spec.base_body!r}, arms=[{arms}])"
+
+
+@functools.cache
+def _builtin_shared() -> Robot:
+    return Robot.builtin(shared=False)
