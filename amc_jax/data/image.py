@@ -31,23 +31,37 @@ def affine_warp(
     img: UInt8[np.ndarray, "h w 3"], matrix: Float[np.ndarray, "2 3"], out_hw: tuple[int, int]
 ) -> Float[np.ndarray, "H W 3"]:
     """Bilinear sample img at matrix @ [r, c, 1] for every output pixel (r, c); zeros outside. float32 out."""
-    h, w = img.shape[:2]
+    h, w, ch = img.shape
     oh, ow = out_hw
-    rr, cc = np.meshgrid(np.arange(oh, dtype=np.float64), np.arange(ow, dtype=np.float64), indexing="ij")
-    src_r = matrix[0, 0] * rr + matrix[0, 1] * cc + matrix[0, 2]
-    src_c = matrix[1, 0] * rr + matrix[1, 1] * cc + matrix[1, 2]
-    r0 = np.floor(src_r).astype(np.int64)
-    c0 = np.floor(src_c).astype(np.int64)
+    rr = np.arange(oh, dtype=np.float64)[:, None]
+    cc = np.arange(ow, dtype=np.float64)[None, :]
+    # clamping to [-1, h] keeps every tap inside a zero border of 1 (near) and 2 (far) pixels, with the same result:
+    # a coordinate beyond -1 or h only ever reaches zeros
+    src_r = np.clip(matrix[0, 0] * rr + matrix[0, 1] * cc + matrix[0, 2], -1.0, h)
+    src_c = np.clip(matrix[1, 0] * rr + matrix[1, 1] * cc + matrix[1, 2], -1.0, w)
+    r0, c0 = np.floor(src_r), np.floor(src_c)
     fr = (src_r - r0).astype(np.float32)[..., None]
     fc = (src_c - c0).astype(np.float32)[..., None]
-    src = img.astype(np.float32)
-    out = np.zeros((oh, ow, img.shape[2]), dtype=np.float32)
-    for dr, dc, wgt in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
-        r, c = r0 + dr, c0 + dc
-        ok = (r >= 0) & (r < h) & (c >= 0) & (c < w)
-        vals = src[np.clip(r, 0, h - 1), np.clip(c, 0, w - 1)]
-        out += np.where(ok[..., None], vals, 0.0) * wgt
-    return out
+    pw = w + 3
+    padded = np.zeros((h + 3, pw, ch), np.float32)
+    padded[1 : h + 1, 1 : w + 1] = img
+    flat = padded.reshape(-1, ch)
+    base = (r0.astype(np.int64) + 1) * pw + (c0.astype(np.int64) + 1)
+    top = flat[base] * (1 - fc) + flat[base + 1] * fc
+    bottom = flat[base + pw] * (1 - fc) + flat[base + pw + 1] * fc
+    return top * (1 - fr) + bottom * fr
+
+
+def _interp_matrix(n_out: int, n_in: int, scale: float, offset: float) -> np.ndarray:
+    """(n_out, n_in) 1-D bilinear weights sampling input coordinate o * scale + offset, zeros outside."""
+    x = np.arange(n_out) * scale + offset
+    i0 = np.floor(x).astype(np.int64)
+    f = x - i0
+    m = np.zeros((n_out, n_in + 2), np.float32)  # columns 0 and n_in + 1 catch the out-of-range taps
+    rows = np.arange(n_out)
+    np.add.at(m, (rows, np.clip(i0 + 1, 0, n_in + 1)), 1 - f)
+    np.add.at(m, (rows, np.clip(i0 + 2, 0, n_in + 1)), f)
+    return m[:, 1:-1]
 
 
 def _to_uint8(x: np.ndarray) -> np.ndarray:
@@ -65,9 +79,11 @@ def resize_with_pad(img: UInt8[np.ndarray, "h w 3"], out_hw: tuple[int, int]) ->
     scale = min(oh / h, ow / w)
     nh, nw = h * scale, w * scale
     pad_r, pad_c = (oh - nh) / 2.0, (ow - nw) / 2.0
-    # output pixel center r maps to input coordinate (r + 0.5 - pad_r) / scale - 0.5
-    m = np.array([[1 / scale, 0, (0.5 - pad_r) / scale - 0.5], [0, 1 / scale, (0.5 - pad_c) / scale - 0.5]])
-    out = affine_warp(img, m, out_hw)
+    # output pixel center r maps to input coordinate (r + 0.5 - pad_r) / scale - 0.5; separable, so two matmuls
+    wr = _interp_matrix(oh, h, 1 / scale, (0.5 - pad_r) / scale - 0.5)
+    wc = _interp_matrix(ow, w, 1 / scale, (0.5 - pad_c) / scale - 0.5)
+    tmp = (wr @ img.astype(np.float32).reshape(h, w * 3)).reshape(oh, w, 3)  # rows: (oh, w, 3)
+    out = np.matmul(wc[None], tmp.transpose(2, 1, 0)).transpose(2, 1, 0)  # columns: (3, ow, oh) -> (oh, ow, 3)
     # keep the padding band exactly zero: bilinear taps at the border would otherwise bleed half a pixel of content
     rows = (np.arange(oh) + 0.5 > pad_r) & (np.arange(oh) + 0.5 < oh - pad_r)
     cols = (np.arange(ow) + 0.5 > pad_c) & (np.arange(ow) + 0.5 < ow - pad_c)

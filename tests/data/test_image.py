@@ -15,9 +15,11 @@ def _img(h=20, w=28, seed=0):
     return np.random.default_rng(seed).integers(0, 256, size=(h, w, 3), dtype=np.uint8)
 
 
-def test_affine_warp_matches_scipy_map_coordinates():
+@pytest.mark.parametrize("crop,angle", [(0.9, 4.0), (0.5, -30.0), (1.0, 90.0)])
+def test_affine_warp_matches_scipy_map_coordinates(crop, angle):
     img = _img()
-    m = image.geometric_matrix(img.shape[:2], 0.9, (0.3, 0.7), 4.0)
+    m = image.geometric_matrix(img.shape[:2], crop, (0.3, 0.7), angle)
+    m[:, 2] += [3.0, -5.0]  # push part of the output far outside the input
     got = image.affine_warp(img, m, (20, 28))
     rr, cc = np.meshgrid(np.arange(20.0), np.arange(28.0), indexing="ij")
     coords = np.stack([m[0, 0] * rr + m[0, 1] * cc + m[0, 2], m[1, 0] * rr + m[1, 1] * cc + m[1, 2]])
@@ -65,6 +67,25 @@ def test_resize_with_pad_keeps_aspect_and_zero_pads():
     np.testing.assert_array_equal(image.resize_with_pad(img, (10, 20)), img)
     with pytest.raises(ValueError, match=r"\(h, w, 3\)"):
         image.resize_with_pad(np.zeros((4, 4)), (8, 8))
+
+
+@pytest.mark.parametrize("hw,out", [((10, 20), (32, 32)), ((96, 96), (224, 224)), ((30, 17), (12, 9))])
+def test_resize_with_pad_matches_scipy(hw, out):
+    img = _img(*hw, seed=4)
+    h, w = hw
+    scale = min(out[0] / h, out[1] / w)
+    pad_r, pad_c = (out[0] - h * scale) / 2, (out[1] - w * scale) / 2
+    rr, cc = np.meshgrid(np.arange(out[0]), np.arange(out[1]), indexing="ij")
+    coords = np.stack([(rr + 0.5 - pad_r) / scale - 0.5, (cc + 0.5 - pad_c) / scale - 0.5])
+    ref = np.stack(
+        [ndimage.map_coordinates(img[..., ch].astype(np.float64), coords, order=1, mode="grid-constant", cval=0.0)
+         for ch in range(3)], axis=-1,
+    )  # fmt: skip
+    inside = (rr + 0.5 > pad_r) & (rr + 0.5 < out[0] - pad_r) & (cc + 0.5 > pad_c) & (cc + 0.5 < out[1] - pad_c)
+    ref = np.clip(np.rint(ref * inside[..., None]), 0, 255)
+    got = image.resize_with_pad(img, out).astype(np.float64)
+    assert np.max(np.abs(got - ref)) <= 1.0  # rounding of float32 vs float64 at .5 boundaries
+    assert np.mean(got != ref) < 0.05
 
 
 def test_color_jitter_identity_and_reference():
