@@ -1,0 +1,301 @@
+"""AMCPolicy: the pi0.5 backbone with the atomic route (`amc`) and the force route (`force`).
+
+Paper Fig. overview (b)-(d): one expert-0 pass over [prefix; Q1..Q4] gives the plain prefix KV cache (the action
+expert never sees the query tokens) and the query hidden states; the heads give z_M = S(d, r; pi/4) per arm; the
+force route may revise it to z_exec = S(z_M, z_F; pi/4); the ordered pair conditions every action-expert block
+through the per-block cross-attention residual (eq. latent-conditioning), multiplied by an RTC update mask.
+
+Parameter tree: {PaliGemma, action_in_proj, action_out_proj, time_mlp_in, time_mlp_out, amc, force}, with the
+cross-attention residual at PaliGemma/llm/layers/amc_xattn/... (scanned with the expert layers).
+
+Methods and shapes (used by training, evaluation and the torch port; keep the names):
+  encode(obs, images)                     -> Prefix(kv_cache (K, V) each (L, B, S, Kh, Hd), prefix_mask (B, S),
+                                             query_hidden (B, 4, D_0))
+  coordinates(prefix, d_override)         -> Coords(d, c, basis, r, z_M)  (B, 2, Z) etc.
+  force_correct(z_M, slow, fast, valid, i) -> (z_F, z_exec) each (B, 2, Z)
+  force_predict(slow)                     -> (B, 2, steps, 6) future wrench increments (B1, training only)
+  velocity(prefix, x_t, time, z, upd)     -> v (B, H, A) [, final action-expert hidden (B, H, D_1)]
+  sample_actions(rng, obs, ...)           -> actions (B, H, A) [, z used (B, 2, Z)]
+
+Axis legend: B batch, S prefix tokens, H action horizon, A action dim (32), D_0 / D_1 expert widths, Z latent
+width, L layers, Kh kv heads, Hd head dim, W 120 Hz samples, C force channels.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array
+from jaxtyping import Bool
+from jaxtyping import Float
+from jaxtyping import Int
+
+from amc_jax.nn.amc import AMC
+from amc_jax.nn.amc import NUM_QUERIES
+from amc_jax.nn.amc import AMCConfig
+from amc_jax.nn.amc import Coords
+from amc_jax.nn.amc import query_attention_mask
+from amc_jax.nn.config import ModelConfig
+from amc_jax.nn.force import ForceConfig
+from amc_jax.nn.force import ForceRoute
+from amc_jax.nn.force import fast_valid_mask
+from amc_jax.nn.pi05 import ImageMode
+from amc_jax.nn.pi05 import Observation
+from amc_jax.nn.pi05 import Pi05
+from amc_jax.nn.pi05 import fake_observation
+
+__all__ = ["AMCPolicy", "ForceInputs", "Prefix", "init_policy_params", "model_from_config", "policy_param_shapes"]
+
+
+@flax.struct.dataclass
+class Prefix:
+    """What one expert-0 pass leaves for the action expert and the heads.
+
+    kv_cache: (K, V) each (L, B, S, Kh, Hd), equal to the plain backbone's `prefix_kv` (queries sliced off);
+    prefix_mask: (B, S); query_hidden: (B, 4, D_0) final-norm hidden states of Q1..Q4.
+    """
+
+    kv_cache: tuple[Array, Array]
+    prefix_mask: Bool[Array, "B S"]
+    query_hidden: Float[Array, "B 4 D"]
+
+
+@flax.struct.dataclass
+class ForceInputs:
+    """The force histories of one RTC update (training-batch layout, WORKSPACE.md)."""
+
+    wrench_slow: Float[Array, "B 2 Ws C"]
+    wrench_fast: Float[Array, "B 2 Wf C"]
+    fast_valid: Bool[Array, "B 2 Wf"]
+
+    @classmethod
+    def from_batch(cls, batch: dict) -> ForceInputs:
+        missing = [k for k in ("wrench_slow", "wrench_fast", "fast_valid") if k not in batch]
+        if missing:
+            raise KeyError(f"ForceInputs.from_batch: batch lacks {missing}")
+        return cls(
+            jnp.asarray(batch["wrench_slow"]), jnp.asarray(batch["wrench_fast"]), jnp.asarray(batch["fast_valid"], bool)
+        )
+
+    @classmethod
+    def zeros(cls, config: ForceConfig, batch_size: int, rtc_offset=None) -> ForceInputs:
+        """Zero histories; fast validity from `fast_valid_mask(rtc_offset)` (all valid when no offset is given)."""
+        c = config.channels
+        if rtc_offset is None:
+            valid = jnp.ones((batch_size, 2, config.fast_samples), bool)
+        else:
+            m = fast_valid_mask(jnp.broadcast_to(jnp.asarray(rtc_offset), (batch_size,)), config.fast_samples)
+            valid = jnp.broadcast_to(m[:, None], (batch_size, 2, config.fast_samples))
+        return cls(
+            jnp.zeros((batch_size, 2, config.slow_samples, c), jnp.float32),
+            jnp.zeros((batch_size, 2, config.fast_samples, c), jnp.float32),
+            valid,
+        )
+
+
+class AMCPolicy(Pi05):
+    """pi0.5 + atomic route + force route. `config.amc_xattn` must be True (the factory sets it)."""
+
+    amc_config: AMCConfig = AMCConfig()
+    force_config: ForceConfig = ForceConfig()
+
+    def setup(self):
+        c, a, f = self.config, self.amc_config, self.force_config
+        if not c.amc_xattn:
+            raise ValueError("AMCPolicy needs ModelConfig.amc_xattn=True (use model_from_config)")
+        if not (a.latent_dim == f.latent_dim == c.amc_latent_dim):
+            raise ValueError(
+                f"latent widths disagree: AMCConfig {a.latent_dim}, ForceConfig {f.latent_dim}, "
+                f"ModelConfig.amc_latent_dim {c.amc_latent_dim}"
+            )
+        super().setup()
+        self.amc = AMC(a, c.llm.width, dtype=c.dtype)
+        self.force = ForceRoute(f)
+
+    # ------------------------------------------------------------------ the expert-0 pass
+    def encode(self, obs: Observation, *, images: ImageMode = "full") -> Prefix:
+        """ONE expert-0 pass over [prefix; Q1..Q4] under `query_attention_mask`; KV cache sliced to the prefix.
+
+        images: "full" (z_M), "drop" (vision-free z_T: image tokens absent), "mask" (LA4VLA-style: slots kept,
+        masked out).
+        """
+        p_tok, p_mask, _ = self.embed_prefix(obs, images=images)
+        b, s = p_mask.shape
+        q_tok = self.amc.query_tokens(b, p_tok.dtype)
+        tokens = jnp.concatenate([p_tok, q_tok], axis=1)
+        attn = query_attention_mask(p_mask, self.amc_config.query_mask)
+        input_mask = jnp.concatenate([p_mask, jnp.ones((b, NUM_QUERIES), bool)], axis=1)
+        positions = jnp.cumsum(input_mask.astype(jnp.int32), axis=1) - 1
+        (hidden, _), (k, v) = self.PaliGemma.llm([tokens, None], positions, attn, [None, None])
+        return Prefix(kv_cache=(k[:, :, :s], v[:, :, :s]), prefix_mask=p_mask, query_hidden=hidden[:, s:])
+
+    def coordinates(self, prefix: Prefix, *, d_override: Float[Array, "B 2 Z"] | None = None) -> Coords:
+        """Heads on Q1..Q4 -> Coords; `d_override` replaces d (final stabilization's teacher, interventions)."""
+        return self.amc.coordinates(prefix.query_hidden, d_override)
+
+    # ------------------------------------------------------------------ force route
+    def force_correct(
+        self,
+        z_m: Float[Array, "B 2 Z"],
+        wrench_slow: Float[Array, "B 2 Ws C"],
+        wrench_fast: Float[Array, "B 2 Wf C"],
+        fast_valid: Bool[Array, "B 2 Wf"],
+        rtc_offset: Int[Array, " B"],
+    ) -> tuple[Float[Array, "B 2 Z"], Float[Array, "B 2 Z"]]:
+        """(z_F, z_exec), z_exec = S(z_M, z_F; pi/4) from the nominal z_M (there is no input for a previous z_exec)."""
+        return self.force.correct(z_m, wrench_slow, wrench_fast, fast_valid, rtc_offset)
+
+    def force_predict(self, wrench_slow: Float[Array, "B 2 Ws C"]) -> Float[Array, "B 2 Hf 6"]:
+        """B1: future 120 Hz wrench increments from the slow history (training only)."""
+        return self.force.predict(wrench_slow)
+
+    # ------------------------------------------------------------------ action expert
+    def velocity(
+        self,
+        prefix: Prefix,
+        x_t: Float[Array, "B H A"],
+        time: Float[Array, " B"] | Float[Array, "B H"],
+        z: Float[Array, "B 2 Z"] | None = None,
+        update_mask: Float[Array, "B H"] | None = None,
+        *,
+        return_hidden: bool = False,
+    ):
+        """v_t (B, H, A) of the action expert over the cached prefix, conditioned on z = [z^R, z^L] (None: plain).
+
+        update_mask scales the cross-attention residual per action token (RTC: 0 on the committed prefix).
+        return_hidden also returns the final action-expert hidden state (B, H, D_1) for the latent analysis.
+        """
+        cond = None if z is None else self.amc.arm_tokens(z)
+        if update_mask is not None:
+            update_mask = jnp.asarray(update_mask, jnp.float32)
+        return self.denoise_step(
+            prefix.kv_cache,
+            prefix.prefix_mask,
+            x_t,
+            time,
+            xattn_cond=cond,
+            xattn_update_mask=update_mask,
+            return_hidden=return_hidden,
+        )
+
+    # ------------------------------------------------------------------ sampling
+    def sample_actions(
+        self,
+        rng,
+        obs: Observation,
+        *,
+        num_steps: int = 10,
+        noise: Float[Array, "B H A"] | None = None,
+        images: ImageMode = "full",
+        z_override: Float[Array, "B 2 Z"] | None = None,
+        force: ForceInputs | None = None,
+        rtc_prefix: Float[Array, "B H A"] | None = None,
+        rtc_offset: Int[Array, " B"] | None = None,
+        return_latent: bool = False,
+    ):
+        """Euler from t = 1 to 0 with the prefix KV cache computed once.
+
+        z = z_override if given, else z_M of the heads; with `force`, z = z_exec = S(z_M, z_F) at `rtc_offset`
+        (0 if not given). With `rtc_prefix` and offset i, the first i actions are hard-clamped to the prefix before
+        every Euler step and at the end, carry flow time 0, and get update mask 0: only the suffix is regenerated.
+        """
+        c = self.config
+        b = obs.tokenized_prompt.shape[0]
+        h, a = c.action_horizon, c.action_dim
+        if noise is None:
+            noise = jax.random.normal(rng, (b, h, a), jnp.float32)
+        if noise.shape != (b, h, a):
+            raise ValueError(f"noise must be {(b, h, a)}, got {noise.shape}")
+        prefix = self.encode(obs, images=images)
+        if z_override is not None:
+            z = jnp.asarray(z_override, jnp.float32)
+        else:
+            z = self.coordinates(prefix).z_M
+        offset = None if rtc_offset is None else jnp.broadcast_to(jnp.asarray(rtc_offset, jnp.int32), (b,))
+        if force is not None:
+            f_off = jnp.zeros((b,), jnp.int32) if offset is None else offset
+            _, z = self.force_correct(z, force.wrench_slow, force.wrench_fast, force.fast_valid, f_off)
+        if rtc_prefix is not None:
+            if offset is None:
+                raise ValueError("sample_actions: rtc_prefix needs rtc_offset")
+            if rtc_prefix.shape != (b, h, a):
+                raise ValueError(f"rtc_prefix must be {(b, h, a)}, got {rtc_prefix.shape}")
+            clamp = jnp.arange(h)[None, :] < offset[:, None]  # (B, H)
+            rtc_prefix = jnp.asarray(rtc_prefix, jnp.float32)
+        else:
+            clamp = jnp.zeros((b, h), bool)
+            rtc_prefix = jnp.zeros((b, h, a), jnp.float32)
+        upd = 1.0 - clamp.astype(jnp.float32)
+        dt = 1.0 / num_steps
+
+        def body(mdl, carry):
+            i, x = carry
+            x = jnp.where(clamp[..., None], rtc_prefix, x)
+            t = jnp.where(clamp, 0.0, 1.0 - i.astype(jnp.float32) * dt)
+            v = mdl.velocity(prefix, x, t, z, upd)
+            return i + 1, x - dt * v
+
+        x = noise.astype(jnp.float32)
+        if self.is_initializing():
+            x = body(self, (jnp.int32(0), x))[1]
+        else:
+            _, x = nn.while_loop(lambda mdl, cr: cr[0] < num_steps, body, self, (jnp.int32(0), x))
+        x = jnp.where(clamp[..., None], rtc_prefix, x)
+        return (x, z) if return_latent else x
+
+    # ------------------------------------------------------------------ init
+    def __call__(self, obs: Observation, x_t, time, force: ForceInputs | None = None, rtc_offset=None):
+        """Init entry point touching every parameter: backbone (full pass), queries, heads, force route, expert."""
+        b = x_t.shape[0]
+        z0 = jnp.zeros((b, 2, self.config.amc_latent_dim), jnp.float32)
+        v_full = self.forward_full(obs, x_t, time, xattn_cond=self.amc.arm_tokens(z0))
+        prefix = self.encode(obs)
+        coords, _ = self.amc(prefix.query_hidden)
+        if force is None:
+            force = ForceInputs.zeros(self.force_config, b)
+        if rtc_offset is None:
+            rtc_offset = jnp.zeros((b,), jnp.int32)
+        _, z_exec, _ = self.force(coords.z_M, force.wrench_slow, force.wrench_fast, force.fast_valid, rtc_offset)
+        return self.velocity(prefix, x_t, time, z_exec), v_full
+
+
+def model_from_config(
+    model_config: ModelConfig, amc_config: AMCConfig | None = None, force_config: ForceConfig | None = None
+) -> AMCPolicy:
+    """AMCPolicy with amc_xattn switched on and the latent width checked across the three configs.
+
+    Missing AMC / force configs are taken from the same named variant as the model (paper, small, tiny).
+    """
+    from amc_jax.nn.amc import get_amc_variant
+    from amc_jax.nn.force import get_force_variant
+
+    variant = model_config.variant if model_config.variant in ("paper", "small", "tiny") else "paper"
+    amc_config = amc_config or get_amc_variant(variant, latent_dim=model_config.amc_latent_dim)
+    force_config = force_config or get_force_variant(variant, latent_dim=model_config.amc_latent_dim)
+    if not (amc_config.latent_dim == force_config.latent_dim == model_config.amc_latent_dim):
+        raise ValueError(
+            f"latent widths disagree: AMCConfig {amc_config.latent_dim}, ForceConfig {force_config.latent_dim}, "
+            f"ModelConfig.amc_latent_dim {model_config.amc_latent_dim}"
+        )
+    if not model_config.amc_xattn:
+        model_config = model_config.replace(amc_xattn=True)
+    return AMCPolicy(model_config, amc_config=amc_config, force_config=force_config)
+
+
+def _init_inputs(model: AMCPolicy, batch_size: int):
+    c = model.config
+    obs = fake_observation(c, batch_size)
+    x = jnp.zeros((batch_size, c.action_horizon, c.action_dim), jnp.float32)
+    return obs, x, jnp.ones((batch_size,), jnp.float32)
+
+
+def init_policy_params(model: AMCPolicy, rng, batch_size: int = 1) -> dict:
+    """Real initialization of every AMCPolicy parameter (pure dict)."""
+    return model.init(rng, *_init_inputs(model, batch_size))["params"]
+
+
+def policy_param_shapes(model: AMCPolicy) -> dict:
+    """`jax.eval_shape` of `init_policy_params`: ShapeDtypeStructs only, nothing allocated."""
+    return jax.eval_shape(lambda r: init_policy_params(model, r), jax.random.key(0))

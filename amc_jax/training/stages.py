@@ -1,0 +1,160 @@
+"""Parameter groups, per-stage trainable masks and stage hyper-parameters (SPEC section 3, paper Tab. training).
+
+Every parameter leaf, named by its "/"-joined path, belongs to exactly one group (the regexes are disjoint and
+`group_of` raises for a leaf no group claims):
+
+  vlm             PaliGemma/img/... and expert-0 params of PaliGemma/llm (no path component ending in "_1")
+  action_expert   PaliGemma/llm params with a component ending in "_1" (openpi's expert-1 naming), and
+                  action_in_proj, action_out_proj, time_mlp_in, time_mlp_out
+  atomic          amc/... except the codebook (queries, heads, seeds, arm tokens) and the per-block
+                  cross-attention residual PaliGemma/llm/layers/amc_xattn/...
+  codebook        amc/codebook
+  force_encoder   force/encoder/...
+  force_adapter   force/adapter/...
+  force_predictor force/predictor/...      (B1 only; not deployed)
+
+Stages (whitelists of trainable groups; everything else is frozen):
+  zt  VLA + atomic modules incl. codebooks      vlm, action_expert, atomic, codebook
+  zm  VLA + atomic modules, codebooks frozen    vlm, action_expert, atomic
+  b1  force encoder + GRU predictor             force_encoder, force_predictor
+  b2  action expert + force adapter             action_expert, force_adapter
+      (VLM, queries, heads, codebooks, atomic cross-attention and the B1 encoder frozen)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+
+import jax
+import numpy as np
+from flax import traverse_util
+
+_LLM = "PaliGemma/llm/"
+# A path component ending in "_1": openpi names every expert-1 module that way (q_einsum_1, mlp_1, final_norm_1).
+_EXPERT1 = r"(?:[^/]*/)*[^/]*_1(?:/.*)?"
+
+_PROJ = "(?:action_in_proj|action_out_proj|time_mlp_in|time_mlp_out)"
+
+GROUPS: dict[str, str] = {
+    "vlm": rf"PaliGemma/img/.*|{_LLM}(?!layers/amc_xattn/)(?!{_EXPERT1}$).*",
+    "action_expert": rf"{_LLM}(?!layers/amc_xattn/){_EXPERT1}|{_PROJ}/.*",
+    "atomic": rf"amc/(?!codebook$).*|{_LLM}layers/amc_xattn/.*",
+    "codebook": r"amc/codebook",
+    "force_encoder": r"force/encoder/.*",
+    "force_adapter": r"force/adapter/.*",
+    "force_predictor": r"force/predictor/.*",
+}
+_COMPILED = {name: re.compile(rx) for name, rx in GROUPS.items()}
+
+# Groups that ship in the deployed policy, by route (paper Sec. training: 34.56M atomic, 12.40M force).
+DEPLOYED_ROUTES: dict[str, tuple[str, ...]] = {
+    "backbone": ("vlm", "action_expert"),
+    "atomic": ("atomic", "codebook"),
+    "force": ("force_encoder", "force_adapter"),
+}
+TRAINING_ONLY = ("force_predictor",)
+
+
+@dataclasses.dataclass(frozen=True)
+class StageConfig:
+    """One training stage: trainable groups and its optimizer schedule (paper values)."""
+
+    name: str
+    trainable: tuple[str, ...]
+    steps: int
+    lr_peak: float
+    lr_min: float
+    warmup_steps: int
+    batch_size: int = 256
+    images: str = "full"  # "drop" for the vision-free z_T grounding
+
+    def __post_init__(self):
+        unknown = [g for g in self.trainable if g not in GROUPS]
+        if unknown:
+            raise ValueError(f"stage {self.name!r}: unknown groups {unknown}; known {sorted(GROUPS)}")
+        if not 0 < self.lr_min <= self.lr_peak:
+            raise ValueError(f"stage {self.name!r}: need 0 < lr_min <= lr_peak, got {self.lr_min}, {self.lr_peak}")
+        if not 0 <= self.warmup_steps < self.steps:
+            raise ValueError(f"stage {self.name!r}: warmup {self.warmup_steps} must be in [0, steps={self.steps})")
+
+    def replace(self, **kw) -> StageConfig:
+        return dataclasses.replace(self, **kw)
+
+
+STAGES: dict[str, StageConfig] = {
+    "zt": StageConfig(
+        "zt", ("vlm", "action_expert", "atomic", "codebook"), 25_000, 2.5e-5, 2.5e-6, 1000, images="drop"
+    ),
+    "zm": StageConfig("zm", ("vlm", "action_expert", "atomic"), 25_000, 2.5e-5, 2.5e-6, 1000),
+    "b1": StageConfig("b1", ("force_encoder", "force_predictor"), 5_000, 1e-4, 1e-5, 300),
+    "b2": StageConfig("b2", ("action_expert", "force_adapter"), 5_000, 5e-6, 1e-6, 200),
+}
+ZM_STEPS_FORCE_RECIPE = 20_000  # the force-enabled recipe runs 20k z_M updates before B1 and B2
+
+
+def get_stage(stage: str | StageConfig) -> StageConfig:
+    if isinstance(stage, StageConfig):
+        return stage
+    try:
+        return STAGES[stage]
+    except KeyError:
+        raise KeyError(f"unknown stage {stage!r}; known: {sorted(STAGES)}") from None
+
+
+def group_of(path: str) -> str:
+    """The one group whose regex fullmatches `path`; raises if none or several do."""
+    hits = [name for name, rx in _COMPILED.items() if rx.fullmatch(path)]
+    if len(hits) != 1:
+        raise ValueError(f"parameter {path!r} matches {len(hits)} groups {hits}; every leaf needs exactly one")
+    return hits[0]
+
+
+def _flat(tree) -> dict[str, object]:
+    if "params" in tree and len(tree) == 1:
+        raise ValueError("pass the params tree itself, not {'params': ...}")
+    return {"/".join(k): v for k, v in traverse_util.flatten_dict(tree).items()}
+
+
+def group_tree(tree):
+    """Same structure as `tree`, each leaf replaced by its group name."""
+    flat = traverse_util.flatten_dict(tree)
+    return traverse_util.unflatten_dict({k: group_of("/".join(k)) for k in flat})
+
+
+def trainable_mask(params_or_shapes, stage: str | StageConfig):
+    """Pytree of bool: True for leaves trained in `stage`, False for frozen ones (arrays or ShapeDtypeStructs)."""
+    st = get_stage(stage)
+    flat = traverse_util.flatten_dict(params_or_shapes)
+    return traverse_util.unflatten_dict({k: group_of("/".join(k)) in st.trainable for k in flat})
+
+
+def count_by_group(params_or_shapes) -> dict[str, int]:
+    """Number of scalars per group (every group present, 0 where absent)."""
+    out = dict.fromkeys(GROUPS, 0)
+    for path, leaf in _flat(params_or_shapes).items():
+        out[group_of(path)] += int(np.prod(leaf.shape))
+    return out
+
+
+def count_by_stage(params_or_shapes) -> dict[str, dict[str, int]]:
+    """Per stage: trainable and frozen scalar counts."""
+    groups = count_by_group(params_or_shapes)
+    total = sum(groups.values())
+    res = {}
+    for name, st in STAGES.items():
+        n = sum(groups[g] for g in st.trainable)
+        res[name] = {"trainable": n, "frozen": total - n}
+    return res
+
+
+def leaves_by_group(params_or_shapes) -> dict[str, list[str]]:
+    """Group -> sorted leaf paths (for inspection and tests)."""
+    out: dict[str, list[str]] = {g: [] for g in GROUPS}
+    for path in _flat(params_or_shapes):
+        out[group_of(path)].append(path)
+    return {g: sorted(v) for g, v in out.items()}
+
+
+def tree_paths(tree) -> list[str]:
+    return ["/".join(str(getattr(k, "key", k)) for k in kp) for kp, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
