@@ -91,6 +91,8 @@ class LeRobotSource:
             raise ValueError(f"prompt_source must be one of {PROMPT_SOURCES}, got {prompt_source!r}")
         self.dataset = dataset
         features = dict(getattr(dataset, "features", {}) or {})
+        if not features:
+            raise ValueError(f"{type(dataset).__name__} exposes no `features`: cannot check the keys it provides")
         self.prompt_source = prompt_source
         self.action_mode = action_mode
         self.horizon = int(action_horizon)
@@ -133,8 +135,9 @@ class LeRobotSource:
         for slot in CAMERA_SLOTS:
             self.cameras.setdefault(slot, None)
         self.with_images = bool(with_images)
-        if self.with_images and features:
-            absent = {s: k for s, k in self.cameras.items() if k is not None and k not in features}
+        if self.with_images:
+            aliases = set(getattr(dataset, "image_keys", None) or ())  # the reader may rename cameras
+            absent = {s: k for s, k in self.cameras.items() if k is not None and k not in set(features) | aliases}
             if absent:
                 avail = sorted(k for k, f in features.items() if isinstance(f, Mapping) and f.get("dtype") == "video")
                 log.warning(
@@ -170,7 +173,7 @@ class LeRobotSource:
     # ---------------------------------------------------------------- construction helpers
     @staticmethod
     def _load_column(dataset, features: Mapping, key: str, ndim: int) -> np.ndarray:
-        if features and key not in features:
+        if key not in features:
             raise KeyError(f"dataset has no feature {key!r}; features: {sorted(features)}")
         col = np.asarray(dataset.column(key), dtype=np.float32)
         if col.ndim != ndim:

@@ -83,3 +83,14 @@ def test_pipeline_on_written_dataset(root):
     assert want in text and "State:" in text
     frames = np.concatenate([x["frame_index"] for x in batches])
     assert sorted(frames.tolist()) == list(range(35))
+
+
+def test_renamed_cameras_through_reader_aliases(root):
+    """A reader opened with image_keys aliases: the camera map may name the alias."""
+    ds = lerobot.LeRobotDataset(root, image_keys={"top": "observation.images.base"})
+    from amc_jax.data.source import LeRobotSource
+
+    src = LeRobotSource(ds, camera_map=(("base_0_rgb", "top"),))
+    x = src[3]
+    assert x["image_mask"] == {"base_0_rgb": True, "left_wrist_0_rgb": False, "right_wrist_0_rgb": False}
+    np.testing.assert_array_equal(x["image"]["base_0_rgb"], ds.images("top", [3])[0])

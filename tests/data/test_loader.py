@@ -173,3 +173,18 @@ def test_to_global_on_a_mesh():
     assert len(g["actions"].sharding.device_set) == 8
     np.testing.assert_array_equal(np.asarray(g["wrench_fast"]), b["wrench_fast"])
     assert g["rtc_offset"].sharding.spec == P(("data", "fsdp"))
+
+
+@pytest.mark.slow
+def test_worker_processes_match_in_process_and_resume(cfg, dataset, stats, tokenizer):
+    """mp_prefetch with 2 workers: same batches as in-process, and get_state/set_state resume exactly."""
+    mp = cfg.replace(num_workers=2, vision=False)
+    ref = iter(_make(mp.replace(num_workers=0), dataset, stats, tokenizer))
+    want = [next(ref) for _ in range(6)]
+    it = iter(_make(mp, dataset, stats, tokenizer))
+    got = [next(it) for _ in range(3)]
+    state = it.get_state()
+    it2 = iter(_make(mp, dataset, stats, tokenizer))
+    it2.set_state(state)
+    got += [next(it2) for _ in range(3)]
+    assert all(_eq(g, w) for g, w in zip(got, want))
