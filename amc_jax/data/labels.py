@@ -38,6 +38,14 @@ LABEL_FIELDS: dict[str, tuple[tuple[int, ...], np.dtype, float]] = {
     "label_horizon": ((2,), np.dtype(np.int32), 0),
 }
 REQUIRED_FIELDS = ("label_kind", "label_weights")
+# other spellings a sidecar may use (amc_jax.labels.HorizonLabels names its fields kind / atoms / weights / ...)
+ALIASES = {
+    "kind": "label_kind",
+    "weights": "label_weights",
+    "atoms": "label_atoms",
+    "horizon": "label_horizon",
+    "valid_horizon": "label_horizon",
+}
 
 
 @runtime_checkable
@@ -127,14 +135,25 @@ def _read_with_labels_package(side: str):
     if reader is None:
         return None
     out = reader(side)
-    return {k: np.asarray(v) for k, v in dict(out).items() if k in LABEL_FIELDS}
+    out = out._asdict() if hasattr(out, "_asdict") else dict(out)
+    return _canonical({k: np.asarray(v) for k, v in out.items()})
+
+
+def _canonical(arrays: dict) -> dict[str, np.ndarray]:
+    """Rename aliased fields and keep only LABEL_FIELDS; an explicit canonical name wins over an alias."""
+    out = {}
+    for k, v in arrays.items():
+        name = ALIASES.get(k, k)
+        if name in LABEL_FIELDS and (name == k or name not in arrays):
+            out[name] = v
+    return out
 
 
 def _read_files(side: str) -> dict[str, np.ndarray]:
     npz = os.path.join(side, "labels.npz")
     if os.path.exists(npz):
         with np.load(npz) as z:
-            return {k: z[k] for k in z.files if k in LABEL_FIELDS}
+            return _canonical({k: z[k] for k in z.files})
     files = sorted(glob.glob(os.path.join(side, "**", "*.parquet"), recursive=True))
     if not files:
         raise FileNotFoundError(f"label sidecar {side} holds neither labels.npz nor parquet files")
@@ -146,9 +165,11 @@ def _read_files(side: str) -> dict[str, np.ndarray]:
         order = np.argsort(np.asarray(table.column("index")))
         table = table.take(pa.array(order))
     out = {}
-    for field, (shape, dtype, _) in LABEL_FIELDS.items():
-        if field not in table.column_names:
+    for name in table.column_names:
+        field = ALIASES.get(name, name)
+        if field not in LABEL_FIELDS or (field != name and field in table.column_names):
             continue
-        col = table.column(field).to_pylist()
+        shape, dtype, _ = LABEL_FIELDS[field]
+        col = table.column(name).to_pylist()
         out[field] = np.asarray(col, dtype=dtype).reshape(len(col), *shape)
     return out

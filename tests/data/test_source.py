@@ -127,3 +127,23 @@ def test_label_sidecar_files(tmp_path):
         labels_lib.load_labels(tmp_path, 10)
     with pytest.raises(FileNotFoundError, match="python -m amc_jax.labels"):
         labels_lib.load_labels(tmp_path / "nothing", 9)
+
+
+def test_label_sidecar_parquet_with_aliases(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    arrays = random_labels(6, seed=4)
+    side = tmp_path / "amc_labels"
+    side.mkdir()
+    order = np.array([3, 0, 5, 1, 4, 2])  # rows out of order: the index column restores global order
+    table = pa.table({
+        "index": order,
+        "kind": [arrays["label_kind"][i].tolist() for i in order],
+        "weights": [arrays["label_weights"][i].tolist() for i in order],
+    })  # fmt: skip
+    pq.write_table(table, side / "part-0.parquet")
+    got = labels_lib.load_labels(side, 6)
+    for i in range(6):
+        np.testing.assert_array_equal(got.get(i)["label_kind"], arrays["label_kind"][i])
+        np.testing.assert_allclose(got.get(i)["label_weights"], arrays["label_weights"][i])
