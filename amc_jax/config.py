@@ -49,6 +49,7 @@ import dataclasses
 import difflib
 import enum
 import functools
+import hashlib
 import importlib.util
 import inspect
 import json
@@ -132,7 +133,9 @@ def resolve_config_path(path: str | os.PathLike) -> pathlib.Path:
 def _import_file(path: pathlib.Path) -> types.ModuleType:
     # A stable, private module name: get_type_hints needs the module in sys.modules to resolve string annotations,
     # and pickling/dataclass reprs need a consistent __module__.
-    name = "_amc_config_" + "".join(ch if ch.isalnum() else "_" for ch in path.stem)
+    # The path hash keeps two same-named files from different directories apart.
+    digest = hashlib.sha1(str(path).encode()).hexdigest()[:8]
+    name = "_amc_config_" + "".join(ch if ch.isalnum() else "_" for ch in path.stem) + "_" + digest
     spec = importlib.util.spec_from_file_location(name, path)
     if spec is None or spec.loader is None:
         raise ConfigError(f"cannot import config file {path}")
@@ -604,6 +607,7 @@ def save_config(cfg: Any, workdir: str | os.PathLike) -> pathlib.Path:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; the dump is meant to be read by anyone
         os.replace(tmp, path)
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)

@@ -54,9 +54,10 @@ def two_way_loss(
 
         s_k = cos(d, e_k) / tau,   L = softplus( LSE_{p in P}(-s_p) + LSE_{n in N}(s_n) ),
 
-    with P = positive_mask and N its complement (d and the atoms e_k are normalized first). The first term is a
-    soft minimum over positives and the second a soft maximum over negatives, so several positives can all be
-    close to d at once (unlike a softmax over one label, where positives compete).
+    with P = positive_mask (nonzero entries are positives) and N its complement; d and the atoms e_k are
+    normalized first. `codebook` is (M, Z) or batched like d, e.g. per-arm (2, M, Z) against d of shape (B, 2, Z).
+    The first term is a soft minimum over positives and the second a soft maximum over negatives, so several
+    positives can all be close to d at once (unlike a softmax over one label, where positives compete).
 
     Empty sets: a sample with no positives (unlabeled) gives 0 with zero gradient; a sample whose atoms are all
     positive has LSE over an empty N = -inf and also gives 0. Neither produces NaN.

@@ -70,10 +70,11 @@ def spherical_update(
     `b` is normalized first (a no-op for b on the sphere). The geodesic angle from b to S is exactly theta, hence
     strictly below theta_max, monotone in |r_perp|, and the radial part of r has no effect. At r_perp = 0 the
     update is defined by continuity (S = b): sin(theta) r_perp / |r_perp| is written as f(|r_perp|) r_perp with
-    f(n) = sin(theta(n)) / n -> 1, evaluated from its Taylor series near 0 so the gradient there is finite
-    (d S / d r = theta-independent tangent projection, as for r -> 0 S ~ Norm(b + r_perp)).
+    f(n) = sin(theta(n)) / n -> 1, evaluated from its Taylor series near 0, so values and gradients are finite
+    there (at r = 0, dS/dr = I - b b^T, since S ~ b + r_perp to first order).
 
-    Computes in float32 (float64 for float64 inputs) and returns the inputs' promoted dtype.
+    `theta_max` is a float in (0, pi] or an array broadcasting against the batch axes. Computes in float32
+    (float64 for float64 inputs) and returns the inputs' promoted dtype; in float32, |r| beyond ~1e18 overflows.
     """
     out_dtype = jnp.result_type(b, r)
     dt = _compute_dtype(b, r)

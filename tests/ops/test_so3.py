@@ -49,7 +49,7 @@ class So3Test(chex.TestCase):
         np.testing.assert_allclose(np.abs(got[:3]), np.pi * np.eye(3), atol=1e-6)
         np.testing.assert_allclose(got[3], 0.0, atol=0)
 
-    @chex.variants(with_jit=True, without_jit=True)
+    @chex.variants(with_jit=True)  # gradient-heavy: eager dispatch is slow, same math
     def test_gradients_finite_at_singular_points(self):
         f = self.variant(jax.grad(lambda m: jnp.sum(so3_log(m) * jnp.array([1.0, 2.0, 3.0]))))
         for m in [

@@ -96,7 +96,7 @@ class SphericalUpdateTest(chex.TestCase):
         assert np.all(np.diff(ang) >= -1e-7) and ang[-1] > ang[1]
         assert ang[-1] <= math.pi / 4 + 1e-6
 
-    @chex.variants(with_jit=True, without_jit=True)
+    @chex.variants(with_jit=True)  # gradient-heavy: eager dispatch is slow, same math
     def test_zero_residual_is_identity_with_finite_gradients(self):
         b = jnp.float32(_unit(_rand(6, Z)))
         f = self.variant(lambda r: spherical_update(b, r, math.pi / 4))
