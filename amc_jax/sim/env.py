@@ -184,8 +184,8 @@ class SimEnv:
     def step(self, action_chunk: np.ndarray) -> tuple[dict, float, bool]:
         """Closed-loop API: execute the chunk (n, 32) or (n, 16); return (obs, progress in [0, 1], done).
 
-        done when the task is complete or the episode reached task.max_steps; the remaining actions of the chunk
-        are then not executed. Images are rendered once, for the returned obs.
+        done when task.success (all points earned) or the episode reached task.max_steps; the remaining actions of
+        the chunk are then not executed. Images are rendered once, for the returned obs.
         """
         chunk = np.asarray(action_chunk, dtype=np.float64)
         if chunk.ndim == 1:
@@ -197,7 +197,7 @@ class SimEnv:
         for a in chunk:
             self.step_action(a, render=False)
             progress = self.normalized_progress()
-            done = progress >= 1.0 - 1e-9 or self.steps >= self.task.max_steps
+            done = self.task.success(self, self.layout) or self.steps >= self.task.max_steps
             if done:
                 break
         return self.observe(), progress, done

@@ -139,9 +139,14 @@ def _add_world(spec: mujoco.MjSpec, image_size: tuple[int, int]) -> None:
     h, w = image_size
     spec.visual.global_.offwidth = max(int(w), 64)
     spec.visual.global_.offheight = max(int(h), 64)
-    spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
-    spec.visual.headlight.diffuse = [0.4, 0.4, 0.4]
+    spec.visual.quality.offsamples = 0  # no MSAA: 2.5x faster offscreen rendering on llvmpipe at 96x96
+    spec.visual.headlight.ambient = [0.3, 0.3, 0.3]
+    spec.visual.headlight.diffuse = [0.3, 0.3, 0.3]
     spec.visual.headlight.specular = [0.0, 0.0, 0.0]
+    spec.add_texture(
+        name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+        rgb1=[0.75, 0.8, 0.88], rgb2=[0.35, 0.38, 0.45], width=64, height=64,
+    )  # fmt: skip
 
     wb = spec.worldbody
     wb.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3.0, 3.0, 0.05], rgba=[0.55, 0.57, 0.6, 1.0])
@@ -165,8 +170,8 @@ def _add_world(spec: mujoco.MjSpec, image_size: tuple[int, int]) -> None:
             contype=0,
             conaffinity=0,
         )
-    wb.add_light(name="key_light", pos=[0.4, -0.6, 2.6], dir=[0.1, 0.25, -1.0], diffuse=[0.6, 0.6, 0.6])
-    wb.add_light(name="fill_light", pos=[0.9, 0.8, 2.2], dir=[-0.2, -0.3, -1.0], diffuse=[0.3, 0.3, 0.3])
+    wb.add_light(name="key_light", pos=[0.4, -0.6, 2.6], dir=[0.1, 0.25, -1.0], diffuse=[0.45, 0.45, 0.45])
+    wb.add_light(name="fill_light", pos=[0.9, 0.8, 2.2], dir=[-0.2, -0.3, -1.0], diffuse=[0.25, 0.25, 0.25])
 
 
 def build_scene(

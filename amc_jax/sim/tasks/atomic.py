@@ -42,6 +42,7 @@ TAIL_STEPS = 5  # the expert holds the final target this long so the servos catc
 WORKSPACE_X = (0.32, 0.78)
 WORKSPACE_Z = (sc.TABLE_TOP_Z + 0.08, sc.TABLE_TOP_Z + 0.55)
 WORKSPACE_Y = {"right": (-0.62, -0.02), "left": (0.02, 0.62)}
+SUCCESS_FRACTION = 0.95  # of the commanded displacement (the position servos lag the last target slightly)
 MAX_IK_POS_ERR = 2e-3
 MAX_IK_ROT_ERR = 2e-2
 
@@ -237,6 +238,9 @@ class AtomicTask(Task):
         p0, R0 = env.ik.fk(arm, np.asarray(layout.params["start_q"][arm]))
         p, R = env.tcp_pose(arm)
         return p - p0, rotation_log(R @ R0.T)
+
+    def success(self, env, layout: Layout) -> bool:
+        return self.progress(env, layout) >= SUCCESS_FRACTION
 
     def progress(self, env, layout: Layout) -> float:
         """Fraction of the commanded displacement achieved (mean over commanded components); hold episodes: the

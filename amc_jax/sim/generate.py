@@ -1,0 +1,258 @@
+"""Generate scripted-expert demonstrations of the built-in simulation as a LeRobot v3.0 dataset.
+
+    python -m amc_jax.sim.generate --task fruit|plug|vase|atomic|all --episodes N --out DIR --workers K
+        [--image-size 96] [--split train|ood|both] [--seed S] [--preview]
+
+Each episode is recorded by one worker process (its own MuJoCo model and renderer) and written by the parent in
+job order, so the dataset is the same for any --workers. Episode seeds derive from (--seed, family, split, index,
+attempt); an expert run that does not reach full progress is retried with the next attempt seed (up to
+--max-attempts) unless --keep-failures. Train episodes are written before OOD ones (info.json splits are ranges).
+
+`quickstart_dataset(out_dir)` writes the default small dataset the tiny configs train on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from amc_jax.sim import vocab
+
+QUICKSTART = {"atomic": 24, "task": 6, "atomic_ood": 4, "task_ood": 1}
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    family: str
+    split: str
+    index: int
+    base_seed: int
+    image_size: tuple[int, int]
+    render: bool
+    max_attempts: int
+    keep_failures: bool
+
+    def seed(self, attempt: int) -> int:
+        fam = vocab.FAMILIES.index(self.family)
+        spl = ("train", "ood").index(self.split)
+        ss = np.random.SeedSequence([int(self.base_seed), fam, spl, int(self.index), int(attempt)])
+        return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def _worker_init() -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    # one llvmpipe thread per worker: the workers already fill the cores
+    os.environ.setdefault("LP_NUM_THREADS", "1")
+
+
+def run_job(job: Job):
+    """Record one episode (retrying failed expert runs); returns (episode or None, [summary per attempt])."""
+    from amc_jax.sim.recorder import record_episode
+
+    summaries = []
+    for attempt in range(job.max_attempts):
+        t0 = time.perf_counter()
+        ep, summary = record_episode(
+            job.family, job.seed(attempt), job.split, image_size=job.image_size, render=job.render
+        )
+        summary.update({"index": job.index, "attempt": attempt, "seconds": time.perf_counter() - t0})
+        summaries.append(summary)
+        if summary["success"] or job.keep_failures:
+            return ep, summaries
+    return None, summaries
+
+
+def make_jobs(
+    families, episodes: dict[str, int], ood_episodes: dict[str, int], *, seed: int, image_size, render: bool,
+    max_attempts: int = 3, keep_failures: bool = False,
+) -> list[Job]:  # fmt: skip
+    jobs = []
+    for split, counts in (("train", episodes), ("ood", ood_episodes)):
+        for fam in families:
+            for i in range(int(counts.get(fam, 0))):
+                jobs.append(Job(fam, split, i, seed, tuple(image_size), render, max_attempts, keep_failures))
+    return jobs
+
+
+def generate(
+    out_dir: str | Path,
+    jobs: list[Job],
+    *,
+    workers: int = 1,
+    image_mode: str = "video",
+    video_codec: str = "libsvtav1",
+    overwrite: bool = False,
+    progress_bar: bool = True,
+    preview: bool = False,
+) -> dict:
+    """Record `jobs` with `workers` processes and write them to out_dir; returns the generation report."""
+    from tqdm import tqdm
+
+    from amc_jax.sim.lerobot import DatasetWriter
+    from amc_jax.sim.recorder import FEATURE_NAMES
+    from amc_jax.sim.recorder import INFO_EXTRA
+
+    if not jobs:
+        raise ValueError("no episodes to generate")
+    out = Path(out_dir)
+    t_start = time.perf_counter()
+    report = {"episodes": [], "dropped": [], "jobs": len(jobs)}
+    extra = json.loads(json.dumps(INFO_EXTRA))
+    extra["amc"]["image_size"] = list(jobs[0].image_size)
+    extra["amc"]["generator_seed"] = jobs[0].base_seed
+    writer = DatasetWriter(
+        out, fps=30, image_mode=image_mode, video_codec=video_codec, feature_names=FEATURE_NAMES,
+        extra_info=extra, overwrite=overwrite,
+    )  # fmt: skip
+    bar = tqdm(total=len(jobs), desc="episodes", unit="ep", disable=not progress_bar, file=sys.stderr)
+    frames = 0
+    sim_seconds = 0.0
+
+    def consume(result):
+        nonlocal frames, sim_seconds
+        ep, summaries = result
+        sim_seconds += sum(s["seconds"] for s in summaries)
+        if ep is None:
+            report["dropped"].append(summaries)
+        else:
+            writer.add_episode(ep)
+            frames += ep.length
+            report["episodes"].append(summaries[-1])
+        report.setdefault("attempts", []).extend(summaries)
+        bar.update(1)
+        bar.set_postfix(frames=frames, fps=f"{frames / max(time.perf_counter() - t_start, 1e-9):.0f}")
+
+    try:
+        if workers <= 1:
+            _worker_init()
+            for job in jobs:
+                consume(run_job(job))
+        else:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_worker_init) as pool:
+                for result in pool.imap(run_job, jobs):
+                    consume(result)
+        if not report["episodes"]:
+            raise RuntimeError("every expert run failed: nothing to write")
+        writer.finalize()
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t_start
+    attempts = report.pop("attempts")
+    report.update(
+        {
+            "frames": frames,
+            "wall_seconds": wall,
+            "frames_per_second": frames / wall,
+            "sim_frames_per_second_per_worker": sum(a["frames"] for a in attempts) / max(sim_seconds, 1e-9),
+            "workers": workers,
+            "image_mode": image_mode,
+            "success_rate": {
+                fam: float(np.mean([a["success"] for a in attempts if a["family"] == fam]))
+                for fam in sorted({a["family"] for a in attempts})
+            },
+        }
+    )
+    (out / "meta" / "amc_generation.json").write_text(json.dumps(report, indent=1) + "\n")
+    if preview:
+        from amc_jax.sim.preview import preview_dataset
+
+        report["previews"] = [str(p) for p in preview_dataset(out)]
+    return report
+
+
+def quickstart_dataset(
+    out_dir: str | Path, *, workers: int = 2, seed: int = 0, image_size=(96, 96), overwrite: bool = True,
+    progress_bar: bool = False,
+) -> Path:  # fmt: skip
+    """The default small dataset: 24 atomic + 6 per task family (train) and 4 atomic + 1 per family (OOD), 96x96."""
+    from amc_jax.sim.tasks import available_families
+
+    fams = available_families()
+    train = {f: QUICKSTART["atomic"] if f == "atomic" else QUICKSTART["task"] for f in fams}
+    ood = {f: QUICKSTART["atomic_ood"] if f == "atomic" else QUICKSTART["task_ood"] for f in fams}
+    jobs = make_jobs(fams, train, ood, seed=seed, image_size=image_size, render=True)
+    generate(out_dir, jobs, workers=workers, overwrite=overwrite, progress_bar=progress_bar)
+    return Path(out_dir)
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    parts = text.lower().split("x")
+    try:
+        size = (int(parts[0]), int(parts[-1]))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--image-size must be N or HxW, got {text!r}") from None
+    if len(parts) > 2 or min(size) < 8:
+        raise argparse.ArgumentTypeError(f"--image-size must be N or HxW with sides >= 8, got {text!r}")
+    return size
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m amc_jax.sim.generate", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="all", choices=[*vocab.FAMILIES, "all"])
+    p.add_argument("--episodes", type=int, default=6, help="train episodes per family")
+    p.add_argument("--atomic-episodes", type=int, default=None, help="train atomic episodes with --task all (4x)")
+    p.add_argument("--ood-episodes", type=int, default=None, help="OOD episodes per family with --split both/ood")
+    p.add_argument("--out", required=True)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--image-size", type=_image_size, default=(96, 96), help="N or HxW (default 96)")
+    p.add_argument("--split", choices=["train", "ood", "both"], default="train")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-mode", choices=["video", "png"], default="video")
+    p.add_argument("--video-codec", choices=["libsvtav1", "libx264"], default="libsvtav1")
+    p.add_argument("--max-attempts", type=int, default=3)
+    p.add_argument("--keep-failures", action="store_true", help="keep expert runs that miss full progress")
+    p.add_argument("--no-images", action="store_true", help="skip rendering (state/action/wrench only)")
+    p.add_argument("--preview", action="store_true", help="write PNG contact sheets of the cameras per family")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    if args.episodes < 0 or args.workers < 1:
+        p.error("--episodes must be >= 0 and --workers >= 1")
+
+    from amc_jax.sim.tasks import available_families
+
+    if args.task == "all":
+        fams = available_families()
+        missing = sorted(set(vocab.FAMILIES) - set(fams))
+        if missing:
+            print(f"note: task families not implemented yet, skipped: {missing}", file=sys.stderr)
+    else:
+        fams = (args.task,)
+    n_train = {f: args.episodes for f in fams}
+    if args.task == "all" and "atomic" in fams:
+        n_train["atomic"] = args.atomic_episodes if args.atomic_episodes is not None else 4 * args.episodes
+    n_ood_default = {f: max(1, n // 4) for f, n in n_train.items()}
+    n_ood = {f: args.ood_episodes if args.ood_episodes is not None else n_ood_default[f] for f in fams}
+    if args.split == "train":
+        n_ood = {}
+    elif args.split == "ood":
+        n_train, n_ood = {}, (n_ood if args.ood_episodes is not None else dict(n_train))
+    jobs = make_jobs(
+        fams, n_train, n_ood, seed=args.seed, image_size=args.image_size, render=not args.no_images,
+        max_attempts=args.max_attempts, keep_failures=args.keep_failures,
+    )  # fmt: skip
+    report = generate(
+        args.out, jobs, workers=args.workers, image_mode=args.image_mode, video_codec=args.video_codec,
+        overwrite=args.overwrite, progress_bar=not args.quiet, preview=args.preview and not args.no_images,
+    )  # fmt: skip
+    print(
+        f"wrote {len(report['episodes'])} episodes ({report['frames']} frames) to {args.out} in "
+        f"{report['wall_seconds']:.1f} s: {report['frames_per_second']:.1f} frames/s with {args.workers} workers; "
+        f"{len(report['dropped'])} dropped; success rate per attempt {report['success_rate']}"
+    )
+    for path in report.get("previews", []):
+        print(f"preview: {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
