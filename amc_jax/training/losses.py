@@ -36,6 +36,7 @@ import jax.numpy as jnp
 from jaxtyping import Array
 from jaxtyping import Bool
 from jaxtyping import Float
+from jaxtyping import Int
 
 from amc_jax.ops.sphere import free_cone_hinge
 from amc_jax.ops.sphere import safe_normalize
@@ -95,6 +96,7 @@ class LossConfig:
     time_beta: tuple[float, float] = (1.5, 1.0)
     b1_beta: float = 1.0  # smooth-L1 transition point
     b1_channels: int = 6  # wrench channels [fx fy fz tx ty tz] predicted by B1
+    samples_per_frame: int = 4  # 120 Hz wrench samples per 30 Hz action step
     w_b2_nf_hinge: float = 0.0  # authors' B2 option: relu(l(force) - sg l(no force) + margin), weight 1 there
     b2_nf_margin: float = 1e-3
 
@@ -280,6 +282,14 @@ def _check_batch(batch: dict, keys: tuple[str, ...], stage: str) -> None:
         raise KeyError(f"stage {stage}: the training batch lacks {missing} (has {sorted(batch)})")
 
 
+def _flow_mask(batch: dict) -> Float[Array, "B H A"]:
+    """The batch's flow mask, with action steps padded past the episode end (`action_is_pad`) removed."""
+    fmask = batch["flow_mask"].astype(jnp.float32)
+    if "action_is_pad" in batch:
+        fmask = fmask * (~batch["action_is_pad"].astype(bool))[..., None]
+    return fmask
+
+
 def _noise_and_time(rng, actions, cfg):
     k_noise, k_time = jax.random.split(rng)
     noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
@@ -300,7 +310,7 @@ def zt_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: Loss
     """
     _check_batch(batch, ("actions", "dct_target", "flow_mask", "label_kind", "label_weights"), "zt")
     actions = batch["actions"].astype(jnp.float32)
-    fmask = batch["flow_mask"].astype(jnp.float32)
+    fmask = _flow_mask(batch)
     target_actions = jnp.where(fmask > 0, batch["dct_target"].astype(jnp.float32), actions)
     noise, t = _noise_and_time(rng, actions, cfg)
     fi = flow_inputs(target_actions, noise, jnp.broadcast_to(t[:, None], actions.shape[:2]))
@@ -340,7 +350,7 @@ def zm_loss(
     """
     _check_batch(batch, ("actions", "flow_mask", "label_kind", "label_weights"), "zm")
     actions = batch["actions"].astype(jnp.float32)
-    fmask = batch["flow_mask"].astype(jnp.float32)
+    fmask = _flow_mask(batch)
     k_flow, k_arm = jax.random.split(rng)
     noise, t = _noise_and_time(k_flow, actions, cfg)
     fi = flow_inputs(actions, noise, jnp.broadcast_to(t[:, None], actions.shape[:2]))
@@ -397,40 +407,48 @@ def zm_loss(
     return loss, metrics
 
 
-def b1_future_target(batch: dict, cfg: LossConfig) -> tuple[Float[Array, "B 2 W C"], Float[Array, "B 2 W"]]:
-    """Future 120 Hz wrench increments relative to the newest slow sample, and their validity.
+def b1_future_target(
+    batch: dict, cfg: LossConfig
+) -> tuple[Float[Array, "B 2 W C"], Float[Array, "B 2 W"], Int[Array, "B W"]]:
+    """Future 120 Hz wrench increments relative to the newest slow sample, their validity and predictor indices.
 
-    Uses `wrench_future` / `future_valid` when the batch has them, else the post-anchor window `wrench_fast` /
-    `fast_valid`. Only the first `cfg.b1_channels` channels (the wrench) are predicted.
+    With `wrench_future` / `future_valid` in the batch, sample j is future step j + 1 (predictor index j). Otherwise
+    the post-anchor window `wrench_fast` / `fast_valid` is used: it holds the newest W samples up to frame
+    anchor + rtc_offset, so its sample j is future step 4 * rtc_offset - W + j + 1 (4 samples per 30 Hz frame);
+    samples at or before the anchor are invalid. Only the first `cfg.b1_channels` channels (the wrench) count.
     """
-    if "wrench_future" in batch:
-        future, valid = batch["wrench_future"], batch["future_valid"]
-    else:
-        _check_batch(batch, ("wrench_slow", "wrench_fast", "fast_valid"), "b1")
-        future, valid = batch["wrench_fast"], batch["fast_valid"]
     c = cfg.b1_channels
     current = batch["wrench_slow"][:, :, -1:, :c].astype(jnp.float32)
-    return future[..., :c].astype(jnp.float32) - current, valid.astype(jnp.float32)
+    if "wrench_future" in batch:
+        future, valid = batch["wrench_future"], batch["future_valid"]
+        w = future.shape[2]
+        index = jnp.broadcast_to(jnp.arange(w)[None], (future.shape[0], w))
+    else:
+        _check_batch(batch, ("wrench_slow", "wrench_fast", "fast_valid", "rtc_offset"), "b1")
+        future, valid = batch["wrench_fast"], batch["fast_valid"]
+        w = future.shape[2]
+        index = cfg.samples_per_frame * batch["rtc_offset"][:, None] - w + jnp.arange(w)[None]
+    valid = valid.astype(jnp.float32) * (index >= 0)[:, None, :]
+    return future[..., :c].astype(jnp.float32) - current, valid, index
 
 
 def b1_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: LossConfig) -> tuple[Array, dict]:
     """B1: smooth L1 between predicted and measured future wrench increments over the valid future samples.
 
-    The predictor's horizon may exceed the batch's future window (paper: 200 samples; the post-anchor window has
-    40): the loss covers the samples the batch has.
+    The predictor emits increments for future steps 1..P (paper: 200 samples); each measured sample is compared
+    with the prediction of its own future step (`b1_future_target`); samples beyond P are ignored.
     """
     del rng
-    target, valid = b1_future_target(batch, cfg)
+    target, valid, index = b1_future_target(batch, cfg)
     pred = policy.force_predict(params, batch["wrench_slow"])
-    n = target.shape[2]
-    if pred.ndim != 4 or pred.shape[:2] != target.shape[:2] or pred.shape[3] != target.shape[3] or pred.shape[2] < n:
-        raise ValueError(
-            f"force_predict returned {pred.shape}; need (B, 2, >= {n}, {target.shape[3]}) for the future target "
-            f"{target.shape}"
-        )
-    err = smooth_l1(pred[:, :, :n].astype(jnp.float32) - target, cfg.b1_beta)
-    loss = masked_mean(err, valid[..., None])
-    return loss, {"loss": loss, "force_l1": loss}
+    if pred.ndim != 4 or pred.shape[:2] != target.shape[:2] or pred.shape[3] != target.shape[3]:
+        raise ValueError(f"force_predict returned {pred.shape}; need (B, 2, steps, {target.shape[3]})")
+    steps = pred.shape[2]
+    valid = valid * (index < steps)[:, None, :]
+    idx = jnp.clip(index, 0, steps - 1)[:, None, :, None]  # (B, 1, W, 1)
+    picked = jnp.take_along_axis(pred.astype(jnp.float32), jnp.broadcast_to(idx, target.shape), axis=2)
+    loss = masked_mean(smooth_l1(picked - target, cfg.b1_beta), valid[..., None])
+    return loss, {"loss": loss, "force_l1": loss, "force_valid_frac": jnp.mean(valid)}
 
 
 def b2_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: LossConfig) -> tuple[Array, dict]:
@@ -441,7 +459,7 @@ def b2_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: Loss
     """
     _check_batch(batch, ("actions", "flow_mask", "rtc_offset", "wrench_slow", "wrench_fast", "fast_valid"), "b2")
     actions = batch["actions"].astype(jnp.float32)
-    fmask = batch["flow_mask"].astype(jnp.float32)
+    fmask = _flow_mask(batch)
     noise, t = _noise_and_time(rng, actions, cfg)
     horizon = actions.shape[1]
     suffix = jnp.arange(horizon)[None, :] >= batch["rtc_offset"][:, None]  # (B, H)

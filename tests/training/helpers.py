@@ -26,6 +26,7 @@ from amc_jax.training import losses
 Z, D, M, A, V, S = 8, 32, 13, 32, 40, 6
 H = 10
 WS, WF, C = 16, 8, 6
+P_STEPS = 32  # force predictor horizon (future 120 Hz samples)
 
 # Stage masks as regexes over parameter paths (the real ones live in amc_jax/training/stages.py).
 STAGE_REGEX = {
@@ -59,7 +60,7 @@ class TinyPolicy(nn.Module):
         self.expert_hidden = nn.Dense(D)
         self.expert_out = nn.Dense(A)
         self.force_encoder = nn.Dense(D)
-        self.force_predictor = nn.Dense(WF * C)
+        self.force_predictor = nn.Dense(P_STEPS * C)
         self.force_adapter = nn.Dense(2 * Z, kernel_init=nn.initializers.normal(0.01))
 
     def encode(self, batch, *, images="full"):
@@ -101,7 +102,7 @@ class TinyPolicy(nn.Module):
 
     def force_predict(self, wrench_slow):
         b = wrench_slow.shape[0]
-        return self.force_predictor(self._force_memory(wrench_slow)).reshape(b, 2, WF, C)
+        return self.force_predictor(self._force_memory(wrench_slow)).reshape(b, 2, P_STEPS, C)
 
     def __call__(self, batch):
         prefix = self.encode(batch)
@@ -155,7 +156,11 @@ def make_batch(seed: int, b: int = 8) -> dict[str, np.ndarray]:
     ws = rs.standard_normal((b, 2, WS, C)).astype(np.float32)
     trend = rs.standard_normal((b, 2, 1, C)).astype(np.float32)
     ws[:, :, -4:] += trend
-    wf = ws[:, :, -1:] + 0.5 * trend * np.arange(1, WF + 1, dtype=np.float32)[None, None, :, None]
+    offset = rs.integers(0, 5, size=(b,)) * 2
+    # Fast window: newest WF samples up to frame anchor + offset; future step k follows the slow trend.
+    k = 4 * offset[:, None] - WF + np.arange(WF)[None] + 1  # (B, WF)
+    wf = ws[:, :, -1:] + 0.2 * trend * k[:, None, :, None]
+    fast_valid = np.broadcast_to((k >= 1)[:, None, :], (b, 2, WF))
     return {
         "image": {"base_0_rgb": rs.integers(0, 255, (b, 4, 4, 3), dtype=np.uint8)},
         "image_mask": {"base_0_rgb": np.ones((b,), bool)},
@@ -169,8 +174,8 @@ def make_batch(seed: int, b: int = 8) -> dict[str, np.ndarray]:
         "flow_mask": flow_mask,
         "wrench_slow": ws,
         "wrench_fast": wf.astype(np.float32),
-        "fast_valid": np.ones((b, 2, WF), bool),
-        "rtc_offset": (rs.integers(0, 5, size=(b,)) * 2).astype(np.int32),
+        "fast_valid": np.ascontiguousarray(fast_valid),
+        "rtc_offset": offset.astype(np.int32),
     }
 
 

@@ -96,7 +96,7 @@ def make_case(seed=0):
         "v": rs.standard_normal((B, H, A)),
         "w": 0.5 * rs.standard_normal((2, Z, H, A)),
         "zf": 0.3 * rs.standard_normal((B, 2, Z)),
-        "pred": rs.standard_normal((B, 2, 7, 6)),
+        "pred": rs.standard_normal((B, 2, 24, 6)),
     }
     kind = np.array([[1, 0], [2, 3], [0, 4], [3, 1]], np.int32)
     w = np.zeros((B, 2, M))
@@ -119,8 +119,8 @@ def make_case(seed=0):
         "label_kind": kind,
         "label_weights": w,
         "wrench_slow": rs.standard_normal((B, 2, 8, 10)),
-        "wrench_fast": rs.standard_normal((B, 2, 5, 10)),
-        "fast_valid": rs.random((B, 2, 5)) > 0.3,
+        "wrench_fast": rs.standard_normal((B, 2, 8, 10)),
+        "fast_valid": rs.random((B, 2, 8)) > 0.3,
         "rtc_offset": np.array([0, 2, 4, 5], np.int32),
     }
     return params, batch
@@ -263,13 +263,25 @@ def test_b1_loss_by_hand():
     params, batch = make_case(3)
     cfg = losses.LossConfig(stage="b1")
     loss, _ = losses.b1_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(0), cfg)
-    target = batch["wrench_fast"][..., :6] - batch["wrench_slow"][:, :, -1:, :6]
-    x = params["pred"][:, :, :5] - target
-    sl1 = np.where(np.abs(x) < 1, 0.5 * x**2, np.abs(x) - 0.5)
-    valid = np.broadcast_to(batch["fast_valid"][..., None], sl1.shape)
-    np.testing.assert_allclose(float(loss), sl1[valid].mean(), rtol=1e-5)
-    batch["wrench_future"] = np.zeros((B, 2, 9, 10))
-    batch["future_valid"] = np.ones((B, 2, 9), bool)
+    # Fast sample j at offset o is future step 4 o - 8 + j + 1 (newest 8 samples up to frame anchor + o).
+    terms = []
+    for i in range(B):
+        for a in range(2):
+            for j in range(8):
+                k = 4 * batch["rtc_offset"][i] - 8 + j
+                if k < 0 or not batch["fast_valid"][i, a, j]:
+                    continue
+                x = params["pred"][i, a, k] - (batch["wrench_fast"][i, a, j, :6] - batch["wrench_slow"][i, a, -1, :6])
+                terms.extend(np.where(np.abs(x) < 1, 0.5 * x**2, np.abs(x) - 0.5))
+    assert len(terms) > 0
+    np.testing.assert_allclose(float(loss), np.mean(terms), rtol=1e-5)
+    # A dedicated future window is compared step by step.
+    batch["wrench_future"] = rs_future = np.random.default_rng(0).standard_normal((B, 2, 30, 10))
+    batch["future_valid"] = np.ones((B, 2, 30), bool)
+    loss, _ = losses.b1_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(0), cfg)
+    x = params["pred"] - (rs_future[:, :, :24, :6] - batch["wrench_slow"][:, :, -1:, :6])
+    np.testing.assert_allclose(float(loss), np.where(np.abs(x) < 1, 0.5 * x**2, np.abs(x) - 0.5).mean(), rtol=1e-5)
+    params["pred"] = params["pred"][..., :5]
     with pytest.raises(ValueError, match="force_predict returned"):
         losses.b1_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(0), cfg)
 
