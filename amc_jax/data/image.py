@@ -52,16 +52,23 @@ def affine_warp(
     return top * (1 - fr) + bottom * fr
 
 
-def _interp_matrix(n_out: int, n_in: int, scale: float, offset: float) -> np.ndarray:
-    """(n_out, n_in) 1-D bilinear weights sampling input coordinate o * scale + offset, zeros outside."""
-    x = np.arange(n_out) * scale + offset
-    i0 = np.floor(x).astype(np.int64)
-    f = x - i0
-    m = np.zeros((n_out, n_in + 2), np.float32)  # columns 0 and n_in + 1 catch the out-of-range taps
-    rows = np.arange(n_out)
-    np.add.at(m, (rows, np.clip(i0 + 1, 0, n_in + 1)), 1 - f)
-    np.add.at(m, (rows, np.clip(i0 + 2, 0, n_in + 1)), f)
-    return m[:, 1:-1]
+def _lerp_axis(x: np.ndarray, n_out: int, scale: float, offset: float, axis: int) -> np.ndarray:
+    """1-D bilinear resampling of x along `axis` at coordinates o * scale + offset (o < n_out), zeros outside.
+
+    Two gathers and a lerp, no BLAS: numpy's threaded matmul stalls badly when grain threads share the cores.
+    """
+    n_in = x.shape[axis]
+    pos = np.clip(np.arange(n_out) * scale + offset, -1.0, n_in)
+    i0 = np.floor(pos)
+    f = (pos - i0).astype(np.float32)
+    i0 = i0.astype(np.int64) + 1  # index into the zero-bordered copy
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (1, 2)
+    xp = np.pad(x, pad)
+    shape = [1] * x.ndim
+    shape[axis] = n_out
+    f = f.reshape(shape)
+    return np.take(xp, i0, axis=axis) * (1 - f) + np.take(xp, i0 + 1, axis=axis) * f
 
 
 def _to_uint8(x: np.ndarray) -> np.ndarray:
@@ -79,11 +86,9 @@ def resize_with_pad(img: UInt8[np.ndarray, "h w 3"], out_hw: tuple[int, int]) ->
     scale = min(oh / h, ow / w)
     nh, nw = h * scale, w * scale
     pad_r, pad_c = (oh - nh) / 2.0, (ow - nw) / 2.0
-    # output pixel center r maps to input coordinate (r + 0.5 - pad_r) / scale - 0.5; separable, so two matmuls
-    wr = _interp_matrix(oh, h, 1 / scale, (0.5 - pad_r) / scale - 0.5)
-    wc = _interp_matrix(ow, w, 1 / scale, (0.5 - pad_c) / scale - 0.5)
-    tmp = (wr @ img.astype(np.float32).reshape(h, w * 3)).reshape(oh, w, 3)  # rows: (oh, w, 3)
-    out = np.matmul(wc[None], tmp.transpose(2, 1, 0)).transpose(2, 1, 0)  # columns: (3, ow, oh) -> (oh, ow, 3)
+    # output pixel center r maps to input coordinate (r + 0.5 - pad_r) / scale - 0.5; separable: rows, then columns
+    out = _lerp_axis(img.astype(np.float32), oh, 1 / scale, (0.5 - pad_r) / scale - 0.5, axis=0)
+    out = _lerp_axis(out, ow, 1 / scale, (0.5 - pad_c) / scale - 0.5, axis=1)
     # keep the padding band exactly zero: bilinear taps at the border would otherwise bleed half a pixel of content
     rows = (np.arange(oh) + 0.5 > pad_r) & (np.arange(oh) + 0.5 < oh - pad_r)
     cols = (np.arange(ow) + 0.5 > pad_c) & (np.arange(ow) + 0.5 < ow - pad_c)
