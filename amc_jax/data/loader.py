@@ -63,6 +63,8 @@ class DataConfig:
     flow_mask: str = "labeled_arms"  # "labeled_arms" (z_T) | "action_dims" | "all"
     dct_k: int = 3
     dct_label_kinds: tuple[int, ...] = (1, 2, 4)  # label kinds whose arm is "labeled" (single, dual, hold)
+    mask_rtc_prefix: bool = False  # flow_mask 0 on steps h < rtc_offset (B2: the executed prefix has no loss)
+    mask_padded_steps: bool = False  # flow_mask 0 on steps padded past the episode end
     families: tuple[str, ...] | None = None  # episode family filter (None: all)
     splits: tuple[str, ...] | None = None  # episode split filter (None: the split passed to make_dataset)
     num_workers: int = 0  # grain worker processes (mp_prefetch); 0: in-process
@@ -221,6 +223,8 @@ def make_dataset(
             flow_mask=cfg.flow_mask,
             dct_k=cfg.dct_k,
             dct_label_kinds=cfg.dct_label_kinds,
+            mask_rtc_prefix=cfg.mask_rtc_prefix,
+            mask_padded_steps=cfg.mask_padded_steps,
         )
     if len(ds) < per_host and drop_remainder:
         raise ValueError(f"shard {shard_index} has {len(ds)} samples, fewer than one batch of {per_host}")

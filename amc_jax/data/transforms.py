@@ -7,7 +7,8 @@ Order (`SampleTransform`, a grain RandomMap: `(sample, rng) -> example`):
   3. FlowTargets      dct_target = K-mode DCT-II low-pass over the horizon of the normalized actions, on the joints
                       of each labeled arm (label_kind in label_kinds), 0 elsewhere (paper eq. (zt), SPEC section 3
                       "L_FM^DCT"); flow_mask per mode: "labeled_arms" (z_T: labeled arms' joints only; grippers,
-                      the unlabeled arm and padding masked out), "action_dims" (all real dims), "all" (all 32)
+                      the unlabeled arm and padding masked out), "action_dims" (all real dims), "all" (all 32);
+                      optionally also 0 on the executed RTC prefix h < rtc_offset (B2) and on padded steps
   4. Images           resize-with-pad to the model size; augment when training (image.py); missing cameras ->
                       zeros with mask False; vision off -> no images at all (image = image_mask = {})
   5. Tokenize         prompt + discretized normalized state (real dims) through the tokenizer
@@ -268,7 +269,10 @@ class SampleTransform:
         dct_label_kinds: tuple[int, ...] = (1, 2, 4),
         slow_samples: int = 120,
         fast_samples: int = 40,
+        mask_rtc_prefix: bool = False,
+        mask_padded_steps: bool = False,
     ):
+        self.mask_rtc_prefix, self.mask_padded_steps = bool(mask_rtc_prefix), bool(mask_padded_steps)
         self.select = SelectRtcOffset(tuple(rtc_offsets), rtc_offset, fast_samples, wrench_channels)
         self.normalize = Normalize(stats, state_dim, normalize_wrench, slow_samples)
         self.targets = FlowTargets(state_dim, dct_k, flow_mask, tuple(dct_label_kinds))
@@ -288,6 +292,10 @@ class SampleTransform:
             x["slow_valid"] = np.zeros((2, self.slow_samples), bool)
         x = self.normalize(x)
         x = self.targets(x)
+        if self.mask_rtc_prefix:  # B2: the executed prefix h < i carries no loss (paper Sec. force, RTC)
+            x["flow_mask"][: int(x["rtc_offset"])] = 0.0
+        if self.mask_padded_steps:
+            x["flow_mask"][np.asarray(x["action_is_pad"], bool)] = 0.0
         x = self.images(x, rng)
         x = self.tokenize(x)
         return finalize(x, self.spec)

@@ -182,3 +182,18 @@ def test_clear_errors(src, stats, tokenizer):
     del ex["rtc_offset"]
     with pytest.raises(spec_lib.BatchSpecError, match=r"lacks keys \['rtc_offset'\]"):
         spec_lib.check_example(ex, t.spec)
+
+
+def test_flow_mask_rtc_prefix_and_padded_steps(dataset, stats, tokenizer):
+    src = LeRobotSource(dataset, labels=labels_lib.ArrayLabels(random_labels(dataset.num_frames, seed=2)))
+    i = int(np.nonzero(src.frames == 40)[0][0])  # episode 1 is [12, 72): 32 unpadded steps, 18 padded
+    base = _transform(stats, tokenizer, flow_mask="action_dims", rtc_offset=20)
+    both = _transform(stats, tokenizer, flow_mask="action_dims", rtc_offset=20, mask_rtc_prefix=True,
+                      mask_padded_steps=True)  # fmt: skip
+    a = base(src[i], np.random.default_rng(0))
+    b = both(src[i], np.random.default_rng(0))
+    assert a["flow_mask"][:, :16].min() == 1.0
+    steps = np.arange(50)
+    keep = (steps >= 20) & ~a["action_is_pad"]
+    np.testing.assert_array_equal(b["flow_mask"], a["flow_mask"] * keep[:, None])
+    assert a["action_is_pad"].sum() == 18 and keep.sum() == 12
