@@ -24,6 +24,8 @@ positions are:
                   min(4 i, 40) of the window (i = 0: none; i >= 10: all), minus any past the episode end. Samples
                   at or before the anchor are never valid in the fast window: the slow window already summarizes
                   them, so they must not be counted twice.
+  future (W = F, optional, B1 targets): the F samples right after the anchor, frames f+1 .. f+F/4, start-aligned
+                  (slot j = future step j + 1); valid iff the frame is inside the episode (< stop).
 
 Axis legend: N frames in the dataset, H action horizon, A action width, W window samples, C channels (6 + state dim),
 arm axis 2 = [right, left].
@@ -44,6 +46,7 @@ __all__ = [
     "action_chunks",
     "check_action_mode",
     "fast_window",
+    "future_window",
     "slow_window",
     "to_absolute",
 ]
@@ -187,3 +190,18 @@ def fast_window(
         raise ValueError(f"RTC offset must be >= 0, got {offset}")
     n = samples // SAMPLES_PER_FRAME
     return _window(wrench, states, anchor + offset - n + 1, n, lambda j: (j > anchor) & (j < stop), with_state)
+
+
+def future_window(
+    wrench: Float[np.ndarray, "N 4 2 6"],
+    states: Float[np.ndarray, "N S"],
+    anchor: int,
+    stop: int,
+    samples: int = 200,
+    with_state: bool = True,
+) -> tuple[Float[np.ndarray, "2 W C"], Bool[np.ndarray, "2 W"]]:
+    """The `samples` force-state samples after the anchor frame (slot j = future step j + 1); past the end invalid."""
+    if samples % SAMPLES_PER_FRAME:
+        raise ValueError(f"window length must be a multiple of {SAMPLES_PER_FRAME}, got {samples}")
+    n = samples // SAMPLES_PER_FRAME
+    return _window(wrench, states, anchor + 1, n, lambda j: j < stop, with_state)

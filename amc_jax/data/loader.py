@@ -60,6 +60,7 @@ class DataConfig:
     wrench_channels: int = 22  # 6 (wrench only) or 6 + state dim (wrench + state per 120 Hz sample)
     normalize_wrench: bool = True
     rtc_offsets: tuple[int, ...] = (0, 10, 20, 30, 40)
+    future_samples: int = 0  # > 0: also yield wrench_future / future_valid, the samples after the anchor (B1: 200)
     flow_mask: str = "labeled_arms"  # "labeled_arms" (z_T) | "action_dims" | "all"
     dct_k: int = 3
     dct_label_kinds: tuple[int, ...] = (1, 2, 4)  # label kinds whose arm is "labeled" (single, dual, hold)
@@ -85,6 +86,10 @@ class DataConfig:
             raise ValueError("DataConfig needs a dataset path (or fake=True)")
         if len(self.image_size) != 2 or min(self.image_size) < 1:
             raise ValueError(f"DataConfig.image_size must be (h, w), got {self.image_size}")
+        if self.future_samples < 0 or self.future_samples % 4:
+            raise ValueError(
+                f"DataConfig.future_samples must be a non-negative multiple of 4, got {self.future_samples}"
+            )
         if self.wrench_channels < 6:
             raise ValueError(f"DataConfig.wrench_channels must be 6 or 6 + state dim, got {self.wrench_channels}")
         for o in self.rtc_offsets:
@@ -98,6 +103,7 @@ class DataConfig:
         return spec_lib.batch_spec(
             image_size=tuple(self.image_size), vision=self.vision, max_token_len=self.max_token_len,
             action_horizon=self.action_horizon, action_dim=self.action_dim, wrench_channels=self.wrench_channels,
+            future_samples=self.future_samples,
         )  # fmt: skip
 
     @property
@@ -138,6 +144,7 @@ def make_source(cfg: DataConfig, *, split="train", dataset=None) -> source_lib.L
         wrench_key=cfg.wrench_key,
         wrench_with_state=cfg.wrench_channels > 6,
         rtc_offsets=cfg.rtc_offsets,
+        future_samples=cfg.future_samples,
         state_key=cfg.state_key,
         action_key=cfg.action_key,
     )
@@ -225,6 +232,7 @@ def make_dataset(
             dct_label_kinds=cfg.dct_label_kinds,
             mask_rtc_prefix=cfg.mask_rtc_prefix,
             mask_padded_steps=cfg.mask_padded_steps,
+            future_samples=cfg.future_samples,
         )
     if len(ds) < per_host and drop_remainder:
         raise ValueError(f"shard {shard_index} has {len(ds)} samples, fewer than one batch of {per_host}")

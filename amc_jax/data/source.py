@@ -12,6 +12,7 @@
   label_kind, label_weights, label_atoms, displacement, label_horizon   (see `amc_jax.data.labels`)
   wrench_slow    f32 (2, 120, C), slow_valid bool (2, 120)          C = 6 (+ state_dim when with_state)
   wrench_fast_all f32 (O, 2, 40, C), fast_valid_all bool (O, 2, 40)  one window per RTC offset in rtc_offsets
+  wrench_future  f32 (2, F, C), future_valid bool (2, F)            only with future_samples = F > 0 (B1 targets)
   frame_index, episode_index  i32 ()
 
 The RTC offset is chosen per example later (a seeded grain random_map in `transforms.SelectRtcOffset`), so this
@@ -83,6 +84,7 @@ class LeRobotSource:
         slow_samples: int = 120,
         fast_samples: int = 40,
         rtc_offsets: Sequence[int] = (0, 10, 20, 30, 40),
+        future_samples: int = 0,
         state_key: str = "observation.state",
         action_key: str = "action",
     ):
@@ -99,6 +101,7 @@ class LeRobotSource:
         self.action_dim = int(action_dim)
         self.rtc_offsets = tuple(int(o) for o in rtc_offsets)
         self.slow_samples, self.fast_samples = int(slow_samples), int(fast_samples)
+        self.future_samples = int(future_samples)
 
         # whole columns in memory: small next to images, and random access into parquet would dominate otherwise
         self._states = self._load_column(dataset, features, state_key, ndim=2)
@@ -269,4 +272,8 @@ class LeRobotSource:
             out["wrench_slow"], out["slow_valid"] = ws, vs
             out["wrench_fast_all"] = np.stack([x for x, _ in fast])
             out["fast_valid_all"] = np.stack([v for _, v in fast])
+            if self.future_samples:
+                out["wrench_future"], out["future_valid"] = chunks.future_window(
+                    self._wrench, self._states, f, b, self.future_samples, self._with_state
+                )
         return out

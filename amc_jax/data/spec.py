@@ -2,8 +2,9 @@
 
 Keys beyond WORKSPACE's list are additive: `action_is_pad` (steps padded past the episode end), `slow_valid` (slow
 window slots before the episode start), `label_atoms` (chosen atom indices per arm, -1 = none) and `frame_index`
-(the anchor's global frame index, for debugging and evaluation). With vision off (z_T), `image` and `image_mask`
-are empty dicts: the model drops image tokens and needs no pixels.
+(the anchor's global frame index, for debugging and evaluation), and with future_samples = F > 0 `wrench_future` /
+`future_valid` (the F samples after the anchor, B1's targets; chunks.future_window). With vision off (z_T),
+`image` and `image_mask` are empty dicts: the model drops image tokens and needs no pixels.
 
 `check_example` / `check_batch` raise a `BatchSpecError` naming the key, the expected and the found shape / dtype.
 
@@ -39,12 +40,13 @@ def batch_spec(
     slow_samples: int = 120,
     fast_samples: int = 40,
     cameras: tuple[str, ...] = CAMERA_SLOTS,
+    future_samples: int = 0,
 ) -> dict:
     """{key: (shape, dtype)} for one example; `image` / `image_mask` map to {slot: (shape, dtype)} dicts."""
     h, w = image_size
     H, A = action_horizon, action_dim
     u8, b, i32, f32 = np.dtype(np.uint8), np.dtype(bool), np.dtype(np.int32), np.dtype(np.float32)
-    return {
+    out = {
         "image": {s: ((h, w, 3), u8) for s in cameras} if vision else {},
         "image_mask": {s: ((), b) for s in cameras} if vision else {},
         "state": ((A,), f32),
@@ -64,6 +66,10 @@ def batch_spec(
         "rtc_offset": ((), i32),
         "frame_index": ((), i32),
     }
+    if future_samples:
+        out["wrench_future"] = ((2, future_samples, wrench_channels), f32)
+        out["future_valid"] = ((2, future_samples), b)
+    return out
 
 
 def _check(tree: Mapping, spec: Mapping, lead: tuple, where: str) -> None:

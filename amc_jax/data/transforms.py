@@ -122,7 +122,13 @@ class Normalize:
         out["actions"] = normalize(require(out, "actions"), s["actions"])
         if "wrench_slow" not in out:
             return out
-        for win, val in (("wrench_slow", "slow_valid"), ("wrench_fast", "fast_valid")):
+        for win, val in (
+            ("wrench_slow", "slow_valid"),
+            ("wrench_fast", "fast_valid"),
+            ("wrench_future", "future_valid"),
+        ):
+            if win not in out:
+                continue
             x, v = require(out, win), require(out, val)
             if self.normalize_wrench:
                 w = normalize(x[..., :6], s["wrench"])
@@ -271,6 +277,7 @@ class SampleTransform:
         fast_samples: int = 40,
         mask_rtc_prefix: bool = False,
         mask_padded_steps: bool = False,
+        future_samples: int = 0,
     ):
         self.mask_rtc_prefix, self.mask_padded_steps = bool(mask_rtc_prefix), bool(mask_padded_steps)
         self.select = SelectRtcOffset(tuple(rtc_offsets), rtc_offset, fast_samples, wrench_channels)
@@ -279,17 +286,20 @@ class SampleTransform:
         self.images = Images(tuple(image_size), vision, augment)
         self.tokenize = Tokenize(tokenizer, max_len=max_token_len, state_dim=state_dim)
         self.slow_samples, self.wrench_channels = slow_samples, wrench_channels
+        self.future_samples = int(future_samples)
         self.spec = spec_lib.batch_spec(
             image_size=tuple(image_size), vision=vision, max_token_len=max_token_len, action_horizon=action_horizon,
             action_dim=action_dim, wrench_channels=wrench_channels, slow_samples=slow_samples,
-            fast_samples=fast_samples,
+            fast_samples=fast_samples, future_samples=future_samples,
         )  # fmt: skip
 
     def __call__(self, sample: dict, rng: np.random.Generator) -> dict:
         x = self.select(sample, rng)
-        if "wrench_slow" not in x:
-            x["wrench_slow"] = np.zeros((2, self.slow_samples, self.wrench_channels), np.float32)
-            x["slow_valid"] = np.zeros((2, self.slow_samples), bool)
+        for win, val, n in (("wrench_slow", "slow_valid", self.slow_samples),
+                            ("wrench_future", "future_valid", self.future_samples)):  # fmt: skip
+            if n and win not in x:  # dataset without wrench: zero windows, nothing valid
+                x[win] = np.zeros((2, n, self.wrench_channels), np.float32)
+                x[val] = np.zeros((2, n), bool)
         x = self.normalize(x)
         x = self.targets(x)
         if self.mask_rtc_prefix:  # B2: the executed prefix h < i carries no loss (paper Sec. force, RTC)

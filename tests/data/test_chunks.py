@@ -126,3 +126,16 @@ def test_wrench_only_channels(ds):
     w, s = ds.column("observation.wrench"), ds.column("observation.state")
     x, _ = chunks.slow_window(w, s, 8, 0, with_state=False)
     assert x.shape == (2, 120, 6)
+
+
+def test_future_window_starts_after_the_anchor(ds):
+    w, s = ds.column("observation.wrench"), ds.column("observation.state")
+    lo, hi = ds.episode_bounds(1)
+    anchor = hi - 20  # 19 future frames = 76 samples exist
+    x, v = chunks.future_window(w, s, anchor, hi, samples=200)
+    assert x.shape == (2, 200, 22)
+    np.testing.assert_array_equal(v, np.broadcast_to(np.arange(200) < 76, (2, 200)))
+    f, k, arm = _decode(x[:, :76, 0])
+    np.testing.assert_array_equal(f[0], np.repeat(np.arange(anchor + 1, hi), 4))  # slot j = future step j + 1
+    np.testing.assert_array_equal(k[1], np.tile(np.arange(4), 19))
+    assert (arm[1] == 1).all() and np.all(x[:, 76:] == 0)

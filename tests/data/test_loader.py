@@ -188,3 +188,24 @@ def test_worker_processes_match_in_process_and_resume(cfg, dataset, stats, token
     it2.set_state(state)
     got += [next(it2) for _ in range(3)]
     assert all(_eq(g, w) for g, w in zip(got, want))
+
+
+def test_future_wrench_for_b1(cfg, dataset, stats, tokenizer):
+    c = cfg.replace(vision=False, future_samples=200)
+    b = next(iter(_make(c, dataset, stats, tokenizer)))
+    spec_lib.check_batch(b, c.spec(), 4)
+    assert b["wrench_future"].shape == (4, 2, 200, 22) and b["future_valid"].shape == (4, 2, 200)
+    w = dataset.column("observation.wrench")
+    for i, f in enumerate(b["frame_index"]):
+        f = int(f)
+        ep = next(
+            e for e in range(dataset.num_episodes) if dataset.episode_bounds(e)[0] <= f < dataset.episode_bounds(e)[1]
+        )
+        stop = dataset.episode_bounds(ep)[1]
+        n = min(200, 4 * (stop - f - 1))
+        np.testing.assert_array_equal(b["future_valid"][i, 0], np.arange(200) < n)
+        if n:
+            raw = w[f + 1, 0, 1]  # first future sample: frame f + 1, sample 0, left arm
+            np.testing.assert_allclose(b["wrench_future"][i, 1, 0, :6], norm.normalize(raw, stats["wrench"]), rtol=1e-5)
+    with pytest.raises(ValueError, match="multiple of 4"):
+        DataConfig(dataset="x", future_samples=202)
