@@ -35,6 +35,7 @@ import json
 import os
 import re
 import shutil
+import threading
 from collections.abc import Iterable
 from collections.abc import Sequence
 from pathlib import Path
@@ -675,6 +676,7 @@ class LeRobotDataset:
                 raise KeyError(f"image keys {bad} are not image/video features of {self.root}; it has {visual}")
             self.image_keys = mapping
         self._decoders: dict[Path, _VideoDecoder] = {}
+        self._lock = threading.Lock()
         self.stats = json.loads((self.root / STATS_PATH).read_text()) if (self.root / STATS_PATH).exists() else None
 
     # ---------------------------------------------------------------- loading
@@ -706,17 +708,13 @@ class LeRobotDataset:
 
     def _load_data(self) -> None:
         locs = sorted({(int(r["data/chunk_index"]), int(r["data/file_index"])) for r in self._episodes})
-        tables = []
+        self._data_files = []
         for chunk, file in locs:
             path = self.root / self.info["data_path"].format(chunk_index=chunk, file_index=file)
             if not path.exists():
                 raise DatasetFormatError(f"{self.root}: data file {path.relative_to(self.root)} is missing")
-            tables.append(pq.read_table(path, memory_map=True))
-        table = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
-        if "index" in table.column_names:
-            order = np.argsort(table.column("index").to_numpy(), kind="stable")
-            if not np.array_equal(order, np.arange(len(order))):
-                table = table.take(pa.array(order))
+            self._data_files.append(path)
+        table = self._read_table()
         self.num_frames = table.num_rows
         if self.num_frames != int(self.info["total_frames"]):
             raise DatasetFormatError(
@@ -737,6 +735,16 @@ class LeRobotDataset:
             shape = [int(s) for s in spec["shape"]]
             col = _flatten_to_numpy(table.column(key), self.num_frames, shape, key)
             self._numeric[key] = col.reshape(self.num_frames) if shape == [1] else col  # LeRobot: (1,) is a scalar
+
+    def _read_table(self) -> pa.Table:
+        """All data files as one table ordered by global frame index (memory-mapped, image bytes stay on disk)."""
+        tables = [pq.read_table(path, memory_map=True) for path in self._data_files]
+        table = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
+        if "index" in table.column_names:
+            order = np.argsort(table.column("index").to_numpy(), kind="stable")
+            if not np.array_equal(order, np.arange(len(order))):
+                table = table.take(pa.array(order))
+        return table
 
     def _load_texts(self) -> None:
         path = self.root / TASKS_PATH
@@ -847,6 +855,8 @@ class LeRobotDataset:
     def _png_frames(self, key: str, idx: np.ndarray) -> np.ndarray:
         from PIL import Image
 
+        if self._table is None:  # dropped when pickled to a worker process
+            self._table = self._read_table()
         col = self._table.column(key)
         out = []
         for i in idx:
@@ -876,13 +886,14 @@ class LeRobotDataset:
             t0 = float(meta.get(f"videos/{key}/from_timestamp") or 0.0)
             local = ts[sel] if ts is not None else (idx[sel] - self._from[ep]) / self.fps
             path = self.root / self.info["video_path"].format(video_key=key, chunk_index=int(ck), file_index=int(fk))
-            dec = self._decoders.get(path)
-            if dec is None:
-                if not path.exists():
-                    raise DatasetFormatError(f"{self.root}: video {path.relative_to(self.root)} is missing")
-                dec = self._decoders[path] = _VideoDecoder(path, self.tolerance_s)
             order = np.argsort(local)
-            frames = dec.frames_at(t0 + local[order])
+            with self._lock:  # a PyAV container is not thread-safe
+                dec = self._decoders.get(path)
+                if dec is None:
+                    if not path.exists():
+                        raise DatasetFormatError(f"{self.root}: video {path.relative_to(self.root)} is missing")
+                    dec = self._decoders[path] = _VideoDecoder(path, self.tolerance_s)
+                frames = dec.frames_at(t0 + local[order])
             for j, f in zip(sel[order], frames):
                 out[j] = f
         if not out:
@@ -909,7 +920,13 @@ class LeRobotDataset:
     def __getstate__(self):  # picklable for multiprocess data loaders: decoders reopen lazily
         state = dict(self.__dict__)
         state["_decoders"] = {}
+        state["_table"] = None  # re-read (memory-mapped) on first image access instead of pickling image bytes
+        del state["_lock"]
         return state
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
 
     def __repr__(self) -> str:
         return (

@@ -5,6 +5,7 @@ wrench, no subtasks), and clear errors for broken datasets."""
 from __future__ import annotations
 
 import json
+import pickle
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -138,6 +139,10 @@ def test_png_roundtrip_is_exact_and_layout_is_v3(tmp_path):
     assert ds.column("subtask_index").shape == (ds.num_frames,) and ds.column("task_index").shape == (ds.num_frames,)
     assert ds.tasks == ["task 0", "task 1", "task 2"]
     assert ds.subtasks[int(ds.column("subtask_index")[5])] == ds.frame(5)["subtask"]
+    clone = pickle.loads(pickle.dumps(ds))  # what a multiprocess loader does; image bytes are re-read from disk
+    assert clone._table is None
+    np.testing.assert_array_equal(clone.images("observation.images.left_wrist", idx), allimg[idx])
+    np.testing.assert_array_equal(clone.column("action"), ds.column("action"))
     t, w = ds.wrench_stream(1)
     a, b = ds.episode_bounds(1)
     assert w.shape == (4 * (b - a), 2, 6) and np.all(np.diff(t) > 0)
@@ -184,6 +189,8 @@ def test_video_roundtrip_by_timestamp(tmp_path, codec):
         # it is this frame, not a neighbour: the brightness channel identifies the frame
         levels = allimg[:, :, :, 0].mean(axis=(1, 2))
         assert np.argmin(np.abs(levels - got[j, :, :, 0].mean())) in np.nonzero(levels == levels[i])[0]
+    clone = pickle.loads(pickle.dumps(ds))
+    np.testing.assert_array_equal(clone.images("observation.images.base", idx), got.astype(np.uint8))
     ds.close()
 
 
