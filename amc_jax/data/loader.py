@@ -61,7 +61,7 @@ class DataConfig:
     normalize_wrench: bool = True
     rtc_offsets: tuple[int, ...] = (0, 10, 20, 30, 40)
     future_samples: int = 0  # > 0: also yield wrench_future / future_valid, the samples after the anchor (B1: 200)
-    flow_mask: str = "labeled_arms"  # "labeled_arms" (z_T) | "action_dims" | "all"
+    flow_mask: str = "action_dims"  # "labeled_arms" (z_T: needs FK labels) | "action_dims" (z_M, B2) | "all"
     dct_k: int = 3
     dct_label_kinds: tuple[int, ...] = (1, 2, 4)  # label kinds whose arm is "labeled" (single, dual, hold)
     mask_rtc_prefix: bool = False  # flow_mask 0 on steps h < rtc_offset (B2: the executed prefix has no loss)
@@ -130,6 +130,11 @@ def make_source(cfg: DataConfig, *, split="train", dataset=None) -> source_lib.L
         side = os.path.join(root, "amc_labels") if cfg.labels == "auto" else root
         if cfg.labels != "auto" or (root is not None and os.path.isdir(side)):
             labels = labels_lib.load_labels(side, int(ds.num_frames))
+    if labels is None and cfg.flow_mask == "labeled_arms":
+        raise ValueError(
+            "DataConfig.flow_mask='labeled_arms' (z_T) needs FK labels, but none were found "
+            f"(labels={cfg.labels!r}); write the sidecar with `python -m amc_jax.labels` or set DataConfig.labels"
+        )
     src = source_lib.LeRobotSource(
         ds,
         splits=_splits(cfg, split),

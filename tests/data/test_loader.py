@@ -209,3 +209,21 @@ def test_future_wrench_for_b1(cfg, dataset, stats, tokenizer):
             np.testing.assert_allclose(b["wrench_future"][i, 1, 0, :6], norm.normalize(raw, stats["wrench"]), rtol=1e-5)
     with pytest.raises(ValueError, match="multiple of 4"):
         DataConfig(dataset="x", future_samples=202)
+
+
+def test_labeled_arm_mask_requires_labels(cfg, dataset, stats, tokenizer, tmp_path):
+    with pytest.raises(ValueError, match="needs FK labels"):
+        _make(cfg.replace(flow_mask="labeled_arms"), dataset, stats, tokenizer)
+    # with a sidecar next to the dataset ("auto"), the z_T mask follows the labels
+    from tests.data.conftest import random_labels
+
+    arrays = random_labels(dataset.num_frames, seed=9)
+    (tmp_path / "amc_labels").mkdir()
+    np.savez(tmp_path / "amc_labels" / "labels.npz", **arrays)
+    zt = cfg.replace(dataset=str(tmp_path), labels="auto", flow_mask="labeled_arms", vision=False)
+    b = next(iter(_make(zt, dataset, stats, tokenizer)))
+    for i, f in enumerate(b["frame_index"]):
+        np.testing.assert_array_equal(b["label_kind"][i], arrays["label_kind"][f])
+        right_on = arrays["label_kind"][f][0] in (1, 2, 4)
+        assert b["flow_mask"][i, :, 8:15].min() == b["flow_mask"][i, :, 8:15].max() == float(right_on)
+        assert b["flow_mask"][i, :, [7, 15]].max() == 0.0
