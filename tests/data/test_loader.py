@@ -227,3 +227,27 @@ def test_labeled_arm_mask_requires_labels(cfg, dataset, stats, tokenizer, tmp_pa
         right_on = arrays["label_kind"][f][0] in (1, 2, 4)
         assert b["flow_mask"][i, :, 8:15].min() == b["flow_mask"][i, :, 8:15].max() == float(right_on)
         assert b["flow_mask"][i, :, [7, 15]].max() == 0.0
+
+
+def test_spec_matches_workspace_batch_layout():
+    """Every key of WORKSPACE.md "Training batch" is in the spec with the documented dtype and shape."""
+    import pathlib
+    import re
+
+    text = (pathlib.Path(__file__).resolve().parents[2] / "WORKSPACE.md").read_text()
+    block = text.split("### Training batch", 1)[1].split("```")[1]
+    pat = re.compile(r"(\w+):\s+(?:\{[^}]*\}:\s*|same keys:\s*)?(uint8|bool|f32|i32)\s*\(([^)]*)\)")
+    found = pat.findall(block)
+    assert len(found) >= 14, found
+    cfg = DataConfig(fake=True, image_size=(24, 32), max_token_len=40, wrench_channels=22)
+    spec = cfg.spec()
+    dims = {"H": 50, "S": 40, "h": 24, "w": 32, "C": 22}
+    dtypes = {"uint8": np.uint8, "bool": np.bool_, "f32": np.float32, "i32": np.int32}
+    for key, dt, shape in found:
+        parts = [p.strip() for p in shape.split(",") if p.strip()]
+        assert parts[0] == "B", (key, shape)
+        want = tuple(dims[p] if p in dims else int(p) for p in parts[1:])
+        entries = spec[key].values() if isinstance(spec[key], dict) else [spec[key]]
+        assert spec[key], key
+        for got_shape, got_dtype in entries:
+            assert (tuple(got_shape), np.dtype(got_dtype)) == (want, np.dtype(dtypes[dt])), key
