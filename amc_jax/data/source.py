@@ -6,7 +6,8 @@
   state          f32 (A,)                     raw state, zero-padded from state_dim (16) to A (32)
   prompt         str                          subtask text ("subtask"; falls back to the task text when a frame has
                                               none) or the episode task text ("task"); atomic episodes record
-                                              their templated atomic prompt as the subtask text
+                                              their templated atomic prompt as the subtask text and use it in
+                                              both modes (family "atomic" in the episode meta)
   actions        f32 (H, A)                   chunk from the anchor, absolute or arm-joint deltas to state[anchor]
   action_is_pad  bool (H,)                    steps past the episode end (they repeat the last action)
   label_kind, label_weights, label_atoms, displacement, label_horizon   (see `amc_jax.data.labels`)
@@ -171,6 +172,7 @@ class LeRobotSource:
         self._starts = np.concatenate(starts).astype(np.int64)
         self._stops = np.concatenate(stops).astype(np.int64)
         self._task_text = {ep: self._episode_task(ep) for ep in self.episodes}
+        self._atomic = {ep for ep in self.episodes if dataset.episode_meta(ep).get("family") == "atomic"}
         self._subtasks = self._subtask_table()
 
     # ---------------------------------------------------------------- construction helpers
@@ -225,8 +227,8 @@ class LeRobotSource:
     def prompt(self, i: int) -> str:
         f, ep = int(self._frames[i]), int(self._eps[i])
         task = self._task_text[ep]
-        if self.prompt_source == "task":
-            return task
+        if self.prompt_source == "task" and ep not in self._atomic:
+            return task  # atomic episodes keep their atomic prompt: their task text names no motion
         if self._subtasks is not None:
             idx, names = self._subtasks
             k = int(idx[f])

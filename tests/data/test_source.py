@@ -56,7 +56,9 @@ def test_prompt_sources(dataset):
         ep = int(src[i]["episode_index"])
         want = dataset.subtasks[sub[f]] or f"task of episode {ep}"  # an empty subtask falls back to the task text
         assert src[i]["prompt"] == want
-    assert LeRobotSource(dataset, prompt_source="task")[30]["prompt"] == "task of episode 1"
+    by_task = LeRobotSource(dataset, prompt_source="task")
+    assert by_task[30]["prompt"] == "task of episode 1"  # a fruit episode: its task text
+    assert by_task[5]["prompt"] == src[5]["prompt"] == "open the drawer"  # atomic episode 0: its atomic prompt
     with pytest.raises(ValueError, match="prompt_source"):
         LeRobotSource(dataset, prompt_source="caption")
 
