@@ -43,10 +43,11 @@ _BUCKET_MIN = 64
 _BUCKET_STEP = 4096
 
 
-def fk_bucket(n: int) -> int:
-    """Padded row count for an eager FK call on n rows (powers of two >= 64 up to 4096, then multiples of 4096)."""
-    if n <= _BUCKET_MIN:
-        return _BUCKET_MIN
+def fk_bucket(n: int, minimum: int = _BUCKET_MIN) -> int:
+    """Padded row count for an eager call on n rows: powers of two from `minimum` (64) up to 4096, then multiples
+    of 4096. Row counts in one bucket share one compiled executable."""
+    if n <= minimum:
+        return minimum
     if n <= _BUCKET_STEP:
         return 1 << (n - 1).bit_length()
     return -(-n // _BUCKET_STEP) * _BUCKET_STEP
