@@ -5,6 +5,8 @@ sidecar; source.py the random-access source; image.py resize and augmentation; t
 chain; spec.py the batch layout; loader.py DataConfig, make_dataset, to_global.
 """
 
+from amc_jax.data.chunks import StateLayout
+from amc_jax.data.chunks import to_absolute
 from amc_jax.data.loader import DataConfig
 from amc_jax.data.loader import make_dataset
 from amc_jax.data.loader import make_source
@@ -15,16 +17,20 @@ from amc_jax.data.norm import normalize
 from amc_jax.data.norm import unnormalize
 from amc_jax.data.spec import BatchSpecError
 from amc_jax.data.spec import batch_spec
+from amc_jax.data.transforms import output_actions
 
 __all__ = [
     "BatchSpecError",
     "DataConfig",
     "NormStats",
+    "StateLayout",
     "batch_spec",
     "compute_norm_stats",
     "make_dataset",
     "make_source",
     "normalize",
+    "output_actions",
+    "to_absolute",
     "to_global",
     "unnormalize",
 ]

@@ -34,12 +34,14 @@ from amc_jax.data import image as image_lib
 from amc_jax.data import spec as spec_lib
 from amc_jax.data.norm import NormStats
 from amc_jax.data.norm import normalize
+from amc_jax.data.norm import unnormalize
 from amc_jax.data.source import CAMERA_SLOTS
 from amc_jax.data.source import WRIST_SLOTS
 from amc_jax.ops import dct_lowpass
 
 __all__ = [
     "FLOW_MASK_MODES",
+    "output_actions",
     "FlowTargets",
     "Images",
     "Normalize",
@@ -321,4 +323,21 @@ def finalize(sample: dict, spec: dict) -> dict:
         else:
             out[k] = np.asarray(require(sample, k), dtype=s[1])
     spec_lib.check_example(out, spec)
+    return out
+
+
+def output_actions(
+    actions: np.ndarray, state: np.ndarray, stats: NormStats, action_mode: str, state_dim: int = 16
+) -> np.ndarray:
+    """Model-space actions (..., H, A) -> absolute joint targets in the state layout (the inverse of the pipeline).
+
+    Unnormalizes with the action stats, then (delta mode) adds the raw anchor state (..., >= state_dim) back on the
+    arm joints. Padding dims pass through unchanged.
+    """
+    chunks.check_action_mode(action_mode)
+    out = np.asarray(unnormalize(np.asarray(actions, np.float32), stats["actions"]))
+    if action_mode == "delta":
+        out = chunks.to_absolute(
+            out, np.asarray(state, np.float32)[..., :state_dim], chunks.StateLayout(state_dim).delta_mask()
+        )
     return out

@@ -197,3 +197,20 @@ def test_flow_mask_rtc_prefix_and_padded_steps(dataset, stats, tokenizer):
     keep = (steps >= 20) & ~a["action_is_pad"]
     np.testing.assert_array_equal(b["flow_mask"], a["flow_mask"] * keep[:, None])
     assert a["action_is_pad"].sum() == 18 and keep.sum() == 12
+
+
+@pytest.mark.parametrize("mode", ["delta", "absolute"])
+def test_output_actions_inverts_the_pipeline(dataset, mode):
+    """Raw absolute chunk -> source (mode) -> normalize -> output_actions gives the raw absolute chunk back."""
+    st = norm.compute_norm_stats(dataset, action_mode=mode)
+    src = LeRobotSource(dataset, action_mode=mode)
+    absolute = LeRobotSource(dataset, action_mode="absolute")
+    for i in (0, 33, 90):
+        x = tf.Normalize(st)(tf.SelectRtcOffset(offset=0)(src[i], None))
+        raw_state = src[i]["state"]
+        back = tf.output_actions(x["actions"], raw_state, st, mode)
+        np.testing.assert_allclose(back, absolute[i]["actions"], atol=2e-5)
+    batch = np.stack([tf.Normalize(st)(tf.SelectRtcOffset(offset=0)(src[i], None))["actions"] for i in (1, 2)])
+    states = np.stack([src[i]["state"] for i in (1, 2)])
+    np.testing.assert_allclose(tf.output_actions(batch, states, st, mode),
+                               np.stack([absolute[i]["actions"] for i in (1, 2)]), atol=2e-5)  # fmt: skip
