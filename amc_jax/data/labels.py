@@ -107,9 +107,9 @@ class NoLabels:
 def load_labels(root: str | os.PathLike, num_frames: int) -> LabelSource:
     """Open the label sidecar of the dataset at `root` (`root/amc_labels/`, or `root` itself if it is that folder).
 
-    Prefers the labels package's own reader (`amc_jax.labels.load_sidecar`) when it exists; otherwise reads the
-    sidecar's parquet files (one row per frame in global-index order, one column per field, fixed-size nested
-    lists) or a single `labels.npz`.
+    Uses the labels package's reader (`amc_jax.labels.sidecar.load_sidecar`: `labels.npz` + `meta.json`) for the
+    sidecars it writes; otherwise reads a bare `labels.npz` or parquet files (one row per frame, an optional `index`
+    column giving the global frame index, one column per field as fixed-size nested lists).
     """
     root = os.fspath(root)
     side = root if os.path.basename(os.path.normpath(root)) == "amc_labels" else os.path.join(root, "amc_labels")
@@ -127,15 +127,16 @@ def load_labels(root: str | os.PathLike, num_frames: int) -> LabelSource:
 
 
 def _read_with_labels_package(side: str):
+    """The labels package's own reader (`amc_jax.labels.sidecar.load_sidecar`), for sidecars it wrote (meta.json)."""
+    if not os.path.exists(os.path.join(side, "meta.json")):
+        return None
     try:
-        from amc_jax import labels as labels_pkg
+        from amc_jax.labels.sidecar import load_sidecar
     except ImportError:
         return None
-    reader = getattr(labels_pkg, "load_sidecar", None)
-    if reader is None:
-        return None
-    out = reader(side)
-    out = out._asdict() if hasattr(out, "_asdict") else dict(out)
+    out = dict(load_sidecar(side))
+    if "index" in out and not np.array_equal(np.asarray(out["index"]), np.arange(len(out["index"]))):
+        raise ValueError(f"label sidecar {side}: rows are not in global frame-index order")
     return _canonical({k: np.asarray(v) for k, v in out.items()})
 
 

@@ -149,3 +149,22 @@ def test_label_sidecar_parquet_with_aliases(tmp_path):
     for i in range(6):
         np.testing.assert_array_equal(got.get(i)["label_kind"], arrays["label_kind"][i])
         np.testing.assert_allclose(got.get(i)["label_weights"], arrays["label_weights"][i])
+
+
+def test_sidecar_written_by_the_labels_package(tmp_path):
+    sidecar = pytest.importorskip("amc_jax.labels.sidecar")
+    n = 11
+    arrays = sidecar.empty_fields(n)
+    arrays.update(random_labels(n, seed=6))
+    arrays["label_atoms"][:, 0] = [3, -1]
+    arrays["index"] = np.arange(n)
+    arrays["episode_index"] = np.zeros(n, np.int64)
+    arrays["frame_index"] = np.arange(n)
+    sidecar.write_sidecar(tmp_path / "amc_labels", dict(arrays), {"note": "test"})
+    got = labels_lib.load_labels(tmp_path, n)
+    for i in (0, 7):
+        x = got.get(i)
+        np.testing.assert_array_equal(x["label_kind"], arrays["label_kind"][i])
+        np.testing.assert_allclose(x["label_weights"], arrays["label_weights"][i])
+        np.testing.assert_array_equal(x["label_atoms"][0], [3, -1])
+        assert set(x) == set(labels_lib.LABEL_FIELDS)
