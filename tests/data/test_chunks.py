@@ -139,3 +139,46 @@ def test_future_window_starts_after_the_anchor(ds):
     np.testing.assert_array_equal(f[0], np.repeat(np.arange(anchor + 1, hi), 4))  # slot j = future step j + 1
     np.testing.assert_array_equal(k[1], np.tile(np.arange(4), 19))
     assert (arm[1] == 1).all() and np.all(x[:, 76:] == 0)
+
+
+def _brute_window(w, s, lo, hi, first_sample, n, valid_sample):
+    """Sample-by-sample reference: episode-relative sample t = 4 (frame - lo) + k, slot j <-> t = first_sample + j."""
+    x = np.zeros((2, n, 22), np.float32)
+    v = np.zeros((2, n), bool)
+    for j in range(n):
+        t = first_sample + j
+        frame, k = lo + t // 4, t % 4
+        if not valid_sample(t, frame):
+            continue
+        for arm in range(2):
+            x[arm, j, :6] = w[frame, k, arm]
+            x[arm, j, 6:] = s[frame]
+            v[arm, j] = True
+    return x, v
+
+
+def test_windows_match_sample_by_sample_reference():
+    from hypothesis import given
+    from hypothesis import settings
+    from hypothesis import strategies as st
+
+    ds = MemoryDataset([3, 45, 17], ["train"] * 3, ["atomic"] * 3, seed=2)
+    w, s = ds.column("observation.wrench"), ds.column("observation.state")
+
+    @settings(max_examples=40, deadline=None, derandomize=True)
+    @given(ep=st.integers(0, 2), rel=st.integers(0, 44), offset=st.sampled_from([0, 10, 20, 30, 40]))
+    def check(ep, rel, offset):
+        lo, hi = ds.episode_bounds(ep)
+        f = lo + rel % (hi - lo)
+        a = f - lo  # anchor's episode-relative frame; its newest sample is t = 4 a + 3
+        x, v = chunks.slow_window(w, s, f, lo)
+        rx, rv = _brute_window(w, s, lo, hi, 4 * a + 4 - 120, 120, lambda t, fr: t >= 0)
+        np.testing.assert_array_equal(v, rv)
+        np.testing.assert_array_equal(x, rx)
+        x, v = chunks.fast_window(w, s, f, hi, offset)
+        end = 4 * (a + offset) + 4  # exclusive: newest sample at the frame f + offset
+        rx, rv = _brute_window(w, s, lo, hi, end - 40, 40, lambda t, fr: t >= 4 * a + 4 and fr < hi)
+        np.testing.assert_array_equal(v, rv)
+        np.testing.assert_array_equal(x, rx)
+
+    check()
