@@ -72,7 +72,7 @@ class RMSNorm(nn.Module):
             return (normed * (1 + scale.astype(jnp.float32))).astype(dtype), None
         if cond.ndim == 2:  # one condition per example -> broadcast over tokens
             cond = cond[:, None, :]
-        if cond.shape[:-1] != x.shape[:-1]:
+        if cond.ndim != 3 or cond.shape[0] != x.shape[0] or cond.shape[1] not in (1, x.shape[1]):
             raise ValueError(f"AdaRMS condition {cond.shape} does not match tokens {x.shape} (want (B, S, D))")
         modulation = nn.Dense(
             3 * x.shape[-1], kernel_init=nn.initializers.zeros, dtype=dtype, param_dtype=self.param_dtype
@@ -314,6 +314,8 @@ class Gemma(nn.Module):
         for x, cfg in zip(xs, self.configs):
             if x is not None and x.shape[-1] != cfg.width:
                 raise ValueError(f"Gemma: input width {x.shape[-1]} for an expert of width {cfg.width}")
+        if xattn_cond is not None and not self.amc_xattn:
+            raise ValueError("Gemma: xattn_cond given, but the model was built with amc_xattn=False")
         if xattn_cond is not None and xattn_update_mask is not None and xs[1] is not None:
             if xattn_update_mask.shape != xs[1].shape[:2]:
                 raise ValueError(

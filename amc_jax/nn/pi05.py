@@ -318,12 +318,23 @@ class Pi05(nn.Module):
         return x0
 
 
+def _fast_init_key(rng):
+    """An RBG key derived from `rng`: threefry, drawn once per parameter shape, makes XLA:CPU compile the init
+    for minutes (measured: 57 s vs 13 s for the tiny variant on a loaded 2-core CPU); RBG is one op."""
+    if jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key) and jax.random.key_impl(rng) in ("rbg", "unsafe_rbg"):
+        return rng
+    if not jax.dtypes.issubdtype(rng.dtype, jax.dtypes.prng_key):
+        rng = jax.random.wrap_key_data(rng)
+    return jax.random.key(jax.random.bits(rng, (), jnp.uint32), impl="rbg")
+
+
 def init_params(model: Pi05, rng, batch_size: int = 1) -> dict:
-    """Real initialization of every parameter (a pure dict)."""
+    """Real initialization of every parameter (a pure dict), jitted; deterministic in `rng`."""
     c = model.config
     obs = fake_observation(c, batch_size)
     x = jnp.zeros((batch_size, c.action_horizon, c.action_dim), jnp.float32)
-    return model.init(rng, obs, x, jnp.ones((batch_size,), jnp.float32))["params"]
+    t = jnp.ones((batch_size,), jnp.float32)
+    return jax.jit(lambda r: model.init(_fast_init_key(r), obs, x, t)["params"])(rng)
 
 
 def param_shapes(model: Pi05) -> dict:

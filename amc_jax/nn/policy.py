@@ -41,6 +41,7 @@ from amc_jax.nn.config import ModelConfig
 from amc_jax.nn.force import ForceConfig
 from amc_jax.nn.force import ForceRoute
 from amc_jax.nn.force import fast_valid_mask
+from amc_jax.nn.masks import suffix_attn_mask
 from amc_jax.nn.pi05 import ImageMode
 from amc_jax.nn.pi05 import Observation
 from amc_jax.nn.pi05 import Pi05
@@ -247,18 +248,47 @@ class AMCPolicy(Pi05):
 
     # ------------------------------------------------------------------ init
     def __call__(self, obs: Observation, x_t, time, force: ForceInputs | None = None, rtc_offset=None):
-        """Init entry point touching every parameter: backbone (full pass), queries, heads, force route, expert."""
+        """Init entry point touching every parameter with ONE LLM pass (cheap to compile).
+
+        Expert 0 reads [prefix; Q1..Q4] under the query mask, expert 1 reads the action tokens (which see the valid
+        prefix, never the queries) with a zero arm-token condition; then the heads, the force route (correction and
+        predictor) and the arm tokens of z_exec run on the query states. Returns (v, z_exec).
+        """
         b = x_t.shape[0]
+        p_tok, p_mask, _ = self.embed_prefix(obs)
+        s = p_mask.shape[1]
+        q_tok = self.amc.query_tokens(b, p_tok.dtype)
+        s_tok, s_mask, s_ar, cond = self.embed_suffix(x_t, time)
+        h = s_tok.shape[1]
+        top = query_attention_mask(p_mask, self.amc_config.query_mask)  # (B, S+4, S+4)
+        top = jnp.concatenate([top, jnp.zeros((b, s + NUM_QUERIES, h), bool)], axis=-1)
+        bottom = suffix_attn_mask(p_mask, s_mask, s_ar)  # (B, H, S+H)
+        bottom = jnp.concatenate([bottom[:, :, :s], jnp.zeros((b, h, NUM_QUERIES), bool), bottom[:, :, s:]], -1)
+        mask = jnp.concatenate([top, bottom], axis=1)
+        pq_mask = jnp.concatenate([p_mask, jnp.ones((b, NUM_QUERIES), bool)], axis=1)
+        positions = jnp.concatenate(
+            [
+                jnp.cumsum(pq_mask.astype(jnp.int32), axis=1) - 1,
+                jnp.sum(p_mask, axis=1, dtype=jnp.int32)[:, None] + jnp.cumsum(s_mask, axis=1) - 1,
+            ],
+            axis=1,
+        )
         z0 = jnp.zeros((b, 2, self.config.amc_latent_dim), jnp.float32)
-        v_full = self.forward_full(obs, x_t, time, xattn_cond=self.amc.arm_tokens(z0))
-        prefix = self.encode(obs)
-        coords, _ = self.amc(prefix.query_hidden)
+        (h0, h1), _ = self.PaliGemma.llm(
+            [jnp.concatenate([p_tok, q_tok], axis=1), s_tok],
+            positions,
+            mask,
+            [None, cond],
+            xattn_cond=self.amc.arm_tokens(z0),
+        )
+        coords, _ = self.amc(h0[:, s:])
         if force is None:
             force = ForceInputs.zeros(self.force_config, b)
         if rtc_offset is None:
             rtc_offset = jnp.zeros((b,), jnp.int32)
         _, z_exec, _ = self.force(coords.z_M, force.wrench_slow, force.wrench_fast, force.fast_valid, rtc_offset)
-        return self.velocity(prefix, x_t, time, z_exec), v_full
+        v = self.action_out_proj(h1[:, -self.config.action_horizon :].astype(jnp.float32))
+        return v, self.amc.arm_tokens(z_exec)
 
 
 def model_from_config(
