@@ -251,3 +251,22 @@ def test_spec_matches_workspace_batch_layout():
         assert spec[key], key
         for got_shape, got_dtype in entries:
             assert (tuple(got_shape), np.dtype(got_dtype)) == (want, np.dtype(dtypes[dt])), key
+
+
+def test_iterator_round_trips_through_orbax(cfg, dataset, stats, tokenizer, tmp_path):
+    """The trainer stores the iterator with grain.checkpoint inside an orbax CheckpointManager: resume is exact."""
+    import grain
+    import orbax.checkpoint as ocp
+
+    vf = cfg.replace(vision=False)
+    it = iter(_make(vf, dataset, stats, tokenizer))
+    for _ in range(4):
+        next(it)
+    mngr = ocp.CheckpointManager(tmp_path / "ckpt", item_handlers={"data": grain.checkpoint.CheckpointHandler()})
+    mngr.save(4, args=ocp.args.Composite(data=grain.checkpoint.CheckpointSave(it)))
+    mngr.wait_until_finished()
+    want = [next(it) for _ in range(2)]
+    fresh = iter(_make(vf, dataset, stats, tokenizer))
+    mngr.restore(4, args=ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(fresh)))
+    assert all(_eq(next(fresh), w) for w in want)
+    mngr.close()
