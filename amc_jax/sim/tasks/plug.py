@@ -332,7 +332,7 @@ class PlugTask(Task):
             yield s_insert, _act(m, arm, tcp_for_tip(state["target"]), R_ins)
         # push home, release, retreat
         tip_now = _site_pos(env, scoring.PLUG_TIP_SITE)
-        home = np.array([tip_now[0], tip_now[1], T0 + SOCKET_H - 2 * PEG_HALF[2] - 0.001])
+        home = np.array([tip_now[0], tip_now[1], T0 + SOCKET_H - 2 * PEG_HALF[2] + 0.001])  # housing 1 mm above the rim
         yield from m.move(s_insert, 12, right=(tcp_for_tip(home), R_ins))
         yield from m.hold(s_insert, 3)
         yield from m.move(s_insert, 6, g_right=0.6)
