@@ -47,7 +47,7 @@ class DataConfig:
     norm_stats: str | None = None  # default DATASET/amc_norm_stats.json
     labels: str | None = "auto"  # label sidecar dir; "auto": DATASET/amc_labels if present; None: no labels
     tokenizer: str | None = None  # SentencePiece model path (PaligemmaTokenizer); None: the simulation vocabulary
-    prompt_source: str = "subtask"  # "subtask" | "task"
+    prompt_source: str = "subtask"  # "subtask" | "task" | "label" (atomic prompt from the FK label)
     action_mode: str = "delta"  # "absolute" | "delta" (arm joints relative to the anchor state, grippers absolute)
     action_horizon: int = 50
     action_dim: int = 32

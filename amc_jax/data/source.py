@@ -7,7 +7,9 @@
   prompt         str                          subtask text ("subtask"; falls back to the task text when a frame has
                                               none) or the episode task text ("task"); atomic episodes record
                                               their templated atomic prompt as the subtask text and use it in
-                                              both modes (family "atomic" in the episode meta)
+                                              both modes (family "atomic" in the episode meta); "label": the
+                                              templated atomic prompt of the frame's FK label (`label_prompt`),
+                                              else the subtask text
   actions        f32 (H, A)                   chunk from the anchor, absolute or arm-joint deltas to state[anchor]
   action_is_pad  bool (H,)                    steps past the episode end (they repeat the last action)
   label_kind, label_weights, label_atoms, displacement, label_horizon   (see `amc_jax.data.labels`)
@@ -31,6 +33,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from amc_jax.atoms import ARMS
+from amc_jax.atoms import HOLD
+from amc_jax.atoms import atom_prompt
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
 from amc_jax.data import norm as norm_lib
@@ -46,7 +51,7 @@ DEFAULT_CAMERA_MAP = (
     ("left_wrist_0_rgb", "observation.images.left_wrist"),
     ("right_wrist_0_rgb", "observation.images.right_wrist"),
 )
-PROMPT_SOURCES = ("subtask", "task")
+PROMPT_SOURCES = ("subtask", "task", "label")
 
 
 def open_dataset(root, *, image_keys=None):
@@ -226,6 +231,14 @@ class LeRobotSource:
 
     def prompt(self, i: int) -> str:
         f, ep = int(self._frames[i]), int(self._eps[i])
+        if self.prompt_source == "label":
+            text = label_prompt(self.labels.get(f))
+            if text:
+                return text
+            return self._subtask_or_task(f, ep)
+        return self._subtask_or_task(f, ep)
+
+    def _subtask_or_task(self, f: int, ep: int) -> str:
         task = self._task_text[ep]
         if self.prompt_source == "task" and ep not in self._atomic:
             return task  # atomic episodes keep their atomic prompt: their task text names no motion
@@ -279,3 +292,19 @@ class LeRobotSource:
                     self._wrench, self._states, f, b, self.future_samples, self._with_state
                 )
         return out
+
+
+def label_prompt(label: dict) -> str:
+    """Templated atomic prompt from one frame's FK label, in the simulation's wording (amc_jax.atoms.atom_prompt).
+
+    Arms with a single or dual label are named (right first; a dual arm names both atoms); arms that hold are named
+    only when no arm moves; "" when no arm carries a usable label (none / drop).
+    """
+    kind, atom_idx = np.asarray(label["label_kind"]), np.asarray(label["label_atoms"])
+    parts = []
+    for arm, name in enumerate(ARMS):
+        if int(kind[arm]) in (labels_lib.KIND_SINGLE, labels_lib.KIND_DUAL):
+            parts += [atom_prompt({name: int(k)}) for k in atom_idx[arm] if k >= 0]
+    if not parts:
+        parts = [atom_prompt({name: HOLD}) for arm, name in enumerate(ARMS) if int(kind[arm]) == labels_lib.KIND_HOLD]
+    return " and ".join(parts)

@@ -168,3 +168,28 @@ def test_sidecar_written_by_the_labels_package(tmp_path):
         np.testing.assert_allclose(x["label_weights"], arrays["label_weights"][i])
         np.testing.assert_array_equal(x["label_atoms"][0], [3, -1])
         assert set(x) == set(labels_lib.LABEL_FIELDS)
+
+
+def test_label_prompts(dataset):
+    from amc_jax.atoms import ATOM_INDEX
+    from amc_jax.data.source import label_prompt
+
+    def lab(kinds, atoms):
+        return {"label_kind": np.array(kinds), "label_atoms": np.array(atoms)}
+
+    up, left = ATOM_INDEX["+z"], ATOM_INDEX["+y"]
+    assert label_prompt(lab([1, 0], [[up, -1], [-1, -1]])) == "move the right arm up"
+    assert label_prompt(lab([2, 1], [[up, left], [ATOM_INDEX["-x"], -1]])) == (
+        "move the right arm up and move the right arm left and move the left arm backward"
+    )
+    assert label_prompt(lab([4, 1], [[12, -1], [up, -1]])) == "move the left arm up"  # a holding arm stays unnamed
+    assert label_prompt(lab([4, 4], [[12, -1], [12, -1]])) == "hold the right arm still and hold the left arm still"
+    assert label_prompt(lab([3, 0], [[-1, -1], [-1, -1]])) == ""
+    n = dataset.num_frames
+    arrays = {"label_kind": np.zeros((n, 2), np.int32), "label_weights": np.zeros((n, 2, 13), np.float32),
+              "label_atoms": np.full((n, 2, 2), -1, np.int32)}  # fmt: skip
+    arrays["label_kind"][20] = [1, 0]
+    arrays["label_atoms"][20, 0, 0] = up
+    src = LeRobotSource(dataset, labels=labels_lib.ArrayLabels(arrays), prompt_source="label")
+    assert src[20]["prompt"] == "move the right arm up"
+    assert src[21]["prompt"] == LeRobotSource(dataset)[21]["prompt"]  # unlabeled: the subtask text
