@@ -129,7 +129,8 @@ class LeRobotSource:
         self.wrench_channels = 6 + (self.state_dim if wrench_with_state else 0)
         self._with_state = bool(wrench_with_state)
         if wrench_key is not None:
-            w = self._load_column(dataset, features, wrench_key, ndim=4)
+            w = self._load_column(dataset, features, wrench_key, ndim=4,
+                                  hint=" (a dataset without wrench: set DataConfig.wrench_key=None)")  # fmt: skip
             if w.shape[1:] != (chunks.SAMPLES_PER_FRAME, 2, 6):
                 raise ValueError(
                     f"{wrench_key!r}: expected shape (N, {chunks.SAMPLES_PER_FRAME}, 2, 6), found {w.shape}"
@@ -182,9 +183,9 @@ class LeRobotSource:
 
     # ---------------------------------------------------------------- construction helpers
     @staticmethod
-    def _load_column(dataset, features: Mapping, key: str, ndim: int) -> np.ndarray:
+    def _load_column(dataset, features: Mapping, key: str, ndim: int, hint: str = "") -> np.ndarray:
         if key not in features:
-            raise KeyError(f"dataset has no feature {key!r}; features: {sorted(features)}")
+            raise KeyError(f"dataset has no feature {key!r}; features: {sorted(features)}{hint}")
         col = np.asarray(dataset.column(key), dtype=np.float32)
         if col.ndim != ndim:
             expect = _feature_shape(features, key)

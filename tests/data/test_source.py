@@ -99,6 +99,8 @@ def test_labels_pass_through(dataset):
 def test_clear_errors_for_missing_keys_and_shapes(dataset):
     with pytest.raises(KeyError, match="no feature 'observation.effort'"):
         LeRobotSource(dataset, state_key="observation.effort")
+    with pytest.raises(KeyError, match="wrench_key=None"):
+        LeRobotSource(dataset, wrench_key="observation.ft")
     dataset._cols["observation.wrench"] = np.zeros((dataset.num_frames, 4, 6), np.float32)
     with pytest.raises(ValueError, match=r"'observation.wrench'.*4-D"):
         LeRobotSource(dataset)
