@@ -270,3 +270,15 @@ def test_iterator_round_trips_through_orbax(cfg, dataset, stats, tokenizer, tmp_
     mngr.restore(4, args=ocp.args.Composite(data=grain.checkpoint.CheckpointRestore(fresh)))
     assert all(_eq(next(fresh), w) for w in want)
     mngr.close()
+
+
+def test_dataset_without_wrench(cfg, dataset, tokenizer):
+    del dataset._cols["observation.wrench"], dataset.features["observation.wrench"]
+    st = norm.compute_norm_stats(dataset, wrench_key=None)
+    assert "wrench" not in st
+    c = cfg.replace(wrench_key=None, vision=False, future_samples=8)
+    b = next(iter(_make(c, dataset, st, tokenizer)))
+    spec_lib.check_batch(b, c.spec(), 4)
+    for k in ("wrench_slow", "wrench_fast", "wrench_future"):
+        assert not b[k].any()
+    assert not b["slow_valid"].any() and not b["fast_valid"].any() and not b["future_valid"].any()
