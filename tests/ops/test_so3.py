@@ -5,13 +5,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from absl.testing import parameterized
 from scipy.spatial.transform import Rotation
 
 from amc_jax.ops import hat
 from amc_jax.ops import so3_exp
 from amc_jax.ops import so3_log
 from amc_jax.ops import vee
+
+N = 200
 
 
 def _axes(n, seed):
@@ -20,26 +21,35 @@ def _axes(n, seed):
 
 
 class So3Test(chex.TestCase):
+    # Every batch below has N rotations, so the eager (without_jit) variants reuse compiled primitives.
     @chex.variants(with_jit=True, without_jit=True)
     def test_log_matches_scipy_random(self):
-        rot = Rotation.random(500, random_state=0)
+        rot = Rotation.random(N, random_state=0)
         got = self.variant(so3_log)(jnp.asarray(rot.as_matrix(), jnp.float32))
         np.testing.assert_allclose(np.asarray(got), rot.as_rotvec(), atol=2e-6)
 
     @chex.variants(with_jit=True, without_jit=True)
-    @parameterized.parameters(1e-6, 1e-5, 1e-3, 0.1)
-    def test_log_near_pi_matches_scipy(self, gap):
-        ang = np.pi - gap
-        mats = Rotation.from_rotvec(_axes(200, 1) * ang).as_matrix()
+    def test_log_near_pi_matches_scipy(self):
+        gaps = np.repeat([1e-6, 1e-5, 1e-3, 0.1], N // 4)
+        ang = np.pi - gaps
+        mats = Rotation.from_rotvec(_axes(N, 1) * ang[:, None]).as_matrix()
         got = np.asarray(self.variant(so3_log)(jnp.asarray(mats, jnp.float32)))
         ref = Rotation.from_matrix(mats).as_rotvec()
-        # Within ~1e-6 of pi the float32 matrix no longer fixes which of +-axis has w >= 0; both are the same
+        # Within ~1e-5 of pi the float32 matrix no longer fixes which of +-axis has w >= 0; both are the same
         # rotation, so accept either sign there, and require the exact scipy answer further away.
         err = np.abs(got - ref).max(-1)
-        if gap < 1e-4:
-            err = np.minimum(err, np.abs(got + ref).max(-1))
+        near = gaps < 1e-4
+        err[near] = np.minimum(err[near], np.abs(got + ref).max(-1)[near])
         assert err.max() < 5e-6, err.max()
         np.testing.assert_allclose(np.linalg.norm(got, axis=-1), ang, atol=3e-6)
+
+    def test_log_near_pi_float64_sign_matches_scipy(self):
+        # In float64 the hemisphere (w = cos(angle / 2) ~ 5e-7 > 0) is resolved: the exact scipy sign is required.
+        gaps = np.repeat([1e-6, 1e-5, 1e-3], 20)
+        mats = Rotation.from_rotvec(_axes(60, 7) * (np.pi - gaps)[:, None]).as_matrix()
+        with jax.enable_x64(True):
+            got = np.asarray(jax.jit(so3_log)(jnp.asarray(mats)))
+        np.testing.assert_allclose(got, Rotation.from_matrix(mats).as_rotvec(), atol=1e-9)
 
     @chex.variants(with_jit=True, without_jit=True)
     def test_log_exact_pi_and_identity(self):
@@ -70,9 +80,9 @@ class So3Test(chex.TestCase):
         np.testing.assert_allclose(np.moveaxis(np.asarray(ge), -1, 0), np.asarray(hat(jnp.eye(3))), atol=1e-7)
 
     @chex.variants(with_jit=True, without_jit=True)
-    @parameterized.parameters(0.0, 1e-8, 1e-3, 0.5, 2.0, np.pi - 1e-3)
-    def test_exp_matches_scipy_and_round_trips(self, ang):
-        w = _axes(64, 2) * ang
+    def test_exp_matches_scipy_and_round_trips(self):
+        ang = np.repeat([0.0, 1e-8, 1e-4, 1e-3, 0.5, 2.0, 3.0, np.pi - 1e-3], N // 8)
+        w = _axes(N, 2) * ang[:, None]
         r = np.asarray(self.variant(so3_exp)(jnp.asarray(w, jnp.float32)))
         np.testing.assert_allclose(r, Rotation.from_rotvec(w).as_matrix(), atol=1e-6)
         back = np.asarray(self.variant(so3_log)(jnp.asarray(r)))

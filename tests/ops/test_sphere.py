@@ -226,9 +226,9 @@ class AngleAndHingeTest(chex.TestCase):
             np.asarray(geodesic_angle(jnp.float32(a), jnp.float32(b))), _ref_angle(a, b), atol=1e-6
         )
         v = jnp.float32(_unit(_rand(2, Z)))
-        for other in [v, -v, 2.0 * v]:
-            g = jax.grad(lambda x, y: geodesic_angle(x, y), argnums=(0, 1))(v, other)
-            assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+        others = jnp.stack([v, -v, 2.0 * v])
+        g = jax.jit(jax.grad(lambda x, y: jnp.sum(geodesic_angle(x, y)), argnums=(0, 1)))(jnp.stack([v] * 3), others)
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
 
     @chex.variants(with_jit=True, without_jit=True)
     def test_free_cone_hinge(self):
@@ -243,7 +243,7 @@ class AngleAndHingeTest(chex.TestCase):
         assert np.all(got[:3] == 0.0) and np.all(got[3:] > 0)
         np.testing.assert_allclose(got[5], (25 / 45) ** 2, rtol=1e-5)
         # Zero gradient inside the cone, nonzero outside.
-        g = jax.grad(lambda zz: jnp.sum(free_cone_hinge(zz, jnp.float32(b))))(jnp.float32(z))
-        assert np.all(np.asarray(g[:3]) == 0.0) and np.all(np.abs(np.asarray(g[4])).sum() > 0)
+        g = jax.jit(jax.grad(lambda zz: jnp.sum(free_cone_hinge(zz, jnp.float32(b)))))(jnp.float32(z))
+        assert np.all(np.asarray(g[:3]) == 0.0) and np.abs(np.asarray(g[4])).sum() > 0
         with pytest.raises(ValueError, match="free_angle"):
             free_cone_hinge(jnp.float32(z), jnp.float32(b), free_angle=-0.1)
