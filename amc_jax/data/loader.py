@@ -249,9 +249,17 @@ def make_dataset(
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=cfg.read_threads, prefetch_buffer_size=cfg.read_buffer))
     if cfg.num_workers > 0:
         it = it.mp_prefetch(
-            grain.MultiprocessingOptions(num_workers=cfg.num_workers, per_worker_buffer_size=cfg.worker_buffer_size)
+            grain.MultiprocessingOptions(num_workers=cfg.num_workers, per_worker_buffer_size=cfg.worker_buffer_size),
+            worker_init_fn=_worker_init,
         )
     return it
+
+
+def _worker_init(worker_index: int, worker_count: int) -> None:
+    """Data workers compute in numpy only: keep any accidental JAX use on the CPU, never on the accelerators."""
+    del worker_index, worker_count
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
 
 
 def _stack(examples: Sequence[dict]) -> dict:
