@@ -70,6 +70,7 @@ __all__ = [
     "config_from_dict",
     "config_to_dict",
     "default_config_dir",
+    "flatten_config",
     "load_config",
     "load_saved_config",
     "parse_arg",
@@ -593,6 +594,27 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
     if not (dataclasses.is_dataclass(cfg) and not isinstance(cfg, type)):
         raise ConfigError(f"expected a dataclass config, got {type(cfg).__name__}")
     return _jsonable(cfg)
+
+
+def flatten_config(cfg: Any) -> dict[str, Any]:
+    """Dotted keys to JSON leaf values ({"optim.lr_peak": 2.5e-5, ...}), e.g. for hparam logging.
+
+    The keys are exactly the ones `--set` accepts for leaf fields; sequences and dicts stay whole values.
+    """
+    out: dict[str, Any] = {}
+
+    def walk(obj: Any, prefix: str) -> None:
+        for f in dataclasses.fields(obj):
+            v = getattr(obj, f.name)
+            if dataclasses.is_dataclass(v) and not isinstance(v, type):
+                walk(v, f"{prefix}{f.name}.")
+            else:
+                out[prefix + f.name] = _jsonable(v)
+
+    if not (dataclasses.is_dataclass(cfg) and not isinstance(cfg, type)):
+        raise ConfigError(f"expected a dataclass config, got {type(cfg).__name__}")
+    walk(cfg, "")
+    return out
 
 
 def save_config(cfg: Any, workdir: str | os.PathLike) -> pathlib.Path:

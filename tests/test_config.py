@@ -304,3 +304,15 @@ def test_json_round_trip(cfg, tmp_path):
         C.config_from_dict(type(cfg), {"optim": {"lr_peek": 1.0}})
     with pytest.raises(ConfigError, match="expected int"):
         C.config_from_dict(type(cfg), {"steps": "x"})
+
+
+def test_flatten_config_keys_are_settable(cfg):
+    flat = C.flatten_config(cfg)
+    assert flat["optim.lr_peak"] == 2.5e-5 and flat["mesh"] == [1, -1] and flat["force"] is None
+    assert "optim" not in flat
+    # Every flattened key (except init=False ones) round-trips through --set with its own printed value.
+    for key, value in flat.items():
+        if key == "derived":
+            continue
+        text = json.dumps(value) if isinstance(value, list | dict) else ("none" if value is None else str(value))
+        assert C.flatten_config(C.apply_overrides(cfg, [f"{key}={text}"]))[key] == value, key
