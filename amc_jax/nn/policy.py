@@ -205,6 +205,8 @@ class AMCPolicy(Pi05):
         c = self.config
         b = obs.tokenized_prompt.shape[0]
         h, a = c.action_horizon, c.action_dim
+        if rtc_prefix is not None and rtc_offset is None:
+            raise ValueError("sample_actions: rtc_prefix needs rtc_offset")
         if noise is None:
             noise = jax.random.normal(rng, (b, h, a), jnp.float32)
         if noise.shape != (b, h, a):
@@ -219,8 +221,6 @@ class AMCPolicy(Pi05):
             f_off = jnp.zeros((b,), jnp.int32) if offset is None else offset
             _, z = self.force_correct(z, force.wrench_slow, force.wrench_fast, force.fast_valid, f_off)
         if rtc_prefix is not None:
-            if offset is None:
-                raise ValueError("sample_actions: rtc_prefix needs rtc_offset")
             if rtc_prefix.shape != (b, h, a):
                 raise ValueError(f"rtc_prefix must be {(b, h, a)}, got {rtc_prefix.shape}")
             clamp = jnp.arange(h)[None, :] < offset[:, None]  # (B, H)
