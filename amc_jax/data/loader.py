@@ -77,6 +77,17 @@ class DataConfig:
     fake_len: int = 1 << 20
 
     def __post_init__(self):
+        # configs loaded from JSON / --set give lists: store tuples so the config stays hashable and comparable
+        for name in ("image_size", "rtc_offsets", "dct_label_kinds", "families", "splits"):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, str):
+                object.__setattr__(self, name, tuple(v))
+        for name in ("families", "splits"):
+            if isinstance(getattr(self, name), str):
+                object.__setattr__(self, name, (getattr(self, name),))
+        object.__setattr__(
+            self, "camera_map", tuple((str(a), None if b is None else str(b)) for a, b in self.camera_map)
+        )
         chunks.check_action_mode(self.action_mode)
         if self.prompt_source not in source_lib.PROMPT_SOURCES:
             raise ValueError(f"DataConfig.prompt_source must be one of {source_lib.PROMPT_SOURCES}")

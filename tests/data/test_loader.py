@@ -282,3 +282,13 @@ def test_dataset_without_wrench(cfg, dataset, tokenizer):
     for k in ("wrench_slow", "wrench_fast", "wrench_future"):
         assert not b[k].any()
     assert not b["slow_valid"].any() and not b["fast_valid"].any() and not b["future_valid"].any()
+
+
+def test_config_normalizes_lists_and_is_hashable():
+    a = DataConfig(dataset="d", image_size=[96, 128], rtc_offsets=[0, 10], camera_map=[["base_0_rgb", "cam"]],
+                   families="fruit", splits=["train"])  # fmt: skip
+    b = DataConfig(dataset="d", image_size=(96, 128), rtc_offsets=(0, 10), camera_map=(("base_0_rgb", "cam"),),
+                   families=("fruit",), splits=("train",))  # fmt: skip
+    assert a == b and hash(a) == hash(b)
+    with pytest.raises(ValueError, match="RTC offset 60"):
+        DataConfig(dataset="d", rtc_offsets=(0, 60))
