@@ -66,14 +66,13 @@ PAPER_SCHEDULES: dict[str, ScheduleConfig] = {
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-    """AdamW constants (openpi pi0.5 defaults) and an optional EMA of all parameters."""
+    """AdamW constants (openpi pi0.5 defaults)."""
 
     b1: float = 0.9
     b2: float = 0.95
     eps: float = 1e-8
     weight_decay: float = 1e-10
     clip_norm: float = 1.0
-    ema_decay: float | None = None
 
 
 def make_schedule(cfg: ScheduleConfig) -> optax.Schedule:

@@ -23,7 +23,7 @@ from amc_jax.typing import Params
 from amc_jax.typing import PRNGKey
 from amc_jax.typing import PyTree
 
-__all__ = ["TrainState", "flatten_params", "init_train_state", "unflatten_params"]
+__all__ = ["TrainState", "abstract_train_state", "flatten_params", "init_train_state", "unflatten_params"]
 
 
 @struct.dataclass
@@ -80,6 +80,43 @@ def _check_partial(shapes: dict, loaded: dict, allow_unused: bool, source: str) 
     return used
 
 
+def _make_init(init_params, tx, ema_decay, flat_shapes):
+    def init(rng, partial):
+        flat = flatten_params(init_params(rng))
+        for path, x in partial.items():
+            flat[path] = jnp.asarray(x, flat_shapes[path].dtype)
+        params = unflatten_params(flat)
+        return TrainState(
+            step=jnp.zeros((), jnp.int32),
+            params=params,
+            opt_state=tx.init(params),
+            ema_params=jax.tree.map(jnp.copy, params) if ema_decay is not None else None,
+            tx=tx,
+            ema_decay=ema_decay,
+        )
+
+    return init
+
+
+def abstract_train_state(
+    init_params: Callable[[PRNGKey], Params],
+    tx: optax.GradientTransformation,
+    mesh: jax.sharding.Mesh,
+    *,
+    ema_decay: float | None = None,
+    min_fsdp_bytes: int = shd.MIN_FSDP_BYTES,
+) -> tuple[TrainState, TrainState]:
+    """(TrainState of ShapeDtypeStructs carrying their shardings, TrainState of shardings); allocates nothing.
+
+    The restore target when resuming from a checkpoint."""
+    rng = jax.random.key(0)
+    flat_shapes = flatten_params(jax.eval_shape(init_params, rng))
+    shape = jax.eval_shape(_make_init(init_params, tx, ema_decay, flat_shapes), rng, {})
+    sharding = shd.fsdp_sharding(shape, mesh, min_fsdp_bytes)
+    like = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), shape, sharding)
+    return like, sharding
+
+
 def init_train_state(
     init_params: Callable[[PRNGKey], Params],
     tx: optax.GradientTransformation,
@@ -96,21 +133,7 @@ def init_train_state(
     param_shapes = jax.eval_shape(init_params, rng)
     flat_shapes = flatten_params(param_shapes)
     partial = _check_partial(flat_shapes, flatten_params(init_from), allow_unused, init_from_name) if init_from else {}
-
-    def init(rng, partial):
-        flat = flatten_params(init_params(rng))
-        for path, x in partial.items():
-            flat[path] = jnp.asarray(x, flat_shapes[path].dtype)
-        params = unflatten_params(flat)
-        return TrainState(
-            step=jnp.zeros((), jnp.int32),
-            params=params,
-            opt_state=tx.init(params),
-            ema_params=jax.tree.map(jnp.copy, params) if ema_decay is not None else None,
-            tx=tx,
-            ema_decay=ema_decay,
-        )
-
+    init = _make_init(init_params, tx, ema_decay, flat_shapes)
     state_shape = jax.eval_shape(init, rng, {k: flat_shapes[k] for k in partial})
     state_sharding = shd.fsdp_sharding(state_shape, mesh, min_fsdp_bytes)
     flat_sharding = flatten_params(state_sharding.params)

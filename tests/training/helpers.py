@@ -179,9 +179,10 @@ def make_batch(seed: int, b: int = 8) -> dict[str, np.ndarray]:
     }
 
 
-def init_params(rng, batch=None):
-    batch = make_batch(0, 2) if batch is None else batch
-    return TinyPolicy().init(rng, batch)["params"]
+@jax.jit
+def init_params(rng):
+    """Jitted (one compile instead of one per op when called eagerly)."""
+    return TinyPolicy().init(rng, jax.tree.map(jnp.asarray, make_batch(0, 2)))["params"]
 
 
 def stage_mask(params, stage: str):

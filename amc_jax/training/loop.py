@@ -1,0 +1,185 @@
+"""One training stage end to end: init or resume, jitted sharded steps, metrics, periodic and final checkpoints.
+
+Resume: if `<workdir>/checkpoints` holds a committed step, the state (and the data iterator's position) are restored
+onto the abstract sharded state and training continues from there; the rng is folded with the step inside the
+train step, so a run killed at any point and resumed reproduces the uninterrupted run's parameters exactly.
+Otherwise the state is initialized, optionally from `init_from` (the previous stage's params).
+
+z_M sub-phases: from step `cf_from` the final-continuation objective (with L_cf) is used, from `stabilize_from` the
+final-stabilization one; each phase is its own jitted function (compiled on first use).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+from collections.abc import Callable
+from collections.abc import Iterator
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from amc_jax.training import checkpoints as ckpt_lib
+from amc_jax.training import losses
+from amc_jax.training import optim
+from amc_jax.training import sharding as shd
+from amc_jax.training.metrics import MetricsLogger
+from amc_jax.training.state import TrainState
+from amc_jax.training.state import abstract_train_state
+from amc_jax.training.state import init_train_state
+from amc_jax.training.step import StageStep
+from amc_jax.training.step import jit_train_step
+from amc_jax.typing import Params
+from amc_jax.typing import PRNGKey
+from amc_jax.typing import PyTree
+
+__all__ = ["LoopConfig", "StageResult", "phase_at", "run_stage"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    num_steps: int
+    batch_size: int
+    log_interval: int = 100
+    save_interval: int = 1000
+    keep: int | None = 2  # checkpoints kept (the newest)
+    seed: int = 0
+    fsdp: int = 1  # fsdp axis size of the ('data', 'fsdp') mesh; data = devices // fsdp
+    ema_decay: float | None = None
+    cf_from: int | None = None  # z_M: first step of the final continuation (adds L_cf)
+    stabilize_from: int | None = None  # z_M: first step of the final stabilization (teacher directions)
+    async_save: bool = True
+    min_fsdp_bytes: int = shd.MIN_FSDP_BYTES
+
+    def __post_init__(self):
+        if self.num_steps < 1 or self.batch_size < 1:
+            raise ValueError(f"need num_steps >= 1 and batch_size >= 1, got {self.num_steps}, {self.batch_size}")
+        if self.log_interval < 1 or self.save_interval < 1:
+            raise ValueError("log_interval and save_interval must be >= 1")
+
+
+@dataclasses.dataclass
+class StageResult:
+    state: TrainState
+    workdir: Path
+    checkpoint_dir: Path
+    step: int
+    plot: Path | None
+    resumed_from: int | None
+
+
+def phase_at(step: int, loop: LoopConfig) -> losses.Phase:
+    return losses.Phase(
+        counterfactual=loop.cf_from is not None and step >= loop.cf_from,
+        stabilize=loop.stabilize_from is not None and step >= loop.stabilize_from,
+    )
+
+
+def run_stage(
+    loop: LoopConfig,
+    *,
+    policy: losses.Policy,
+    init_params: Callable[[PRNGKey], Params],
+    mask: PyTree,
+    loss_cfg: losses.LossConfig,
+    schedule: optim.ScheduleConfig,
+    optim_cfg: optim.OptimConfig | None = None,
+    data_iter: Iterator[dict],
+    workdir: str | os.PathLike,
+    mesh: jax.sharding.Mesh | None = None,
+    init_from: Params | None = None,
+    assets: dict | None = None,
+    progress: bool = True,
+    tensorboard: bool = True,
+    stop_after: int | None = None,
+) -> StageResult:
+    """Train one stage to `loop.num_steps` updates (resuming if a checkpoint exists); returns the final state.
+
+    `data_iter` yields host batches (numpy, the WORKSPACE layout); if it has `get_state` (a grain iterator) its
+    position is checkpointed. `stop_after` (tests) returns after that many updates in this call without the final
+    save, as if the process had been killed.
+    """
+    workdir = Path(workdir)
+    mesh = shd.make_mesh(loop.fsdp) if mesh is None else mesh
+    if loop.batch_size % mesh.size:
+        raise ValueError(f"batch_size {loop.batch_size} is not divisible by the {mesh.size} devices of the mesh")
+    tx = optim.make_optimizer(optim.make_schedule(schedule), mask, optim_cfg or optim.OptimConfig())
+    lr_fn = optim.make_schedule(schedule)
+    ckpt = ckpt_lib.Checkpointer(workdir / "checkpoints", max_to_keep=loop.keep, async_save=loop.async_save)
+    resumable_data = hasattr(data_iter, "get_state")
+    rng = jax.random.key(loop.seed)
+    init_rng, step_rng = jax.random.split(rng)
+
+    resumed_from = ckpt.latest_step()
+    if resumed_from is not None:
+        like, sharding = abstract_train_state(
+            init_params, tx, mesh, ema_decay=loop.ema_decay, min_fsdp_bytes=loop.min_fsdp_bytes
+        )
+        state, _ = ckpt.restore(like, sharding, step=resumed_from, data_iterator=data_iter if resumable_data else None)
+        log.info("resumed %s from step %d", workdir, resumed_from)
+    else:
+        state, sharding = init_train_state(
+            init_params,
+            tx,
+            init_rng,
+            mesh,
+            ema_decay=loop.ema_decay,
+            init_from=init_from,
+            min_fsdp_bytes=loop.min_fsdp_bytes,
+        )
+    start = int(jax.device_get(state.step))
+    if start >= loop.num_steps:
+        ckpt.close()
+        return StageResult(state, workdir, ckpt.directory, start, None, resumed_from)
+
+    steps_fns: dict[losses.Phase, Callable] = {}
+    logger = MetricsLogger(
+        workdir, loop.num_steps, start_step=start, batch_size=loop.batch_size, tensorboard=tensorboard,
+        progress=progress, desc=f"{loss_cfg.stage}",
+    )  # fmt: skip
+    data_sharding = shd.batch_sharding(mesh)
+    done = 0
+    step = start
+    try:
+        with jax.set_mesh(mesh):
+            while step < loop.num_steps:
+                phase = phase_at(step, loop)
+                if phase not in steps_fns:
+                    cfg = StageStep(loss=loss_cfg, mask=mask, lr_fn=lr_fn, phase=phase)
+                    steps_fns[phase] = jit_train_step(policy, cfg, mesh, sharding)
+                try:
+                    host_batch = next(data_iter)
+                except StopIteration:
+                    raise RuntimeError(f"the data iterator ended after step {step} of {loop.num_steps}") from None
+                batch = _to_device(host_batch, mesh, data_sharding)
+                state, metrics = steps_fns[phase](state, batch, step_rng)
+                step += 1
+                done += 1
+                logger.advance()
+                if step % loop.log_interval == 0 or step == loop.num_steps:
+                    host = jax.device_get(metrics)
+                    if not np.isfinite(host["loss"]):
+                        raise FloatingPointError(f"loss is {host['loss']} at step {step} ({workdir})")
+                    logger.log(step, host)
+                if stop_after is not None and done >= stop_after:
+                    ckpt.wait()
+                    return StageResult(state, workdir, ckpt.directory, step, None, resumed_from)
+                if step % loop.save_interval == 0 or step == loop.num_steps:
+                    ckpt.save(state, data_iterator=data_iter if resumable_data else None, assets=assets)
+        ckpt.wait()
+    finally:
+        plot = logger.close(plot=stop_after is None)
+        ckpt.close()
+    return StageResult(state, workdir, ckpt.directory, step, plot, resumed_from)
+
+
+def _to_device(batch: dict, mesh, data_sharding) -> dict:
+    if jax.process_count() == 1:
+        return shd.shard_batch(batch, mesh)
+    from amc_jax.data import to_global
+
+    return to_global(batch, mesh, data_sharding)
