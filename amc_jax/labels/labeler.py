@@ -4,13 +4,16 @@
 its arm-joint dim or its qpos dim, runs FK on every pose (base frame, TCP offset of the spec) and labels each arm
 (`amc_jax.labels.gate`). Output fields have the arm axis after the leading axes, in [right, left] order.
 
-Compilation: one executable per padded batch bucket (`amc_jax.kinematics.fk_bucket`, here from 16 rows); the
-mjx.Model is a closure constant of that executable. Under an outer jit the traced shape is used as is.
+Compilation: inputs are converted to qpos first, then one executable per padded batch bucket
+(`amc_jax.kinematics.fk_bucket`, here from 16 rows); the mjx.Model is a closure constant of that executable.
+Under an outer jit the traced shape is used as is.
 
 Axis legend: `...` leading axes; P = H + 1 poses; D input dim; A arms; M atoms (13).
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +26,7 @@ from amc_jax.labels.gate import HorizonLabels
 from amc_jax.labels.gate import LabelConfig
 from amc_jax.labels.gate import label_poses
 
-__all__ = ["Labeler"]
+__all__ = ["Labeler", "shared_labeler"]
 
 _BUCKET_MIN = 16
 
@@ -52,7 +55,8 @@ class Labeler:
             raise ValueError(
                 f"horizons must be (..., {p}, D) for a {self.cfg.horizon}-step horizon, got {tuple(x.shape)}"
             )
-        self.robot.qpos_from_any(x[..., :1, :])  # validates D before tracing
+        # state / arm-joint / qpos inputs all become qpos here, so they share one executable per bucket
+        x = self.robot.qpos_from_any(x)
         lead = x.shape[:-2]
         flat = x.reshape((-1,) + x.shape[-2:])
         n = flat.shape[0]
@@ -64,3 +68,9 @@ class Labeler:
                 flat = jnp.concatenate([flat, jnp.broadcast_to(flat[:1], (nb - n,) + flat.shape[1:])], axis=0)
             out = jax.tree.map(lambda a: a[:n], self._jit(flat))
         return jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), out)
+
+
+@functools.lru_cache(maxsize=16)
+def shared_labeler(robot: Robot, cfg: LabelConfig) -> Labeler:
+    """One Labeler per (robot instance, config), so callers in one process share its compiled executables."""
+    return Labeler(robot, cfg)

@@ -258,13 +258,15 @@ def test_poses_match_numpy_reference_on_random_trajectories():
 
 
 def test_opposite_table_used_by_gate_is_the_atoms_one():
-    # the gate's notion of opposite comes from amc_jax.atoms: a pair the table calls opposite never forms a dual
+    # the gate's notion of opposite comes from amc_jax.atoms: a pair the table calls opposite never forms a dual,
+    # while the same scores on a compatible pair do
+    s = np.zeros((2, 12, 5, 12), np.float32)
     for a in range(12):
-        b = int(OPPOSITE[a])
-        s = np.zeros((5, 12), np.float32)
-        s[:, a], s[:, b] = 1.0, 0.999
-        kind, *_ = gate(s, CFG)
-        assert int(kind) != KIND_DUAL
+        b, c = int(OPPOSITE[a]), (a + 2) % 12
+        s[0, a, :, a], s[0, a, :, b] = 1.0, 0.999
+        s[1, a, :, a], s[1, a, :, c] = 1.0, 0.999
+    kind = np.asarray(jax.jit(gate, static_argnums=1)(s, CFG)[0])
+    assert np.all(kind[0] != KIND_DUAL) and np.all(kind[1] == KIND_DUAL)
 
 
 def test_bad_shapes_raise():

@@ -1,0 +1,259 @@
+"""`python -m amc_jax.labels --dataset DIR --robot builtin|SPEC`: FK labels for every frame of a LeRobot dataset.
+
+For each frame t of an episode of T frames, the horizon is the states t .. t + H (H + 1 poses); past the episode
+end it repeats the last frame, and `label_horizon` records the valid steps min(H, T - 1 - t). States are read from
+`observation.state` ([q_L, g_L, q_R, g_R] for the robot spec), FK'd with MJX and gated (`amc_jax.labels.gate`);
+the result is written as a sidecar (`amc_jax.labels.sidecar`) and summarised per arm.
+
+Axis legend: N frames, P = H + 1 poses, D state dim, A arms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import amc_jax._env  # noqa: F401  (sets the MJX-on-CPU XLA flag before jax loads)
+from amc_jax.atoms import ARMS
+from amc_jax.atoms import ATOM_NAMES
+from amc_jax.kinematics import Robot
+from amc_jax.kinematics import SpecError
+from amc_jax.labels.gate import KIND_DUAL
+from amc_jax.labels.gate import KIND_NAMES
+from amc_jax.labels.gate import KIND_SINGLE
+from amc_jax.labels.gate import LabelConfig
+from amc_jax.labels.labeler import shared_labeler
+from amc_jax.labels.sidecar import empty_fields
+from amc_jax.labels.sidecar import write_sidecar
+
+__all__ = ["DatasetError", "label_dataset", "main", "read_states", "summary_table"]
+
+
+class DatasetError(ValueError):
+    """The dataset cannot be labeled as asked; the message says why."""
+
+
+@dataclasses.dataclass
+class StateData:
+    states: np.ndarray  # (N, D) in global frame-index order
+    episode_index: np.ndarray  # (N,)
+    frame_index: np.ndarray  # (N,)
+    index: np.ndarray  # (N,)
+    ep_start: np.ndarray  # (N,) global index of the frame's episode start
+    ep_stop: np.ndarray  # (N,) exclusive end
+    fps: float
+
+
+def _check_info(root: Path, state_key: str) -> dict:
+    if not root.is_dir():
+        raise DatasetError(f"dataset directory {str(root)!r} does not exist")
+    info_path = root / "meta" / "info.json"
+    if not info_path.exists():
+        raise DatasetError(f"{root}: not a LeRobot dataset (meta/info.json is missing)")
+    info = json.loads(info_path.read_text())
+    feats = info.get("features", {})
+    if state_key not in feats:
+        raise DatasetError(f"{root}: no feature {state_key!r} in meta/info.json; features: {sorted(feats)}")
+    if "fps" not in info:
+        raise DatasetError(f"{info_path}: required key 'fps' is missing")
+    return info
+
+
+def _read_parquet_direct(root: Path, state_key: str, info: dict):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    files = sorted((root / "data").glob("**/*.parquet"))
+    if not files:
+        raise DatasetError(f"{root}: no data/**/*.parquet files")
+    tables = []
+    for f in files:
+        t = pq.read_table(f)
+        for k in (state_key, "episode_index", "frame_index"):
+            if k not in t.column_names:
+                raise DatasetError(f"{f}: column {k!r} is missing; columns: {t.column_names}")
+        tables.append(t)
+    table = pa.concat_tables(tables, promote_options="default")
+    ep = np.asarray(table.column("episode_index").to_numpy(zero_copy_only=False)).reshape(-1)
+    fr = np.asarray(table.column("frame_index").to_numpy(zero_copy_only=False)).reshape(-1)
+    order = np.lexsort((fr, ep))
+    states = np.asarray(table.column(state_key).to_pylist(), dtype=np.float32)[order]
+    ep, fr = ep[order], fr[order]
+    if "index" in table.column_names:
+        index = np.asarray(table.column("index").to_numpy(zero_copy_only=False)).reshape(-1)[order]
+    else:
+        index = np.arange(len(ep))
+    return states, ep, fr, index
+
+
+def read_states(root: str | Path, state_key: str = "observation.state") -> StateData:
+    """States and episode structure of a LeRobot v3.0 dataset (the official reader when available)."""
+    root = Path(root)
+    info = _check_info(root, state_key)
+    try:
+        from amc_jax.sim.lerobot import LeRobotDataset
+    except ImportError:  # pragma: no cover - the simulation room ships the reader
+        LeRobotDataset = None
+    if LeRobotDataset is not None:
+        try:
+            ds = LeRobotDataset(root)
+        except (ValueError, KeyError, OSError) as e:
+            raise DatasetError(f"{root}: cannot read the dataset: {e}") from e
+        states = np.asarray(ds.column(state_key), dtype=np.float32)
+        n = len(states)
+        ep = np.zeros(n, np.int64)
+        fr = np.zeros(n, np.int64)
+        for e in range(ds.num_episodes):
+            a, b = ds.episode_bounds(e)
+            ep[a:b] = e
+            fr[a:b] = np.arange(b - a)
+        index = np.arange(n)
+    else:  # pragma: no cover
+        states, ep, fr, index = _read_parquet_direct(root, state_key, info)
+    if states.ndim != 2:
+        raise DatasetError(f"{root}: {state_key!r} must be a vector per frame, got shape {states.shape[1:]}")
+    n = len(states)
+    change = np.flatnonzero(np.diff(ep) != 0) + 1
+    starts = np.concatenate([[0], change])
+    stops = np.concatenate([change, [n]])
+    ep_start = np.repeat(starts, stops - starts)
+    ep_stop = np.repeat(stops, stops - starts)
+    return StateData(states, ep, fr, index, ep_start, ep_stop, float(info["fps"]))
+
+
+def _horizons(data: StateData, rows: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """(len(rows), H + 1, D) state horizons (padded with the episode's last frame) and valid step counts."""
+    last = data.ep_stop[rows] - 1
+    idx = np.minimum(rows[:, None] + np.arange(horizon + 1)[None], last[:, None])
+    return data.states[idx], np.minimum(horizon, last - rows).astype(np.int32)
+
+
+def label_dataset(
+    data: StateData, robot: Robot, cfg: LabelConfig, batch: int = 256, progress: bool = True
+) -> dict[str, np.ndarray]:
+    """Sidecar arrays for every frame. Batches are padded to `batch` rows so one executable serves them all."""
+    from tqdm import tqdm
+
+    d = data.states.shape[1]
+    if d != robot.spec.state_dim:
+        raise DatasetError(
+            f"state dim {d} of the dataset does not match the robot spec: {robot.spec.state_dim} "
+            f"([q_L, g_L, q_R, g_R] with {', '.join(f'{a.name}: {a.dof} joints' for a in robot.spec.arms)})"
+        )
+    labeler = shared_labeler(robot, cfg)
+    n = len(data.states)
+    out = empty_fields(n)
+    arm_slot = [ARMS.index(a) for a in robot.arm_names]
+    with tqdm(total=n, unit="frame", desc="FK labels", disable=not progress) as bar:
+        for i0 in range(0, n, batch):
+            rows = np.arange(i0, min(i0 + batch, n))
+            x, valid = _horizons(data, rows, cfg.horizon)
+            if len(rows) < batch:
+                x = np.concatenate([x, np.broadcast_to(x[:1], (batch - len(rows),) + x.shape[1:])])
+            lab = labeler(x)
+            m = len(rows)
+            for k, slot in enumerate(arm_slot):
+                out["label_kind"][rows, slot] = np.asarray(lab.kind[:m, k])
+                out["label_atoms"][rows, slot] = np.asarray(lab.atoms[:m, k])
+                out["label_weights"][rows, slot] = np.asarray(lab.weights[:m, k])
+                out["displacement"][rows, slot] = np.asarray(lab.displacement[:m, k])
+                out["label_probs"][rows, slot] = np.asarray(lab.probs[:m, k])
+                out["label_active_blocks"][rows, slot] = np.asarray(lab.n_active[:m, k])
+                out["label_horizon"][rows, slot] = valid
+            bar.update(m)
+    out["index"] = data.index.astype(np.int64)
+    out["episode_index"] = data.episode_index.astype(np.int64)
+    out["frame_index"] = data.frame_index.astype(np.int64)
+    return out
+
+
+def counts(arrays: dict[str, np.ndarray], arms=ARMS) -> dict:
+    """Per arm: frames per label kind and per atom (single atoms; both atoms of a dual)."""
+    res = {}
+    for slot, arm in enumerate(ARMS):
+        if arm not in arms:
+            continue
+        kind = arrays["label_kind"][:, slot]
+        atoms = arrays["label_atoms"][:, slot]
+        per_kind = {KIND_NAMES[k]: int((kind == k).sum()) for k in range(len(KIND_NAMES))}
+        single = np.bincount(atoms[kind == KIND_SINGLE, 0], minlength=13)
+        dual = np.bincount(atoms[kind == KIND_DUAL].reshape(-1), minlength=13)
+        res[arm] = {
+            "kinds": per_kind,
+            "single_atoms": {ATOM_NAMES[i]: int(single[i]) for i in range(13) if single[i]},
+            "dual_atoms": {ATOM_NAMES[i]: int(dual[i]) for i in range(13) if dual[i]},
+        }
+    return res
+
+
+def summary_table(stats: dict, n: int) -> str:
+    lines = ["| arm | " + " | ".join(KIND_NAMES) + " |", "|---|" + "---:|" * len(KIND_NAMES)]
+    for arm, s in stats.items():
+        cells = [f"{s['kinds'][k]} ({100.0 * s['kinds'][k] / max(n, 1):.1f}%)" for k in KIND_NAMES]
+        lines.append(f"| {arm} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("| arm | " + " | ".join(ATOM_NAMES[:12]) + " |")
+    lines.append("|---|" + "---:|" * 12)
+    for arm, s in stats.items():
+        cells = [f"{s['single_atoms'].get(a, 0)}/{s['dual_atoms'].get(a, 0)}" for a in ATOM_NAMES[:12]]
+        lines.append(f"| {arm} (single/dual) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m amc_jax.labels", description=__doc__.splitlines()[0])
+    p.add_argument("--dataset", required=True, help="LeRobot v3.0 dataset directory")
+    p.add_argument("--robot", default="builtin", help="'builtin' or a robot spec file (.json / .py)")
+    p.add_argument("--model", default=None, help="robot MJCF/URDF (overrides the one the spec names)")
+    p.add_argument("--out", default=None, help="sidecar directory (default DATASET/amc_labels)")
+    p.add_argument("--state-key", default="observation.state")
+    p.add_argument("--batch", type=int, default=256, help="horizons per FK call (one compile per value)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a LabelConfig field")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from amc_jax.config import ConfigError
+    from amc_jax.config import apply_overrides
+
+    try:
+        robot = Robot.from_spec_arg(args.robot, model=args.model)
+        data = read_states(args.dataset, args.state_key)
+        cfg = apply_overrides(LabelConfig(), args.set)
+        fps_set = any(o.split("=", 1)[0].strip() == "fps" for o in args.set)
+        if not fps_set and data.fps != cfg.fps:
+            cfg = dataclasses.replace(cfg, fps=data.fps)  # scores are per second: use the dataset's rate
+        if args.batch <= 0:
+            raise DatasetError(f"--batch must be positive, got {args.batch}")
+        arrays = label_dataset(data, robot, cfg, batch=args.batch, progress=not args.no_progress)
+    except (DatasetError, SpecError, ConfigError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    stats = counts(arrays, robot.arm_names)
+    out = Path(args.out) if args.out else Path(args.dataset) / "amc_labels"
+    meta = {
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "format": "labels.npz: one row per global frame index; see amc_jax/labels/sidecar.py",
+        "config": cfg.to_dict(),
+        "robot": {
+            "spec": robot.spec.to_dict(),
+            "model_sha256": robot.model_hash,
+            "arg": args.robot,
+            "model": str(args.model) if args.model else None,
+        },
+        "dataset": {"root": str(Path(args.dataset).resolve()), "fps": data.fps, "state_key": args.state_key},
+        "counts": stats,
+    }
+    write_sidecar(out, arrays, meta)
+    n = len(arrays["label_kind"])
+    print(f"wrote {n} frames of labels to {out}")
+    print(summary_table(stats, n))
+    return 0

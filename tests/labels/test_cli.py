@@ -1,0 +1,180 @@
+"""`python -m amc_jax.labels` on tiny datasets written here: the sidecar's contents, truncation at episode ends,
+meta.json, the summary, the direct-parquet fallback reader, and clear errors for bad input."""
+
+import hashlib
+import json
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from amc_jax.atoms import ATOM_INDEX
+from amc_jax.atoms import HOLD
+from amc_jax.kinematics import Robot
+from amc_jax.kinematics import builtin_robot_xml
+from amc_jax.labels import KIND_HOLD
+from amc_jax.labels import KIND_SINGLE
+from amc_jax.labels import LabelConfig
+from amc_jax.labels import load_sidecar
+from amc_jax.labels import load_sidecar_meta
+from amc_jax.labels.cli import _read_parquet_direct
+from amc_jax.labels.cli import main
+from amc_jax.labels.cli import read_states
+from amc_jax.labels.labeler import shared_labeler
+
+READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785])
+LENGTHS = (70, 40)
+
+
+def _episode_states(ep: int, n: int) -> np.ndarray:
+    s = np.zeros((n, 16), np.float32)
+    s[:, 0:7], s[:, 8:15] = READY, READY
+    s[:, 7] = s[:, 15] = 1.0
+    t = np.arange(n) / 30.0
+    if ep == 0:
+        s[:, 8 + 6] += 0.3 * t  # right joint 7: -rz
+    else:
+        s[:, 6] -= 0.3 * t  # left joint 7 the other way: +rz
+    return s
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from amc_jax.sim.lerobot import EpisodeData
+    from amc_jax.sim.lerobot import write_dataset
+
+    root = tmp_path_factory.mktemp("ds") / "tiny"
+    eps = [
+        EpisodeData(
+            frames={"observation.state": _episode_states(e, n), "action": np.zeros((n, 32), np.float32)},
+            task=f"task {e}",
+        )
+        for e, n in enumerate(LENGTHS)
+    ]
+    write_dataset(root, eps, fps=30)
+    return root
+
+
+@pytest.fixture(scope="module")
+def labeled(dataset):
+    rc = main(["--dataset", str(dataset), "--robot", "builtin", "--batch", "16", "--no-progress"])
+    assert rc == 0
+    return dataset / "amc_labels"
+
+
+def test_sidecar_contents(labeled, capsys):
+    z = load_sidecar(labeled)
+    n = sum(LENGTHS)
+    assert z["label_kind"].shape == (n, 2) and z["label_weights"].shape == (n, 2, 13)
+    np.testing.assert_array_equal(z["index"], np.arange(n))
+    np.testing.assert_array_equal(z["episode_index"], np.repeat([0, 1], LENGTHS))
+    np.testing.assert_array_equal(z["frame_index"], np.concatenate([np.arange(k) for k in LENGTHS]))
+    # horizon truncation: valid steps min(50, T - 1 - t)
+    expect_h = np.concatenate([np.minimum(50, k - 1 - np.arange(k)) for k in LENGTHS])
+    np.testing.assert_array_equal(z["label_horizon"][:, 0], expect_h)
+    np.testing.assert_array_equal(z["label_horizon"][:, 1], expect_h)
+    # episode 0: right arm spins -rz with a full horizon, left holds
+    full0 = np.arange(0, LENGTHS[0] - 50)
+    assert np.all(z["label_kind"][full0, 0] == KIND_SINGLE)
+    assert np.all(z["label_atoms"][full0, 0, 0] == ATOM_INDEX["-rz"])
+    assert np.all(z["label_kind"][: LENGTHS[0], 1] == KIND_HOLD)
+    assert np.all(z["label_atoms"][: LENGTHS[0], 1, 0] == HOLD)
+    # episode 1 (40 frames < H): right holds, left turns +rz while enough of the horizon moves
+    e1 = slice(LENGTHS[0], None)
+    assert np.all(z["label_kind"][e1, 0] == KIND_HOLD)
+    assert z["label_kind"][LENGTHS[0], 1] == KIND_SINGLE and z["label_atoms"][LENGTHS[0], 1, 0] == ATOM_INDEX["+rz"]
+    # the last frame of an episode sees no motion at all: hold
+    assert z["label_kind"][n - 1, 1] == KIND_HOLD and z["label_kind"][LENGTHS[0] - 1, 0] == KIND_HOLD
+    # displacement over the valid part: 0.3 rad/s for valid/30 s
+    np.testing.assert_allclose(z["displacement"][0, 0, 5], -0.5, atol=2e-4)
+    np.testing.assert_allclose(z["displacement"][LENGTHS[0], 1, 5], 0.3 * 39 / 30, atol=2e-4)
+    # the same as calling the labeler directly on the padded horizons
+    st = _episode_states(1, LENGTHS[1])
+    idx = np.minimum(np.arange(LENGTHS[1])[:, None] + np.arange(51)[None], LENGTHS[1] - 1)
+    direct = shared_labeler(Robot.builtin(), LabelConfig())(st[idx][-16:])  # the CLI's 16-row bucket
+    np.testing.assert_array_equal(np.asarray(direct.kind), z["label_kind"][-16:])
+    np.testing.assert_allclose(np.asarray(direct.weights), z["label_weights"][-16:], atol=1e-6)
+
+
+def test_meta_and_summary(dataset, labeled, capsys):
+    meta = load_sidecar_meta(labeled)
+    assert meta["version"] == 1 and meta["num_frames"] == sum(LENGTHS) and meta["arms"] == ["right", "left"]
+    assert meta["robot"]["model_sha256"] == hashlib.sha256(builtin_robot_xml().read_bytes()).hexdigest()
+    assert meta["config"] == LabelConfig().to_dict()
+    assert meta["counts"]["right"]["single_atoms"]["-rz"] >= LENGTHS[0] - 50
+    json.dumps(meta)
+    rc = main(
+        [
+            "--dataset",
+            str(dataset),
+            "--robot",
+            "builtin",
+            "--batch",
+            "16",
+            "--no-progress",
+            "--out",
+            str(dataset / "other"),
+        ]
+    )
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "| right |" in out and "| left (single/dual) |" in out and "single" in out
+    np.testing.assert_array_equal(load_sidecar(dataset / "other")["label_kind"], load_sidecar(labeled)["label_kind"])
+
+
+def test_data_pipeline_reader_accepts_the_sidecar(dataset, labeled):
+    from amc_jax.data.labels import load_labels
+
+    src = load_labels(dataset, sum(LENGTHS))
+    row = src.get(3)
+    assert row["label_kind"][0] == KIND_SINGLE and row["label_horizon"][0] == 50
+
+
+def test_direct_parquet_reader_matches(tmp_path, dataset):
+    # a hand-written data file in the LeRobot layout (rows shuffled), read without amc_jax.sim
+    root = tmp_path / "raw"
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    (root / "meta").mkdir()
+    rows = []
+    for e, n in enumerate(LENGTHS):
+        s = _episode_states(e, n)
+        rows += [(s[t].tolist(), e, t) for t in range(n)]
+    perm = np.random.default_rng(0).permutation(len(rows))
+    rows = [rows[i] for i in perm]
+    table = pa.table(
+        {
+            "observation.state": pa.array([r[0] for r in rows], pa.list_(pa.float32(), 16)),
+            "episode_index": pa.array([r[1] for r in rows], pa.int64()),
+            "frame_index": pa.array([r[2] for r in rows], pa.int64()),
+        }
+    )
+    pq.write_table(table, root / "data" / "chunk-000" / "file-000.parquet")
+    info = {"fps": 30, "features": {"observation.state": {"dtype": "float32", "shape": [16]}}}
+    states, ep, fr, _ = _read_parquet_direct(root, "observation.state", info)
+    ref = read_states(dataset)
+    np.testing.assert_array_equal(states, ref.states)
+    np.testing.assert_array_equal(ep, ref.episode_index)
+    np.testing.assert_array_equal(fr, ref.frame_index)
+
+
+def test_clear_errors(tmp_path, dataset, capsys):
+    assert main(["--dataset", str(tmp_path / "nope"), "--robot", "builtin", "--no-progress"]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert main(["--dataset", str(tmp_path / "empty"), "--robot", "builtin", "--no-progress"]) == 2
+    assert "meta/info.json is missing" in capsys.readouterr().err
+    assert main(["--dataset", str(dataset), "--state-key", "observation.joints", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "no feature 'observation.joints'" in err and "observation.state" in err
+    # a 6-DoF single-arm spec against 16-D states
+    spec = {
+        "arms": [{"name": "right", "joints": [f"right_joint{i}" for i in range(1, 7)], "tcp_body": "right_link7"}],
+        "model": str(builtin_robot_xml()),
+    }
+    (tmp_path / "six.json").write_text(json.dumps(spec))
+    assert main(["--dataset", str(dataset), "--robot", str(tmp_path / "six.json"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "state dim 16 of the dataset does not match the robot spec: 6" in err
+    assert main(["--dataset", str(dataset), "--set", "n_blocks=7", "--no-progress"]) == 2
+    assert "multiple of n_blocks" in capsys.readouterr().err
