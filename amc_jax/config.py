@@ -28,6 +28,10 @@ allowed), in the style of big_vision's `get_config(arg)` files:
         a = parse_arg(arg, variant="full", steps=25_000)      # "tiny" or "variant=tiny,steps=10"
         return Config(steps=a.steps if a.variant == "full" else 10)
 
+Where the dataclass types live: define them in an importable module (e.g. under amc_jax/training/) and let the
+config files only build instances. A class defined inside a configs/*.py file belongs to a private module that this
+loader creates, so its instances cannot be unpickled in a *spawned* process (grain's mp_prefetch uses spawn).
+
 Derived values belong in properties (or, if they must be fields, `object.__setattr__(self, name, value)` inside
 `__post_init__`, the documented way to set fields of a frozen dataclass).
 

@@ -1,5 +1,8 @@
 """A tiny example config (for tests and docs only): nested frozen dataclasses, get_config(arg), validation.
 
+Self-contained for the example's sake; real configs import their dataclass types from amc_jax (see the
+amc_jax.config docstring: classes defined in a config file do not unpickle in spawned workers).
+
 python -m <entry point> --config _example.py:tiny --set optim.lr_peak=1e-4 --set mesh_shape=1,8
 """
 
