@@ -13,8 +13,15 @@ Axis legend: J joints of one arm (7).
 
 from __future__ import annotations
 
-import mujoco
-import numpy as np
+import os
+import sys
+
+# Headless Linux: offscreen EGL (stack.md). MuJoCo fixes its GL backend when first imported, so set it first.
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 from jaxtyping import Float
 
 from amc_jax.sim.scene import TCP_OFFSET

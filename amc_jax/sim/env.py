@@ -14,8 +14,15 @@ Observation dict:
 
 from __future__ import annotations
 
-import mujoco
-import numpy as np
+import os
+import sys
+
+# Headless Linux: offscreen EGL (stack.md). MuJoCo fixes its GL backend when first imported, so set it first.
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 
 from amc_jax.sim import scene as sc
 from amc_jax.sim.control import ArmIK

@@ -22,9 +22,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# Headless Linux: offscreen EGL (stack.md). MuJoCo fixes its GL backend when first imported, so set it first.
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
-from amc_jax.sim import vocab
+import numpy as np  # noqa: E402
+
+from amc_jax.sim import vocab  # noqa: E402
 
 QUICKSTART = {"atomic": 24, "task": 6, "atomic_ood": 4, "task_ood": 1}
 
@@ -59,11 +63,18 @@ def run_job(job: Job):
 
     summaries = []
     for attempt in range(job.max_attempts):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ep, summary = record_episode(
             job.family, job.seed(attempt), job.split, image_size=job.image_size, render=job.render
         )
-        summary.update({"index": job.index, "attempt": attempt, "seconds": time.perf_counter() - t0})
+        summary.update(
+            {
+                "index": job.index,
+                "attempt": attempt,
+                "seconds": time.perf_counter() - t0,
+                "cpu_seconds": time.process_time() - c0,  # all threads of the worker (llvmpipe included)
+            }
+        )
         summaries.append(summary)
         if summary["success"] or job.keep_failures:
             return ep, summaries
@@ -103,7 +114,7 @@ def generate(
     if not jobs:
         raise ValueError("no episodes to generate")
     out = Path(out_dir)
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     report = {"episodes": [], "dropped": [], "jobs": len(jobs)}
     extra = json.loads(json.dumps(INFO_EXTRA))
     extra["amc"]["image_size"] = list(jobs[0].image_size)
@@ -146,13 +157,19 @@ def generate(
     finally:
         bar.close()
     wall = time.perf_counter() - t_start
+    parent_cpu = time.process_time() - c_start
     attempts = report.pop("attempts")
+    worker_cpu = sum(a["cpu_seconds"] for a in attempts) if workers > 1 else 0.0
     report.update(
         {
             "frames": frames,
             "wall_seconds": wall,
             "frames_per_second": frames / wall,
             "sim_frames_per_second_per_worker": sum(a["frames"] for a in attempts) / max(sim_seconds, 1e-9),
+            # CPU time is what an idle machine would need: wall on K idle cores ~ cpu_seconds_total / K
+            "cpu_seconds_total": worker_cpu + parent_cpu,
+            "cpu_seconds_parent": parent_cpu,
+            "cpu_ms_per_frame": 1000 * (worker_cpu + parent_cpu) / max(frames, 1),
             "workers": workers,
             "image_mode": image_mode,
             "success_rate": {
@@ -247,7 +264,8 @@ def main(argv=None) -> int:
     print(
         f"wrote {len(report['episodes'])} episodes ({report['frames']} frames) to {args.out} in "
         f"{report['wall_seconds']:.1f} s: {report['frames_per_second']:.1f} frames/s with {args.workers} workers; "
-        f"{len(report['dropped'])} dropped; success rate per attempt {report['success_rate']}"
+        f"{len(report['dropped'])} dropped; success rate per attempt {report['success_rate']}; "
+        f"CPU {report['cpu_seconds_total']:.0f} s ({report['cpu_ms_per_frame']:.1f} ms/frame)"
     )
     for path in report.get("previews", []):
         print(f"preview: {path}")

@@ -14,11 +14,17 @@ State layout (SPEC): [q_L(7), g_L, q_R(7), g_R]; g in [0, 1], 1 = fully open.
 from __future__ import annotations
 
 import dataclasses
+import os
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import mujoco
-import numpy as np
+# Headless Linux: offscreen EGL (stack.md). MuJoCo fixes its GL backend when first imported, so set it first.
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 
 if TYPE_CHECKING:  # pragma: no cover
     from amc_jax.sim.tasks.base import Layout

@@ -12,12 +12,18 @@ from __future__ import annotations
 import abc
 import dataclasses
 import json
+import os
+import sys
 from collections.abc import Iterator
 from typing import TYPE_CHECKING
 from typing import Any
 
-import mujoco
-import numpy as np
+# Headless Linux: offscreen EGL (stack.md). MuJoCo fixes its GL backend when first imported, so set it first.
+if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 
 from amc_jax.sim import vocab
 
