@@ -42,7 +42,8 @@ DRAWER_HALF = (0.07, 0.065)  # floor half extents
 DRAWER_WALL_H = 0.045
 DRAWER_TRAVEL = 0.15
 DRAWER_OPEN = 0.14  # how far the expert pulls
-HANDLE_X = -0.13  # bar centre relative to the drawer centre
+HANDLE_LEN = 0.07  # pull bar length along x, from the drawer front
+HANDLE_X = -0.125  # grasp point on the bar, relative to the drawer centre
 HANDLE_Z = 0.04
 CABINET_HALF = (0.08, 0.08)
 CABINET_TOP_Z = 0.068
@@ -63,10 +64,10 @@ OOD_SOCKET_X_BELOW = 0.48
 
 CONTACT_FORCE = 2.5  # N above the free-motion level = contact
 PRESS_DEPTH = 0.0015  # initial command below the contact height when the search starts
-PRESS_FORCE = 5.0  # N the search keeps pressing with
+PRESS_FORCE = 3.0  # N the search keeps pressing with
 SPIRAL_PITCH = 0.0025  # m between spiral turns (< 2 x the 2 mm a-side clearance)
 SPIRAL_SPEED = 0.0005  # m of arc per control step
-SEARCH_STEPS = 120
+SEARCH_STEPS = 200
 
 
 def _yaw_quat(yaw: float) -> list[float]:
@@ -81,7 +82,7 @@ def _rz(yaw: float) -> np.ndarray:
 class PlugTask(Task):
     family = "plug"
     max_points = 4.0
-    max_steps = 450
+    max_steps = 540
 
     # ------------------------------------------------------------------ layout
     def sample_layout(self, rng: np.random.Generator, split: str) -> Layout:
@@ -168,14 +169,6 @@ class PlugTask(Task):
                 mass=0.05,
                 rgba=grey,
             )
-            dr.add_geom(  # handle posts
-                name=f"drawer_post{k}",
-                type=BOX,
-                size=[(abs(HANDLE_X) - hx) / 2, 0.004, 0.006],
-                pos=[-(abs(HANDLE_X) + hx) / 2, sgn * 0.032, HANDLE_Z],
-                mass=0.01,
-                rgba=[0.2, 0.2, 0.2, 1],
-            )
             dr.add_geom(  # rack blocks the stored plug rests on, the blade hanging between them
                 name=f"drawer_rack{k}",
                 type=BOX,
@@ -184,9 +177,11 @@ class PlugTask(Task):
                 mass=0.01,
                 rgba=[0.3, 0.3, 0.35, 1],
             )
+        # Pull bar sticking out towards the robot: pinched from above across its width (fingers along y), so the
+        # hand's long side runs along y and stays clear of the cabinet's top plate.
         dr.add_geom(
-            name="drawer_handle", type=BOX, size=[0.006, 0.042, 0.006], pos=[HANDLE_X, 0, HANDLE_Z], mass=0.02,
-            rgba=[0.2, 0.2, 0.2, 1], friction=[1.2, 0.01, 0.001],
+            name="drawer_handle", type=BOX, size=[HANDLE_LEN / 2, 0.007, 0.008],
+            pos=[-hx - HANDLE_LEN / 2, 0, HANDLE_Z], mass=0.02, rgba=[0.2, 0.2, 0.2, 1], friction=[1.2, 0.01, 0.001],
         )  # fmt: skip
         # Plug: free body, blade peg below the housing.
         px, py = p["cabinet"][0] + p["plug_in_drawer"][0], p["cabinet"][1] + p["plug_in_drawer"][1]
@@ -240,11 +235,11 @@ class PlugTask(Task):
         m = Motion(env)
         arm = "right"
         s_open, s_pick, s_reorient, s_align, s_insert = vocab.PLUG_SUBTASKS
-        # --- open the drawer: pinch the handle bar (fingers along x) and pull
+        # --- open the drawer: pinch the pull bar across its width (fingers along y) and pull
         hp, _ = env.body_pose("drawer")
         handle = hp + np.array([HANDLE_X, 0.0, HANDLE_Z])
-        R_h = choose_grip(m, arm, handle + [0, 0, 0.08], [1.0, 0.0, 0.0])
-        yield from m.move(s_open, 26, right=(handle + [0, 0, 0.08], R_h), g_right=0.55)
+        R_h = choose_grip(m, arm, handle + [0, 0, 0.08], [0.0, 1.0, 0.0])
+        yield from m.move(s_open, 26, right=(handle + [0, 0, 0.08], R_h), g_right=0.5)
         yield from m.move(s_open, 12, right=(handle, R_h))
         yield from m.hold(s_open, 3)
         yield from m.move(s_open, 8, g_right=0.0)
