@@ -115,3 +115,19 @@ def test_ood_start_poses_never_in_train_split():
     assert all(task.classify_split(lay) == "train" for lay in train)
     assert all(task.classify_split(lay) == "ood" for lay in ood)
     assert all(lay.split == "ood" for lay in ood) and all(lay.split == "train" for lay in train)
+
+
+def test_closed_loop_step_reports_progress_and_done():
+    """The expert's actions fed through the evaluation API in 10-step chunks: progress rises, done at success."""
+    env = SimEnv.make("atomic", 4, render=False)
+    actions = np.stack([a for _, a in env.task.expert(env, env.layout, env.rng_expert)])
+    env.reset()
+    progress, done, seen = 0.0, False, []
+    for k in range(0, len(actions), 10):
+        obs, progress, done = env.step(actions[k : k + 10])
+        seen.append(progress)
+        if done:
+            break
+    assert done and progress >= 0.95 and env.task.success(env, env.layout)
+    assert all(b >= a - 0.02 for a, b in zip(seen, seen[1:]))
+    assert seen[0] < 0.5

@@ -244,6 +244,36 @@ def test_user_dataset_other_cameras_no_wrench_no_subtasks(tmp_path):
         LeRobotDataset(root, image_keys=["observation.images.base"])
 
 
+def test_reader_accepts_variable_length_lists_and_path_only_images(tmp_path):
+    """Hugging Face `datasets` writes Sequence features as list<...> and may keep image cells as paths only."""
+    import pyarrow as pa
+
+    eps = _episodes(n_eps=2, cams=("observation.images.top",), ood_from=5)
+    root = write_dataset(tmp_path / "hf", eps, image_mode="png")
+    path = root / "data/chunk-000/file-000.parquet"
+    table = pq.read_table(path)
+    state = pa.array(
+        [list(map(float, r)) for r in table.column("observation.state").to_pylist()], pa.list_(pa.float32())
+    )
+    cells = table.column("observation.images.top").to_pylist()
+    (root / "images").mkdir()
+    for i, cell in enumerate(cells):
+        (root / f"images/{i}.png").write_bytes(cell["bytes"])
+    imgs = pa.array(
+        [{"bytes": None, "path": f"images/{i}.png"} for i in range(len(cells))],
+        pa.struct([("bytes", pa.binary()), ("path", pa.string())]),
+    )
+    table = table.set_column(table.column_names.index("observation.state"), "observation.state", state)
+    table = table.set_column(table.column_names.index("observation.images.top"), "observation.images.top", imgs)
+    pq.write_table(table, path)
+    ds = LeRobotDataset(root)
+    np.testing.assert_array_equal(
+        ds.column("observation.state"), np.concatenate([e.frames["observation.state"] for e in eps])
+    )
+    allimg = np.concatenate([e.frames["observation.images.top"] for e in eps])
+    np.testing.assert_array_equal(ds.images("observation.images.top", [3, 0]), allimg[[3, 0]])
+
+
 def test_broken_datasets_give_clear_errors(tmp_path):
     with pytest.raises(DatasetFormatError, match="info.json is missing"):
         LeRobotDataset(tmp_path)
