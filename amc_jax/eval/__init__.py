@@ -1,0 +1,1 @@
+"""Evaluation: inference policy (RTC), steering / latent / force / closed-loop protocols."""
