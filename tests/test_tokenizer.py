@@ -1,0 +1,78 @@
+"""pi0.5 prompt format, state discretization (vs a brute-force bin search) and the committed SentencePiece model."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from amc_jax.tokenizer import SIM_MODEL_PATH
+from amc_jax.tokenizer import PaligemmaTokenizer
+from amc_jax.tokenizer import discretize_state
+from amc_jax.tokenizer import format_prompt
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _train_module():
+    spec = importlib.util.spec_from_file_location("train_tokenizer", ROOT / "tools" / "train_tokenizer.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_discretize_matches_brute_force():
+    rs = np.random.RandomState(0)
+    s = np.concatenate([rs.uniform(-1.2, 1.2, 500), [-1.0, 1.0, -1.0 - 1e-9, 0.0, 1.0 - 1e-12]])
+    edges = np.linspace(-1, 1, 257)[:-1]  # left edges of the 256 bins
+    want = np.array([sum(1 for e in edges if v >= e) - 1 for v in s])
+    np.testing.assert_array_equal(discretize_state(s), want)
+    assert discretize_state(np.array([-5.0]))[0] == -1 and discretize_state(np.array([5.0]))[0] == 255
+    with pytest.raises(ValueError, match="non-finite"):
+        discretize_state(np.array([np.nan]))
+
+
+def test_prompt_format():
+    got = format_prompt("  pick_up the\nplug ", np.array([-1.0, 0.0, 0.999]))
+    assert got == "Task: pick up the plug, State: 0 128 255;\nAction: "
+
+
+def test_tokenize_bos_padding_mask_roundtrip():
+    tok = PaligemmaTokenizer(max_len=120)
+    state = np.linspace(-1, 1, 16)
+    ids, mask = tok.tokenize("move the right arm up", state)
+    n = int(mask.sum())
+    assert ids.dtype == np.int32 and ids.shape == (120,) and mask[:n].all() and not mask[n:].any()
+    assert ids[0] == tok.sp.bos_id() == 2 and (ids[n:] == 0).all() and tok.sp.pad_id() == 0
+    assert tok.decode(ids[:n]) == format_prompt("move the right arm up", state)
+    assert tok.sp.unk_id() not in ids[:n].tolist()
+    short = PaligemmaTokenizer(max_len=10)
+    ids, mask = short.tokenize("move the right arm up", state)
+    assert mask.all() and ids.shape == (10,)
+    toks, masks = tok.tokenize_batch(["a", "b"], np.zeros((2, 4)))
+    assert toks.shape == (2, 120) and masks.shape == (2, 120)
+
+
+def test_every_sim_prompt_fits_and_round_trips():
+    from amc_jax.nn import get_variant
+
+    mod = _train_module()
+    tok = PaligemmaTokenizer(max_len=get_variant("tiny").max_token_len)
+    for text in mod.prompt_texts():
+        state = np.full(16, 0.95)  # 3-digit bins: the longest encodings
+        ids = tok.encode_prompt(text, state)
+        assert len(ids) <= tok.max_len, text
+        assert tok.decode(ids) == format_prompt(text, state)
+        assert tok.sp.unk_id() not in ids
+
+
+def test_retraining_reproduces_committed_model():
+    mod = _train_module()
+    assert mod.train(mod.VOCAB_SIZE) == SIM_MODEL_PATH.read_bytes()
+
+
+def test_missing_model_file():
+    with pytest.raises(FileNotFoundError, match="SentencePiece model not found"):
+        PaligemmaTokenizer("/nonexistent/tokenizer.model")
