@@ -37,7 +37,7 @@ from amc_jax.kinematics.builtin import builtin_spec
 from amc_jax.kinematics.spec import RobotSpec
 from amc_jax.kinematics.spec import SpecError
 
-__all__ = ["Robot", "load_model", "fk_bucket"]
+__all__ = ["Robot", "load_model", "fk_bucket", "is_traced"]
 
 _BUCKET_MIN = 64
 _BUCKET_STEP = 4096
@@ -51,6 +51,14 @@ def fk_bucket(n: int, minimum: int = _BUCKET_MIN) -> int:
     if n <= _BUCKET_STEP:
         return 1 << (n - 1).bit_length()
     return -(-n // _BUCKET_STEP) * _BUCKET_STEP
+
+
+def is_traced(x) -> bool:
+    """True while `x` is an abstract value inside a jax transformation (jit, vmap, grad)."""
+    tracer = getattr(jax.core, "Tracer", None)
+    if tracer is None:  # pragma: no cover - newer jax may drop the public alias
+        from jax._src.core import Tracer as tracer
+    return isinstance(x, tracer)
 
 
 def _import_mjx():
@@ -345,7 +353,7 @@ class Robot:
         lead = qpos.shape[:-1]
         flat = qpos.reshape((-1, self.nq))
         n = flat.shape[0]
-        if isinstance(flat, jax.core.Tracer):
+        if is_traced(flat):
             pos, rot = self._fk_rows(flat)
         else:
             nb = fk_bucket(n)

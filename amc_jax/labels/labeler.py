@@ -22,6 +22,7 @@ from jaxtyping import Float
 
 from amc_jax.kinematics import Robot
 from amc_jax.kinematics import fk_bucket
+from amc_jax.kinematics.robot import is_traced
 from amc_jax.labels.gate import HorizonLabels
 from amc_jax.labels.gate import LabelConfig
 from amc_jax.labels.gate import label_poses
@@ -60,7 +61,7 @@ class Labeler:
         lead = x.shape[:-2]
         flat = x.reshape((-1,) + x.shape[-2:])
         n = flat.shape[0]
-        if isinstance(flat, jax.core.Tracer):
+        if is_traced(flat):
             out = self._rows(flat)
         else:
             nb = fk_bucket(n, minimum=_BUCKET_MIN)
