@@ -331,7 +331,7 @@ class FruitTask(Task):
                 # torsional friction: a pinched fruit must not spin about the finger axis; rolling friction: a
                 # sphere or a capsule released in a box must not roll on forever
                 condim=6,
-                friction=[1.0, 0.01, 0.003],
+                friction=[1.0, 0.01, 0.006],
             )
 
     # ------------------------------------------------------------------ scoring
@@ -378,7 +378,7 @@ class FruitTask(Task):
             tcp_p, _ = env.tcp_pose(arm)
             cp, _ = env.body_pose(scoring.fruit_body(name))
             hang = tcp_p[2] - cp[2]  # fruit centre below the TCP after the lift
-            z_rel = sc.TABLE_TOP_Z + BOX_FLOOR_T + g[4] + 0.018 + hang
+            z_rel = sc.TABLE_TOP_Z + BOX_FLOOR_T + g[4] + 0.010 + hang
             R_place = choose_grip(m, arm, np.array([bx, by, z_rel + 0.08]), [1.0, 0.0, 0.0])
             yield from m.move(place, 26, **{arm: (np.array([bx, by, z_rel + 0.08]), R_place)})
             yield from m.move(place, 12, **{arm: (np.array([bx, by, z_rel]), R_place)})

@@ -70,7 +70,7 @@ def wipe_rot() -> np.ndarray:
 class VaseTask(Task):
     family = "vase"
     max_points = 5.0
-    max_steps = 420
+    max_steps = 540
 
     # ------------------------------------------------------------------ layout
     def sample_layout(self, rng: np.random.Generator, split: str) -> Layout:
