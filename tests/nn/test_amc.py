@@ -15,14 +15,26 @@ from amc_jax.nn.amc import query_attention_mask
 
 D = 24
 CFG = AMCConfig.tiny()
+_jit = lambda f: jax.jit(f, compiler_options={"xla_backend_optimization_level": 0})  # noqa: E731
 
 
 @pytest.fixture(scope="module")
 def model_and_params():
     m = AMC(CFG, D, dtype="float32")
     h = jax.random.normal(jax.random.key(0), (3, 4, D))
-    params = m.init(jax.random.key(1), h)
+    params = _jit(lambda k: m.init(k, h))(jax.random.key(1))
     return m, params
+
+
+_COORDS = {}
+
+
+def _coords(m, params, h, d_override=None):
+    """Jitted AMC.coordinates (one compile per call signature for the whole module)."""
+    key = d_override is None
+    if key not in _COORDS:
+        _COORDS[key] = _jit(lambda p, h, d: m.apply(p, h, d, method=AMC.coordinates))
+    return _COORDS[key](params, h, d_override)
 
 
 def _brute_mask(prefix_mask, mode):
@@ -80,7 +92,7 @@ def _np_spherical_update(b, r, theta_max):
 def test_coordinates_match_float64_reference(model_and_params):
     m, params = model_and_params
     h = jax.random.normal(jax.random.key(5), (3, 4, D))
-    co = m.apply(params, h, method=AMC.coordinates)
+    co = _coords(m, params, h)
     p = _np_params(params)
     hn = np.asarray(h, np.float64)
     for b in range(3):
@@ -104,7 +116,7 @@ def test_coordinates_geometry(model_and_params):
     m, params = model_and_params
     # Large hidden states saturate tanh: |r| reaches 0.5 * sqrt(4) = 1 rad > pi/4, so the cap must bind.
     h = 50.0 * jax.random.normal(jax.random.key(7), (16, 4, D))
-    co = m.apply(params, h, method=AMC.coordinates)
+    co = _coords(m, params, h)
     np.testing.assert_allclose(np.linalg.norm(co.d, axis=-1), 1.0, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(co.z_M, axis=-1), 1.0, atol=1e-5)
     assert np.all(np.abs(co.c) <= 1.0)
@@ -121,7 +133,7 @@ def test_d_override_is_used_and_normalized(model_and_params):
     h = jax.random.normal(jax.random.key(2), (2, 4, D))
     cb = m.apply(params, method=AMC.codebook)
     target = 3.0 * jnp.stack([cb[0, 4], cb[1, 12]])[None].repeat(2, 0)  # +z right, hold left, unnormalized
-    co = m.apply(params, h, target, method=AMC.coordinates)
+    co = _coords(m, params, h, target)
     np.testing.assert_allclose(co.d, target / 3.0, atol=1e-6)
     with pytest.raises(ValueError, match="d_override"):
         m.apply(params, h, target[:, :1], method=AMC.coordinates)
@@ -142,14 +154,14 @@ def test_codebook_normalized_and_named(model_and_params):
 def test_arm_isolation_in_heads(model_and_params):
     m, params = model_and_params
     h = jax.random.normal(jax.random.key(3), (2, 4, D))
-    base = m.apply(params, h, method=AMC.coordinates)
+    base = _coords(m, params, h)
     # perturb the left arm everywhere: its hidden states (Q3, Q4) and every left-arm (index 1) head parameter
     h2 = h.at[:, 2:].add(5.0)
     p2 = jax.tree.map(lambda x: x, params)
     for name in ("dir_fc1", "dir_fc2", "detail"):
         p2["params"][name] = {k: v.at[1].add(1.0) for k, v in params["params"][name].items()}
     p2["params"]["tangent_seeds"] = params["params"]["tangent_seeds"].at[1].add(1.0)
-    pert = m.apply(p2, h2, method=AMC.coordinates)
+    pert = _coords(m, p2, h2)
     for f in ("d", "c", "basis", "r", "z_M"):
         np.testing.assert_array_equal(getattr(pert, f)[:, 0], getattr(base, f)[:, 0])
         assert not np.allclose(getattr(pert, f)[:, 1], getattr(base, f)[:, 1])

@@ -142,6 +142,29 @@ def test_arm_isolation_through_the_llm(setup):
     assert not np.allclose(pr.d[:, 0], base.d[:, 0])
 
 
+def test_vision_free_and_image_masked_modes_agree(setup):
+    """images="mask" keeps the slots but masks them; padding does not advance RoPE positions, so the valid tokens
+    see exactly what images="drop" gives them (up to reduction order), while "full" differs."""
+    model, params, _, obs = setup
+
+    @_jit
+    def run(p):
+        z = {}
+        for mode in ("full", "drop", "mask"):
+            pre = model.apply({"params": p}, obs, images=mode, method=AMCPolicy.encode)
+            z[mode] = (pre, model.apply({"params": p}, pre, method=AMCPolicy.coordinates).z_M)
+        return z
+
+    z = run(params)
+    n_img = model.config.num_cameras * model.config.tokens_per_image
+    assert z["mask"][0].prefix_mask.shape[1] == z["drop"][0].prefix_mask.shape[1] + n_img
+    assert not bool(z["mask"][0].prefix_mask[:, :n_img].any())
+    np.testing.assert_allclose(z["mask"][0].query_hidden, z["drop"][0].query_hidden, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(z["mask"][1], z["drop"][1], atol=1e-5)
+    assert not np.allclose(z["full"][1], z["drop"][1], atol=1e-4)
+
+
+@pytest.mark.slow
 def test_identity_with_plain_pi05_at_init(setup):
     model, params, base, obs = setup
     noise = jax.random.normal(jax.random.key(3), (B, model.config.action_horizon, model.config.action_dim))
@@ -163,6 +186,7 @@ def test_identity_with_plain_pi05_at_init(setup):
     np.testing.assert_array_equal(a, af)  # z_F = 0 at init: z_exec = z_M
 
 
+@pytest.mark.slow
 def test_velocity_conditioning_and_update_mask(setup):
     model, params, _, obs = setup
     p = _loud_xattn(params)
@@ -188,6 +212,7 @@ def test_velocity_conditioning_and_update_mask(setup):
     assert not np.allclose(vp, vz, atol=1e-5) and not np.allclose(vp, v0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_rtc_sampling_matches_manual_euler(setup):
     model, params, _, obs = setup
     p = _loud_xattn(params)
