@@ -136,6 +136,10 @@ class AMCPolicy(Pi05):
         """Heads on Q1..Q4 -> Coords; `d_override` replaces d (final stabilization's teacher, interventions)."""
         return self.amc.coordinates(prefix.query_hidden, d_override)
 
+    def codebook(self) -> Float[Array, "2 M Z"]:
+        """The two arms' codebooks on the unit sphere, rows in `amc_jax.atoms.ATOM_NAMES` order."""
+        return self.amc.codebook()
+
     # ------------------------------------------------------------------ force route
     def force_correct(
         self,

@@ -264,3 +264,36 @@ def test_sampling_argument_checks(setup):
             ),  # fmt: skip
             params,
         )
+
+
+@pytest.mark.slow
+def test_gradients_reach_the_intended_modules(setup):
+    """The training path encode -> coordinates -> force_correct -> velocity is differentiable end to end."""
+    model, params, _, obs = setup
+    p = _loud_xattn(params)
+    p = {**p, "force": {**p["force"], "adapter": {**p["force"]["adapter"], "w_o": {
+        "kernel": 0.1 * jax.random.normal(jax.random.key(8), p["force"]["adapter"]["w_o"]["kernel"].shape),
+        "bias": p["force"]["adapter"]["w_o"]["bias"]}}}}  # fmt: skip
+    c = model.config
+    x_t = jax.random.normal(jax.random.key(9), (B, c.action_horizon, c.action_dim))
+    f = ForceInputs.zeros(model.force_config, B, 20)
+    f = ForceInputs(f.wrench_slow + 0.5, f.wrench_fast + 0.5, f.fast_valid)
+
+    def loss(p):
+        ap = lambda *a, **kw: model.apply({"params": p}, *a, **kw)  # noqa: E731
+        pre = ap(obs, method=AMCPolicy.encode)
+        z_m = ap(pre, method=AMCPolicy.coordinates).z_M
+        _, z = ap(z_m, f.wrench_slow, f.wrench_fast, f.fast_valid, jnp.full((B,), 20), method=AMCPolicy.force_correct)
+        v = ap(pre, x_t, jnp.full((B,), 0.5), z, method=AMCPolicy.velocity)
+        return jnp.mean(v**2)
+
+    g = _jit(jax.grad(loss))(p)
+    norm = lambda t: float(sum(jnp.sum(x**2) for x in jax.tree.leaves(t)))  # noqa: E731
+    llm = g["PaliGemma"]["llm"]["layers"]
+    for name, sub in [("dir heads", g["amc"]["dir_fc1"]), ("queries", g["amc"]["queries"]),
+                      ("arm mlp", g["amc"]["arm_mlp_fc1"]), ("xattn", llm["amc_xattn"]),
+                      ("adapter", g["force"]["adapter"]), ("encoder", g["force"]["encoder"]),
+                      ("expert", llm["mlp_1"]), ("vlm", llm["mlp"])]:  # fmt: skip
+        assert norm(sub) > 0, name
+    assert norm(g["force"]["predictor"]) == 0.0  # B1 predictor is off this path
+    assert norm(g["amc"]["codebook"]) == 0.0  # the codebook only enters the losses
