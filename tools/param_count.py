@@ -1,6 +1,7 @@
 """Parameter counts of a model variant from `jax.eval_shape` (nothing allocated), per top-level group.
 
     python tools/param_count.py --variant paper [--amc-xattn] [--json out.json]
+    python tools/param_count.py --variant paper --policy    # AMCPolicy budget per group, route and stage
 
 `count_params(shapes_tree, groups)` is reusable: groups map a name to a regex over "/"-joined parameter paths
 (`re.search`); a leaf counts in every group it matches, and an "other" row collects unmatched leaves.
@@ -71,7 +72,13 @@ def main(argv=None) -> None:
     ap.add_argument("--variant", default="paper", choices=["paper", "small", "tiny"])
     ap.add_argument("--amc-xattn", action="store_true", help="build the model with the AMC cross-attention residual")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--policy", action="store_true", help="the full AMCPolicy: also per group / route / stage budget")
     args = ap.parse_args(argv)
+    if args.policy:  # amc_jax.nn.budget: groups and stages of amc_jax.training.stages, paper targets alongside
+        from amc_jax.nn.budget import policy_budget
+
+        print(policy_budget(args.variant).table())
+        return
 
     from amc_jax.nn import Pi05
     from amc_jax.nn import get_variant
