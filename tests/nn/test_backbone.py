@@ -237,8 +237,7 @@ def test_per_token_time_equal_times_matches_per_example(setup):
     xs = jax.random.normal(jax.random.key(0), (B, 5, 8))
     c = jax.random.normal(jax.random.key(1), (B, 8))
     norm = RMSNorm()
-    pv = norm.init(jax.random.key(2), xs, c)
-    pv = jax.tree.map(lambda a: a + jax.random.normal(jax.random.key(3), a.shape), pv)
+    pv = randomize(norm.init(jax.random.key(2, impl="rbg"), xs, c), seed=3, scale=1.0)
     y1, g1 = norm.apply(pv, xs, c)
     y2, g2 = norm.apply(pv, xs, jnp.broadcast_to(c[:, None], (B, 5, 8)))
     np.testing.assert_allclose(np.asarray(y1), np.asarray(y2), atol=1e-6)
@@ -288,7 +287,7 @@ def test_amc_xattn_update_mask_per_token():
     xs = jax.random.normal(jax.random.key(0), (2, 6, 24))
     zc = jax.random.normal(jax.random.key(1), (2, 2, 12))
     um = jnp.array([[1, 0, 1, 0, 1, 1], [0, 0, 0, 1, 1, 0]], jnp.float32)
-    pv = mod.init(jax.random.key(2), xs, zc, um)
+    pv = mod.init(jax.random.key(2, impl="rbg"), xs, zc, um)
     assert float(jnp.abs(pv["params"]["out"]["kernel"]).max()) == 0.0
     pv = randomize(pv, seed=4, scale=0.3)
     y = np.asarray(mod.apply(pv, xs, zc, um))
