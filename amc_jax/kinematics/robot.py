@@ -188,25 +188,14 @@ class Robot:
                     f"the model has bodies: {_listing(bodies)}"
                 )
             tcp = bodies.index(arm.tcp_body)
-            ancestors = set()
-            b = tcp
-            while b > 0:
-                ancestors.add(b)
-                b = m.body_parentid[b]
-            for j in arm.joints:
-                jb = m.jnt_bodyid[joints.index(j)]
-                if jb not in ancestors:
+            self._check_chain(arm, tcp, joints, bodies)
+            if arm.gripper_actuator is not None:
+                actuators = _names(m, mujoco.mjtObj.mjOBJ_ACTUATOR, m.nu)
+                if arm.gripper_actuator not in actuators:
                     raise SpecError(
-                        f"joint {j!r} of arm {arm.name!r} does not move its TCP body {arm.tcp_body!r} "
-                        f"(it sits on body {bodies[jb]!r}, not on the chain to the TCP)"
+                        f"unknown gripper actuator {arm.gripper_actuator!r} for arm {arm.name!r}; the model has "
+                        f"actuators: {_listing(actuators)}"
                     )
-            if self._base_id in ancestors:
-                # base upstream of the TCP is the normal case; base *below* an arm joint is not.
-                b = self._base_id
-                while b > 0:
-                    if any(m.jnt_bodyid[joints.index(j)] == b for j in arm.joints):
-                        raise SpecError(f"base body {spec.base_body!r} is moved by arm {arm.name!r}'s joint")
-                    b = m.body_parentid[b]
             self._tcp_ids.append(tcp)
             self._arm_qadr[arm.name] = np.array([m.jnt_qposadr[joints.index(j)] for j in arm.joints])
             if arm.has_gripper:
@@ -224,6 +213,45 @@ class Robot:
                     )
         self._tcp_ids = np.array(self._tcp_ids)
         self._offsets = np.array([a.tcp_offset for a in spec.arms], dtype=np.float64)
+
+    def _check_chain(self, arm, tcp: int, joints: list[str], bodies: list[str]) -> None:
+        """The arm's joints must be exactly the joints between the base body and the TCP body."""
+        m = self.model
+
+        def up(b):
+            path = [b]
+            while b > 0:
+                b = int(m.body_parentid[b])
+                path.append(b)
+            return path  # b, parent, ..., world
+
+        up_tcp, up_base = up(tcp), up(self._base_id)
+        lca = next(b for b in up_tcp if b in set(up_base))
+        tcp_path = set(up_tcp[: up_tcp.index(lca)])
+        base_path = set(up_base[: up_base.index(lca)])
+        chain = [joints[j] for j in range(m.njnt) if int(m.jnt_bodyid[j]) in tcp_path]
+        for j in arm.joints:
+            jb = int(m.jnt_bodyid[joints.index(j)])
+            if jb not in tcp_path:
+                raise SpecError(
+                    f"joint {j!r} of arm {arm.name!r} does not move its TCP body {arm.tcp_body!r} relative to the base "
+                    f"{self.spec.base_body!r} (it sits on body {bodies[jb]!r}); the chain from base to TCP has "
+                    f"joints: {chain}"
+                )
+        between = [joints[j] for j in range(m.njnt) if int(m.jnt_bodyid[j]) in base_path]
+        if between:
+            raise SpecError(
+                f"base body {self.spec.base_body!r} moves relative to arm {arm.name!r}'s chain through joints {between}"
+            )
+        unlisted = [j for j in chain if j not in arm.joints]
+        if unlisted:
+            raise SpecError(
+                f"arm {arm.name!r} lists {arm.dof} joints, but its chain from {self.spec.base_body!r} to "
+                f"{arm.tcp_body!r} has {len(chain)}: {chain}; missing from the spec: {unlisted}"
+            )
+        order = [chain.index(j) for j in arm.joints]
+        if order != sorted(order):
+            raise SpecError(f"arm {arm.name!r}: list joints proximal to distal, i.e. {chain}; got {list(arm.joints)}")
 
     # ---- layout helpers ------------------------------------------------------------------------------------
     @property

@@ -96,6 +96,27 @@ def test_holds_pose_gripper_tracks_and_ft_reads_hand_weight(model):
     assert hand_weight > 5.0
 
 
+def test_position_actuators_track_steps_under_gravity(model):
+    # steps of up to 0.6 rad on every joint, fingers opening or closing: settle within 1.5 s, no chatter at the
+    # force limits (which over-damped wrist actuators showed)
+    m = model
+    rng = np.random.default_rng(0)
+    lo, hi = m.jnt_range[:7].T
+    for trial in range(3):
+        d = mujoco.MjData(m)
+        _set_arms(m, d, READY, g=float(trial % 2))
+        target = np.clip(READY + rng.uniform(-0.6, 0.6, 7), lo + 0.05, hi - 0.05)
+        for arm in ("right", "left"):
+            for i in range(7):
+                d.actuator(f"{arm}_act{i + 1}").ctrl = target[i]
+        for _ in range(750):
+            mujoco.mj_step(m, d)
+        for arm in ("right", "left"):
+            q = np.array([d.joint(f"{arm}_joint{i}").qpos[0] for i in range(1, 8)])
+            assert np.abs(q - target).max() < 1e-3, (arm, q - target)
+        assert np.abs(d.qvel).max() < 1e-3
+
+
 def test_mjx_put_model_accepts_full_model(model):
     # the full model (with its collision geoms), not just the collision-free FK copy Robot uses
     with contextlib.redirect_stdout(io.StringIO()):

@@ -52,6 +52,27 @@ def test_joint_off_the_tcp_chain(model):
         Robot(model, spec)
 
 
+def test_chain_joints_missing_from_spec_or_out_of_order(model):
+    # a 6-joint spec on the 7-joint chain: the error lists the chain the model has
+    with pytest.raises(SpecError) as e:
+        Robot(model, RobotSpec(arms=(_arm(n=6),)))
+    msg = str(e.value)
+    assert "arm 'right' lists 6 joints, but its chain from 'base' to 'right_link7' has 7" in msg
+    assert "missing from the spec: ['right_joint7']" in msg
+    shuffled = ArmSpec("right", joints=tuple(f"right_joint{i}" for i in (2, 1, 3, 4, 5, 6, 7)), tcp_body="right_link7")
+    with pytest.raises(SpecError, match="proximal to distal"):
+        Robot(model, RobotSpec(arms=(shuffled,)))
+    # a TCP body further up the chain is fine with the joints above it
+    Robot(model, RobotSpec(arms=(_arm(n=5, tcp_body="right_link5"),)))
+
+
+def test_unknown_gripper_joint_and_actuator(model):
+    with pytest.raises(SpecError, match="unknown gripper joint 'right_finger' for arm 'right'"):
+        Robot(model, RobotSpec(arms=(_arm(gripper_joints=("right_finger",)),)))
+    with pytest.raises(SpecError, match="unknown gripper actuator 'right_grip' .* right_gripper"):
+        Robot(model, RobotSpec(arms=(_arm(gripper_actuator="right_grip"),)))
+
+
 def test_bad_arm_names_and_duplicates():
     with pytest.raises(SpecError, match="must be one of"):
         ArmSpec("middle", joints=("a",), tcp_body="b")

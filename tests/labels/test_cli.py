@@ -9,6 +9,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from amc_jax.atoms import ARMS
 from amc_jax.atoms import ATOM_INDEX
 from amc_jax.atoms import HOLD
 from amc_jax.kinematics import Robot
@@ -167,14 +168,16 @@ def test_clear_errors(tmp_path, dataset, capsys):
     assert main(["--dataset", str(dataset), "--state-key", "observation.joints", "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "no feature 'observation.joints'" in err and "observation.state" in err
-    # a 6-DoF single-arm spec against 16-D states
-    spec = {
-        "arms": [{"name": "right", "joints": [f"right_joint{i}" for i in range(1, 7)], "tcp_body": "right_link7"}],
-        "model": str(builtin_robot_xml()),
-    }
-    (tmp_path / "six.json").write_text(json.dumps(spec))
-    assert main(["--dataset", str(dataset), "--robot", str(tmp_path / "six.json"), "--no-progress"]) == 2
+    # the built-in arms without grippers: state [q_L, q_R] = 14 against 16-D states
+    arms = [{"name": a, "joints": [f"{a}_joint{i}" for i in range(1, 8)], "tcp_body": f"{a}_link7"} for a in ARMS]
+    (tmp_path / "nogrip.json").write_text(json.dumps({"arms": arms, "model": str(builtin_robot_xml())}))
+    assert main(["--dataset", str(dataset), "--robot", str(tmp_path / "nogrip.json"), "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert "state dim 16 of the dataset does not match the robot spec: 6" in err
+    assert "state dim 16 of the dataset does not match the robot spec: 14" in err
+    # a spec that does not fit the model: the message names the model's chain
+    arms[0]["joints"] = arms[0]["joints"][:6]
+    (tmp_path / "six.json").write_text(json.dumps({"arms": arms, "model": str(builtin_robot_xml())}))
+    assert main(["--dataset", str(dataset), "--robot", str(tmp_path / "six.json"), "--no-progress"]) == 2
+    assert "missing from the spec: ['right_joint7']" in capsys.readouterr().err
     assert main(["--dataset", str(dataset), "--set", "n_blocks=7", "--no-progress"]) == 2
     assert "multiple of n_blocks" in capsys.readouterr().err

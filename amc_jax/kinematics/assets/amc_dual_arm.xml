@@ -154,21 +154,21 @@
     <joint name="left_finger_coupling" joint1="left_finger_joint1" joint2="left_finger_joint2" polycoef="0 1 0 0 0" solref="0.005 1"/>
   </equality>
   <actuator>
-    <position name="right_act1" joint="right_joint1" kp="4500" kv="450" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
-    <position name="right_act2" joint="right_joint2" kp="4500" kv="450" ctrlrange="-1.7628 1.7628" forcerange="-87 87"/>
-    <position name="right_act3" joint="right_joint3" kp="3500" kv="350" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
-    <position name="right_act4" joint="right_joint4" kp="3500" kv="350" ctrlrange="-3.0718 -0.0698" forcerange="-87 87"/>
-    <position name="right_act5" joint="right_joint5" kp="2000" kv="200" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
-    <position name="right_act6" joint="right_joint6" kp="2000" kv="200" ctrlrange="-0.0175 3.7525" forcerange="-12 12"/>
-    <position name="right_act7" joint="right_joint7" kp="2000" kv="200" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
+    <position name="right_act1" joint="right_joint1" kp="4500" kv="150" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
+    <position name="right_act2" joint="right_joint2" kp="4500" kv="200" ctrlrange="-1.7628 1.7628" forcerange="-87 87"/>
+    <position name="right_act3" joint="right_joint3" kp="3500" kv="100" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
+    <position name="right_act4" joint="right_joint4" kp="3500" kv="100" ctrlrange="-3.0718 -0.0698" forcerange="-87 87"/>
+    <position name="right_act5" joint="right_joint5" kp="2000" kv="30" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
+    <position name="right_act6" joint="right_joint6" kp="2000" kv="30" ctrlrange="-0.0175 3.7525" forcerange="-12 12"/>
+    <position name="right_act7" joint="right_joint7" kp="2000" kv="25" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
     <position name="right_gripper" tendon="right_gripper_tendon" kp="10" ctrlrange="0 1" forcerange="-3 3"/>
-    <position name="left_act1" joint="left_joint1" kp="4500" kv="450" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
-    <position name="left_act2" joint="left_joint2" kp="4500" kv="450" ctrlrange="-1.7628 1.7628" forcerange="-87 87"/>
-    <position name="left_act3" joint="left_joint3" kp="3500" kv="350" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
-    <position name="left_act4" joint="left_joint4" kp="3500" kv="350" ctrlrange="-3.0718 -0.0698" forcerange="-87 87"/>
-    <position name="left_act5" joint="left_joint5" kp="2000" kv="200" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
-    <position name="left_act6" joint="left_joint6" kp="2000" kv="200" ctrlrange="-0.0175 3.7525" forcerange="-12 12"/>
-    <position name="left_act7" joint="left_joint7" kp="2000" kv="200" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
+    <position name="left_act1" joint="left_joint1" kp="4500" kv="150" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
+    <position name="left_act2" joint="left_joint2" kp="4500" kv="200" ctrlrange="-1.7628 1.7628" forcerange="-87 87"/>
+    <position name="left_act3" joint="left_joint3" kp="3500" kv="100" ctrlrange="-2.8973 2.8973" forcerange="-87 87"/>
+    <position name="left_act4" joint="left_joint4" kp="3500" kv="100" ctrlrange="-3.0718 -0.0698" forcerange="-87 87"/>
+    <position name="left_act5" joint="left_joint5" kp="2000" kv="30" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
+    <position name="left_act6" joint="left_joint6" kp="2000" kv="30" ctrlrange="-0.0175 3.7525" forcerange="-12 12"/>
+    <position name="left_act7" joint="left_joint7" kp="2000" kv="25" ctrlrange="-2.8973 2.8973" forcerange="-12 12"/>
     <position name="left_gripper" tendon="left_gripper_tendon" kp="10" ctrlrange="0 1" forcerange="-3 3"/>
   </actuator>
   <sensor>

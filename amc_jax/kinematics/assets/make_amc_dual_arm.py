@@ -47,7 +47,10 @@ PANDA_LIMITS = (
 # Link masses after the Panda's published inertial estimates (kg).
 PANDA_MASS = (4.97, 0.646, 3.229, 3.588, 1.226, 1.667, 0.736)
 KP = (4500, 4500, 3500, 3500, 2000, 2000, 2000)
-KV = (450, 450, 350, 350, 200, 200, 200)
+# About critical damping for the joint-space inertia near the ready pose (max over nearby poses:
+# 2 sqrt(kp M_ii) = 175 215 133 112 33 33 29). More damping would be explicit when the force limit clamps
+# the actuator (dt kv / M_ii > 2 on the wrist joints) and the joint chatters at the limit.
+KV = (150, 200, 100, 100, 30, 30, 25)
 FORCE = (87, 87, 87, 87, 12, 12, 12)
 
 MOUNT_X, MOUNT_Y, MOUNT_Z = 0.12, 0.25, 0.78
