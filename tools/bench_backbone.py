@@ -10,6 +10,8 @@ vision + prefix (KV cache fill) and the denoise loop. Train: median step time pe
 FLOPs per sample counted analytically (6N-style: forward + 2x backward, attention included, remat excluded) and by
 XLA's cost_analysis of the compiled step (hardware FLOPs, remat included) when available; MFU = model FLOP/s / peak.
 A batch that runs out of memory ends the search (--train-batches auto doubles from --start-batch).
+XLA's cost_analysis counts a loop body once (scanned layers, the Euler while loop), so its FLOPs are only
+comparable to the analytic count with --no-scan (train); the inference figure is per loop body regardless.
 
 Runs on a bare GPU machine: imports only jax, flax, optax, numpy (no mujoco, grain, sentencepiece); a stand-in for
 jaxtyping is installed when it is missing. Parameters are random (timing does not depend on their values).
@@ -316,6 +318,7 @@ def main(argv=None) -> None:
         "prefix_tokens": analytic_flops(cfg)["prefix_tokens"],
         "action_horizon": cfg.action_horizon,
         "peak_flops": peak,
+        "xla_flops_count_loop_bodies_once": cfg.scan,
     }
     results = []
     if args.mode in ("infer", "both"):

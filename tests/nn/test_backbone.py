@@ -401,3 +401,15 @@ def test_compute_loss_matches_manual_flow_loss(setup):
     assert all(bool(jnp.isfinite(g).all()) for g in gflat.values())
     assert float(jnp.abs(gflat["PaliGemma/img/embedding/kernel"]).max()) > 0
     assert float(jnp.abs(gflat["PaliGemma/llm/embedder/input_embedding"]).max()) > 0
+
+
+@pytest.mark.slow
+def test_execution_options_do_not_change_outputs(setup):
+    """Unrolled layers and remat policies are exact; bfloat16 compute stays close to float32."""
+    cfg, model, params, obs, x, _ = setup
+    t = jnp.array([0.3, 0.7])
+    v = np.asarray(forward_fn(model)(params, obs, x, t))
+    v_unrolled = forward_fn(Pi05(cfg.replace(scan=False, remat_policy="dots_saveable")))(params, obs, x, t)
+    np.testing.assert_allclose(np.asarray(v_unrolled), v, atol=1e-6)
+    v_bf16 = np.asarray(forward_fn(Pi05(cfg.replace(dtype="bfloat16")))(params, obs, x, t), np.float32)
+    assert np.abs(v_bf16 - v).max() < 0.05 * np.abs(v).max()
