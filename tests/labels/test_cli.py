@@ -8,6 +8,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from _labels_reference import ref_label
 
 from amc_jax.atoms import ARMS
 from amc_jax.atoms import ATOM_INDEX
@@ -181,3 +182,61 @@ def test_clear_errors(tmp_path, dataset, capsys):
     assert "missing from the spec: ['right_joint7']" in capsys.readouterr().err
     assert main(["--dataset", str(dataset), "--set", "n_blocks=7", "--no-progress"]) == 2
     assert "multiple of n_blocks" in capsys.readouterr().err
+
+
+THREE_DOF_XML = """
+<mujoco model="three">
+  <worldbody>
+    <body name="base" pos="0.1 0.2 0.3" euler="0 0 0.5">
+      <geom type="box" size="0.05 0.05 0.05"/>
+      <body name="l1" pos="0 0 0.1">
+        <joint name="a1" axis="0 0 1" range="-3 3"/>
+        <geom type="capsule" fromto="0 0 0 0 0 0.2" size="0.03"/>
+        <body name="l2" pos="0 0 0.2">
+          <joint name="a2" axis="0 1 0" range="-3 3"/>
+          <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03"/>
+          <body name="l3" pos="0.3 0 0">
+            <joint name="a3" axis="0 1 0" range="-3 3"/>
+            <geom type="capsule" fromto="0 0 0 0.2 0 0" size="0.03"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_single_arm_robot_fills_its_slot_only(tmp_path):
+    from amc_jax.sim.lerobot import EpisodeData
+    from amc_jax.sim.lerobot import write_dataset
+
+    (tmp_path / "three.xml").write_text(THREE_DOF_XML)
+    spec = {
+        "arms": [{"name": "left", "joints": ["a1", "a2", "a3"], "tcp_body": "l3", "tcp_offset": [0.2, 0, 0]}],
+        "model": "three.xml",
+    }
+    (tmp_path / "three.json").write_text(json.dumps(spec))
+    n = 30
+    s = np.zeros((n, 3), np.float32)
+    s[:, 0] = 0.4 * np.arange(n) / 30.0  # yaw about the base z: the TCP turns +rz and sweeps sideways
+    root = tmp_path / "ds3"
+    write_dataset(root, [EpisodeData(frames={"observation.state": s}, task="yaw")], fps=30)
+    assert (
+        main(["--dataset", str(root), "--robot", str(tmp_path / "three.json"), "--batch", "16", "--no-progress"]) == 0
+    )
+    z = load_sidecar(root)
+    assert np.all(z["label_kind"][:, 0] == 0) and np.all(z["label_horizon"][:, 0] == 0)
+    assert np.all(z["label_atoms"][:, 0] == -1) and np.all(z["label_weights"][:, 0] == 0)
+    np.testing.assert_array_equal(z["label_horizon"][:, 1], np.minimum(50, n - 1 - np.arange(n)))
+    # reference: MuJoCo C FK of the padded horizons + the float64 numpy gate
+    robot = Robot.from_spec_arg(str(tmp_path / "three.json"))
+    idx = np.minimum(np.arange(n)[:, None] + np.arange(51)[None], n - 1)
+    pos, rot = robot.fk_numpy(np.asarray(robot.qpos_from_state(s[idx]), np.float64))
+    for t in range(n):
+        ref = ref_label(pos[t, :, 0], rot[t, :, 0], LabelConfig())
+        np.testing.assert_allclose(z["displacement"][t, 1], ref["displacement"], atol=5e-5)
+        if min(ref["margin_p"], ref["margin_s"]) > 1e-3:
+            assert z["label_kind"][t, 1] == ref["kind"]
+    assert z["displacement"][0, 1, 5] == pytest.approx(0.4 * 29 / 30, abs=1e-4)  # yaw about base z
+    assert load_sidecar_meta(root)["counts"].keys() == {"left"}
