@@ -413,3 +413,24 @@ def test_execution_options_do_not_change_outputs(setup):
     np.testing.assert_allclose(np.asarray(v_unrolled), v, atol=1e-6)
     v_bf16 = np.asarray(forward_fn(Pi05(cfg.replace(dtype="bfloat16")))(params, obs, x, t), np.float32)
     assert np.abs(v_bf16 - v).max() < 0.05 * np.abs(v).max()
+
+
+def test_observation_from_batch():
+    cfg = tiny_config()
+    s = cfg.image_size
+    img = np.zeros((B, s, s, 3), np.uint8)
+    img[0, 0, 0] = [0, 128, 255]
+    batch = {
+        "image": {k: img for k in cfg.camera_names},
+        "image_mask": {k: np.ones(B, bool) for k in cfg.camera_names},
+        "state": np.zeros((B, 32), np.float32),
+        "tokenized_prompt": np.zeros((B, S_TXT), np.int64),
+        "tokenized_prompt_mask": np.ones((B, S_TXT), bool),
+    }
+    obs = Observation.from_batch(batch)
+    px = np.asarray(obs.images["base_0_rgb"][0, 0, 0])
+    np.testing.assert_allclose(px, [-1.0, 128 / 127.5 - 1, 1.0], atol=1e-6)
+    assert obs.tokenized_prompt.dtype == jnp.int32 and obs.image_masks["base_0_rgb"].dtype == jnp.bool_
+    del batch["state"]
+    with pytest.raises(KeyError, match="state"):
+        Observation.from_batch(batch)
