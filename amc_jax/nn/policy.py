@@ -16,6 +16,7 @@ Methods and shapes (used by training, evaluation and the torch port; keep the na
   force_predict(slow)                     -> (B, 2, steps, 6) future wrench increments (B1, training only)
   velocity(prefix, x_t, time, z, upd)     -> v (B, H, A) [, final action-expert hidden (B, H, D_1)]
   sample_actions(rng, obs, ...)           -> actions (B, H, A) [, z used (B, 2, Z)]
+  denoise(prefix, z, noise, ...)          -> actions (B, H, A): the Euler / RTC loop on a cached prefix
 
 Axis legend: B batch, S prefix tokens, H action horizon, A action dim (32), D_0 / D_1 expert widths, Z latent
 width, L layers, Kh kv heads, Hd head dim, W 120 Hz samples, C force channels.
@@ -224,9 +225,35 @@ class AMCPolicy(Pi05):
         if force is not None:
             f_off = jnp.zeros((b,), jnp.int32) if offset is None else offset
             _, z = self.force_correct(z, force.wrench_slow, force.wrench_fast, force.fast_valid, f_off)
+        x = self.denoise(prefix, z, noise, num_steps=num_steps, rtc_prefix=rtc_prefix, rtc_offset=offset)
+        return (x, z) if return_latent else x
+
+    def denoise(
+        self,
+        prefix: Prefix,
+        z: Float[Array, "B 2 Z"] | None,
+        noise: Float[Array, "B H A"],
+        *,
+        num_steps: int = 10,
+        rtc_prefix: Float[Array, "B H A"] | None = None,
+        rtc_offset: Int[Array, " B"] | None = None,
+    ) -> Float[Array, "B H A"]:
+        """The Euler loop of `sample_actions` on a given prefix and latent (z None: plain pi0.5 expert).
+
+        RTC serving calls it once per offset i in {0, 10, 20, 30, 40} with the same prefix (the VLM runs once per
+        horizon), the same noise, z = z_exec recomputed from the fixed z_M, and the executed actions as rtc_prefix.
+        """
+        b, h, a = noise.shape
+        if (b, h, a) != (prefix.prefix_mask.shape[0], self.config.action_horizon, self.config.action_dim):
+            raise ValueError(f"noise {noise.shape} does not match (B, H, A) of the prefix and model")
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
         if rtc_prefix is not None:
+            if rtc_offset is None:
+                raise ValueError("denoise: rtc_prefix needs rtc_offset")
             if rtc_prefix.shape != (b, h, a):
                 raise ValueError(f"rtc_prefix must be {(b, h, a)}, got {rtc_prefix.shape}")
+            offset = jnp.broadcast_to(jnp.asarray(rtc_offset, jnp.int32), (b,))
             clamp = jnp.arange(h)[None, :] < offset[:, None]  # (B, H)
             rtc_prefix = jnp.asarray(rtc_prefix, jnp.float32)
         else:
@@ -239,7 +266,7 @@ class AMCPolicy(Pi05):
             i, x = carry
             x = jnp.where(clamp[..., None], rtc_prefix, x)
             t = jnp.where(clamp, 0.0, 1.0 - i.astype(jnp.float32) * dt)
-            v = mdl.velocity(prefix, x, t, z, upd)
+            v = mdl.velocity(prefix, x, t, z, None if z is None else upd)
             return i + 1, x - dt * v
 
         x = noise.astype(jnp.float32)
@@ -247,8 +274,7 @@ class AMCPolicy(Pi05):
             x = body(self, (jnp.int32(0), x))[1]
         else:
             _, x = nn.while_loop(lambda mdl, cr: cr[0] < num_steps, body, self, (jnp.int32(0), x))
-        x = jnp.where(clamp[..., None], rtc_prefix, x)
-        return (x, z) if return_latent else x
+        return jnp.where(clamp[..., None], rtc_prefix, x)
 
     # ------------------------------------------------------------------ init
     def __call__(self, obs: Observation, x_t, time, force: ForceInputs | None = None, rtc_offset=None):
