@@ -1,0 +1,377 @@
+"""The inference policy shared by closed-loop evaluation and a deployed robot, and its RTC runner.
+
+`InferencePolicy.infer(obs_dict, prompt)` maps one raw observation (the simulator's / robot's dict: state (16,),
+images {camera: uint8 (h, w, 3)}) and a prompt to an absolute joint-target chunk (H, 16) in the state layout:
+normalize the state (quantile, no clip), resize the images, tokenize prompt + discretized state, sample the flow
+(Euler, t = 1 -> 0), unnormalize and (delta mode) add the anchor state back (`amc_jax.data.output_actions`).
+
+RTC (paper Sec. "Force-Responsive Latent Modulation", Fig. overview (d)): `RTCRunner.start` runs the VLM prefix ONCE
+per 50-step horizon, reads z_M from the heads and samples the whole chunk at offset 0; `RTCRunner.update(i)` at
+i = 10, 20, 30, 40 recomputes z_exec = S(z_M, z_F; pi/4) from the FIXED nominal z_M with the newest wrench (never from
+the previous z_exec: the correction does not accumulate) and regenerates only the suffix h >= i, the executed prefix
+h < i hard-clamped to the committed chunk (bit-identical), with the same initial noise as the cycle's first sample.
+
+Every jitted function is pure (params and all inputs are arguments); the runner keeps the per-cycle values (prefix
+cache, z_M, noise, committed chunk) as plain Python attributes between calls.
+
+Axis legend: B batch, H horizon (50), A action width (32), S state dims (16), Z latent width, W 120 Hz samples,
+C force channels (6 or 6 + S), arm axis 2 = [right, left].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+from jaxtyping import Float
+
+from amc_jax.data import chunks
+from amc_jax.data.image import resize_with_pad
+from amc_jax.data.norm import NormStats
+from amc_jax.data.norm import normalize
+from amc_jax.data.source import CAMERA_SLOTS
+from amc_jax.data.transforms import output_actions
+from amc_jax.nn.pi05 import Observation
+from amc_jax.nn.policy import AMCPolicy
+from amc_jax.nn.policy import Prefix
+
+__all__ = ["CAMERA_ALIASES", "InferenceConfig", "InferencePolicy", "RTCRunner", "WrenchHistory", "euler_sample"]
+
+# The simulator's camera names (SimEnv obs) and the dataset's keys, mapped to the model's camera slots.
+CAMERA_ALIASES = {
+    "base": "base_0_rgb",
+    "left_wrist": "left_wrist_0_rgb",
+    "right_wrist": "right_wrist_0_rgb",
+    "observation.images.base": "base_0_rgb",
+    "observation.images.left_wrist": "left_wrist_0_rgb",
+    "observation.images.right_wrist": "right_wrist_0_rgb",
+    **{s: s for s in CAMERA_SLOTS},
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class InferenceConfig:
+    """What inference needs beyond the model: the data conventions the checkpoint was trained with."""
+
+    action_mode: str = "delta"  # "absolute" | "delta" (SPEC section 1)
+    state_dim: int = 16
+    num_steps: int = 10  # Euler steps (SPEC section 1)
+    images: str = "full"  # "full" | "drop" | "mask" (AMCPolicy.encode)
+    use_force: bool = True  # False: the force route is disabled (z = z_M)
+    rtc_offsets: tuple[int, ...] = (0, 10, 20, 30, 40)
+    normalize_wrench: bool = True
+    discrete_state: bool = True  # the pi0.5 prompt carries the discretized state
+
+    def __post_init__(self):
+        chunks.check_action_mode(self.action_mode)
+        if self.num_steps < 1:
+            raise ValueError(f"InferenceConfig.num_steps must be >= 1, got {self.num_steps}")
+        if self.images not in ("full", "drop", "mask"):
+            raise ValueError(f"InferenceConfig.images must be full|drop|mask, got {self.images!r}")
+        offs = tuple(int(o) for o in self.rtc_offsets)
+        if not offs or offs[0] != 0 or list(offs) != sorted(set(offs)):
+            raise ValueError(f"rtc_offsets must start at 0 and increase strictly, got {self.rtc_offsets}")
+        object.__setattr__(self, "rtc_offsets", offs)
+
+
+# ------------------------------------------------------------------------------------------- pure functions
+def euler_sample(
+    model: AMCPolicy,
+    params,
+    prefix: Prefix,
+    z: Float[Array, "B 2 Z"] | None,
+    noise: Float[Array, "B H A"],
+    rtc_prefix: Float[Array, "B H A"],
+    offset: jax.Array,
+    num_steps: int,
+) -> Float[Array, "B H A"]:
+    """Euler t = 1 -> 0 over a cached prefix; steps h < offset clamped to rtc_prefix at time 0 with update mask 0.
+
+    The same integration as `AMCPolicy.sample_actions` (tests check equality) but on a given prefix, so the VLM pass
+    is not repeated at each RTC offset.
+    """
+    b, h, _ = noise.shape
+    offset = jnp.broadcast_to(jnp.asarray(offset, jnp.int32), (b,))
+    clamp = jnp.arange(h)[None, :] < offset[:, None]
+    upd = 1.0 - clamp.astype(jnp.float32)
+    dt = 1.0 / num_steps
+
+    def body(i, x):
+        x = jnp.where(clamp[..., None], rtc_prefix, x)
+        t = jnp.where(clamp, 0.0, 1.0 - i.astype(jnp.float32) * dt)
+        v = model.apply({"params": params}, prefix, x, t, z, upd, method="velocity")
+        return x - dt * v
+
+    x = jax.lax.fori_loop(0, num_steps, body, noise.astype(jnp.float32))
+    return jnp.where(clamp[..., None], rtc_prefix, x)
+
+
+def _encode(model: AMCPolicy, images: str, params, obs: Observation):
+    prefix = model.apply({"params": params}, obs, images=images, method="encode")
+    z_m = model.apply({"params": params}, prefix, method="coordinates").z_M
+    return prefix, z_m
+
+
+def _force(model: AMCPolicy, params, z_m, slow, fast, valid, offset):
+    return model.apply({"params": params}, z_m, slow, fast, valid, offset, method="force_correct")[1]
+
+
+# ------------------------------------------------------------------------------------------- wrench history
+class WrenchHistory:
+    """Per-frame wrench (4, 2, 6) and state (16,) since the episode start; cuts the model's force windows.
+
+    Frame 0 is the observation after reset; frame j the observation after the j-th executed action. The windows follow
+    the training layout exactly (`amc_jax.data.chunks`): slow = the 120 samples up to the anchor frame, fast at offset
+    i = the 40 samples up to frame anchor + i, valid only after the anchor.
+    """
+
+    def __init__(self):
+        self.wrench: list[np.ndarray] = []
+        self.states: list[np.ndarray] = []
+
+    def __len__(self) -> int:
+        return len(self.wrench)
+
+    def append(self, obs: dict) -> None:
+        w = np.asarray(obs.get("wrench"), np.float32) if "wrench" in obs else None
+        if w is None or w.shape != (chunks.SAMPLES_PER_FRAME, 2, 6):
+            raise ValueError(
+                f"observation 'wrench' must be ({chunks.SAMPLES_PER_FRAME}, 2, 6), got {None if w is None else w.shape}"
+            )
+        self.wrench.append(w)
+        self.states.append(np.asarray(obs["state"], np.float32))
+
+    def windows(self, anchor: int, offset: int, slow: int = 120, fast: int = 40, with_state: bool = True):
+        """Raw (slow (2, Ws, C), slow_valid (2, Ws), fast (2, Wf, C), fast_valid (2, Wf)) for the horizon at `anchor`."""
+        n = len(self)
+        if not 0 <= anchor < n or anchor + offset >= n:
+            raise ValueError(
+                f"windows(anchor={anchor}, offset={offset}) needs frames up to {anchor + offset}; have {n}"
+            )
+        w, s = np.stack(self.wrench), np.stack(self.states)
+        ws, vs = chunks.slow_window(w, s, anchor, 0, slow, with_state)
+        wf, vf = chunks.fast_window(w, s, anchor, n, offset, fast, with_state)
+        return ws, vs, wf, vf
+
+
+# ------------------------------------------------------------------------------------------- the policy
+class InferencePolicy:
+    """Raw observation + prompt -> absolute joint targets (H, 16); see the module docstring."""
+
+    def __init__(
+        self,
+        model: AMCPolicy,
+        params,
+        norm_stats: NormStats,
+        tokenizer,
+        cfg: InferenceConfig | None = None,
+        *,
+        compiler_options: dict | None = None,
+    ):
+        """compiler_options go to every jax.jit (tests pass a low XLA optimization level to compile fast on CPU)."""
+        self.model, self.params, self.stats, self.tokenizer = model, params, norm_stats, tokenizer
+        self.cfg = cfg or InferenceConfig()
+        mc = model.config
+        self.horizon, self.action_dim, self.image_size = mc.action_horizon, mc.action_dim, mc.image_size
+        for key in ("state", "actions"):
+            if key not in norm_stats:
+                raise KeyError(f"norm stats lack {key!r}")
+            if norm_stats[key].dim != self.cfg.state_dim:
+                raise ValueError(f"norm stats {key!r} width {norm_stats[key].dim} != state_dim {self.cfg.state_dim}")
+        if getattr(tokenizer, "max_len", mc.max_token_len) != mc.max_token_len:
+            raise ValueError(f"tokenizer max_len {tokenizer.max_len} != model max_token_len {mc.max_token_len}")
+        fc = model.force_config
+        self.slow_samples, self.fast_samples, self.channels = fc.slow_samples, fc.fast_samples, fc.channels
+        if self.cfg.use_force and self.cfg.normalize_wrench and "wrench" not in norm_stats:
+            raise KeyError("use_force with normalize_wrench needs 'wrench' norm stats")
+        n = self.cfg.num_steps
+        images = self.cfg.images
+        jit = functools.partial(jax.jit, compiler_options=compiler_options)
+        self.encode_fn = jit(lambda p, o: _encode(model, images, p, o))
+        self.sample_fn = jit(lambda p, pre, z, x0, rp, off: euler_sample(model, p, pre, z, x0, rp, off, n))
+        self.force_fn = jit(lambda p, z, s, f, v, off: _force(model, p, z, s, f, v, off))
+
+    # ---- inputs
+    def observation(self, obs_dicts: Sequence[dict], prompts: Sequence[str]) -> tuple[Observation, np.ndarray]:
+        """Model inputs for B raw observations and prompts; also returns the raw padded states (B, A)."""
+        if len(obs_dicts) != len(prompts):
+            raise ValueError(f"{len(obs_dicts)} observations for {len(prompts)} prompts")
+        sd, a = self.cfg.state_dim, self.action_dim
+        raw, images, masks, toks, tmasks = [], {s: [] for s in CAMERA_SLOTS}, {s: [] for s in CAMERA_SLOTS}, [], []
+        for o, prompt in zip(obs_dicts, prompts):
+            st = np.asarray(o["state"], np.float32).reshape(-1)
+            if st.shape[0] < sd or not np.all(np.isfinite(st[:sd])):
+                raise ValueError(f"observation state must be finite with >= {sd} entries, got {st.shape}")
+            pad = np.zeros(a, np.float32)
+            pad[:sd] = st[:sd]
+            raw.append(pad)
+            norm_state = np.asarray(normalize(pad, self.stats["state"]))
+            got = {}
+            for name, img in (o.get("images") or {}).items():
+                if name not in CAMERA_ALIASES:
+                    raise KeyError(f"unknown camera {name!r}; known: {sorted(CAMERA_ALIASES)}")
+                got[CAMERA_ALIASES[name]] = img
+            for slot in CAMERA_SLOTS:
+                if slot in got:
+                    img = np.asarray(got[slot])
+                    if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
+                        raise ValueError(f"image {slot!r} must be uint8 (h, w, 3), got {img.dtype} {img.shape}")
+                    images[slot].append(resize_with_pad(img, (self.image_size, self.image_size)))
+                    masks[slot].append(True)
+                else:
+                    images[slot].append(np.zeros((self.image_size, self.image_size, 3), np.uint8))
+                    masks[slot].append(False)
+            t, m = self.tokenizer.tokenize(str(prompt), norm_state[:sd] if self.cfg.discrete_state else None)
+            toks.append(np.asarray(t, np.int32))
+            tmasks.append(np.asarray(m, bool))
+        batch = {
+            "image": {s: np.stack(v) for s, v in images.items()},
+            "image_mask": {s: np.asarray(v, bool) for s, v in masks.items()},
+            "state": np.asarray(normalize(np.stack(raw), self.stats["state"])),
+            "tokenized_prompt": np.stack(toks),
+            "tokenized_prompt_mask": np.stack(tmasks),
+        }
+        return Observation.from_batch(batch), np.stack(raw)
+
+    def force_inputs(self, windows: Sequence[tuple[np.ndarray, ...]]):
+        """Normalized (slow, fast, fast_valid) batches from raw `WrenchHistory.windows` tuples (training layout)."""
+        if any(len(w) != 4 for w in windows):
+            raise ValueError(
+                "force windows must be (slow, slow_valid, fast, fast_valid) tuples (WrenchHistory.windows)"
+            )
+        slow, slow_valid, fast, valid = (np.stack([w[k] for w in windows]) for k in range(4))
+        for name, x, n in (("slow", slow, self.slow_samples), ("fast", fast, self.fast_samples)):
+            if x.shape[1:] != (2, n, self.channels):
+                raise ValueError(f"{name} window must be (B, 2, {n}, {self.channels}), got {x.shape}")
+
+        def norm(x, v):
+            if self.cfg.normalize_wrench:
+                parts = [np.asarray(normalize(x[..., :6], self.stats["wrench"]))]
+                if x.shape[-1] > 6:
+                    parts.append(np.asarray(normalize(x[..., 6:], self.stats["state"])))
+                x = np.concatenate(parts, axis=-1)
+            return np.where(v[..., None], x, 0.0).astype(np.float32)
+
+        return jnp.asarray(norm(slow, slow_valid)), jnp.asarray(norm(fast, valid)), jnp.asarray(valid)
+
+    def noise(self, rng, batch: int = 1) -> jax.Array:
+        return jax.random.normal(rng, (batch, self.horizon, self.action_dim), jnp.float32)
+
+    def _check_noise(self, noise, b: int) -> jax.Array:
+        noise = jnp.asarray(noise, jnp.float32)
+        if noise.ndim == 2:
+            noise = jnp.broadcast_to(noise[None], (b, *noise.shape))
+        if noise.shape != (b, self.horizon, self.action_dim):
+            raise ValueError(f"noise must be ({self.horizon}, {self.action_dim}) or (B, H, A), got {noise.shape}")
+        return noise
+
+    # ---- outputs
+    def to_robot(self, actions: np.ndarray, raw_state: np.ndarray) -> np.ndarray:
+        """Model-space (B, H, A) -> absolute joint targets (B, H, 16) in the state layout."""
+        out = output_actions(np.asarray(actions), raw_state, self.stats, self.cfg.action_mode, self.cfg.state_dim)
+        return out[..., : self.cfg.state_dim]
+
+    def infer_batch(
+        self, obs_dicts: Sequence[dict], prompts: Sequence[str], *, noise=None, rng=None, force_windows=None,
+        z_override=None, return_model_space: bool = False,
+    ):  # fmt: skip
+        """B observations and prompts -> absolute chunks (B, H, 16) at RTC offset 0 (one VLM pass, one sample).
+
+        noise (H, A) is shared by every row; (B, H, A) per row; None draws it from rng (required then).
+        force_windows: raw windows per row (WrenchHistory.windows) when the force route is on; None: zero history.
+        z_override: (B, 2, Z) replaces the coordinate (interventions, shuffles).
+        """
+        obs, raw = self.observation(obs_dicts, prompts)
+        b = len(prompts)
+        if noise is None:
+            if rng is None:
+                raise ValueError("infer needs noise or rng")
+            noise = self.noise(rng, b)
+        noise = self._check_noise(noise, b)
+        prefix, z_m = self.encode_fn(self.params, obs)
+        z = z_m if z_override is None else jnp.asarray(z_override, jnp.float32)
+        off = jnp.zeros((b,), jnp.int32)
+        if self.cfg.use_force and z_override is None:
+            if force_windows is None:
+                from amc_jax.nn.policy import ForceInputs
+
+                f = ForceInputs.zeros(self.model.force_config, b, rtc_offset=off)
+                slow, fast, valid = f.wrench_slow, f.wrench_fast, f.fast_valid
+            else:
+                slow, fast, valid = self.force_inputs(force_windows)
+            z = self.force_fn(self.params, z_m, slow, fast, valid, off)
+        x = self.sample_fn(self.params, prefix, z, noise, jnp.zeros_like(noise), off)
+        out = self.to_robot(np.asarray(x), raw)
+        return (out, np.asarray(x)) if return_model_space else out
+
+    def infer(self, obs_dict: dict, prompt: str, *, noise=None, rng=None, force_windows=None) -> np.ndarray:
+        """One observation -> absolute joint targets (H, 16)."""
+        fw = None if force_windows is None else [force_windows]
+        return self.infer_batch([obs_dict], [prompt], noise=noise, rng=rng, force_windows=fw)[0]
+
+
+class RTCRunner:
+    """One 50-step horizon at a time: `start` (VLM once, offset 0), then `update(i)` for i in the RTC offsets."""
+
+    def __init__(self, policy: InferencePolicy):
+        self.policy = policy
+        self.offsets = policy.cfg.rtc_offsets
+        self._cycle = None  # per-horizon values, replaced by every start()
+
+    @property
+    def z_m(self) -> jax.Array:
+        return self._cycle["z_m"]
+
+    @property
+    def committed(self) -> np.ndarray:
+        """The current chunk in model space (1, H, A)."""
+        return np.asarray(self._cycle["chunk"])
+
+    def _z(self, offset: int, history: WrenchHistory | None):
+        p, c = self.policy, self._cycle
+        if not p.cfg.use_force:
+            return c["z_m"]
+        if history is None:
+            raise ValueError("the force route is on: pass the WrenchHistory (or set InferenceConfig.use_force=False)")
+        win = history.windows(c["anchor"], offset, p.slow_samples, p.fast_samples, p.channels > 6)
+        slow, fast, valid = p.force_inputs([win])
+        # from the fixed nominal z_M of this horizon: the correction never accumulates across updates
+        z = p.force_fn(p.params, c["z_m"], slow, fast, valid, jnp.full((1,), offset, jnp.int32))
+        c["z_exec"] = z
+        return z
+
+    def start(self, obs_dict: dict, prompt: str, history: WrenchHistory | None = None, *, noise=None, rng=None):
+        """New horizon anchored at the newest frame of `history` (or frame 0): absolute chunk (H, 16)."""
+        p = self.policy
+        obs, raw = p.observation([obs_dict], [prompt])
+        if noise is None:
+            if rng is None:
+                raise ValueError("start needs noise or rng")
+            noise = p.noise(rng, 1)
+        noise = p._check_noise(noise, 1)
+        prefix, z_m = p.encode_fn(p.params, obs)
+        anchor = len(history) - 1 if history is not None else 0
+        self._cycle = {"prefix": prefix, "z_m": z_m, "noise": noise, "raw": raw, "anchor": anchor, "offset": 0}
+        z = self._z(0, history)
+        chunk = p.sample_fn(p.params, prefix, z, noise, jnp.zeros_like(noise), jnp.zeros((1,), jnp.int32))
+        self._cycle["chunk"] = chunk
+        return p.to_robot(np.asarray(chunk), raw)[0]
+
+    def update(self, offset: int, history: WrenchHistory | None = None) -> np.ndarray:
+        """Regenerate the suffix h >= offset with the newest wrench; h < offset stays the committed chunk exactly."""
+        if self._cycle is None:
+            raise RuntimeError("RTCRunner.update before start")
+        if offset not in self.offsets or offset == 0:
+            raise ValueError(f"update offset must be one of {self.offsets[1:]}, got {offset}")
+        if offset <= self._cycle["offset"]:
+            raise ValueError(f"offsets must increase within a horizon: {self._cycle['offset']} -> {offset}")
+        p, c = self.policy, self._cycle
+        z = self._z(offset, history)
+        chunk = p.sample_fn(p.params, c["prefix"], z, c["noise"], c["chunk"], jnp.full((1,), offset, jnp.int32))
+        c["chunk"], c["offset"] = chunk, offset
+        return p.to_robot(np.asarray(chunk), c["raw"])[0]
