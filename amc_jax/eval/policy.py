@@ -147,7 +147,7 @@ class WrenchHistory:
         self.states.append(np.asarray(obs["state"], np.float32))
 
     def windows(self, anchor: int, offset: int, slow: int = 120, fast: int = 40, with_state: bool = True):
-        """Raw (slow (2, Ws, C), slow_valid (2, Ws), fast (2, Wf, C), fast_valid (2, Wf)) for the horizon at `anchor`."""
+        """Raw (slow (2, Ws, C), slow_valid (2, Ws), fast (2, Wf, C), fast_valid (2, Wf)) at `anchor`."""
         n = len(self)
         if not 0 <= anchor < n or anchor + offset >= n:
             raise ValueError(
