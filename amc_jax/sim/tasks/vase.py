@@ -49,7 +49,7 @@ VASE_X_TRAIN, VASE_X_OOD = (0.50, 0.55), (0.59, 0.63)
 VASE_Y = (-0.01, 0.05)
 OOD_VASE_X_ABOVE = 0.57
 WIPE_PRESS = 0.003  # commanded penetration of the fingertips into the dirt patch
-WIPE_STROKE = 0.045
+WIPE_STROKE = 0.06  # past the patch's 5 cm travel: the patch ends at its stop
 
 
 def _rz(a: float) -> np.ndarray:
@@ -152,7 +152,7 @@ class VaseTask(Task):
         yield from m.move(s_stab, 8, g_left=0.0)
         yield from m.hold(s_stab, 3)
         yield from self._wipe(m, s_wipe, face_x, tip, vp[1])
-        yield from self._twist(m, env, s_rot, axis, yaw0, math.pi, 40)
+        yield from self._twist(m, env, s_rot, axis, yaw0, math.pi, 34)
         yield from self._wipe(m, s_wipe, face_x, tip, vp[1])
         # second half-turn: let go, unwind the wrist in the air, regrasp, twist again
         yield from m.move(s_rot, 6, g_left=0.8)
@@ -160,12 +160,12 @@ class VaseTask(Task):
         yield from m.move(s_rot, 8, left=(p_now + [0, 0, 0.06], m.pose("left")[1]))
         vp2, _ = env.body_pose(scoring.VASE_BODY)
         neck2 = np.array([vp2[0], vp2[1], T0 + NECK_GRASP_Z])
-        yield from self._turn_in_air(m, s_rot, neck2 + [0, 0, 0.06], R_neck, 24)
+        yield from self._turn_in_air(m, s_rot, neck2 + [0, 0, 0.06], R_neck, 20)
         yield from m.move(s_rot, 8, left=(neck2, R_neck))
         yield from m.hold(s_rot, 2)
         yield from m.move(s_rot, 8, g_left=0.0)
         yield from m.hold(s_rot, 2)
-        yield from self._twist(m, env, s_rot, axis, yaw0, 2 * math.pi, 40)
+        yield from self._twist(m, env, s_rot, axis, yaw0, 2 * math.pi, 34)
         # return: release and retreat; the vase is back at its start angle
         yield from m.move(s_ret, 6, g_left=0.8)
         p_now, R_now = m.pose("left")
@@ -178,11 +178,13 @@ class VaseTask(Task):
         R_w = wipe_rot()
         x_press = face_x - tip + WIPE_PRESS
         top = np.array([x_press, y, T0 + DIRT_Z0 + 0.006])
-        yield from m.move(text, 14, right=(top - [0.02, 0, 0], R_w))
+        yield from m.move(text, 12, right=(top - [0.02, 0, 0], R_w))
         yield from m.move(text, 8, right=(top, R_w))
+        yield from m.hold(text, 2)
         yield from m.move(text, 30, right=(top - [0, 0, WIPE_STROKE], R_w))
-        yield from m.move(text, 8, right=(top - [0.025, 0, WIPE_STROKE], R_w))
-        yield from m.move(text, 10, right=(top - [0.03, 0, -0.004], R_w))
+        yield from m.move(text, 7, right=(top - [0.03, 0, WIPE_STROKE], R_w))
+        yield from m.hold(text, 2)  # clear of the patch before moving up, or the lagging fingers drag it back up
+        yield from m.move(text, 8, right=(top - [0.035, 0, -0.004], R_w))
 
     def _twist(self, m: Motion, env, text: str, axis_xy, yaw0: float, target: float, steps: int):
         """Turn the held vase to `target` (rad, relative to its start yaw0, unwrapped): the TCP circles the hinge
