@@ -98,6 +98,8 @@ def test_layout_distribution_prompts_and_pairs():
             assert len(ks) in (1, 2)
             if len(ks) == 2:
                 assert atoms.compatible(*ks)
+                # same kind by default: both translations or both rotations (balanced under the SPEC gate)
+                assert atoms.SIGNED_COMPONENTS[ks[0]][0] == atoms.SIGNED_COMPONENTS[ks[1]][0]
         assert p["prompt"] == episode_prompt(p["commands"])
         if p["mode"] == "single":
             ((arm, (k,)),) = p["commands"].items()
@@ -131,3 +133,14 @@ def test_closed_loop_step_reports_progress_and_done():
     assert done and progress >= 0.95 and env.task.success(env, env.layout)
     assert all(b >= a - 0.02 for a, b in zip(seen, seen[1:]))
     assert seen[0] < 0.5
+
+
+def test_mixed_pairs_option():
+    task = AtomicTask(mixed_pairs=True)
+    mixed = 0
+    for seed in range(60):
+        for ks in task.sample_layout(np.random.default_rng(seed), "train").params["commands"].values():
+            if len(ks) == 2:
+                assert atoms.compatible(*ks)
+                mixed += atoms.SIGNED_COMPONENTS[ks[0]][0] != atoms.SIGNED_COMPONENTS[ks[1]][0]
+    assert mixed > 0

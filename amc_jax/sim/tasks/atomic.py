@@ -6,7 +6,9 @@ rotate about it (spatial rotation about the TCP point), or execute a compatible 
 templated atomic prompt (`amc_jax.atoms.atom_prompt`), recorded as the subtask text of the single segment.
 
 Speeds sit well above the FK label gate (SPEC section 2: 0.02 m/s, 0.075 rad/s): 0.06-0.10 m/s and 0.3-0.5 rad/s,
-for 55-75 steps (1.8-2.5 s), so every 50-step horizon inside the motion is labeled with the commanded atom(s).
+for 55-75 steps (1.8-2.5 s), so every 50-step horizon inside the motion is labeled with the commanded atom(s); the
+two atoms of a pair score equally under the gate (a same-kind pair splits the speed; a translation+rotation pair
+moves at 0.08-0.10 m/s and 3.75x that in rad/s), so it is labeled dual.
 Layouts are planned with IK at sampling time and resampled when the path would leave the workspace or the joint
 limits, so the commanded motion is reachable.
 
@@ -34,6 +36,10 @@ OOD_J1 = (0.22, 0.32)
 OOD_J1_THRESHOLD = 0.185  # between the train bound and the OOD lower bound
 LIN_SPEED = (0.06, 0.10)  # m/s
 ANG_SPEED = (0.3, 0.5)  # rad/s
+# SPEC section 2 gate normalizers. A dual label needs both atoms to score about equally in every block (softmax at
+# temperature 0.10 over top-2 scores), so a translation+rotation pair moves at lin / GATE_LIN == ang / GATE_ANG.
+GATE_LIN, GATE_ANG = 0.02, 0.075
+MIXED_LIN_SPEED = (0.08, 0.10)  # -> rotation 0.30-0.375 rad/s
 STEPS = (55, 75)
 RAMP_STEPS = 4  # velocity ramps up linearly over the first steps (keeps the position servos from overshooting)
 HOLD_STEPS = 60
@@ -85,6 +91,11 @@ def command_velocity(arm_atoms: list[int], lin_speed: float, ang_speed: float) -
     return v, w
 
 
+def _mixed_pair(arm_atoms: list[int]) -> bool:
+    """A pair of one translation and one rotation atom."""
+    return len(arm_atoms) == 2 and len({atoms.SIGNED_COMPONENTS[k][0] for k in arm_atoms}) == 2
+
+
 def _elapsed(t: int) -> float:
     """Seconds of full-speed motion after t control steps with the linear velocity ramp."""
     dt = 1.0 / sc.CONTROL_HZ
@@ -121,8 +132,12 @@ class AtomicTask(Task):
     max_points = 1.0
     max_steps = max(STEPS[1] + TAIL_STEPS, HOLD_STEPS) + 30
 
-    def __init__(self, *, max_tries: int = 50):
+    def __init__(self, *, max_tries: int = 50, mixed_pairs: bool = False):
         self.max_tries = max_tries
+        # Translation+rotation pairs are compatible, but the SPEC dual gate needs both scores within a few percent
+        # in every block, and the translation tracks its target a few percent behind the rotation, so such
+        # episodes come out labeled single for part of the motion; off by default.
+        self.mixed_pairs = mixed_pairs
 
     # -------------------------------------------------------------- layout
     def sample_layout(self, rng: np.random.Generator, split: str) -> Layout:
@@ -142,6 +157,9 @@ class AtomicTask(Task):
             steps = HOLD_STEPS if mode == "hold" else int(rng.integers(STEPS[0], STEPS[1] + 1))
             lin = float(rng.uniform(*LIN_SPEED))
             ang = float(rng.uniform(*ANG_SPEED))
+            if any(_mixed_pair(ks) for ks in commands.values()):
+                lin = float(rng.uniform(*MIXED_LIN_SPEED))
+                ang = lin * GATE_ANG / GATE_LIN
             ok = True
             for arm, ks in commands.items():
                 v, w = command_velocity(ks, lin, ang)
@@ -166,15 +184,14 @@ class AtomicTask(Task):
         }
         return Layout(family=self.family, split=split, seed=seed, params=params)
 
-    @staticmethod
-    def _sample_commands(rng: np.random.Generator, mode: str) -> dict[str, list[int]]:
+    def _sample_commands(self, rng: np.random.Generator, mode: str) -> dict[str, list[int]]:
         def one():
             return [int(rng.integers(0, atoms.HOLD))]
 
         def pair():
             while True:
                 a, b = (int(x) for x in rng.integers(0, atoms.HOLD, size=2))
-                if atoms.compatible(a, b):
+                if atoms.compatible(a, b) and (self.mixed_pairs or not _mixed_pair([a, b])):
                     return sorted([a, b])
 
         if mode == "hold":
