@@ -117,6 +117,8 @@ def restore_checkpoint(path: str | Path) -> dict[str, np.ndarray]:
     path = Path(path).resolve()
     if not path.exists():
         raise FileNotFoundError(f"checkpoint directory not found: {path}")
+    if not (path / "_METADATA").exists() and (path / "params" / "_METADATA").exists():
+        path = path / "params"  # given the step directory <step>/{params, train_state, assets}
     ckptr = ocp.PyTreeCheckpointer()
     meta = ckptr.metadata(path)
     meta_tree = getattr(meta, "item_metadata", None)

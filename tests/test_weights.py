@@ -59,7 +59,7 @@ def test_openpi_layout_checkpoint_loads(tmp_path, shapes, nnx_values):
     for k in fv:
         assert fl[k].dtype == jnp.bfloat16
         np.testing.assert_allclose(np.asarray(fl[k], np.float32), fv[k], rtol=1e-2, atol=1e-2)
-    flat = restore_checkpoint(tmp_path / "params")
+    flat = restore_checkpoint(tmp_path)  # the step directory holding params/ works too
     np.testing.assert_array_equal(flat["PaliGemma/llm/layers/mlp/linear"], fv["PaliGemma/llm/layers/mlp/linear"])
 
 
@@ -103,3 +103,8 @@ def test_dtype_kind_mismatch_and_tree_diff(shapes):
     diff = tree_diff(_values(base), with_x)
     assert any(line.startswith("missing    PaliGemma/llm/layers/amc_xattn/") for line in diff)
     assert tree_diff(_values(base), base) == []
+
+
+def test_missing_directory():
+    with pytest.raises(FileNotFoundError, match="checkpoint directory not found"):
+        restore_checkpoint("/nonexistent/ckpt/params")
