@@ -56,13 +56,17 @@ def export(
     norm_stats: str | Path | Mapping | None = None,
     rules: list | None = None,
 ) -> dict:
-    """Write the export files into `out_dir`; returns a summary (counts, bytes, dtype, dropped paths)."""
+    """Write the export files into `out_dir`; returns a summary (counts, bytes, dtype, dropped paths).
+
+    `params` is the nested parameter tree or its flat {"a/b/c": array} form.
+    """
     if dtype not in NUMPY_DTYPES:
         raise ValueError(f"export dtype must be one of {sorted(NUMPY_DTYPES)}, got {dtype!r}")
     if (amc_config is None) != (force_config is None):
         raise ValueError("export: give both amc_config and force_config (AMCPolicy) or neither (plain Pi05)")
     rules = keymap.RULES if rules is None else rules
-    flat = {k: np.asarray(v) for k, v in flatten(to_pure_dict(params)).items()}
+    nested = any(isinstance(v, Mapping) for v in params.values())
+    flat = {k: np.asarray(v) for k, v in (flatten(to_pure_dict(params)) if nested else params).items()}
     bad = [k for k, v in flat.items() if not np.issubdtype(v.dtype, np.floating) and v.dtype.name != "bfloat16"]
     if bad:
         raise TypeError(f"export: non-floating parameters {bad[:5]}")
