@@ -405,6 +405,8 @@ class DatasetWriter:
         if vf is None:
             path = self.root / VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
             h, w = images.shape[1:3]
+            if h % 2 or w % 2:
+                raise ValueError(f"{key}: video frames need even height and width (yuv420p), got {h}x{w}; use png")
             vf = self._videos[key] = _VideoFile(path, self.fps, h, w, self.video_codec, self.crf, self.gop)
         t0, t1 = vf.add(images)
         return {

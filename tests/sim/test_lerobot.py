@@ -315,3 +315,6 @@ def test_writer_rejects_bad_episodes(tmp_path):
         DatasetWriter(tmp_path / "a")
     with pytest.raises(ValueError, match="image_mode"):
         DatasetWriter(tmp_path / "c", image_mode="jpeg")
+    odd = EpisodeData(frames={"observation.images.base": np.zeros((3, 9, 10, 3), np.uint8)}, task="x")
+    with pytest.raises(ValueError, match="even height and width"):
+        DatasetWriter(tmp_path / "d", image_mode="video").add_episode(odd)
