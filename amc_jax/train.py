@@ -1,0 +1,160 @@
+"""Train one AMC stage: `python -m amc_jax.train --config configs/zm.py[:tiny] --workdir DIR [--set key=value ...]`.
+
+Builds the AMCPolicy of `model_variant`, the stage mask (`amc_jax.training.stages`), the grain data iterator and the
+('data', 'fsdp') mesh, then runs `amc_jax.training.loop.run_stage`: it resumes from `DIR/checkpoints` when a
+checkpoint exists (the same command continues a killed run), else initializes from `init_from` (the previous stage)
+and/or `openpi_params`. Writes `DIR/config.json`, `DIR/metrics.jsonl`, TensorBoard events in `DIR/tb`,
+`DIR/loss_curves.png` and orbax checkpoints with the norm stats, config and robot-model hash as assets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import logging
+import sys
+from pathlib import Path
+
+import jax
+
+import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
+from amc_jax import config as config_lib
+from amc_jax.training import checkpoints as ckpt_lib
+from amc_jax.training import losses
+from amc_jax.training import sharding as shd
+from amc_jax.training.loop import LoopConfig
+from amc_jax.training.loop import StageResult
+from amc_jax.training.loop import run_stage
+from amc_jax.training.stages import trainable_mask
+from amc_jax.training.train_config import TrainConfig
+
+__all__ = ["main", "train"]
+
+log = logging.getLogger("amc_jax.train")
+
+
+def _robot_hash(path: str | None) -> str:
+    if path is None:
+        path = str(Path(__file__).parent / "kinematics" / "assets" / "amc_dual_arm.xml")
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"robot_xml {p} does not exist")
+    return hashlib.sha256(p.read_bytes()).hexdigest()
+
+
+def _data_iterator(cfg: TrainConfig, vocab_size: int):
+    from amc_jax.data import make_dataset
+
+    ds = make_dataset(cfg.data, split="train", seed=cfg.seed, global_batch=cfg.batch_size)
+    if cfg.data.fake:
+        # Fake batches draw token ids from the full PaliGemma vocabulary; the tiny / small models embed a smaller
+        # one, and an out-of-range gather yields NaN. Fold the ids into the model's vocabulary.
+        ds = ds.map(lambda b: {**b, "tokenized_prompt": (b["tokenized_prompt"] % vocab_size).astype("int32")})
+    return iter(ds)
+
+
+def _norm_stats_json(cfg: TrainConfig) -> dict | None:
+    if cfg.data.fake:
+        return None
+    from amc_jax.data import NormStats
+
+    return NormStats.load(cfg.data.norm_stats_path).to_json()
+
+
+def _init_from(cfg: TrainConfig) -> dict | None:
+    from amc_jax.training.state import flatten_params
+
+    flat: dict = {}
+    if cfg.openpi_params:
+        from amc_jax.weights import restore_checkpoint
+
+        flat.update(restore_checkpoint(cfg.openpi_params))
+    if cfg.init_from:
+        params, _ = ckpt_lib.load_params(cfg.init_from)
+        flat.update(flatten_params(params))
+    if not flat:
+        return None
+    from amc_jax.training.state import unflatten_params
+
+    return unflatten_params(flat)
+
+
+def build_model(cfg: TrainConfig):
+    from amc_jax.nn.config import get_variant
+    from amc_jax.nn.policy import init_policy_params
+    from amc_jax.nn.policy import model_from_config
+    from amc_jax.nn.policy import policy_param_shapes
+
+    model = model_from_config(get_variant(cfg.model_variant))
+    mc = model.config
+    if cfg.data.image_size != (mc.image_size, mc.image_size) and cfg.data.vision:
+        raise ValueError(f"data.image_size {cfg.data.image_size} differs from the model's {mc.image_size}")
+    if cfg.data.max_token_len != mc.max_token_len:
+        raise ValueError(f"data.max_token_len {cfg.data.max_token_len} differs from the model's {mc.max_token_len}")
+    return model, (lambda rng: init_policy_params(model, rng)), policy_param_shapes(model)
+
+
+def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
+    """Run (or resume) the stage described by `cfg` in `workdir`."""
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    config_lib.save_config(cfg, workdir)
+    model, init_params, shapes = build_model(cfg)
+    mask = trainable_mask(shapes, cfg.stage)
+    mesh = shd.make_mesh(cfg.fsdp)
+    loop = LoopConfig(
+        num_steps=cfg.num_steps,
+        batch_size=cfg.batch_size,
+        log_interval=cfg.log_interval,
+        save_interval=cfg.save_interval,
+        keep=cfg.keep_checkpoints,
+        seed=cfg.seed,
+        fsdp=cfg.fsdp,
+        ema_decay=cfg.ema_decay,
+        cf_from=cfg.step_of(cfg.cf_from_frac),
+        stabilize_from=cfg.step_of(cfg.stabilize_from_frac),
+        async_save=cfg.async_save,
+    )
+    resuming = ckpt_lib.Checkpointer(workdir / "checkpoints", async_save=False)
+    has_ckpt = resuming.latest_step() is not None
+    resuming.close()
+    assets = {
+        "config": config_lib.config_to_dict(cfg),
+        "norm_stats": _norm_stats_json(cfg),
+        "robot_model_sha256": _robot_hash(cfg.robot_xml),
+    }
+    return run_stage(
+        loop,
+        policy=losses.LinenPolicy(model),
+        init_params=init_params,
+        mask=mask,
+        loss_cfg=cfg.loss,
+        schedule=cfg.schedule,
+        optim_cfg=cfg.optim,
+        data_iter=_data_iterator(cfg, model.config.vocab_size),
+        workdir=workdir,
+        mesh=mesh,
+        init_from=None if has_ckpt else _init_from(cfg),
+        assets=assets,
+        progress=cfg.progress,
+        tensorboard=cfg.tensorboard,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m amc_jax.train", description=__doc__.splitlines()[0])
+    config_lib.add_config_flags(parser)
+    parser.add_argument("--workdir", required=True, help="stage directory (checkpoints, metrics, plots)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    cfg = config_lib.config_from_args(args)
+    if not isinstance(cfg, TrainConfig):
+        parser.error(f"{args.config} does not build a TrainConfig (got {type(cfg).__name__})")
+    log.info("stage %s, model %s, %d devices (%s)", cfg.stage, cfg.model_variant, jax.device_count(), jax.devices()[0])
+    res = train(cfg, args.workdir)
+    print(f"stage {cfg.stage}: step {res.step}; checkpoints in {res.checkpoint_dir}; loss curves: {res.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""Shared builder of the four stage configs (zt.py, zm.py, b1.py, b2.py): paper scale by default, `tiny` / `small`.
+
+Config argument (after the colon): `variant` (paper | small | tiny), `dataset=PATH` (a LeRobot v3.0 root; without
+it the data is `fake`), `steps=N`, `batch=N`, `recipe=force` (z_M: 20k steps before B1/B2). Examples:
+
+    python -m amc_jax.train --config configs/zm.py:tiny,dataset=runs/quickstart/data --workdir runs/zm
+    python -m amc_jax.train --config zt.py --set data.dataset=/data/cr1 --set data.fake=false --workdir runs/zt
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from amc_jax.config import parse_arg
+from amc_jax.data import DataConfig
+from amc_jax.training.losses import LossConfig
+from amc_jax.training.stages import ZM_STEPS_FORCE_RECIPE
+from amc_jax.training.stages import get_stage
+from amc_jax.training.train_config import TrainConfig
+
+# Model input sizes per variant (amc_jax.nn.config.get_variant): SigLIP image side and prompt length.
+_INPUTS = {"paper": ((224, 224), 200), "small": ((112, 112), 96), "tiny": ((32, 32), 96)}
+# Small-scale runs: (batch, steps, peak lr, warmup, log, save) per stage; the tiny model needs a larger lr to move
+# in a few hundred updates.
+_SMALL = {
+    "tiny": {"zt": (8, 120, 1e-3, 10, 10, 60), "zm": (8, 120, 1e-3, 10, 10, 60),
+             "b1": (8, 60, 3e-3, 5, 10, 30), "b2": (8, 60, 1e-3, 5, 10, 30)},
+    "small": {"zt": (32, 3000, 1e-4, 100, 50, 500), "zm": (32, 3000, 1e-4, 100, 50, 500),
+              "b1": (32, 1000, 3e-4, 50, 50, 500), "b2": (32, 1000, 5e-5, 50, 50, 500)},
+}  # fmt: skip
+
+
+def make_config(stage: str, arg: str | None) -> TrainConfig:
+    a = parse_arg(arg, variant="paper", dataset="", steps=0, batch=0, recipe="")
+    if a.variant not in _INPUTS:
+        raise ValueError(f"unknown variant {a.variant!r}; expected one of {sorted(_INPUTS)}")
+    st = get_stage(stage)
+    image_size, max_len = _INPUTS[a.variant]
+    data = DataConfig(
+        dataset=a.dataset or None,
+        fake=not a.dataset,
+        image_size=image_size,
+        max_token_len=max_len,
+        vision=stage != "zt",  # z_T: vision withheld (image tokens dropped)
+        flow_mask="labeled_arms" if stage == "zt" else "action_dims",
+    )
+    cfg = TrainConfig(
+        name=f"{stage}_{a.variant}",
+        stage=stage,
+        model_variant=a.variant,
+        data=data,
+        batch_size=st.batch_size,
+        num_steps=ZM_STEPS_FORCE_RECIPE if (stage == "zm" and a.recipe == "force") else st.steps,
+        peak_lr=st.lr_peak,
+        min_lr=st.lr_min,
+        warmup_steps=st.warmup_steps,
+        loss=LossConfig(stage=stage),
+        cf_from_frac=0.8 if stage == "zm" else None,
+        stabilize_from_frac=0.9 if stage == "zm" else None,
+    )
+    if a.variant in _SMALL:
+        batch, steps, lr, warmup, log, save = _SMALL[a.variant][stage]
+        cfg = dataclasses.replace(
+            cfg, batch_size=batch, num_steps=steps, peak_lr=lr, min_lr=lr / 10, warmup_steps=warmup,
+            log_interval=log, save_interval=save,
+        )  # fmt: skip
+    if a.steps:
+        warmup = min(cfg.warmup_steps, max(a.steps // 10, 0))
+        cfg = dataclasses.replace(
+            cfg, num_steps=a.steps, warmup_steps=warmup, save_interval=min(cfg.save_interval, a.steps)
+        )
+    if a.batch:
+        cfg = dataclasses.replace(cfg, batch_size=a.batch)
+    return cfg

@@ -1,0 +1,44 @@
+"""The training CLI end to end on the tiny model: 2 steps, then the same command resumes to 4 (openpi's train_test).
+
+Uses the B1 stage (its step touches only the force route, so it compiles quickly) on fake data.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from amc_jax import train
+from amc_jax.training import checkpoints as ck
+from amc_jax.training.metrics import read_jsonl
+
+
+@pytest.mark.slow
+def test_cli_two_steps_then_resume_to_four(tmp_path):
+    wd = tmp_path / "b1"
+    common = ["--config", "configs/b1.py:tiny", "--workdir", str(wd), "--set", "log_interval=1"]
+    common += ["--set", "progress=false", "--set", "batch_size=8", "--set", "warmup_steps=1"]
+    assert train.main([*common, "--set", "num_steps=2", "--set", "save_interval=2"]) == 0
+    assert ck.Checkpointer(wd / "checkpoints").all_steps() == [2]
+    p2, assets = ck.load_params(wd)
+    assert len(assets["robot_model_sha256"]) == 64 and assets["config"]["stage"] == "b1"
+    assert train.main([*common, "--set", "num_steps=4", "--set", "save_interval=2"]) == 0
+    steps = ck.Checkpointer(wd / "checkpoints").all_steps()
+    assert steps == [2, 4]
+    p4, _ = ck.load_params(wd)
+    moved = [
+        k
+        for k in p4["force"]["predictor"]
+        if not np.array_equal(p4["force"]["predictor"][k], p2["force"]["predictor"][k])
+    ]
+    assert moved  # training continued from step 2
+    np.testing.assert_array_equal(
+        p4["PaliGemma"]["llm"]["embedder"]["input_embedding"], p2["PaliGemma"]["llm"]["embedder"]["input_embedding"]
+    )  # frozen in B1
+    recs = read_jsonl(wd / "metrics.jsonl")
+    assert [r["step"] for r in recs] == [1, 2, 3, 4] and all(np.isfinite(r["loss"]) for r in recs)
+    assert (wd / "loss_curves.png").stat().st_size > 0
+    assert json.loads((wd / "config.json").read_text())["num_steps"] == 4
+    assert any((wd / "tb").iterdir())
