@@ -1,0 +1,409 @@
+"""Atomic steering protocol (paper Sec. "Atomic Steering", Table steering; SPEC section 5).
+
+1. Standardize the 14-D arm-joint states (grippers excluded) of the source dataset and k-means them into K clusters
+   (paper 250); pick S states per cluster (paper 4), seeded.
+2. Source support: per (cluster, arm, mode) count the frames of the cluster whose FK label (the source annotations,
+   never a steering outcome) is that mode: single [k, -1] or dual [k1, k2] (slot order canonical, ascending); keep
+   the pairs seen >= min_support times (paper 5). A pair is reversal-supported when the exact reversed mode of the
+   same cluster and arm is kept too.
+3. Interventions: every kept pair x its cluster's S states. Per state, every prompt (each kept mode of the state's
+   cluster, both arms, plus the Empty prompt "") is sampled with the SAME images, state, normalization, sampler and
+   initial noise (drawn from (seed, frame) only): only the prompt changes.
+4. Endpoint: FK of the horizon-50 predicted joints relative to the horizon-start TCP pose, as [dp, rotvec]
+   (`amc_jax.eval.metrics`); metrics Absolute, Vs. Empty, Pair separation (reversal-supported subset).
+
+Outputs (`write_outputs`): steering.md (the table), steering.json (config, counts, per-intervention records),
+steering_paths.png (TCP paths and rotation trajectories per prompt from a common start).
+
+Axis legend: N source frames, K clusters, P prompts of one state, H horizon, arm axis 2 = [right, left].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Callable
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from amc_jax.atoms import ARMS
+from amc_jax.atoms import ATOM_NAMES
+from amc_jax.atoms import atom_prompt
+from amc_jax.eval import metrics as M
+
+__all__ = [
+    "Intervention",
+    "SteeringConfig",
+    "build_interventions",
+    "cluster_states",
+    "endpoint_displacements",
+    "mode_prompt",
+    "run_quick",
+    "run_steering",
+    "select_states",
+    "standardize_joints",
+    "summarize",
+    "supported_modes",
+    "write_outputs",
+]
+
+KIND_SINGLE, KIND_DUAL = 1, 2
+JOINT_DIMS = np.r_[0:7, 8:15]  # [q_L, q_R] of the 16-D state (grippers at 7 and 15 excluded)
+
+
+@dataclasses.dataclass(frozen=True)
+class SteeringConfig:
+    num_clusters: int = 250
+    states_per_cluster: int = 4
+    min_support: int = 5
+    seed: int = 0
+    trans_threshold: float = M.TRANS_THRESHOLD_M
+    rot_threshold: float = M.ROT_THRESHOLD_RAD
+    max_states: int | None = None  # cap on the number of evaluated states (quick runs); None: all
+    figure_examples: int = 3
+
+
+@dataclasses.dataclass(frozen=True)
+class Intervention:
+    frame: int  # source frame of the state
+    cluster: int
+    arm: int  # 0 right, 1 left
+    atoms: tuple[int, int]  # canonical mode, -1 pads a single
+    support: int
+    reversal_supported: bool
+
+    @property
+    def dual(self) -> bool:
+        return self.atoms[1] >= 0
+
+
+# ------------------------------------------------------------------------------------------- selection
+def standardize_joints(states: np.ndarray) -> np.ndarray:
+    """z-score of the 14 arm joints over the given states (N, >=16) -> (N, 14); constant dims stay 0."""
+    s = np.asarray(states, np.float64)
+    if s.ndim != 2 or s.shape[1] < 16:
+        raise ValueError(f"states must be (N, >= 16) in the [q_L, g_L, q_R, g_R] layout, got {s.shape}")
+    q = s[:, JOINT_DIMS]
+    std = q.std(axis=0)
+    return (q - q.mean(axis=0)) / np.where(std > 0, std, 1.0)
+
+
+def cluster_states(states: np.ndarray, num_clusters: int, seed: int = 0) -> np.ndarray:
+    """k-means cluster index per state (N,) over the standardized 14-D joints (sklearn, seeded)."""
+    from sklearn.cluster import KMeans
+
+    x = standardize_joints(states)
+    if not 1 <= num_clusters <= len(x):
+        raise ValueError(f"num_clusters must be in [1, {len(x)}] (number of states), got {num_clusters}")
+    km = KMeans(n_clusters=num_clusters, n_init=4, random_state=seed).fit(x)
+    return km.labels_.astype(np.int32)
+
+
+def canonical_mode(kind: int, atoms: Sequence[int]) -> tuple[int, int] | None:
+    """Mode of one arm's label: single (k, -1), dual (min, max); None for none / drop / hold."""
+    if kind == KIND_SINGLE and 0 <= atoms[0] < 12:
+        return (int(atoms[0]), -1)
+    if kind == KIND_DUAL and min(atoms) >= 0:
+        a, b = sorted(int(x) for x in atoms)
+        return (a, b)
+    return None
+
+
+def supported_modes(
+    clusters: np.ndarray, label_kind: np.ndarray, label_atoms: np.ndarray, min_support: int = 5
+) -> dict[tuple[int, int, tuple[int, int]], int]:
+    """{(cluster, arm, mode): count} of the modes seen >= min_support times in the cluster's source labels."""
+    clusters, kind, atoms = np.asarray(clusters), np.asarray(label_kind), np.asarray(label_atoms)
+    n = len(clusters)
+    if kind.shape != (n, 2) or atoms.shape != (n, 2, 2):
+        raise ValueError(f"labels must be kind (N, 2) and atoms (N, 2, 2) for N={n}, got {kind.shape} {atoms.shape}")
+    counts: dict[tuple[int, int, tuple[int, int]], int] = {}
+    for i in range(n):
+        for arm in range(2):
+            m = canonical_mode(int(kind[i, arm]), atoms[i, arm])
+            if m is not None:
+                key = (int(clusters[i]), arm, m)
+                counts[key] = counts.get(key, 0) + 1
+    return {k: c for k, c in sorted(counts.items()) if c >= min_support}
+
+
+def select_states(clusters: np.ndarray, per_cluster: int, seed: int = 0) -> dict[int, np.ndarray]:
+    """S source frames per cluster (all of them when the cluster is smaller), seeded, sorted."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for c in np.unique(clusters):
+        idx = np.flatnonzero(clusters == c)
+        take = idx if len(idx) <= per_cluster else rng.choice(idx, per_cluster, replace=False)
+        out[int(c)] = np.sort(take)
+    return out
+
+
+def build_interventions(
+    supported: dict[tuple[int, int, tuple[int, int]], int], states: dict[int, np.ndarray]
+) -> list[Intervention]:
+    """Every supported (cluster, arm, mode) x the cluster's selected states, with the reversal-support flag."""
+    out = []
+    for (c, arm, mode), count in supported.items():
+        has_rev = (c, arm, _reverse(mode)) in supported
+        for f in states.get(c, ()):
+            out.append(Intervention(int(f), c, arm, mode, count, has_rev))
+    return out
+
+
+def mode_prompt(arm: int, atoms: Sequence[int]) -> str:
+    """The templated prompt of one arm's mode, in the simulation's wording (amc_jax.atoms)."""
+    return " and ".join(atom_prompt({ARMS[arm]: int(k)}) for k in atoms if k >= 0)
+
+
+def _reverse(atoms: tuple[int, int]) -> tuple[int, int]:
+    r = [int(x) for x in M.reversed_mode(np.array(atoms)) if x >= 0]
+    return (r[0], -1) if len(r) == 1 else tuple(sorted(r))
+
+
+# ------------------------------------------------------------------------------------------- endpoints
+def endpoint_displacements(robot, start_state: np.ndarray, chunks16: np.ndarray, *, path: bool = False) -> np.ndarray:
+    """[dp, rotvec] per prompt and arm of the horizon endpoint (P, 2, 6) (path=True: every step, (P, H, 2, 6)).
+
+    FK (MuJoCo C, float64) of the predicted absolute joints relative to the FK of the horizon-start state.
+    """
+    from scipy.spatial.transform import Rotation
+
+    chunks16 = np.asarray(chunks16, np.float64)
+    if chunks16.ndim != 3 or chunks16.shape[-1] != 16:
+        raise ValueError(f"chunks must be (P, H, 16) absolute joint targets, got {chunks16.shape}")
+    sel = chunks16 if path else chunks16[:, -1:]
+    q0 = np.asarray(robot.qpos_from_state(np.asarray(start_state, np.float64)[:16]))
+    qs = np.asarray(robot.qpos_from_state(sel.reshape(-1, 16)))
+    p0, r0 = robot.fk_numpy(q0)
+    p, r = robot.fk_numpy(qs)  # (n, 2, 3), (n, 2, 3, 3)
+    dp = p - p0[None]
+    rel = np.einsum("naij,akj->naik", r, r0)  # R_H R_0^T
+    rv = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_rotvec().reshape(dp.shape)
+    out = np.concatenate([dp, rv], axis=-1).reshape(sel.shape[:2] + (2, 6))
+    return out if path else out[:, 0]
+
+
+# ------------------------------------------------------------------------------------------- running
+Sampler = Callable[[dict, list[str], np.ndarray], np.ndarray]  # (obs, prompts, noise (H, A)) -> (P, H, 16)
+
+
+def policy_sampler(policy) -> Sampler:
+    """The matched sampler of an InferencePolicy: one batch of prompts, one shared noise, zero force history."""
+
+    def sample(obs: dict, prompts: list[str], noise: np.ndarray) -> np.ndarray:
+        return policy.infer_batch([obs] * len(prompts), prompts, noise=noise)
+
+    return sample
+
+
+def state_noise(seed: int, frame: int, shape: tuple[int, int]) -> np.ndarray:
+    """The initial flow noise of one state: from (seed, frame) only, so every prompt and policy shares it."""
+    import jax
+
+    return np.asarray(jax.random.normal(jax.random.fold_in(jax.random.key(seed), frame), shape))
+
+
+def run_steering(
+    sampler: Sampler,
+    get_obs: Callable[[int], dict],
+    states: np.ndarray,
+    label_kind: np.ndarray,
+    label_atoms: np.ndarray,
+    robot,
+    cfg: SteeringConfig = SteeringConfig(),
+    *,
+    noise_shape: tuple[int, int] = (50, 32),
+) -> dict:
+    """The whole protocol on source arrays; returns {"table", "counts", "records", "paths"} (see write_outputs)."""
+    states = np.asarray(states, np.float32)
+    clusters = cluster_states(states, cfg.num_clusters, cfg.seed)
+    supported = supported_modes(clusters, label_kind, label_atoms, cfg.min_support)
+    chosen = select_states(clusters, cfg.states_per_cluster, cfg.seed)
+    items = build_interventions(supported, chosen)
+    frames = sorted({it.frame for it in items})
+    if cfg.max_states is not None:
+        frames = frames[: cfg.max_states]
+        items = [it for it in items if it.frame in set(frames)]
+    by_frame: dict[int, list[Intervention]] = {f: [] for f in frames}
+    for it in items:
+        by_frame[it.frame].append(it)
+    records, paths = [], []
+    for f in frames:
+        # the prompts of one state: Empty, then every supported mode of its cluster (reversals are among them: a
+        # reversal is supported exactly when the reversed mode is a supported pair of the same cluster and arm)
+        keys = [None] + sorted({(it.arm, it.atoms) for it in by_frame[f]})
+        prompts = [""] + [mode_prompt(arm, a) for arm, a in keys[1:]]
+        noise = state_noise(cfg.seed, f, noise_shape)
+        obs = get_obs(f)
+        chunks16 = np.asarray(sampler(obs, prompts, noise))
+        disp = endpoint_displacements(robot, states[f], chunks16)  # (P, 2, 6)
+        at = {k: i for i, k in enumerate(keys)}
+        for it in by_frame[f]:
+            i = at[(it.arm, it.atoms)]
+            rec = {"frame": f, "cluster": it.cluster, "arm": ARMS[it.arm], "atoms": list(it.atoms),
+                   "mode": "+".join(ATOM_NAMES[k] for k in it.atoms if k >= 0), "dual": it.dual,
+                   "support": it.support, "reversal_supported": it.reversal_supported,
+                   "prompt": prompts[i], "disp": disp[i, it.arm].tolist(),
+                   "disp_empty": disp[0, it.arm].tolist()}  # fmt: skip
+            a = np.array(it.atoms)
+            rec["absolute"] = bool(M.absolute_success(disp[i, it.arm], a, trans_threshold=cfg.trans_threshold,
+                                                      rot_threshold=cfg.rot_threshold))  # fmt: skip
+            rec["vs_empty"] = bool(M.vs_empty_success(disp[i, it.arm], disp[0, it.arm], a,
+                                                      trans_threshold=cfg.trans_threshold,
+                                                      rot_threshold=cfg.rot_threshold))  # fmt: skip
+            if it.reversal_supported:
+                j = at[(it.arm, _reverse(it.atoms))]
+                rec["disp_reversed"] = disp[j, it.arm].tolist()
+                rec["pair_separation"] = bool(M.pair_separation(disp[i, it.arm], disp[j, it.arm], a,
+                                                                np.array(_reverse(it.atoms)),
+                                                                trans_threshold=cfg.trans_threshold,
+                                                                rot_threshold=cfg.rot_threshold))  # fmt: skip
+            records.append(rec)
+            if it.reversal_supported and len(paths) < cfg.figure_examples:
+                j = at[(it.arm, _reverse(it.atoms))]
+                sub = chunks16[[i, 0, j]]
+                path = endpoint_displacements(robot, states[f], sub, path=True)[:, :, it.arm]
+                paths.append({"frame": f, "arm": it.arm, "labels": [prompts[i], "Empty", prompts[j]], "path": path})
+    counts = {"clusters": int(cfg.num_clusters), "pairs": len(supported),
+              "pairs_single": sum(1 for k in supported if k[2][1] < 0),
+              "pairs_dual": sum(1 for k in supported if k[2][1] >= 0), "states": len(frames),
+              "states_right": len({r["frame"] for r in records if r["arm"] == "right"}),
+              "states_left": len({r["frame"] for r in records if r["arm"] == "left"}),
+              "interventions": len(records)}  # fmt: skip
+    return {"table": summarize(records), "counts": counts, "records": records, "paths": paths}
+
+
+def summarize(records: Sequence[dict]) -> list[dict]:
+    """Per atom type: n, Absolute %, Vs. Empty %, Pair sep. % (over the reversal-supported subset) and its n.
+
+    A percentage over an empty subset is None (printed "-")."""
+    rows = []
+    for name, dual in (("Single", False), ("Dual", True)):
+        rs = [r for r in records if bool(r["dual"]) == dual]
+        ps = [r for r in rs if r.get("reversal_supported")]
+        pct = lambda xs, k: 100.0 * float(np.mean([x[k] for x in xs])) if xs else None  # noqa: E731
+        rows.append({"type": name, "n": len(rs), "absolute": pct(rs, "absolute"), "vs_empty": pct(rs, "vs_empty"),
+                     "pair_sep": pct(ps, "pair_separation"), "n_pair": len(ps)})  # fmt: skip
+    return rows
+
+
+def markdown_table(rows: Sequence[dict], title: str = "Matched horizon-50 atomic steering (%)") -> str:
+    lines = [f"### {title}", "", "| Atom type | n | Absolute | Vs. Empty | Pair sep. | n (pair) |",
+             "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
+    f = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
+    for r in rows:
+        lines.append(f"| {r['type']} | {r['n']} | {f(r['absolute'])} | {f(r['vs_empty'])} | {f(r['pair_sep'])} | "
+                     f"{r['n_pair']} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def plot_paths(paths: Sequence[dict], out_png: str | os.PathLike) -> None:
+    """Per example: translation paths in two projections (x-y, x-z, mm) and the signed rotation trajectories (deg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = max(1, len(paths))
+    fig, axes = plt.subplots(n, 3, figsize=(12, 3.6 * n), squeeze=False)
+    colors = ("tab:blue", "tab:gray", "tab:red")
+    for row, ex in zip(axes, paths):
+        p = np.asarray(ex["path"])  # (3 prompts, H, 6)
+        for k, (lab, col) in enumerate(zip(ex["labels"], colors)):
+            t = 1000.0 * p[k, :, :3]
+            for ax, (a, b) in zip(row[:2], ((0, 1), (0, 2))):
+                ax.plot(t[:, a], t[:, b], color=col, label=lab)
+                ax.annotate("", xy=(t[-1, a], t[-1, b]), xytext=(t[-2, a], t[-2, b]),
+                            arrowprops={"arrowstyle": "->", "color": col})  # fmt: skip
+            r = np.degrees(p[k, :, 3:])
+            for c, ls in zip(range(3), ("-", "--", ":")):
+                row[2].plot(r[:, c], color=col, ls=ls, label=f"{lab} r{'xyz'[c]}" if k == 0 else None)
+        for ax, (a, b) in zip(row[:2], (("x", "y"), ("x", "z"))):
+            ax.plot([0], [0], "ko")
+            ax.set_xlabel(f"{a} (mm)")
+            ax.set_ylabel(f"{b} (mm)")
+            ax.set_aspect("equal", adjustable="datalim")
+        row[0].set_title(f"frame {ex['frame']}, {ARMS[ex['arm']]} arm")
+        row[0].legend(fontsize=7)
+        row[2].set_xlabel("step")
+        row[2].set_ylabel("rotation (deg)")
+        row[2].legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
+
+
+def write_outputs(result: dict, out_dir: str | os.PathLike, cfg: SteeringConfig | None = None) -> Path:
+    """steering.md, steering.json, steering_paths.png into out_dir; returns the markdown path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    md = markdown_table(result["table"])
+    c = result["counts"]
+    md += (f"\n{c['pairs']} cluster-mode pairs ({c['pairs_single']} single, {c['pairs_dual']} dual) over "
+           f"{c['states']} states; {c['interventions']} interventions.\n")  # fmt: skip
+    (out / "steering.md").write_text(md)
+    payload = {"config": dataclasses.asdict(cfg) if cfg else None, "table": result["table"], "counts": c,
+               "records": result["records"]}  # fmt: skip
+    (out / "steering.json").write_text(json.dumps(payload, indent=1))
+    plot_paths(result["paths"], out / "steering_paths.png")
+    return out / "steering.md"
+
+
+# ------------------------------------------------------------------------------------------- dataset entry points
+def source_arrays(dataset_dir: str | os.PathLike, split: str | None = "train"):
+    """(states (N, 16), label_kind (N, 2), label_atoms (N, 2, 2), frames (N,), dataset) of a dataset + its sidecar."""
+    from amc_jax.labels.sidecar import load_sidecar
+    from amc_jax.sim.lerobot import LeRobotDataset
+
+    ds = LeRobotDataset(dataset_dir)
+    states = np.asarray(ds.column("observation.state"), np.float32)
+    lab = load_sidecar(Path(dataset_dir) / "amc_labels")
+    if len(lab["label_kind"]) != len(states):
+        raise ValueError(f"label sidecar has {len(lab['label_kind'])} frames, the dataset {len(states)}")
+    frames = np.arange(len(states))
+    if split is not None:
+        eps = set(ds.episodes_in_split(split))
+        ep_of = np.asarray(ds.column("episode_index"))
+        frames = np.flatnonzero(np.isin(ep_of, list(eps)))
+    return states[frames], lab["label_kind"][frames], lab["label_atoms"][frames], frames, ds
+
+
+def dataset_obs(ds, frame: int) -> dict:
+    """The raw observation dict (state, images) of one dataset frame."""
+    row = ds.frame(int(frame), keys=["observation.state"])
+    images = {k: np.asarray(ds.images(k, [int(frame)])[0]) for k in ds.camera_keys()}
+    return {"state": np.asarray(row["observation.state"], np.float32), "images": images}
+
+
+def run_on_dataset(policy, dataset_dir, out_dir, cfg: SteeringConfig = SteeringConfig(), robot=None) -> dict:
+    """The protocol on a dataset with an InferencePolicy; writes the outputs and returns the result."""
+    from amc_jax.kinematics import Robot
+
+    robot = robot or Robot.builtin()
+    states, kind, atoms, frames, ds = source_arrays(dataset_dir)
+    result = run_steering(
+        policy_sampler(policy),
+        lambda i: dataset_obs(ds, frames[i]),
+        states,
+        kind,
+        atoms,
+        robot,
+        cfg,
+        noise_shape=(policy.horizon, policy.action_dim),
+    )
+    write_outputs(result, out_dir, cfg)
+    return result
+
+
+def run_quick(policy, dataset_dir, out_dir, *, num_clusters: int = 8, states_per_cluster: int = 2,
+              min_support: int = 5, max_states: int | None = 8, seed: int = 0) -> str:  # fmt: skip
+    """The quickstart: a small protocol (few clusters and states); prints and returns the markdown table."""
+    cfg = SteeringConfig(num_clusters=num_clusters, states_per_cluster=states_per_cluster, min_support=min_support,
+                         max_states=max_states, seed=seed)  # fmt: skip
+    run_on_dataset(policy, dataset_dir, out_dir, cfg)
+    md = (Path(out_dir) / "steering.md").read_text()
+    print(md)
+    return md

@@ -1,0 +1,150 @@
+"""Steering protocol: cluster/mode support filter on hand-built annotations, reversal flags, endpoints from FK,
+and the whole protocol on the tiny model (same seed -> identical tables; one noise for every prompt of a state)."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from amc_jax.atoms import ATOM_INDEX as I
+from amc_jax.eval import steering as st
+from amc_jax.eval.policy import InferenceConfig
+from amc_jax.eval.policy import InferencePolicy
+from amc_jax.kinematics import Robot
+from tests.eval.conftest import FAST
+from tests.eval.conftest import fake_obs
+
+
+def _labels(rows):
+    """rows: list of (kind_right, atoms_right, kind_left, atoms_left)."""
+    kind = np.array([[r[0], r[2]] for r in rows], np.int32)
+    atoms = np.array([[list(r[1]), list(r[3])] for r in rows], np.int32)
+    return kind, atoms
+
+
+def test_supported_modes_filter():
+    up, down, fwd = I["+z"], I["-z"], I["+x"]
+    none = (0, (-1, -1))
+    rows = []
+    rows += [(1, (up, -1), *none)] * 5  # cluster 0: +z right x5 -> kept
+    rows += [(1, (down, -1), *none)] * 4  # cluster 0: -z right x4 -> dropped (support 4)
+    rows += [(2, (fwd, up), 2, (up, fwd))] * 3 + [(2, (up, fwd), *none)] * 2  # dual, slot order mixed: 5 right
+    rows += [(3, (up, fwd), 4, (12, -1))] * 9  # drop / hold never count
+    clusters = np.array([0] * 9 + [0] * 5 + [1] * 9)
+    kind, atoms = _labels(rows)
+    sup = st.supported_modes(clusters, kind, atoms, min_support=5)
+    assert sup == {(0, 0, (up, -1)): 5, (0, 0, (fwd, up) if fwd < up else (up, fwd)): 5}
+    # the left arm's 3 dual labels stay below the support
+    assert st.supported_modes(clusters, kind, atoms, min_support=3)[(0, 1, tuple(sorted((up, fwd))))] == 3
+    with pytest.raises(ValueError, match="labels must be"):
+        st.supported_modes(clusters[:-1], kind, atoms)
+
+
+def test_reversal_support_flags():
+    sup = {(0, 0, (I["+z"], -1)): 5, (0, 0, (I["-z"], -1)): 6, (0, 1, (I["+x"], -1)): 7,
+           (1, 0, tuple(sorted((I["+x"], I["+rz"])))): 5, (1, 0, tuple(sorted((I["-x"], I["-rz"])))): 5,
+           (1, 0, tuple(sorted((I["-x"], I["+rz"])))): 5, (2, 0, (I["-z"], -1)): 5}  # fmt: skip
+    states = {0: np.array([3, 8]), 1: np.array([4]), 2: np.array([9])}
+    items = st.build_interventions(sup, states)
+    flags = {(it.cluster, it.arm, it.atoms): it.reversal_supported for it in items}
+    assert flags[(0, 0, (I["+z"], -1))] and flags[(0, 0, (I["-z"], -1))]
+    assert not flags[(0, 1, (I["+x"], -1))]  # -x of the left arm unsupported
+    assert flags[(1, 0, tuple(sorted((I["+x"], I["+rz"]))))]
+    assert not flags[(1, 0, tuple(sorted((I["-x"], I["+rz"]))))]  # a half reversal is not the exact reversal
+    assert not flags[(2, 0, (I["-z"], -1))]  # +z is supported only in another cluster
+    assert len(items) == 2 * 3 + 3 + 1
+    assert st.mode_prompt(0, (I["+z"], -1)) == "move the right arm up"
+    assert st.mode_prompt(1, (I["+x"], I["+z"])) == "move the left arm forward and move the left arm up"
+
+
+def test_cluster_and_select_deterministic():
+    rng = np.random.default_rng(0)
+    centers = rng.normal(size=(3, 16))
+    states = np.concatenate([c + 0.01 * rng.normal(size=(10, 16)) for c in centers])
+    states[:, [7, 15]] = rng.uniform(size=(30, 2)) * 100  # grippers must not matter
+    cl = st.cluster_states(states, 3, seed=1)
+    assert len(set(cl[:10])) == len(set(cl[10:20])) == len(set(cl[20:])) == 1 and len(set(cl)) == 3
+    np.testing.assert_array_equal(cl, st.cluster_states(states, 3, seed=1))
+    z = st.standardize_joints(states)
+    np.testing.assert_allclose(z.mean(0), 0, atol=1e-9)
+    np.testing.assert_allclose(z.std(0), 1, atol=1e-9)
+    sel = st.select_states(cl, 4, seed=2)
+    assert all(len(v) == 4 and len(set(cl[v])) == 1 for v in sel.values())
+    assert {k: v.tolist() for k, v in sel.items()} == {k: v.tolist() for k, v in st.select_states(cl, 4, 2).items()}
+    with pytest.raises(ValueError, match="num_clusters"):
+        st.cluster_states(states, 31)
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return Robot.builtin()
+
+
+def test_endpoint_displacements(robot):
+    rng = np.random.default_rng(3)
+    s0 = rng.uniform(-0.4, 0.4, 16)
+    chunk = np.repeat(s0[None], 50, 0)
+    np.testing.assert_allclose(st.endpoint_displacements(robot, s0, chunk[None]), 0, atol=1e-12)
+    chunk[-1, 8:15] += 0.1  # move the right arm's joints only at the endpoint
+    d = st.endpoint_displacements(robot, s0, chunk[None])[0]
+    np.testing.assert_allclose(d[1], 0, atol=1e-12)  # the left arm did not move
+    p0, r0 = robot.fk_numpy(np.asarray(robot.qpos_from_state(jnp.asarray(s0))))
+    p1, r1 = robot.fk_numpy(np.asarray(robot.qpos_from_state(jnp.asarray(chunk[-1]))))
+    np.testing.assert_allclose(d[0, :3], p1[0] - p0[0], atol=1e-12)
+    np.testing.assert_allclose(Rotation.from_rotvec(d[0, 3:]).as_matrix() @ r0[0], r1[0], atol=1e-9)
+    assert np.linalg.norm(d[0, :3]) > 0.01
+    path = st.endpoint_displacements(robot, s0, chunk[None], path=True)
+    assert path.shape == (1, 50, 2, 6)
+    np.testing.assert_allclose(path[0, -1], d, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_protocol_deterministic_and_noise_fixed(tiny, robot, tmp_path):
+    model, params, stats, tok = tiny
+    pol = InferencePolicy(model, params, stats, tok, InferenceConfig(num_steps=2, use_force=False),
+                          compiler_options=FAST)  # fmt: skip
+    rng = np.random.default_rng(4)
+    n = 24
+    states = np.concatenate([rng.normal(0.0, 0.02, (12, 16)), rng.normal(0.4, 0.02, (12, 16))]).astype(np.float32)
+    up, down, fwd, left = I["+z"], I["-z"], I["+x"], I["+y"]
+    rows = ([(1, (up, -1), 1, (fwd, -1))] * 6 + [(1, (down, -1), 0, (-1, -1))] * 6
+            + [(2, (fwd, left), 0, (-1, -1))] * 12)  # fmt: skip
+    kind, atoms = _labels(rows)
+    obs = {i: fake_obs(np.random.default_rng(100 + i), wrench=False) for i in range(n)}
+
+    seen = []
+    orig = pol.sample_fn
+
+    def spy(p, pre, z, x0, rp, off):
+        seen.append(np.asarray(x0))
+        return orig(p, pre, z, x0, rp, off)
+
+    pol.sample_fn = spy
+    cfg = st.SteeringConfig(num_clusters=2, states_per_cluster=2, min_support=5, seed=3)
+    calls = []
+    base = st.policy_sampler(pol)
+
+    def sampler(o, prompts, noise):
+        calls.append((prompts, np.asarray(noise)))
+        return base(o, prompts, noise)
+
+    res1 = st.run_steering(sampler, lambda i: obs[i], states, kind, atoms, robot, cfg)
+    pol.sample_fn = orig
+    res2 = st.run_steering(st.policy_sampler(pol), lambda i: obs[i], states, kind, atoms, robot, cfg)
+    assert res1["table"] == res2["table"] and res1["records"] == res2["records"]
+    # one sampler call per state; every prompt row of that call got the same initial noise
+    assert len(calls) == len(seen) == res1["counts"]["states"] == 4
+    for x0, (prompts, noise) in zip(seen, calls):
+        assert prompts[0] == "" and len(prompts) == x0.shape[0] and len(prompts) == len(set(prompts))
+        for row in x0:
+            np.testing.assert_array_equal(row, noise)
+    assert not np.array_equal(calls[0][1], calls[1][1])  # different states, different noise
+    c = res1["counts"]
+    assert c["pairs"] == 4 and c["pairs_single"] == 3 and c["pairs_dual"] == 1
+    by_type = {r["type"]: r for r in res1["table"]}
+    assert by_type["Single"]["n"] == 2 * 3 and by_type["Dual"]["n"] == 2
+    assert by_type["Single"]["n_pair"] == 4 and by_type["Dual"]["n_pair"] == 0  # +z/-z reversible, others not
+    md = st.write_outputs(res1, tmp_path, cfg)
+    assert "| Single | 6 |" in md.read_text()
+    assert (tmp_path / "steering_paths.png").stat().st_size > 1000
+    assert (tmp_path / "steering.json").exists()
