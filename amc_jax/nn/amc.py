@@ -84,7 +84,7 @@ class AMCConfig:
 
     @classmethod
     def small(cls, **kw) -> AMCConfig:
-        return cls(**{"latent_dim": 128, "direction_hidden": 256, "arm_mlp_hidden": 256, **kw})
+        return cls(**{"direction_hidden": 256, "arm_mlp_hidden": 256, **kw})  # Z = 512 like ModelConfig "small"
 
     @classmethod
     def tiny(cls, **kw) -> AMCConfig:
@@ -95,7 +95,7 @@ class AMCConfig:
 
 
 def get_amc_variant(name: str, **kw) -> AMCConfig:
-    """`paper` | `small` | `tiny`, matching `amc_jax.nn.config.get_variant` (latent widths 512 / 128 / 32)."""
+    """`paper` | `small` | `tiny`, matching `amc_jax.nn.config.get_variant` (latent widths 512 / 512 / 32)."""
     try:
         return {"paper": AMCConfig.paper, "small": AMCConfig.small, "tiny": AMCConfig.tiny}[name](**kw)
     except KeyError:

@@ -21,7 +21,7 @@ Decisions (documented, tested in tests/nn/test_force.py):
     are masked as keys; each token always sees itself, so no softmax row is empty.
   * Widths: the paper gives only the 512-D tokens and the 12.40M budget. Encoder width 512, 8 heads, MLP 3072,
     adapter shared by the arms (the arm enters through z_M^a and the arm-specific projection), adapter MLP 2048:
-    12.41M deployed (tests/nn/test_force.py::test_paper_budget).
+    12.41M deployed (tests/nn/test_policy_budget.py).
   * Robustness: the force route runs in float32; the encoder is pre-LN with a final LN, so the memory is bounded
     for any finite input; a non-finite z_F (e.g. a NaN sensor sample) is replaced by 0, so z_exec = z_M.
   * Non-accumulation: z_exec is always S(z_M, z_F) from the fixed nominal z_M; the API takes no previous z_exec.
@@ -102,7 +102,7 @@ class ForceConfig:
 
     @classmethod
     def small(cls, **kw) -> ForceConfig:
-        return cls(**{"width": 128, "num_heads": 4, "mlp_dim": 512, "latent_dim": 128, "adapter_hidden": 256,
+        return cls(**{"width": 128, "num_heads": 4, "mlp_dim": 512, "latent_dim": 512, "adapter_hidden": 256,
                       "predictor_hidden": 128, **kw})  # fmt: skip
 
     @classmethod
