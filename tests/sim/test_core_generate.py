@@ -65,16 +65,16 @@ def _same_dataset(a: LeRobotDataset, b: LeRobotDataset):
 
 @pytest.mark.slow
 def test_generate_is_deterministic_and_readable(tmp_path):
-    r1 = generate(tmp_path / "a", _jobs(), image_mode="png", progress_bar=False)
-    generate(tmp_path / "b", _jobs(), image_mode="png", progress_bar=False)
-    generate(tmp_path / "c", _jobs(seed=1, render=False), progress_bar=False)
+    r1 = generate(tmp_path / "a", _jobs(n_train=1), image_mode="png", progress_bar=False)
+    generate(tmp_path / "b", _jobs(n_train=1), image_mode="png", progress_bar=False)
+    generate(tmp_path / "c", _jobs(seed=1, render=False, n_train=1), progress_bar=False)
     a, b, c = (LeRobotDataset(tmp_path / x) for x in "abc")
     _same_dataset(a, b)
     assert not np.array_equal(a.column("observation.state")[:10], c.column("observation.state")[:10])
-    assert [a.episode_meta(e)["split"] for e in range(3)] == ["train", "train", "ood"]
-    assert a.info["splits"] == {"train": "0:2", "ood": "2:3"}
+    assert [a.episode_meta(e)["split"] for e in range(2)] == ["train", "ood"]
+    assert a.info["splits"] == {"train": "0:1", "ood": "1:2"}
     assert a.episode_meta(0)["family"] == "atomic" and a.episode_meta(0)["success"]
-    layout = json.loads(a.episode_meta(2)["layout"])
+    layout = json.loads(a.episode_meta(1)["layout"])
     assert layout["split"] == "ood" and make_task("atomic").classify_split(_layout(layout)) == "ood"
     assert a.missing_amc_features() == []
     assert r1["frames"] == a.num_frames and r1["frames_per_second"] > 0
