@@ -120,3 +120,24 @@ def test_ood_layouts_never_in_train_split(family):
         pytest.skip(f"{family} does not implement Task.classify_split")
     assert [task.classify_split(lay) for lay in train] == ["train"] * len(train)
     assert [task.classify_split(lay) for lay in ood] == ["ood"] * len(ood)
+
+
+@pytest.mark.parametrize("family", available_families())
+def test_every_family_resets_deterministically(family):
+    """Same (family, seed, split) -> same layout, same start state and the same first expert steps."""
+    envs = [SimEnv.make(family, 21, "train", SIZE, render=False) for _ in range(2)]
+    try:
+        assert envs[0].layout == envs[1].layout
+        np.testing.assert_array_equal(envs[0].observe()["state"], envs[1].observe()["state"])
+        gens = [e.task.expert(e, e.layout, e.rng_expert) for e in envs]
+        for _ in range(5):
+            (ta, xa), (tb, xb) = next(gens[0]), next(gens[1])
+            assert ta == tb
+            np.testing.assert_array_equal(xa, xb)
+            sa, sb = envs[0].step_action(xa), envs[1].step_action(xb)
+            np.testing.assert_array_equal(sa["state"], sb["state"])
+            np.testing.assert_array_equal(sa["wrench"], sb["wrench"])
+        assert envs[0].layout.to_json() == SimEnv.make(family, 21, "train", SIZE, render=False).layout.to_json()
+    finally:
+        for e in envs:
+            e.close()
