@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from amc_jax.sim import scene as sc
 from amc_jax.sim import scoring
 from amc_jax.sim import vocab
 from amc_jax.sim.env import SimEnv
@@ -107,8 +108,20 @@ def test_expert_scores_full_vase_progress(split, seeds):
     full = 0
     for seed in seeds:
         env = SimEnv.make("vase", seed=seed, split=split, render=False)
+        actions = []
         for _text, a in env.task.expert(env, env.layout, env.rng_expert):
             env.step_action(a, render=False)
+            actions.append(a)
+        _check_actions(env, np.array(actions))
         full += env.task.progress(env, env.layout) == 5.0
         env.close()
     assert full >= 0.9 * len(seeds), f"{full}/{len(seeds)} {split} vase episodes scored 5 points"
+
+
+def _check_actions(env, actions):
+    assert len(actions) < env.task.max_steps, "the expert finishes within the episode budget"
+    assert np.isfinite(actions).all()
+    for arm, (q, g) in sc.split_state16(actions).items():
+        lo, hi = env.info.arms[arm].joint_range.T
+        assert (q >= lo - 1e-9).all() and (q <= hi + 1e-9).all(), "expert targets respect the joint limits"
+        assert (g >= 0).all() and (g <= 1).all()
