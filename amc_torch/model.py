@@ -482,6 +482,36 @@ class AMCPolicy(nn.Module):
 
     # -------------------------------------------------------------- sampling
     @torch.no_grad()
+    def denoise(self, prefix: Prefix, z, noise, *, num_steps: int = 10, rtc_prefix=None, rtc_offset=None):
+        """The Euler / RTC loop on a cached prefix (AMCPolicy.denoise): RTC serving encodes once per horizon and
+        calls this per offset i with z = z_exec(i); the first i actions are clamped to rtc_prefix, carry t = 0 and
+        cross-attention update mask 0. z None: the plain pi0.5 action expert."""
+        b, h, a = noise.shape
+        if (b, h, a) != (prefix.prefix_mask.shape[0], self.m["action_horizon"], self.m["action_dim"]):
+            raise ValueError(f"noise {tuple(noise.shape)} does not match (B, H, A) of the prefix and model")
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        if rtc_prefix is not None:
+            if rtc_offset is None:
+                raise ValueError("denoise: rtc_prefix needs rtc_offset")
+            if tuple(rtc_prefix.shape) != (b, h, a):
+                raise ValueError(f"rtc_prefix must be {(b, h, a)}, got {tuple(rtc_prefix.shape)}")
+            offset = torch.as_tensor(rtc_offset, dtype=torch.int32).expand(b)
+            clamp = torch.arange(h)[None, :] < offset[:, None]
+            rtc_prefix = rtc_prefix.to(torch.float32)
+        else:
+            clamp = torch.zeros(b, h, dtype=torch.bool)
+            rtc_prefix = torch.zeros(b, h, a)
+        upd = 1.0 - clamp.to(torch.float32)
+        dt = torch.tensor(1.0 / num_steps, dtype=torch.float32)
+        x = noise.to(torch.float32)
+        for i in range(num_steps):
+            x = torch.where(clamp[..., None], rtc_prefix, x)
+            t = torch.where(clamp, torch.tensor(0.0), 1.0 - torch.tensor(float(i), dtype=torch.float32) * dt)
+            x = x - dt * self.velocity(prefix, x, t, z, None if z is None else upd)
+        return torch.where(clamp[..., None], rtc_prefix, x)
+
+    @torch.no_grad()
     def sample_actions(
         self,
         images,
@@ -519,20 +549,6 @@ class AMCPolicy(nn.Module):
             f_off = torch.zeros(b, dtype=torch.int32) if offset is None else offset
             z_f, z = self.force.correct(z, force["wrench_slow"], force["wrench_fast"], force["fast_valid"], f_off)
             inter["z_F"], inter["z_exec"] = z_f, z
-        if rtc_prefix is not None:
-            clamp = torch.arange(h)[None, :] < offset[:, None]
-            rtc_prefix = rtc_prefix.to(torch.float32)
-        else:
-            clamp = torch.zeros(b, h, dtype=torch.bool)
-            rtc_prefix = torch.zeros(b, h, a)
-        upd = 1.0 - clamp.to(torch.float32)
-        dt = torch.tensor(1.0 / num_steps, dtype=torch.float32)
-        x = noise.to(torch.float32)
-        for i in range(num_steps):
-            x = torch.where(clamp[..., None], rtc_prefix, x)
-            t = torch.where(clamp, torch.tensor(0.0), 1.0 - torch.tensor(float(i), dtype=torch.float32) * dt)
-            v = self.velocity(prefix, x, t, z, upd if self.amc is not None else None)
-            x = x - dt * v
-        x = torch.where(clamp[..., None], rtc_prefix, x)
+        x = self.denoise(prefix, z, noise, num_steps=num_steps, rtc_prefix=rtc_prefix, rtc_offset=offset)
         inter["z"] = z
         return (x, inter) if return_intermediates else x
