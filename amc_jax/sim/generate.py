@@ -8,7 +8,8 @@ job order, so the dataset is the same for any --workers. Episode seeds derive fr
 attempt); an expert run that does not reach full progress is retried with the next attempt seed (up to
 --max-attempts) unless --keep-failures. Train episodes are written before OOD ones (info.json splits are ranges).
 
-`quickstart_dataset(out_dir)` writes the default small dataset the tiny configs train on.
+`quickstart_dataset(out_dir)` writes the default small dataset the tiny configs train on (the same as
+`--task all --episodes 6 --split both --workers 2`).
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ import numpy as np  # noqa: E402
 
 from amc_jax.sim import vocab  # noqa: E402
 
-QUICKSTART = {"atomic": 24, "task": 6, "atomic_ood": 4, "task_ood": 1}
+# Same counts as `--task all --episodes 6 --split both` (atomic 4x, OOD a quarter, at least 1 per family).
+QUICKSTART = {"atomic": 24, "task": 6, "atomic_ood": 6, "task_ood": 1}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,7 +192,10 @@ def quickstart_dataset(
     out_dir: str | Path, *, workers: int = 2, seed: int = 0, image_size=(96, 96), overwrite: bool = True,
     progress_bar: bool = False,
 ) -> Path:  # fmt: skip
-    """The default small dataset: 24 atomic + 6 per task family (train) and 4 atomic + 1 per family (OOD), 96x96."""
+    """The default small dataset: 24 atomic + 6 per task family (train) and 6 atomic + 1 per family (OOD), 96x96.
+
+    Same as `python -m amc_jax.sim.generate --task all --episodes 6 --split both --workers 2 --out DIR`.
+    """
     from amc_jax.sim.tasks import available_families
 
     fams = available_families()

@@ -141,3 +141,27 @@ def test_every_family_resets_deterministically(family):
     finally:
         for e in envs:
             e.close()
+
+
+def test_quickstart_is_the_documented_cli_command(monkeypatch):
+    from amc_jax.sim import generate as gen
+
+    calls = []
+
+    def fake(out, jobs, **kw):
+        calls.append(jobs)
+        return {"episodes": [], "frames": 0, "wall_seconds": 1.0, "frames_per_second": 0.0, "dropped": [],
+                "success_rate": {}, "cpu_seconds_total": 0.0, "cpu_ms_per_frame": 0.0}  # fmt: skip
+
+    monkeypatch.setattr(gen, "generate", fake)
+    gen.quickstart_dataset("unused")
+    gen.main(["--task", "all", "--episodes", "6", "--split", "both", "--workers", "2", "--out", "unused", "--quiet"])
+    quick, cli = calls
+    assert quick == cli
+    counts = {}
+    for job in quick:
+        counts[(job.family, job.split)] = counts.get((job.family, job.split), 0) + 1
+    assert counts[("atomic", "train")] == 24 and counts[("atomic", "ood")] == 6
+    for fam in set(available_families()) - {"atomic"}:
+        assert counts[(fam, "train")] == 6 and counts[(fam, "ood")] == 1
+    assert all(job.image_size == (96, 96) for job in quick)
