@@ -12,6 +12,7 @@ from amc_jax.sim import scene as sc
 from amc_jax.sim import scoring
 from amc_jax.sim import vocab
 from amc_jax.sim.env import SimEnv
+from amc_jax.sim.tasks.base import Layout
 from amc_jax.sim.tasks.plug import CLEARANCE
 from amc_jax.sim.tasks.plug import PEG_HALF
 from amc_jax.sim.tasks.plug import PLUG_HALF
@@ -27,9 +28,13 @@ def test_layouts_hide_an_offset_larger_than_the_clearance():
     assert not any(PlugTask.is_ood_layout(lay) for lay in train)
     assert all(PlugTask.is_ood_layout(lay) for lay in ood)
     for lay in train + ood:
-        off = np.linalg.norm(lay.params["socket_offset"])
-        # a descent at the nominal pose never fits: the hidden offset exceeds the per-side clearance
-        assert CLEARANCE / 2 < off <= 0.0051
+        off = np.asarray(lay.params["socket_offset"])
+        assert 0.003 - 1e-9 <= np.linalg.norm(off) <= 0.005 + 1e-9
+        # a descent at the nominal pose never fits: along some slot axis the offset exceeds the per-side clearance
+        yaw = lay.params["socket_yaw"]
+        axes = np.array([[math.cos(yaw), math.sin(yaw)], [-math.sin(yaw), math.cos(yaw)]])
+        assert np.abs(axes @ off).max() > CLEARANCE / 2
+        assert Layout.from_json(lay.to_json()) == lay
     assert task.sample_layout(np.random.default_rng(3), "train") == train[3]
 
 
@@ -117,11 +122,11 @@ def test_insertion_contact_shows_in_the_wrench():
 
 
 @pytest.mark.slow
-def test_expert_inserts_the_plug():
-    seeds = range(10)
+@pytest.mark.parametrize("split,seeds", [("train", range(1, 9)), ("ood", range(60, 63))])
+def test_expert_inserts_the_plug(split, seeds):
     full = 0
     for seed in seeds:
-        env = SimEnv.make("plug", seed=seed, split="train", render=False)
+        env = SimEnv.make("plug", seed=seed, split=split, render=False)
         actions = []
         for _text, a in env.task.expert(env, env.layout, env.rng_expert):
             env.step_action(a, render=False)
@@ -129,7 +134,7 @@ def test_expert_inserts_the_plug():
         _check_actions(env, np.array(actions))
         full += env.task.progress(env, env.layout) == 4.0
         env.close()
-    assert full >= 0.9 * len(seeds), f"{full}/{len(seeds)} plug episodes reached all four stages"
+    assert full >= 0.9 * len(seeds), f"{full}/{len(seeds)} {split} plug episodes reached all four stages"
 
 
 def _check_actions(env, actions):

@@ -12,6 +12,7 @@ from amc_jax.sim import scene as sc
 from amc_jax.sim import scoring
 from amc_jax.sim import vocab
 from amc_jax.sim.env import SimEnv
+from amc_jax.sim.tasks.base import Layout
 from amc_jax.sim.tasks.vase import NECK_GRASP_Z
 from amc_jax.sim.tasks.vase import VaseTask
 
@@ -23,6 +24,7 @@ def test_layouts_split_and_determinism():
     assert not any(VaseTask.is_ood_layout(lay) for lay in train)
     assert all(VaseTask.is_ood_layout(lay) for lay in ood)
     assert task.sample_layout(np.random.default_rng(5), "train") == train[5]
+    assert all(Layout.from_json(lay.to_json()) == lay for lay in train[:20] + ood[:20])
 
 
 @pytest.fixture(scope="module")

@@ -1,17 +1,20 @@
 """Drawer retrieval and plug insertion ("Plug", paper Sec. Experiments): a contact-rich, force-resolved task.
 
-Scene: a cabinet on the right of the table holds a drawer on a slide joint (handle bar in front); in the drawer a
+Scene: a cabinet on the right of the table holds a drawer on a slide joint (a pull bar in front); in the drawer a
 plug (a box-shaped adapter with a blade-shaped peg underneath) rests on a two-block rack. A socket stands between
 the arms: a slot made of four boxes, `CLEARANCE` wider than the blade in both directions, rotated 90 deg from the
-plug's stored orientation. The socket's true pose is its nominal pose plus a hidden offset of SOCKET_OFFSET mm
-(a few pixels or less at 96x96, so vision cannot resolve it); the offset always exceeds the clearance, so a
-descent at the nominal pose lands the blade on the rim and only the measured wrench can finish the insertion.
+plug's stored orientation. The socket's true pose is its nominal pose plus a hidden offset of SOCKET_OFFSET
+(3-5 mm: a fraction of a pixel at 96x96, so vision cannot resolve it); along at least one slot axis the offset
+exceeds the per-side clearance, so a descent at the nominal pose always lands the blade on the rim and only
+contact, read from the wrist wrench, finishes the insertion.
 
-Expert (right arm; subtasks `vocab.PLUG_SUBTASKS`): grasp the handle and pull the drawer open; top-down friction
+Expert (right arm; subtasks `vocab.PLUG_SUBTASKS`): pinch the pull bar and pull the drawer open; top-down friction
 grasp of the plug; 90 deg wrist rotation ("reorient"); move the blade above the nominal hole ("align"); guarded
-descent until the wrist F/T force departs from its free-motion level, then a compliant search: keep pressing
-lightly and slide away from the contact point that the F/T torque reveals (r = F x T / |F|^2, the line of action
-of the contact force) until the blade drops into the slot; push home and release ("insert").
+descent until the wrist F/T force departs from its free-motion level by CONTACT_FORCE, then a force-regulated
+spiral search: the commanded height follows the measured press force (held near PRESS_FORCE) while the blade
+sweeps an Archimedean spiral whose pitch is below twice the clearance, until the blade drops into the slot; push
+home and release ("insert"). The recorded wrench thus carries the contact onset, the press during the search and
+the release when the blade falls in.
 
 Progress (`scoring.plug_points`): four one-point macro-stages, drawer opened, plug grasped, connector aligned,
 inserted. World frame = robot base frame; lengths in metres.
