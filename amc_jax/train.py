@@ -114,6 +114,7 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
         cf_from=cfg.step_of(cfg.cf_from_frac),
         stabilize_from=cfg.step_of(cfg.stabilize_from_frac),
         async_save=cfg.async_save,
+        xla_opt_level=cfg.xla_opt_level,
     )
     resuming = ckpt_lib.Checkpointer(workdir / "checkpoints", async_save=False)
     has_ckpt = resuming.latest_step() is not None

@@ -62,7 +62,7 @@ def make_config(stage: str, arg: str | None) -> TrainConfig:
         batch, steps, lr, warmup, log, save = _SMALL[a.variant][stage]
         cfg = dataclasses.replace(
             cfg, batch_size=batch, num_steps=steps, peak_lr=lr, min_lr=lr / 10, warmup_steps=warmup,
-            log_interval=log, save_interval=save,
+            log_interval=log, save_interval=save, xla_opt_level=0 if a.variant == "tiny" else None,
         )  # fmt: skip
     if a.steps:
         warmup = min(cfg.warmup_steps, max(a.steps // 10, 0))

@@ -13,6 +13,7 @@ import pytest
 from amc_jax import train
 from amc_jax.training import checkpoints as ck
 from amc_jax.training.metrics import read_jsonl
+from amc_jax.training.state import flatten_params
 
 
 @pytest.mark.slow
@@ -28,15 +29,9 @@ def test_cli_two_steps_then_resume_to_four(tmp_path):
     steps = ck.Checkpointer(wd / "checkpoints").all_steps()
     assert steps == [2, 4]
     p4, _ = ck.load_params(wd)
-    moved = [
-        k
-        for k in p4["force"]["predictor"]
-        if not np.array_equal(p4["force"]["predictor"][k], p2["force"]["predictor"][k])
-    ]
-    assert moved  # training continued from step 2
-    np.testing.assert_array_equal(
-        p4["PaliGemma"]["llm"]["embedder"]["input_embedding"], p2["PaliGemma"]["llm"]["embedder"]["input_embedding"]
-    )  # frozen in B1
+    f2, f4 = flatten_params(p2), flatten_params(p4)
+    moved = {k for k in f4 if not np.array_equal(f4[k], f2[k])}
+    assert moved and all(k.startswith(("force/encoder", "force/predictor")) for k in moved)  # only B1's groups
     recs = read_jsonl(wd / "metrics.jsonl")
     assert [r["step"] for r in recs] == [1, 2, 3, 4] and all(np.isfinite(r["loss"]) for r in recs)
     assert (wd / "loss_curves.png").stat().st_size > 0

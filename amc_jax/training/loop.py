@@ -54,6 +54,11 @@ class LoopConfig:
     stabilize_from: int | None = None  # z_M: first step of the final stabilization (teacher directions)
     async_save: bool = True
     min_fsdp_bytes: int = shd.MIN_FSDP_BYTES
+    xla_opt_level: int | None = None  # XLA backend optimization level (0 compiles fastest; CPU tests, quickstart)
+
+    @property
+    def compiler_options(self) -> dict | None:
+        return None if self.xla_opt_level is None else {"xla_backend_optimization_level": self.xla_opt_level}
 
     def __post_init__(self):
         if self.num_steps < 1 or self.batch_size < 1:
@@ -130,6 +135,7 @@ def run_stage(
             ema_decay=loop.ema_decay,
             init_from=init_from,
             min_fsdp_bytes=loop.min_fsdp_bytes,
+            compiler_options=loop.compiler_options,
         )
     start = int(jax.device_get(state.step))
     if start >= loop.num_steps:
@@ -150,7 +156,9 @@ def run_stage(
                 phase = phase_at(step, loop)
                 if phase not in steps_fns:
                     cfg = StageStep(loss=loss_cfg, mask=mask, lr_fn=lr_fn, phase=phase)
-                    steps_fns[phase] = jit_train_step(policy, cfg, mesh, sharding)
+                    steps_fns[phase] = jit_train_step(
+                        policy, cfg, mesh, sharding, compiler_options=loop.compiler_options
+                    )
                 try:
                     host_batch = next(data_iter)
                 except StopIteration:

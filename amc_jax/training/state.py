@@ -128,6 +128,7 @@ def init_train_state(
     allow_unused: bool = False,
     init_from_name: str = "init_from",
     min_fsdp_bytes: int = shd.MIN_FSDP_BYTES,
+    compiler_options: dict | None = None,
 ) -> tuple[TrainState, TrainState]:
     """Build the sharded TrainState; returns (state, state_sharding) (the latter a TrainState of NamedShardings)."""
     param_shapes = jax.eval_shape(init_params, rng)
@@ -139,7 +140,12 @@ def init_train_state(
     flat_sharding = flatten_params(state_sharding.params)
     partial_sharding = {k: flat_sharding[k] for k in partial}
     partial = {k: jax.device_put(np.asarray(v), partial_sharding[k]) for k, v in partial.items()}
-    jinit = jax.jit(init, in_shardings=(shd.replicated(mesh), partial_sharding), out_shardings=state_sharding)
+    jinit = jax.jit(
+        init,
+        in_shardings=(shd.replicated(mesh), partial_sharding),
+        out_shardings=state_sharding,
+        compiler_options=compiler_options,
+    )
     with jax.set_mesh(mesh):
         state = jinit(rng, partial)
     return state, state_sharding

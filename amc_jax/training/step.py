@@ -91,9 +91,11 @@ def jit_train_step(
     mesh: jax.sharding.Mesh,
     state_sharding: TrainState,
     batch_example: dict | None = None,
+    compiler_options: dict | None = None,
 ):
     """`train_step` jitted with the state's shardings in and out, the batch over ('data', 'fsdp'), the rng
-    replicated, and the state donated. Call it inside `jax.set_mesh(mesh)`."""
+    replicated, and the state donated. Call it inside `jax.set_mesh(mesh)`. `compiler_options` go to XLA (e.g.
+    {"xla_backend_optimization_level": 0} compiles the tiny model several times faster on CPU)."""
     step = functools.partial(train_step, model=model, stage_cfg=stage_cfg)
     data_sharding = shd.batch_sharding(mesh, batch_example) if batch_example is not None else shd.batch_sharding(mesh)
     return jax.jit(
@@ -101,4 +103,5 @@ def jit_train_step(
         in_shardings=(state_sharding, data_sharding, shd.replicated(mesh)),
         out_shardings=(state_sharding, shd.replicated(mesh)),
         donate_argnums=(0,),
+        compiler_options=compiler_options,
     )

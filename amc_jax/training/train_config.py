@@ -46,6 +46,7 @@ class TrainConfig:
     progress: bool = True
     tensorboard: bool = True
     async_save: bool = True
+    xla_opt_level: int | None = None  # 0: fastest compile (CPU smoke runs); None: XLA's default
 
     def __post_init__(self):
         get_stage(self.stage)

@@ -1,0 +1,142 @@
+"""The whole recipe on a laptop: `python -m amc_jax.quickstart [--workdir runs/quickstart] [--no-eval]`.
+
+1. generates the built-in simulation dataset (`amc_jax.sim.generate.quickstart_dataset`) into WORKDIR/data,
+2. writes its FK atomic labels (`amc_jax.labels`) and quantile norm stats (train split),
+3. trains z_T -> z_M -> B1 -> B2 with the tiny model (a few hundred updates in all; each stage starts from the
+   previous stage's params), in WORKDIR/{zt,zm,b1,b2},
+4. prints where the checkpoints and loss-curve plots are, and (`--eval`, default on) the atomic steering table via
+   `amc_jax.eval.steering.run_quick` when that module is available.
+
+Every step is skipped when its output already exists, so an interrupted quickstart continues where it stopped
+(a stage itself resumes from its last checkpoint).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
+
+STAGES = ("zt", "zm", "b1", "b2")
+
+
+def _dataset(data_dir: Path, regenerate: bool) -> None:
+    if (data_dir / "meta" / "info.json").exists() and not regenerate:
+        print(f"[quickstart] dataset exists: {data_dir}")
+        return
+    from amc_jax.sim.generate import quickstart_dataset
+
+    t0 = time.time()
+    quickstart_dataset(data_dir, overwrite=True)
+    print(f"[quickstart] generated the simulation dataset in {time.time() - t0:.0f} s: {data_dir}")
+
+
+def _labels(data_dir: Path) -> None:
+    if (data_dir / "amc_labels").is_dir():
+        print(f"[quickstart] labels exist: {data_dir / 'amc_labels'}")
+        return
+    from amc_jax.labels.cli import main as labels_main
+
+    t0 = time.time()
+    if labels_main(["--dataset", str(data_dir), "--no-progress"]) != 0:
+        raise RuntimeError(f"labeling {data_dir} failed (see the message above)")
+    print(f"[quickstart] FK labels in {time.time() - t0:.0f} s")
+
+
+def _norm_stats(data_dir: Path) -> Path:
+    from amc_jax.data import compute_norm_stats
+    from amc_jax.data.norm import STATS_FILENAME
+    from amc_jax.sim.lerobot import LeRobotDataset
+
+    out = data_dir / STATS_FILENAME
+    if out.exists():
+        print(f"[quickstart] norm stats exist: {out}")
+        return out
+    stats = compute_norm_stats(LeRobotDataset(str(data_dir)), splits=("train",), progress=False)
+    stats.save(out)
+    print(f"[quickstart] norm stats: {out}")
+    return out
+
+
+def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | None):
+    from amc_jax.config import load_config
+
+    arg = f"tiny,dataset={data_dir}" + (f",steps={steps}" if steps else "")
+    overrides = ["progress=true"]
+    if prev is not None:
+        overrides.append(f"init_from={prev}")
+    if stage == "zm":
+        # One compile for both final phases: continuation and stabilization start together.
+        overrides += ["cf_from_frac=0.8", "stabilize_from_frac=0.8"]
+    return load_config(f"{stage}.py:{arg}", overrides)
+
+
+def _evaluate(workdir: Path, data_dir: Path) -> None:
+    try:
+        from amc_jax.eval.steering import run_quick
+    except ImportError as e:
+        print(f"[quickstart] steering evaluation skipped: amc_jax.eval.steering is not available ({e})")
+        return
+    from amc_jax.config import load_config
+    from amc_jax.data import NormStats
+    from amc_jax.data.loader import _default_tokenizer
+    from amc_jax.eval.policy import InferencePolicy
+    from amc_jax.train import build_model
+    from amc_jax.training.checkpoints import load_params
+
+    cfg = load_config(f"zm.py:tiny,dataset={data_dir}")
+    model, _, _ = build_model(cfg)
+    params, _ = load_params(workdir / "zm")
+    policy = InferencePolicy(
+        model,
+        params,
+        NormStats.load(cfg.data.norm_stats_path),
+        _default_tokenizer(cfg.data)(),
+        compiler_options={"xla_backend_optimization_level": 0},
+    )
+    run_quick(policy, str(data_dir), str(workdir / "eval"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m amc_jax.quickstart", description=__doc__.splitlines()[0])
+    p.add_argument("--workdir", default="runs/quickstart")
+    p.add_argument("--eval", action=argparse.BooleanOptionalAction, default=True, help="atomic steering table")
+    p.add_argument("--regenerate", action="store_true", help="regenerate the dataset even if it exists")
+    p.add_argument("--steps", type=int, default=None, help="updates per stage (default: the tiny configs')")
+    args = p.parse_args(argv)
+
+    from amc_jax.train import train
+
+    t_start = time.time()
+    workdir = Path(args.workdir).absolute()
+    data_dir = workdir / "data"
+    workdir.mkdir(parents=True, exist_ok=True)
+    _dataset(data_dir, args.regenerate)
+    _labels(data_dir)
+    _norm_stats(data_dir)
+    prev = None
+    results = {}
+    for stage in STAGES:
+        t0 = time.time()
+        cfg = _stage_config(stage, data_dir, prev, args.steps)
+        res = train(cfg, workdir / stage)
+        results[stage] = (res, time.time() - t0)
+        prev = workdir / stage
+        print(f"[quickstart] {stage}: {res.step} updates in {time.time() - t0:.0f} s")
+    print("\n[quickstart] done in %.0f s. Outputs:" % (time.time() - t_start))
+    for stage, (res, dt) in results.items():
+        plot = res.workdir / "loss_curves.png"
+        print(
+            f"  {stage}: checkpoints {res.checkpoint_dir}  loss curves {plot if plot.exists() else '-'}  ({dt:.0f} s)"
+        )
+    if args.eval:
+        _evaluate(workdir, data_dir)
+    print(f"[quickstart] total {time.time() - t_start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

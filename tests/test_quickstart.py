@@ -1,0 +1,41 @@
+"""Quickstart wiring (the full run, minutes of CPU, is measured by hand: see the training room's report).
+
+Checks the stage chain (tiny configs on the generated dataset, each stage initialized from the previous one, one
+compile for z_M's final phases) and that the steering hook is skipped with a message when unavailable.
+"""
+
+from __future__ import annotations
+
+import builtins
+
+from amc_jax import quickstart
+
+
+def test_stage_configs_chain(tmp_path):
+    data = tmp_path / "data"
+    prev = None
+    for stage in quickstart.STAGES:
+        cfg = quickstart._stage_config(stage, data, prev, None)
+        assert cfg.stage == stage and cfg.model_variant == "tiny"
+        assert cfg.data.dataset == str(data) and not cfg.data.fake
+        assert cfg.init_from == (None if prev is None else str(prev))
+        assert cfg.data.vision == (stage != "zt")
+        assert cfg.xla_opt_level == 0
+        prev = tmp_path / stage
+    zm = quickstart._stage_config("zm", data, None, None)
+    assert zm.cf_from_frac == zm.stabilize_from_frac == 0.8
+    total = sum(quickstart._stage_config(s, data, None, None).num_steps for s in quickstart.STAGES)
+    assert 100 <= total <= 600  # "a few hundred steps total"
+
+
+def test_eval_hook_skips_when_missing(tmp_path, monkeypatch, capsys):
+    real_import = builtins.__import__
+
+    def fake_import(name, *args, **kw):
+        if name == "amc_jax.eval.steering":
+            raise ImportError("not built yet")
+        return real_import(name, *args, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", fake_import)
+    quickstart._evaluate(tmp_path, tmp_path / "data")
+    assert "steering evaluation skipped" in capsys.readouterr().out
