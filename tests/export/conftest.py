@@ -5,8 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-
 STD = 0.1  # every leaf ~ N(0, STD): zero-initialized layers (W_o, AdaRMS, xattn out, head) carry signal too
 
 

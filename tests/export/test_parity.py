@@ -32,6 +32,8 @@ def inputs(tiny_policy):
     rng = np.random.default_rng(1)
     off = np.array([10, 30], np.int32)
     fv = np.broadcast_to(np.asarray(fast_valid_mask(off))[:, None], (B, 2, fc.fast_samples)).copy()
+    off2 = np.array([20, 40], np.int32)
+    fv2 = np.broadcast_to(np.asarray(fast_valid_mask(off2))[:, None], (B, 2, fc.fast_samples)).copy()
     return {
         "images": {
             k: rng.uniform(-1, 1, (B, c.image_size, c.image_size, 3)).astype(np.float32) for k in c.camera_names
@@ -44,6 +46,8 @@ def inputs(tiny_policy):
         "fast": rng.standard_normal((B, 2, fc.fast_samples, fc.channels)).astype(np.float32),
         "fast_valid": fv,
         "offset": off,
+        "fast_valid2": fv2,
+        "offset2": off2,
         "noise": rng.standard_normal((B, c.action_horizon, c.action_dim)).astype(np.float32),
         "rtc_prefix": rng.standard_normal((B, c.action_horizon, c.action_dim)).astype(np.float32),
     }
@@ -81,9 +85,17 @@ def jax_out(tiny_policy, inputs):
             v, None, obs, force=force, rtc_prefix=x["rtc_prefix"], rtc_offset=x["offset"], num_steps=4, **kw
         )
         a_plain = model.apply(v, None, obs, num_steps=4, **kw)
-        return pre, co, z_f, z_exec, a_rtc, a_plain
+        # RTC serving: the same prefix, a later offset, z_exec recomputed at it, the denoise loop alone
+        _, z_exec2 = model.apply(
+            v, co.z_M, x["slow"], x["fast"], x["fast_valid2"], x["offset2"], method=AMCPolicy.force_correct
+        )
+        a_later = model.apply(
+            v, pre, z_exec2, x["noise"], num_steps=3, rtc_prefix=a_rtc, rtc_offset=x["offset2"],
+            method=AMCPolicy.denoise,
+        )  # fmt: skip
+        return pre, co, z_f, z_exec, a_rtc, a_plain, z_exec2, a_later
 
-    pre, co, z_f, z_exec, a_rtc, a_plain = jax.jit(run)(params)
+    pre, co, z_f, z_exec, a_rtc, a_plain, z_exec2, a_later = jax.jit(run)(params)
     return {
         "k": np.asarray(pre.kv_cache[0]),
         "v": np.asarray(pre.kv_cache[1]),
@@ -93,6 +105,8 @@ def jax_out(tiny_policy, inputs):
         "z_exec": np.asarray(z_exec),
         "actions_rtc": np.asarray(a_rtc),
         "actions_plain": np.asarray(a_plain),
+        "z_exec_later": np.asarray(z_exec2),
+        "actions_later": np.asarray(a_later),
     }
 
 
@@ -111,6 +125,8 @@ def torch_out(exported, inputs):
     )  # fmt: skip
     a_plain = model.sample_actions(imgs, masks, t["tokens"], t["token_mask"], t["noise"], num_steps=4)
     pre = inter["prefix"]
+    _, z2 = model.force.correct(inter["coords"]["z_M"], t["slow"], t["fast"], t["fast_valid2"], t["offset2"])
+    a_later = model.denoise(pre, z2, t["noise"], num_steps=3, rtc_prefix=a_rtc, rtc_offset=t["offset2"])
     return {
         "k": np.stack([k.numpy() for k, _ in pre.kv_cache]),
         "v": np.stack([v.numpy() for _, v in pre.kv_cache]),
@@ -120,11 +136,29 @@ def torch_out(exported, inputs):
         "z_exec": inter["z_exec"].numpy(),
         "actions_rtc": a_rtc.numpy(),
         "actions_plain": a_plain.numpy(),
+        "z_exec_later": z2.numpy(),
+        "actions_later": a_later.numpy(),
     }
 
 
 @pytest.mark.parametrize(
-    "name", ["k", "v", "query_hidden", "d", "c", "basis", "r", "z_M", "z_F", "z_exec", "actions_rtc", "actions_plain"]
+    "name",
+    [
+        "k",
+        "v",
+        "query_hidden",
+        "d",
+        "c",
+        "basis",
+        "r",
+        "z_M",
+        "z_F",
+        "z_exec",
+        "actions_rtc",
+        "actions_plain",
+        "z_exec_later",
+        "actions_later",
+    ],
 )
 def test_checkpoint_agrees(jax_out, torch_out, name):
     err = rel(jax_out[name], torch_out[name])
@@ -149,3 +183,5 @@ def test_paths_are_exercised(jax_out, inputs):
     for b, i in enumerate(inputs["offset"]):
         np.testing.assert_array_equal(jax_out["actions_rtc"][b, :i], inputs["rtc_prefix"][b, :i])
     assert np.abs(jax_out["actions_rtc"] - jax_out["actions_plain"]).max() > 1e-3
+    for b, i in enumerate(inputs["offset2"]):
+        np.testing.assert_array_equal(jax_out["actions_later"][b, :i], jax_out["actions_rtc"][b, :i])
