@@ -353,37 +353,48 @@ def write_outputs(result: dict, out_dir: str | os.PathLike, cfg: SteeringConfig 
 
 
 # ------------------------------------------------------------------------------------------- dataset entry points
-def source_arrays(dataset_dir: str | os.PathLike, split: str | None = "train"):
-    """(states (N, 16), label_kind (N, 2), label_atoms (N, 2, 2), frames (N,), dataset) of a dataset + its sidecar."""
+def source_arrays(dataset, labels: dict | None = None, split: str | None = "train"):
+    """(states (N, 16), label_kind (N, 2), label_atoms (N, 2, 2), frames (N,), dataset) of the split's frames.
+
+    dataset: a LeRobot root (opened with `LeRobotDataset`) or an opened reader; labels: the sidecar arrays
+    (default: read from `ROOT/amc_labels`).
+    """
     from amc_jax.labels.sidecar import load_sidecar
     from amc_jax.sim.lerobot import LeRobotDataset
 
-    ds = LeRobotDataset(dataset_dir)
+    ds = LeRobotDataset(dataset) if isinstance(dataset, (str, os.PathLike)) else dataset
+    if labels is None:
+        if not isinstance(dataset, (str, os.PathLike)):
+            raise ValueError("source_arrays: pass the label sidecar arrays with an opened dataset")
+        labels = load_sidecar(Path(dataset) / "amc_labels")
     states = np.asarray(ds.column("observation.state"), np.float32)
-    lab = load_sidecar(Path(dataset_dir) / "amc_labels")
-    if len(lab["label_kind"]) != len(states):
-        raise ValueError(f"label sidecar has {len(lab['label_kind'])} frames, the dataset {len(states)}")
+    kind, atoms = np.asarray(labels["label_kind"]), np.asarray(labels["label_atoms"])
+    if len(kind) != len(states):
+        raise ValueError(f"label sidecar has {len(kind)} frames, the dataset {len(states)}")
     frames = np.arange(len(states))
     if split is not None:
-        eps = set(ds.episodes_in_split(split))
-        ep_of = np.asarray(ds.column("episode_index"))
-        frames = np.flatnonzero(np.isin(ep_of, list(eps)))
-    return states[frames], lab["label_kind"][frames], lab["label_atoms"][frames], frames, ds
+        n_eps = int(getattr(ds, "num_episodes", None) or ds.info["total_episodes"])
+        eps = [e for e in range(n_eps) if ds.episode_meta(e).get("split", "train") == split]
+        frames = np.concatenate([np.arange(*ds.episode_bounds(e)) for e in eps]) if eps else np.zeros(0, int)
+    if not len(frames):
+        raise ValueError(f"no frames in split {split!r}")
+    return states[frames], kind[frames], atoms[frames], frames, ds
 
 
 def dataset_obs(ds, frame: int) -> dict:
     """The raw observation dict (state, images) of one dataset frame."""
-    row = ds.frame(int(frame), keys=["observation.state"])
-    images = {k: np.asarray(ds.images(k, [int(frame)])[0]) for k in ds.camera_keys()}
-    return {"state": np.asarray(row["observation.state"], np.float32), "images": images}
+    state = np.asarray(ds.column("observation.state")[int(frame)], np.float32)
+    images = {k: np.asarray(ds.images(k, [int(frame)])[0]) for k in ds.image_keys}
+    return {"state": state, "images": images}
 
 
-def run_on_dataset(policy, dataset_dir, out_dir, cfg: SteeringConfig = SteeringConfig(), robot=None) -> dict:
-    """The protocol on a dataset with an InferencePolicy; writes the outputs and returns the result."""
+def run_on_dataset(policy, dataset, out_dir, cfg: SteeringConfig = SteeringConfig(), robot=None,
+                   labels: dict | None = None) -> dict:  # fmt: skip
+    """The protocol on a dataset (root or opened reader) with an InferencePolicy; writes the outputs."""
     from amc_jax.kinematics import Robot
 
     robot = robot or Robot.builtin()
-    states, kind, atoms, frames, ds = source_arrays(dataset_dir)
+    states, kind, atoms, frames, ds = source_arrays(dataset, labels)
     result = run_steering(
         policy_sampler(policy),
         lambda i: dataset_obs(ds, frames[i]),

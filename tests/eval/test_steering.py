@@ -148,3 +148,23 @@ def test_protocol_deterministic_and_noise_fixed(tiny, robot, tmp_path):
     assert "| Single | 6 |" in md.read_text()
     assert (tmp_path / "steering_paths.png").stat().st_size > 1000
     assert (tmp_path / "steering.json").exists()
+
+
+def test_source_arrays_and_obs_from_a_dataset():
+    from tests.data.conftest import MemoryDataset
+
+    ds = MemoryDataset([20, 15, 10], ["train", "ood", "train"], ["plug", "plug", "vase"])
+    rng = np.random.default_rng(0)
+    labels = {"label_kind": rng.integers(0, 5, (45, 2)).astype(np.int32),
+              "label_atoms": rng.integers(-1, 12, (45, 2, 2)).astype(np.int32)}  # fmt: skip
+    states, kind, atoms, frames, _ = st.source_arrays(ds, labels)
+    np.testing.assert_array_equal(frames, np.r_[0:20, 35:45])  # train episodes only
+    np.testing.assert_array_equal(states, ds.column("observation.state")[frames])
+    np.testing.assert_array_equal(kind, labels["label_kind"][frames])
+    o = st.dataset_obs(ds, 36)
+    np.testing.assert_array_equal(o["state"], ds.column("observation.state")[36])
+    assert sorted(o["images"]) == sorted(ds.image_keys) and o["images"]["observation.images.base"][0, 0, 0] == 36
+    with pytest.raises(ValueError, match="frames"):
+        st.source_arrays(ds, {k: v[:10] for k, v in labels.items()})
+    with pytest.raises(ValueError, match="no frames"):
+        st.source_arrays(ds, labels, split="test")
