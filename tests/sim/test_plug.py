@@ -144,3 +144,16 @@ def _check_actions(env, actions):
         lo, hi = env.info.arms[arm].joint_range.T
         assert (q >= lo - 1e-9).all() and (q <= hi + 1e-9).all(), "expert targets respect the joint limits"
         assert (g >= 0).all() and (g <= 1).all()
+
+
+def test_expert_is_deterministic_in_the_seed():
+    runs = []
+    for _ in range(2):
+        env = SimEnv.make("plug", seed=5, split="train", render=False)
+        acts = []
+        for _text, a in env.task.expert(env, env.layout, env.rng_expert):
+            env.step_action(a, render=False)
+            acts.append(a)
+        runs.append(np.array(acts))
+        env.close()
+    assert runs[0].shape == runs[1].shape and np.array_equal(runs[0], runs[1])
