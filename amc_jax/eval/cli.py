@@ -1,0 +1,173 @@
+"""`python -m amc_jax.eval --protocol steering|latent|force|closed_loop --checkpoint DIR --dataset DIR --out DIR
+[--config zm.py:tiny] [--set key=value ...]`.
+
+The checkpoint's assets give the training config (model variant, data conventions) and the norm stats; `--config`
+replaces the stored config (checkpoints written without assets). `--set` overrides fields of `EvalConfig`
+(e.g. `--set steering.num_clusters=20 --set closed_loop.trials=5 --set num_steps=5`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+from amc_jax.eval.closed_loop import ClosedLoopConfig
+from amc_jax.eval.steering import SteeringConfig
+
+__all__ = ["EvalConfig", "PROTOCOLS", "load_policy", "main"]
+
+PROTOCOLS = ("steering", "latent", "force", "closed_loop")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    steering: SteeringConfig = SteeringConfig()
+    closed_loop: ClosedLoopConfig = ClosedLoopConfig()
+    num_steps: int = 10  # Euler steps
+    closed_loop_force: bool = True  # the force route in closed loop (False: AMC without force)
+    latent_samples: int = 1800
+    latent_batch: int = 16
+    rms_batches: int = 2  # batches of the z_M removal / shuffle check
+    force_examples: int = 50
+    force_families: tuple[str, ...] = ("plug", "vase")
+    split: str = "train"
+    seed: int = 0
+    xla_opt_level: int | None = None  # e.g. 0 for fast CPU compiles of tiny models
+
+
+def _train_config(assets: dict | None, config_spec: str | None, dataset: str):
+    from amc_jax.config import config_from_dict
+    from amc_jax.config import load_config
+    from amc_jax.training.train_config import TrainConfig
+
+    if config_spec is not None:
+        cfg = load_config(config_spec, [f"data.dataset={dataset}"])
+    elif assets and "config" in assets:
+        cfg = config_from_dict(TrainConfig, assets["config"])
+        cfg = dataclasses.replace(cfg, data=cfg.data.replace(dataset=str(dataset), norm_stats=None))
+    else:
+        raise ValueError("the checkpoint stores no config asset: pass --config (e.g. zm.py:tiny)")
+    return cfg
+
+
+def load_policy(checkpoint: str, dataset: str, ecfg: EvalConfig, *, config_spec: str | None = None,
+                use_force: bool = True):  # fmt: skip
+    """(InferencePolicy, TrainConfig) from a checkpoint directory (params + assets) and the dataset."""
+    from amc_jax.data import NormStats
+    from amc_jax.data.loader import _default_tokenizer
+    from amc_jax.eval.policy import InferenceConfig
+    from amc_jax.eval.policy import InferencePolicy
+    from amc_jax.train import build_model
+    from amc_jax.training.checkpoints import load_params
+
+    params, assets = load_params(checkpoint)
+    cfg = _train_config(assets, config_spec, dataset)
+    model, _, _ = build_model(cfg)
+    if assets and assets.get("norm_stats"):
+        stats = NormStats.from_json(assets["norm_stats"])
+    else:
+        stats = NormStats.load(cfg.data.norm_stats_path)
+    icfg = InferenceConfig(action_mode=cfg.data.action_mode, num_steps=ecfg.num_steps, use_force=use_force,
+                           rtc_offsets=tuple(cfg.data.rtc_offsets))  # fmt: skip
+    opts = None if ecfg.xla_opt_level is None else {"xla_backend_optimization_level": int(ecfg.xla_opt_level)}
+    pol = InferencePolicy(model, params, stats, _default_tokenizer(cfg.data)(), icfg, compiler_options=opts)
+    return pol, cfg
+
+
+def _latent(policy, cfg, ecfg: EvalConfig, out: Path) -> dict:
+    from amc_jax.data import make_dataset
+    from amc_jax.eval.latent import run_latent
+
+    def batches():
+        return make_dataset(cfg.data, split=ecfg.split, global_batch=ecfg.latent_batch, train=False, num_epochs=1,
+                            drop_remainder=False, norm_stats=policy.stats, tokenizer=policy.tokenizer, rtc_offset=0,
+                            seed=ecfg.seed)  # fmt: skip
+
+    rms = []
+    for b in batches():
+        if len(rms) >= ecfg.rms_batches:
+            break
+        rms.append(b)
+    return run_latent(policy, batches(), out, max_samples=ecfg.latent_samples, rms_batches=rms, seed=ecfg.seed)
+
+
+def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig, config_spec: str | None = None):
+    """Dispatch one protocol; returns its result dict."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; choose from {PROTOCOLS}")
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    use_force = {"steering": False, "latent": False, "force": True, "closed_loop": ecfg.closed_loop_force}[protocol]
+    policy, cfg = load_policy(checkpoint, dataset, ecfg, config_spec=config_spec, use_force=use_force)
+    if protocol == "steering":
+        from amc_jax.eval.steering import run_on_dataset
+
+        res = run_on_dataset(policy, dataset, out_dir, ecfg.steering)
+        md = out_dir / "steering.md"
+    elif protocol == "latent":
+        res = _latent(policy, cfg, ecfg, out_dir)
+        md = out_dir / "latent.md"
+    elif protocol == "force":
+        from amc_jax.eval.force_ablation import ablation_examples
+        from amc_jax.eval.force_ablation import run_force_ablation
+        from amc_jax.kinematics import Robot
+
+        pairs = ablation_examples(cfg.data, policy.stats, policy.tokenizer, split=ecfg.split,
+                                  num_examples=ecfg.force_examples, seed=ecfg.seed,
+                                  families=ecfg.force_families or None)  # fmt: skip
+        res = run_force_ablation(policy, Robot.builtin(), pairs, out_dir, seed=ecfg.seed)
+        md = out_dir / "force_ablation.md"
+    else:
+        from amc_jax.eval.closed_loop import run_closed_loop
+
+        res = run_closed_loop(policy, out_dir, ecfg.closed_loop)
+        md = out_dir / "closed_loop.md"
+    (out_dir / "eval_config.json").write_text(
+        json.dumps(
+            {
+                "protocol": protocol,
+                "checkpoint": str(checkpoint),
+                "dataset": str(dataset),
+                "eval": _jsonable(dataclasses.asdict(ecfg)),
+            },
+            indent=1,
+        )  # fmt: skip
+    )
+    print(md.read_text())
+    return res
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m amc_jax.eval", description=__doc__.splitlines()[0])
+    p.add_argument("--protocol", required=True, choices=PROTOCOLS)
+    p.add_argument("--checkpoint", required=True, help="stage work dir, its checkpoints/ dir, or one step dir")
+    p.add_argument("--dataset", required=True, help="LeRobot dataset root (with amc_labels/ for steering/latent)")
+    p.add_argument("--out", required=True, help="output directory (markdown, JSON, PNGs)")
+    p.add_argument("--config", default=None, help="training config spec when the checkpoint has no config asset")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="EvalConfig override, e.g. steering.num_clusters=20 (repeatable)")  # fmt: skip
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from amc_jax.config import apply_overrides
+
+    args = build_parser().parse_args(argv)
+    ecfg = apply_overrides(EvalConfig(), args.overrides)
+    run(args.protocol, args.checkpoint, args.dataset, args.out, ecfg, config_spec=args.config)
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
