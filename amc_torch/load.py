@@ -44,8 +44,15 @@ def check_state(model: AMCPolicy, tensors: dict, dtype: torch.dtype) -> list[str
 
 
 def load(export_dir: str | Path, *, dtype: torch.dtype = torch.float32, device: str = "cpu") -> AMCPolicy:
-    """Build from config.json, check and load model.safetensors, cast to `dtype`; attaches `norm_stats` if present."""
+    """Build from config.json, check and load model.safetensors, cast to `dtype`; attaches `norm_stats` if present.
+
+    The graph computes in float32 (as the parity tests run it), so `dtype` must be torch.float32 for now: a
+    bfloat16 export is upcast on load. Factory tensors follow the parameters' device (tested on CPU only).
+    """
     from safetensors.torch import load_file
+
+    if dtype != torch.float32:
+        raise ValueError(f"amc_torch.load: only float32 compute is implemented, got dtype={dtype}")
 
     d = Path(export_dir)
     for name in ("config.json", "model.safetensors"):

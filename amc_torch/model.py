@@ -12,6 +12,7 @@ W 120 Hz samples, C force channels, 2 arms [right, left].
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -28,6 +29,17 @@ from amc_torch.ops import tangent_basis
 
 MASK_FILL = -2.3819763e38  # openpi / amc_jax.nn.gemma fill value
 NUM_QUERIES = 4
+
+
+def inference(fn):
+    """No autograd, and tensors created inside (masks, positions, aranges) land on the parameters' device."""
+
+    @functools.wraps(fn)
+    def wrapper(self, *args, **kwargs):
+        with torch.no_grad(), torch.device(next(self.parameters()).device):
+            return fn(self, *args, **kwargs)
+
+    return wrapper
 
 
 def gelu(x):
@@ -255,6 +267,7 @@ class AMCHeads(nn.Module):
         self.arm_embed = nn.Parameter(torch.empty(2, z))
         self.arm_ln = nn.LayerNorm(z, eps=1e-6)
 
+    @inference
     def coordinates(self, qh, d_override=None) -> dict:
         b, _, dw = qh.shape
         h = qh.to(torch.float32).reshape(b, 2, 2, dw)
@@ -266,6 +279,7 @@ class AMCHeads(nn.Module):
         r = self.a["detail_scale"] * torch.einsum("bak,bakz->baz", c, basis)
         return {"d": d, "c": c, "basis": basis, "r": r, "z_M": spherical_update(d, r, self.a["theta_max"])}
 
+    @inference
     def arm_tokens(self, z):
         x = self.arm_mlp_fc2(gelu(self.arm_mlp_fc1(z.to(torch.float32)))) + self.arm_embed[None]
         return layer_norm(x, self.arm_ln)
@@ -363,6 +377,7 @@ class ForceRoute(nn.Module):
         self.encoder = ForceEncoder(f)
         self.adapter = ForceAdapter(f)
 
+    @inference
     def correct(self, z_m, wrench_slow, wrench_fast, fast_valid, rtc_offset):
         """(z_F, z_exec), eq. (force): z_exec = S(z_M, z_F; theta_max) from the nominal z_M."""
         f = self.f
@@ -438,7 +453,7 @@ class AMCPolicy(nn.Module):
             kvs.append(kv)
         return self.llm.final_norm(x)[0], kvs
 
-    @torch.no_grad()
+    @inference
     def encode(self, images, image_masks, tokens, token_mask) -> Prefix:
         """ONE expert-0 pass over [prefix; Q1..Q4] (queries when the AMC route exists); KV cache of the prefix."""
         x, p_mask = self.embed_prefix(images, image_masks, tokens, token_mask)
@@ -464,7 +479,7 @@ class AMCPolicy(nn.Module):
         cond = F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(emb))))
         return self.action_in_proj(x_t.to(torch.float32)), cond
 
-    @torch.no_grad()
+    @inference
     def velocity(self, prefix: Prefix, x_t, time, z=None, update_mask=None, return_hidden=False):
         """v_t (B, H, A) over the cached prefix; z = [z^R, z^L] feeds the per-block cross-attention residual."""
         x, cond = self.embed_suffix(x_t, time)
@@ -481,7 +496,7 @@ class AMCPolicy(nn.Module):
         return (v, out) if return_hidden else v
 
     # -------------------------------------------------------------- sampling
-    @torch.no_grad()
+    @inference
     def denoise(self, prefix: Prefix, z, noise, *, num_steps: int = 10, rtc_prefix=None, rtc_offset=None):
         """The Euler / RTC loop on a cached prefix (AMCPolicy.denoise): RTC serving encodes once per horizon and
         calls this per offset i with z = z_exec(i); the first i actions are clamped to rtc_prefix, carry t = 0 and
@@ -511,7 +526,7 @@ class AMCPolicy(nn.Module):
             x = x - dt * self.velocity(prefix, x, t, z, None if z is None else upd)
         return torch.where(clamp[..., None], rtc_prefix, x)
 
-    @torch.no_grad()
+    @inference
     def sample_actions(
         self,
         images,
