@@ -138,3 +138,38 @@ def test_bfloat16_export(tiny_policy, tmp_path):
     m = amc_torch.load(tmp_path)
     assert m.amc.codebook.dtype == torch.float32
     assert s["safetensors_bytes"] < 0.55 * (4 * s["torch_params"])
+
+
+def test_load_rejects_unimplemented_compute_dtype(exported):
+    import amc_torch
+
+    with pytest.raises(ValueError, match="float32"):
+        amc_torch.load(exported[0], dtype=torch.bfloat16)
+
+
+def test_torch_inputs_are_checked(exported):
+    import amc_torch
+
+    m = amc_torch.load(exported[0])
+    c = m.config["model"]
+    s = c["siglip"]["image_size"]
+    tok = torch.zeros(1, c["max_token_len"], dtype=torch.int32)
+    masks = {k: torch.ones(1, dtype=torch.bool) for k in c["camera_names"]}
+    noise = torch.zeros(1, c["action_horizon"], c["action_dim"])
+    imgs = {k: torch.zeros(1, s, s, 3) for k in c["camera_names"]}
+    with pytest.raises(ValueError, match="SigLIP expects images"):
+        m.encode({k: torch.zeros(1, s + 1, s, 3) for k in imgs}, masks, tok, tok == 0)
+    with pytest.raises(KeyError, match="lacks cameras"):
+        m.encode({}, masks, tok, tok == 0)
+    with pytest.raises(ValueError, match="noise must be"):
+        m.sample_actions(imgs, masks, tok, tok == 0, noise[:, :3])
+    with pytest.raises(ValueError, match="rtc_prefix needs rtc_offset"):
+        m.sample_actions(imgs, masks, tok, tok == 0, noise, rtc_prefix=noise)
+    pre = m.encode(imgs, masks, tok, tok == 0)
+    with pytest.raises(ValueError, match="num_steps"):
+        m.denoise(pre, None, noise, num_steps=0)
+    with pytest.raises(ValueError, match="wrench_slow"):
+        f = m.config["force"]
+        z = torch.zeros(1, 2, f["latent_dim"])
+        m.force.correct(z, torch.zeros(1, 2, 7, f["channels"]), torch.zeros(1, 2, 40, f["channels"]),
+                        torch.ones(1, 2, 40, dtype=torch.bool), 0)  # fmt: skip
