@@ -32,6 +32,7 @@ from amc_jax.sim import vocab
 # Event names (they appear in the prompt and in memory, so they read as plain English).
 DRAWER_OPENED = "drawer opened"
 PLUG_GRASPED = "plug grasped"
+PLUG_IN_HAND = "plug in the right hand"
 PLUG_REORIENTED = "plug reoriented"
 PLUG_ALIGNED = "plug aligned"
 PLUG_INSERTED = "plug inserted"
@@ -94,10 +95,13 @@ def _check_family(env, family: str) -> None:
 
 
 class PlugReader:
-    """Plug evidence: drawer opened, plug grasped (right arm), reoriented (blade yaw on the slot's, mod a
-    half-turn, within the layout's align_yaw_tol_deg), aligned and inserted (`amc_jax.sim.scoring`)."""
+    """Plug evidence: drawer opened, plug grasped (lifted in the right hand, `scoring.plug_grasped`), in the right
+    hand (touching a right-arm body with the right gripper below half open, at any height: the lift test fails
+    once the plug descends onto the socket), reoriented (blade yaw on the slot's, mod a half-turn, within the
+    layout's align_yaw_tol_deg), aligned and inserted (`amc_jax.sim.scoring`)."""
 
     family = "plug"
+    HELD_GRIPPER_BELOW = 0.5
 
     def read(self, env: Any) -> Evidence:
         _check_family(env, self.family)
@@ -109,14 +113,19 @@ class PlugReader:
         dyaw = (_yaw(R_plug) - float(p["socket_yaw"]) + math.pi / 2) % math.pi - math.pi / 2
         reoriented = abs(dyaw) <= math.radians(float(p["align_yaw_tol_deg"]))
         opened = scoring.drawer_opened(m, d, lay)
+        g_right = float(np.asarray(env.state16())[15])  # state layout [q_L(7), g_L, q_R(7), g_R]
+        in_hand = g_right < self.HELD_GRIPPER_BELOW and _touching(
+            env, _subtree(m, scoring.PLUG_BODY), _arm_bodies(m, "right")
+        )
         events = {
             DRAWER_OPENED: opened,
             PLUG_GRASPED: grasped,
-            PLUG_REORIENTED: bool(grasped and reoriented),
+            PLUG_IN_HAND: bool(in_hand or grasped),
+            PLUG_REORIENTED: bool((in_hand or grasped) and reoriented),
             PLUG_ALIGNED: scoring.plug_aligned(m, d, lay),
             PLUG_INSERTED: inserted,
         }
-        plug = "in the socket" if inserted else ("held" if grasped else "free")
+        plug = "in the socket" if inserted else ("held" if in_hand or grasped else "free")
         return Evidence(events=events, objects={"drawer": "open" if opened else "closed", "plug": plug})
 
 
@@ -194,7 +203,7 @@ def plug_next(memory: Memory, evidence: Evidence) -> str:
         return s_insert
     if not _seen(memory, evidence, DRAWER_OPENED, "plug"):
         return s_open
-    if not _need(evidence, PLUG_GRASPED, "plug"):
+    if not _need(evidence, PLUG_IN_HAND, "plug"):
         return s_pick
     if memory.has(PLUG_ALIGNED) or _need(evidence, PLUG_ALIGNED, "plug"):
         return s_insert  # the descent and search leave the alignment window; stay in insert once aligned
