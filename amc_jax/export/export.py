@@ -23,7 +23,7 @@ import numpy as np
 
 from amc_jax.export import keymap
 from amc_jax.export.safetensors_io import NUMPY_DTYPES
-from amc_jax.export.safetensors_io import save_file
+from amc_jax.export.safetensors_io import save_streaming
 from amc_jax.weights import flatten
 from amc_jax.weights import to_pure_dict
 
@@ -70,12 +70,18 @@ def export(
     bad = [k for k, v in flat.items() if not np.issubdtype(v.dtype, np.floating) and v.dtype.name != "bfloat16"]
     if bad:
         raise TypeError(f"export: non-floating parameters {bad[:5]}")
-    tensors, plan = keymap.apply(flat, rules)
+    plan = keymap.plan({k: v.shape for k, v in flat.items()}, rules)
     np_dtype = NUMPY_DTYPES[dtype]
-    tensors = {k: v.astype(np_dtype) for k, v in tensors.items()}
+    tmap = keymap.targets(plan)
+    specs = {key: (tuple(t["shape"]), np_dtype) for key, (_, t) in tmap.items()}
+
+    def get(key):  # one torch tensor at a time: no second full copy of the parameters
+        path, t = tmap[key]
+        return keymap.piece(flat, path, t, rules).astype(np_dtype)
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    nbytes = save_file(tensors, out / "model.safetensors", {"format": FORMAT, "dtype": dtype})
+    nbytes = save_streaming(specs, get, out / "model.safetensors", {"format": FORMAT, "dtype": dtype})
     entries = {}
     for path, e in plan.items():
         rule = rules[e["rule"]]
@@ -101,8 +107,8 @@ def export(
         "dtype": dtype,
         "jax_leaves": len(flat),
         "jax_params": int(sum(v.size for v in flat.values())),
-        "torch_tensors": len(tensors),
-        "torch_params": int(sum(v.size for v in tensors.values())),
+        "torch_tensors": len(specs),
+        "torch_params": int(sum(np.prod(s, dtype=np.int64) for s, _ in specs.values())),
         "dropped": dropped,
         "dropped_params": int(sum(flat[k].size for k in dropped)),
         "safetensors_bytes": nbytes,

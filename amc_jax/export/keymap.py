@@ -303,26 +303,30 @@ def plan(shapes: Mapping[str, tuple[int, ...]], rules: list[Rule] | None = None)
     return out
 
 
+def piece(flat: Mapping[str, np.ndarray], path: str, target: Mapping, rules: list[Rule] | None = None) -> np.ndarray:
+    """The torch tensor of one plan target (one layer / part of `flat[path]`), computed on its own (streaming)."""
+    rules = RULES if rules is None else rules
+    rule = _match(path, rules)[0]
+    y = np.asarray(flat[path])
+    if target["layer"] is not None:
+        y = y[target["layer"]]
+    if target["part"] is not None:
+        y = y[rule["split"].index(target["part"])]
+    for op in rule["ops"]:
+        y = _op_apply(op, y)
+    return np.ascontiguousarray(y)
+
+
+def targets(plan_: Mapping[str, dict]) -> dict[str, tuple[str, dict]]:
+    """{torch_key: (jax_path, target)} of a plan, dropped leaves excluded."""
+    return {t["key"]: (path, t) for path, e in plan_.items() if not e["drop"] for t in e["targets"]}
+
+
 def apply(flat: Mapping[str, np.ndarray], rules: list[Rule] | None = None) -> tuple[dict[str, np.ndarray], dict]:
     """{jax_path: array} -> ({torch_key: array}, plan). Dropped leaves appear in the plan only."""
     rules = RULES if rules is None else rules
     p = plan({k: np.shape(v) for k, v in flat.items()}, rules)
-    out = {}
-    for path, entry in p.items():
-        if entry["drop"]:
-            continue
-        rule = rules[entry["rule"]]
-        x = np.asarray(flat[path])
-        for t in entry["targets"]:
-            y = x
-            if t["layer"] is not None:
-                y = y[t["layer"]]
-            if t["part"] is not None:
-                y = y[rule["split"].index(t["part"])]
-            for op in rule["ops"]:
-                y = _op_apply(op, y)
-            out[t["key"]] = np.ascontiguousarray(y)
-    return out, p
+    return {key: piece(flat, path, t, rules) for key, (path, t) in targets(p).items()}, p
 
 
 def invert(tensors: Mapping[str, np.ndarray], plan_: Mapping[str, dict], rules: list[Rule] | None = None) -> dict:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import struct
+from collections.abc import Callable
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -29,15 +30,27 @@ NUMPY_DTYPES = {"float32": np.dtype(np.float32), "bfloat16": np.dtype(ml_dtypes.
 
 def save_file(tensors: Mapping[str, np.ndarray], path: str | Path, metadata: Mapping[str, str] | None = None) -> int:
     """Write `tensors` (sorted by key) to `path`; returns the file size in bytes."""
+    specs = {k: (tuple(v.shape), np.dtype(v.dtype)) for k, v in tensors.items()}
+    return save_streaming(specs, tensors.__getitem__, path, metadata)
+
+
+def save_streaming(
+    specs: Mapping[str, tuple[tuple[int, ...], np.dtype]],
+    get: Callable[[str], np.ndarray],
+    path: str | Path,
+    metadata: Mapping[str, str] | None = None,
+) -> int:
+    """Write tensors described by `specs` {key: (shape, dtype)}, fetching each one with `get(key)` only when it is
+    written: peak memory is one tensor beyond the source (matters for the 3.4B paper variant)."""
     header, offset = {}, 0
-    keys = sorted(tensors)
+    keys = sorted(specs)
     for k in keys:
-        a = tensors[k]
-        dt = np.dtype(a.dtype)
+        shape, dt = specs[k]
+        dt = np.dtype(dt)
         if dt not in _DTYPES:
             raise TypeError(f"safetensors: tensor {k!r} has unsupported dtype {dt}")
-        n = int(a.size) * dt.itemsize
-        header[k] = {"dtype": _DTYPES[dt], "shape": [int(s) for s in a.shape], "data_offsets": [offset, offset + n]}
+        n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+        header[k] = {"dtype": _DTYPES[dt], "shape": [int(s) for s in shape], "data_offsets": [offset, offset + n]}
         offset += n
     if metadata:
         header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
@@ -47,5 +60,9 @@ def save_file(tensors: Mapping[str, np.ndarray], path: str | Path, metadata: Map
         f.write(struct.pack("<Q", len(blob)))
         f.write(blob)
         for k in keys:
-            f.write(np.ascontiguousarray(tensors[k]).astype(tensors[k].dtype.newbyteorder("<"), copy=False).tobytes())
+            a = np.ascontiguousarray(get(k))
+            shape, dt = specs[k]
+            if tuple(a.shape) != tuple(shape) or np.dtype(a.dtype) != np.dtype(dt):
+                raise ValueError(f"safetensors: {k!r} is {a.shape} {a.dtype}, header says {tuple(shape)} {dt}")
+            f.write(a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes())
     return 8 + len(blob) + offset

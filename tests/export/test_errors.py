@@ -173,3 +173,20 @@ def test_torch_inputs_are_checked(exported):
         z = torch.zeros(1, 2, f["latent_dim"])
         m.force.correct(z, torch.zeros(1, 2, 7, f["channels"]), torch.zeros(1, 2, 40, f["channels"]),
                         torch.ones(1, 2, 40, dtype=torch.bool), 0)  # fmt: skip
+
+
+def test_safetensors_writer_checks_streamed_tensors(tmp_path):
+    from safetensors.numpy import load_file
+
+    from amc_jax.export.safetensors_io import save_file
+    from amc_jax.export.safetensors_io import save_streaming
+
+    a = {"b.w": np.arange(6, dtype=np.float32).reshape(2, 3), "a.x": np.ones(1, np.int32)}
+    n = save_file(a, tmp_path / "m.safetensors", {"k": "v"})
+    assert n == (tmp_path / "m.safetensors").stat().st_size
+    back = load_file(str(tmp_path / "m.safetensors"))
+    assert set(back) == set(a) and all(np.array_equal(back[k], a[k]) for k in a)
+    with pytest.raises(ValueError, match="'b.w'"):
+        save_streaming({"b.w": ((3, 2), np.float32)}, lambda k: a[k], tmp_path / "bad.safetensors")
+    with pytest.raises(TypeError, match="'c'"):
+        save_file({"c": np.zeros(2, np.complex64)}, tmp_path / "bad2.safetensors")
