@@ -231,6 +231,19 @@ def test_gate_matches_numpy_reference_on_random_scores(cfg):
         assert list(atoms[i]) == ref["atoms"]
         np.testing.assert_allclose(weights[i], ref["weights"], atol=1e-5)
     assert checked > 450 and kinds == {0, 1, 2, 3, 4}, (checked, kinds)
+    # invariants on every row, near-threshold ones included
+    np.testing.assert_allclose(probs.sum(-1), 1.0, atol=1e-5)
+    labeled = kind != KIND_NONE
+    np.testing.assert_allclose(weights[labeled].sum(-1), 1.0, atol=1e-5)
+    assert np.all(weights[~labeled] == 0) and np.all(atoms[~labeled] == -1)
+    for k, n_atoms in ((KIND_SINGLE, 1), (KIND_DUAL, 2)):
+        rows = np.flatnonzero(kind == k)
+        assert np.all(atoms[rows, :n_atoms] >= 0) and np.all(atoms[rows, n_atoms:] == -1)
+        for i in rows:
+            assert set(np.flatnonzero(weights[i] > 0)) <= set(atoms[i, :n_atoms].tolist())
+    hold = kind == KIND_HOLD
+    assert np.all(atoms[hold] == [HOLD, -1]) and np.all(weights[hold, HOLD] == 1)
+    assert np.all((weights[kind == KIND_DROP] > 0).sum(-1) <= cfg.drop_top_k)
 
 
 def test_poses_match_numpy_reference_on_random_trajectories():
