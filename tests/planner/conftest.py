@@ -27,6 +27,8 @@ def tiny_lm():
     tk = tokenizers.Tokenizer(tokenizers.models.WordLevel({w: i for i, w in enumerate(words)}, unk_token="[UNK]"))
     tk.pre_tokenizer = tokenizers.pre_tokenizers.Whitespace()
     tok = transformers.PreTrainedTokenizerFast(tokenizer_object=tk, unk_token="[UNK]", pad_token="[PAD]")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny matrices: threads only contend for the shared cores (48 s -> 2 s)
     torch.manual_seed(0)
     cfg = transformers.Qwen2Config(
         vocab_size=len(words),
@@ -38,4 +40,5 @@ def tiny_lm():
         max_position_embeddings=1024,
     )
     model = transformers.Qwen2ForCausalLM(cfg).eval()
-    return model, tok
+    yield model, tok
+    torch.set_num_threads(threads)
