@@ -43,23 +43,24 @@ def test_keymap_json_lists_every_leaf(tiny_policy, exported):
     assert e["ops"] and e["split"] == ["k", "v"] and e["stacked"]
 
 
-def _paper_shapes():
+def _shapes(variant: str):
     from amc_jax.nn.config import get_variant
     from amc_jax.nn.policy import model_from_config
     from amc_jax.nn.policy import policy_param_shapes
     from amc_jax.weights import flatten
 
-    model = model_from_config(get_variant("paper"))
+    model = model_from_config(get_variant(variant))
     return model, {k: tuple(v.shape) for k, v in flatten(policy_param_shapes(model)).items()}
 
 
-def test_paper_variant_fully_covered():
-    """Every paper-variant leaf (eval_shape, nothing allocated) maps, and the torch module built on the meta device
+@pytest.mark.parametrize("variant", ["paper", "small"])
+def test_variant_fully_covered(variant):
+    """Every paper- (and small-) variant leaf (eval_shape, nothing allocated) maps, and the torch module built on the meta device
     has exactly the mapped keys with the mapped shapes: no leaf unmapped, no torch parameter left uninitialized."""
     import amc_torch
     from amc_jax.export import config_dict
 
-    model, shapes = _paper_shapes()
+    model, shapes = _shapes(variant)
     plan = keymap.plan(shapes)
     assert set(plan) == set(shapes)
     mapped = {t["key"]: tuple(t["shape"]) for e in plan.values() for t in e["targets"]}
@@ -72,7 +73,8 @@ def test_paper_variant_fully_covered():
     assert wrong == {}
     n_jax = sum(int(np.prod(s)) for k, s in shapes.items() if not plan[k]["drop"])
     assert n_jax == sum(p.numel() for p in module.parameters())
-    assert n_jax > 3_300_000_000  # the 3.35B backbone plus the AMC and force routes
+    if variant == "paper":
+        assert n_jax > 3_300_000_000  # the 3.35B backbone plus the AMC and force routes
 
 
 def test_unmapped_leaf_is_an_error_naming_it():
