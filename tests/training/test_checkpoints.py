@@ -30,7 +30,9 @@ def data_iter():
 
 def run(workdir, stop_after=None, num_steps=N, mesh=None):
     params0 = h.init_params(jax.random.key(0))
-    loop = LoopConfig(num_steps=num_steps, batch_size=8, log_interval=1, save_interval=2, seed=3, ema_decay=0.9)
+    loop = LoopConfig(
+        num_steps=num_steps, batch_size=8, log_interval=1, save_interval=2, seed=3, ema_decay=0.9, xla_opt_level=0
+    )
     return run_stage(
         loop,
         policy=h.make_policy(),
