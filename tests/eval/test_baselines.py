@@ -1,0 +1,156 @@
+"""Baselines: RSS prompt dropout and two-pass guided sampling, ForceVLA late fusion, the baseline configs.
+
+The backbone is the tiny pi0.5 with random parameters drawn from its shape tree (no init compile), so every path,
+including the zero-initialized ones, is live.
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from amc_jax.eval.baselines import guided_sample_actions
+from amc_jax.eval.baselines import null_observation
+from amc_jax.eval.baselines import prompt_dropout
+from amc_jax.nn import Pi05
+from amc_jax.nn import get_variant
+from amc_jax.nn import param_shapes
+from amc_jax.nn.pi05 import Observation
+from amc_jax.weights import flatten
+from amc_jax.weights import unflatten
+
+B, H, S_TXT = 2, 6, 8
+CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs"
+
+
+def tiny_config(**kw):
+    return get_variant("tiny", action_horizon=H, max_token_len=S_TXT, **kw)
+
+
+def random_params(shapes, seed=0):
+    rs = np.random.RandomState(seed)
+    flat = flatten(shapes)
+    out = {}
+    for k in sorted(flat):
+        shp = flat[k].shape
+        std = 0.1 if len(shp) < 2 else min(0.2, 1 / np.sqrt(shp[-2]))
+        out[k] = jnp.asarray(rs.normal(0, std, shp), flat[k].dtype)
+    return unflatten(out)
+
+
+def make_obs(cfg, seed=0, batch=B):
+    rs = np.random.RandomState(seed)
+    s = cfg.image_size
+    return Observation(
+        images={k: jnp.asarray(rs.uniform(-1, 1, (batch, s, s, 3)), jnp.float32) for k in cfg.camera_names},
+        image_masks={k: jnp.ones((batch,), bool) for k in cfg.camera_names},
+        state=jnp.asarray(rs.normal(size=(batch, cfg.action_dim)), jnp.float32),
+        tokenized_prompt=jnp.asarray(rs.randint(1, 200, (batch, cfg.max_token_len)), jnp.int32),
+        tokenized_prompt_mask=jnp.asarray(np.arange(cfg.max_token_len)[None] < np.array([[5], [8]])[:batch]),
+    )
+
+
+@pytest.fixture(scope="module")
+def pi05():
+    cfg = tiny_config()
+    model = Pi05(cfg)
+    return model, random_params(param_shapes(model))
+
+
+# ------------------------------------------------------------------------------------------- prompt dropout
+def test_prompt_dropout_rows_whole_and_rate():
+    b, s = 4000, 5
+    rs = np.random.RandomState(0)
+    tok = jnp.asarray(rs.randint(10, 100, (b, s)), jnp.int32)
+    mask = jnp.asarray(rs.uniform(size=(b, s)) < 0.7)
+    null_tok = jnp.arange(1, s + 1, dtype=jnp.int32)
+    null_mask = jnp.array([True, True, False, False, False])
+    t2, m2, dropped = prompt_dropout(tok, mask, null_tok, null_mask, jax.random.key(1), 0.1)
+    t2, m2, dropped = np.asarray(t2), np.asarray(m2), np.asarray(dropped)
+    np.testing.assert_array_equal(t2[dropped], np.broadcast_to(np.asarray(null_tok), (dropped.sum(), s)))
+    np.testing.assert_array_equal(m2[dropped], np.broadcast_to(np.asarray(null_mask), (dropped.sum(), s)))
+    np.testing.assert_array_equal(t2[~dropped], np.asarray(tok)[~dropped])
+    np.testing.assert_array_equal(m2[~dropped], np.asarray(mask)[~dropped])
+    # binomial(4000, 0.1): sd = 19; 5 sd either side
+    assert abs(int(dropped.sum()) - 400) < 95
+
+
+def test_prompt_dropout_extremes_and_per_row_null():
+    tok = jnp.arange(12, dtype=jnp.int32).reshape(3, 4)
+    mask = jnp.ones((3, 4), bool)
+    null_tok = -jnp.arange(12, dtype=jnp.int32).reshape(3, 4)
+    null_mask = jnp.zeros((3, 4), bool)
+    t0, m0, d0 = prompt_dropout(tok, mask, null_tok, null_mask, jax.random.key(0), 0.0)
+    np.testing.assert_array_equal(t0, tok)
+    assert not np.any(d0)
+    t1, m1, d1 = prompt_dropout(tok, mask, null_tok, null_mask, jax.random.key(0), 1.0)
+    np.testing.assert_array_equal(t1, null_tok)
+    np.testing.assert_array_equal(m1, null_mask)
+    assert np.all(d1)
+
+
+def test_prompt_dropout_bad_input():
+    tok, mask = jnp.zeros((2, 4), jnp.int32), jnp.ones((2, 4), bool)
+    with pytest.raises(ValueError, match="p must be in"):
+        prompt_dropout(tok, mask, tok[0], mask[0], jax.random.key(0), 1.5)
+    with pytest.raises(ValueError, match="null_tokens"):
+        prompt_dropout(tok, mask, jnp.zeros((3,), jnp.int32), mask[0], jax.random.key(0), 0.1)
+    with pytest.raises(ValueError, match=r"\(B, S\)"):
+        prompt_dropout(tok, mask[:, :3], tok[0], mask[0], jax.random.key(0), 0.1)
+
+
+# ------------------------------------------------------------------------------------------- guided sampling
+def _null(cfg):
+    null_tok = jnp.full((cfg.max_token_len,), 3, jnp.int32)
+    null_mask = jnp.arange(cfg.max_token_len) < 2
+    return null_tok, null_mask
+
+
+def test_guided_sampler_limits_exact(pi05):
+    model, params = pi05
+    cfg = model.config
+    obs = make_obs(cfg)
+    null_obs = null_observation(obs, *_null(cfg))
+    noise = jax.random.normal(jax.random.key(3), (B, H, cfg.action_dim))
+
+    plain = jax.jit(lambda p, o, n: model.apply({"params": p}, None, o, noise=n, num_steps=4, method="sample_actions"))
+    guided = jax.jit(lambda p, o, u, n, g: guided_sample_actions(model, p, o, u, n, gamma=g, num_steps=4))
+    cond = np.asarray(plain(params, obs, noise))
+    uncond = np.asarray(plain(params, null_obs, noise))
+    assert np.max(np.abs(cond - uncond)) > 1e-3  # the prompt matters, so the checks below can fail
+    np.testing.assert_array_equal(np.asarray(guided(params, obs, null_obs, noise, 1.0)), cond)
+    np.testing.assert_array_equal(np.asarray(guided(params, obs, null_obs, noise, 0.0)), uncond)
+    g125 = np.asarray(guided(params, obs, null_obs, noise, 1.25))
+    assert np.max(np.abs(g125 - cond)) > 1e-4
+
+
+def test_guided_sampler_one_step_is_extrapolation(pi05):
+    """One Euler step from t=1: x0 = noise - (gamma v_c + (1 - gamma) v_u), v from the uncached full pass."""
+    model, params = pi05
+    cfg = model.config
+    obs = make_obs(cfg, seed=1)
+    null_obs = null_observation(obs, *_null(cfg))
+    noise = jax.random.normal(jax.random.key(4), (B, H, cfg.action_dim))
+    t = jnp.ones((B,))
+    v_c = np.asarray(model.apply({"params": params}, obs, noise, t, method="forward_full"), np.float64)
+    v_u = np.asarray(model.apply({"params": params}, null_obs, noise, t, method="forward_full"), np.float64)
+    gamma = 1.25
+    want = np.asarray(noise, np.float64) - (v_u + gamma * (v_c - v_u))
+    got = guided_sample_actions(model, params, obs, null_obs, noise, gamma=gamma, num_steps=1)
+    np.testing.assert_allclose(np.asarray(got), want, atol=2e-5, rtol=1e-5)
+
+
+def test_guided_sampler_bad_input(pi05):
+    model, params = pi05
+    cfg = model.config
+    obs = make_obs(cfg)
+    with pytest.raises(ValueError, match="noise must be"):
+        guided_sample_actions(model, params, obs, obs, jnp.zeros((B, H + 1, cfg.action_dim)))
+    with pytest.raises(ValueError, match="num_steps"):
+        guided_sample_actions(model, params, obs, obs, jnp.zeros((B, H, cfg.action_dim)), num_steps=0)
+    with pytest.raises(ValueError, match="null_tokens"):
+        null_observation(obs, jnp.zeros((S_TXT + 1,), jnp.int32), jnp.ones((S_TXT + 1,), bool))
