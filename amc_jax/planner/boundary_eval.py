@@ -61,13 +61,14 @@ class Boundary:
             raise ValueError(f"Boundary.correct_next {self.correct_next!r} is not in the {self.family} vocabulary")
         if self.prev_subtask is not None and self.prev_subtask not in voc:
             raise ValueError(f"Boundary.prev_subtask {self.prev_subtask!r} is not in the {self.family} vocabulary")
-        obs = self.observations
+        obs = list(self.observation) if isinstance(self.observation, (list, tuple)) else [self.observation]
         if not obs or not all(isinstance(o, (Evidence, str)) for o in obs):
             raise TypeError("Boundary.observation must be Evidence or text, or a non-empty list of them")
+        object.__setattr__(self, "observation", tuple(obs))  # one form, so records compare equal after JSON
 
     @property
     def observations(self) -> list:
-        return list(self.observation) if isinstance(self.observation, (list, tuple)) else [self.observation]
+        return list(self.observation)
 
 
 @dataclasses.dataclass(frozen=True)
