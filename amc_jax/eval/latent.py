@@ -151,12 +151,14 @@ def hidden_rms_change(policy, batch: dict, rng, time: float = 0.5) -> dict[str, 
 
 def markdown(report: dict, rms: dict | None) -> str:
     f = lambda v: "-" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.2f}"  # noqa: E731
-    head = ("| Arm | n single | nearest-code acc | angle to code (deg) | n dual | top-2 acc | angle to Top-2 target "
-            "(deg) | codebook separation (deg) |")  # fmt: skip
+    pct = lambda v: None if v is None else 100.0 * v  # noqa: E731
+    head = ("| Arm | n single | nearest-code acc (%) | angle to code (deg) | n dual | top-2 acc (%) | "
+            "angle to Top-2 target (deg) | codebook separation (deg) |")  # fmt: skip
     lines = ["### Latent analysis", "", head, "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for arm, r in report.items():
-        lines.append(f"| {arm} | {r['n_single']} | {f(r.get('nearest_code_acc'))} | {f(r.get('single_angle_deg'))} | "
-                     f"{r['n_dual']} | {f(r.get('top2_acc'))} | {f(r.get('dual_angle_deg'))} | "
+        lines.append(f"| {arm} | {r['n_single']} | {f(pct(r.get('nearest_code_acc')))} | "
+                     f"{f(r.get('single_angle_deg'))} | {r['n_dual']} | {f(pct(r.get('top2_acc')))} | "
+                     f"{f(r.get('dual_angle_deg'))} | "
                      f"{f(r['codebook_separation_deg'])} |")  # fmt: skip
     if rms:
         lines += ["", "| z_M | hidden-state RMS change (%) |", "|---|---:|",

@@ -262,11 +262,14 @@ def run_steering(
                                                                 trans_threshold=cfg.trans_threshold,
                                                                 rot_threshold=cfg.rot_threshold))  # fmt: skip
             records.append(rec)
-            if it.reversal_supported and len(paths) < cfg.figure_examples:
+            plotted = {(e["frame"], e["arm"], frozenset(e["modes"])) for e in paths}
+            pair = (f, it.arm, frozenset((it.atoms, _reverse(it.atoms))))
+            if it.reversal_supported and len(paths) < cfg.figure_examples and pair not in plotted:
                 j = at[(it.arm, _reverse(it.atoms))]
                 sub = chunks16[[i, 0, j]]
                 path = endpoint_displacements(robot, states[f], sub, path=True)[:, :, it.arm]
-                paths.append({"frame": f, "arm": it.arm, "labels": [prompts[i], "Empty", prompts[j]], "path": path})
+                paths.append({"frame": f, "arm": it.arm, "labels": [prompts[i], "Empty", prompts[j]], "path": path,
+                              "modes": (it.atoms, _reverse(it.atoms))})  # fmt: skip
     counts = {"clusters": int(cfg.num_clusters), "pairs": len(supported),
               "pairs_single": sum(1 for k in supported if k[2][1] < 0),
               "pairs_dual": sum(1 for k in supported if k[2][1] >= 0), "states": len(frames),
