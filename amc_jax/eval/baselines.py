@@ -1,11 +1,27 @@
 """Baselines of the paper's comparison (Sec. "Baselines and Metrics"): same data, same budget, each a config.
 
-| baseline | config | what differs from AMC | fidelity notes |
-|---|---|---|---|
-| fine-tuned pi0.5 | `configs/baseline_pi05.py` | z_M-stage recipe, plain flow loss on the full observation; no teacher / Top-5 / cone / L_cf terms, no final continuation or stabilization, no force route | the AMC modules still exist in the model (the training config has no "no AMC route" switch yet); with their loss terms at 0 they only feed z_M through the cross-attention, see the config docstring |
-| LA4VLA-style | `configs/baseline_la4vla.py:stage=la` then `:stage=vla` | vision-*masked* (image slots kept, padding mask 0) atomic pretraining with a plain flow loss, no codebook / AMC heads losses, then conventional full-observation training | original: InternVL3-1B + GR00T-style head, LA-33K DROID data, 10k head-only + 80k LM+head steps; ours: pi0.5 backbone, our data, our stage budgets |
-| RSS | `configs/baseline_rss.py` + `guided_sample_actions` | 10% prompt dropout to a null prompt in training (`prompt_dropout`); two-pass guided sampling, gamma = 1.25 | MCSI paraphrase averaging (an LLM rewrites prompts) is not reproduced; the code default gamma 1.5, the paper's best for pi0.5 1.25 (used) |
-| ForceVLA | `configs/baseline_forcevla.py` + `amc_jax.nn.forcevla` | a force token from the current wrench, late fusion (1 encoder block + top-1 MoE, 4 experts) added to the action expert's output before `action_out_proj` | original on pi0 with a 13-D state; ours on pi0.5; plain top-1 softmax router with unbounded capacity instead of flaxformer's TokensChooseScatterRouter (jitter 0.01, capacity factor 1.0) |
+baseline         config                               differs from AMC / fidelity notes
+---------------  -----------------------------------  ---------------------------------------------------------------
+fine-tuned pi0.5 configs/baseline_pi05.py             z_M-stage recipe, plain flow loss on the full observation: no
+                                                      teacher / Top-5 / cone / L_cf terms, no final continuation or
+                                                      stabilization, no force route. The training config has no
+                                                      "no AMC route" switch yet: the AMC heads still feed z_M through
+                                                      the cross-attention (config docstring).
+LA4VLA-style     configs/baseline_la4vla.py           vision-MASKED atomic pretraining (image slots kept, padding mask
+                 :stage=la then :stage=vla            0) with a plain flow loss and no codebook / AMC losses, then
+                                                      conventional full-observation training. Original: InternVL3-1B
+                                                      + GR00T-style head on LA-33K (DROID), 10k head-only + 80k
+                                                      LM+head steps; ours: pi0.5, our data, our stage budgets.
+RSS              configs/baseline_rss.py              10% prompt dropout to a null prompt in training
+                 + guided_sample_actions              (`prompt_dropout`), two-pass guided sampling with gamma 1.25
+                                                      (the paper's best for pi0.5; code default 1.5). MCSI (LLM
+                                                      paraphrase averaging) is not reproduced.
+ForceVLA         configs/baseline_forcevla.py         force token from the current wrench, late fusion (1 encoder
+                 + amc_jax.nn.forcevla                block + top-1 MoE, 4 experts) ADDED to the action expert output
+                                                      before action_out_proj; force never enters its attention.
+                                                      Original on pi0 (13-D state); ours on pi0.5. Plain top-1
+                                                      softmax router, unbounded capacity, instead of flaxformer's
+                                                      TokensChooseScatterRouter (jitter 0.01, capacity factor 1.0).
 
 Guided sampling (RSS "RAS"): two prefix passes (the conditional prompt and the null prompt) give two KV caches; at
 each Euler step v = v_uncond + gamma (v_cond - v_uncond), written as gamma v_cond + (1 - gamma) v_uncond so that
@@ -47,8 +63,8 @@ def _broadcast_null(x: Array, like: Array, name: str) -> Array:
 def prompt_dropout(
     tokens: Int[Array, "B S"],
     mask: Bool[Array, "B S"],
-    null_tokens: Int[Array, "S"] | Int[Array, "B S"],
-    null_mask: Bool[Array, "S"] | Bool[Array, "B S"],
+    null_tokens: Int[Array, " S"] | Int[Array, "B S"],
+    null_mask: Bool[Array, " S"] | Bool[Array, "B S"],
     rng,
     p: float = RSS_PROMPT_DROPOUT,
 ) -> tuple[Int[Array, "B S"], Bool[Array, "B S"], Bool[Array, " B"]]:

@@ -154,3 +154,133 @@ def test_guided_sampler_bad_input(pi05):
         guided_sample_actions(model, params, obs, obs, jnp.zeros((B, H, cfg.action_dim)), num_steps=0)
     with pytest.raises(ValueError, match="null_tokens"):
         null_observation(obs, jnp.zeros((S_TXT + 1,), jnp.int32), jnp.ones((S_TXT + 1,), bool))
+
+
+# ------------------------------------------------------------------------------------------- ForceVLA
+from amc_jax.eval.policy import euler_sample  # noqa: E402
+from amc_jax.nn.forcevla import TopOneMoE  # noqa: E402
+from amc_jax.nn.forcevla import forcevla_from_variant  # noqa: E402
+from amc_jax.nn.forcevla import top1_route  # noqa: E402
+
+
+def test_top1_moe_matches_brute_force():
+    rs = np.random.RandomState(0)
+    x = jnp.asarray(rs.normal(size=(3, 7, 16)), jnp.float32)
+    moe = TopOneMoE(num_experts=4, hidden=24)
+    params = moe.init(jax.random.key(0), x)["params"]
+    params = jax.tree.map(lambda p: p + 0.1 * jnp.asarray(rs.normal(size=p.shape), p.dtype), params)
+    y, onehot = moe.apply({"params": params}, x)
+    p64 = jax.tree.map(lambda a: np.asarray(a, np.float64), params)
+    xn = np.asarray(x, np.float64)
+    want = np.zeros_like(xn)
+    chosen = np.zeros(xn.shape[:2], int)
+    from scipy.special import erf
+
+    for b in range(3):
+        for s in range(7):
+            logits = xn[b, s] @ p64["router"]["kernel"]
+            probs = np.exp(logits - logits.max())
+            probs /= probs.sum()
+            e = int(np.argmax(probs))
+            chosen[b, s] = e
+            pre = xn[b, s] @ p64["w_in"][e] + p64["b_in"][e]
+            h = 0.5 * pre * (1 + erf(pre / np.sqrt(2)))  # exact GELU
+            want[b, s] = probs[e] * (h @ p64["w_out"][e] + p64["b_out"][e])
+    onehot = np.asarray(onehot)
+    np.testing.assert_array_equal(onehot.sum(-1), 1.0)  # exactly one expert per token
+    np.testing.assert_array_equal(onehot.argmax(-1), chosen)
+    assert len(np.unique(chosen)) > 1  # the router is not degenerate, so the check can fail
+    # flax's gelu is the tanh approximation by default: allow its ~1e-3 relative deviation
+    np.testing.assert_allclose(np.asarray(y), want, atol=5e-3, rtol=5e-3)
+
+
+def test_top1_route_gate():
+    logits = jnp.array([[0.0, 2.0, 1.0, -1.0], [3.0, 3.0, 0.0, 0.0]])
+    onehot, gate = top1_route(logits)
+    np.testing.assert_array_equal(onehot, [[0, 1, 0, 0], [1, 0, 0, 0]])  # ties: the first expert
+    p = np.exp(np.asarray(logits, np.float64))
+    p /= p.sum(-1, keepdims=True)
+    np.testing.assert_allclose(gate, [p[0, 1], p[1, 0]], rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def forcevla():
+    model = forcevla_from_variant("tiny", force_dim=12, action_horizon=H, max_token_len=S_TXT)
+    params = random_params(param_shapes(model), seed=5)
+    return model, params
+
+
+def _apply(model, params, *args, method, **kw):
+    return model.apply({"params": params}, *args, method=method, **kw)
+
+
+def test_forcevla_shapes_and_routes(forcevla):
+    model, params = forcevla
+    cfg = model.config
+    assert set(params["force"]) == {"adapter"}
+    obs = make_obs(cfg)
+    wrench = jax.random.normal(jax.random.key(1), (B, 2, 6))
+    prefix = _apply(model, params, obs, wrench=wrench, method="encode")
+    assert prefix.fusion.shape == (B, H, cfg.expert.width)
+    x = jax.random.normal(jax.random.key(2), (B, H, cfg.action_dim))
+    v = _apply(model, params, prefix, x, jnp.full((B,), 0.5), method="velocity")
+    assert v.shape == (B, H, cfg.action_dim)
+
+    def routes(mdl, o, w):
+        p_tok, p_mask, p_ar = mdl.embed_prefix(o)
+        _, hidden = mdl.prefix_kv(p_tok, p_mask, p_ar, return_hidden=True)
+        return mdl.fuse(hidden, p_mask, w, return_routes=True)[1]
+
+    r = np.asarray(model.apply({"params": params}, obs, wrench, method=routes))
+    assert r.shape == (B, cfg.prefix_len + 1, 4)
+    np.testing.assert_array_equal(r.sum(-1), 1.0)
+    loss = _apply(model, params, jax.random.key(0), obs, x, wrench=wrench, method="compute_loss")
+    assert loss.shape == (B, H) and np.all(np.isfinite(loss))
+    with pytest.raises(ValueError, match="channels"):
+        _apply(model, params, obs, wrench=jnp.zeros((B, 6)), method="encode")
+
+
+def test_forcevla_zero_force_ablation(forcevla):
+    model, params = forcevla
+    obs = make_obs(model.config)
+    x = jax.random.normal(jax.random.key(2), (B, H, model.config.action_dim))
+    t = jnp.full((B,), 0.7)
+    v_none = _apply(model, params, obs, x, t, method="forward_force")
+    v_zero = _apply(model, params, obs, x, t, wrench=jnp.zeros((B, 12)), method="forward_force")
+    v_f = _apply(model, params, obs, x, t, wrench=3.0 * jnp.ones((B, 12)), method="forward_force")
+    np.testing.assert_array_equal(v_none, v_zero)
+    assert np.max(np.abs(np.asarray(v_f) - np.asarray(v_zero))) > 1e-4  # force reaches the actions
+    # the cached path (encode + velocity) agrees with the joint training pass
+    prefix = _apply(model, params, obs, wrench=3.0 * jnp.ones((B, 12)), method="encode")
+    v_c = _apply(model, params, prefix, x, t, method="velocity")
+    np.testing.assert_allclose(v_c, v_f, atol=1e-4, rtol=1e-4)
+
+
+def test_forcevla_zero_out_proj_is_plain_backbone(forcevla):
+    model, params = forcevla
+    cfg = model.config
+    adapter = dict(params["force"]["adapter"])
+    adapter["out_proj"] = jax.tree.map(jnp.zeros_like, adapter["out_proj"])
+    params0 = {**params, "force": {"adapter": adapter}}
+    backbone = {k: v for k, v in params.items() if k != "force"}
+    plain = Pi05(cfg)
+    obs = make_obs(cfg, seed=2)
+    x = jax.random.normal(jax.random.key(3), (B, H, cfg.action_dim))
+    t = jnp.full((B,), 0.3)
+    wrench = jax.random.normal(jax.random.key(4), (B, 12))
+    prefix = _apply(model, params0, obs, wrench=wrench, method="encode")
+    got = _apply(model, params0, prefix, x, t, method="velocity")
+
+    def plain_v(mdl, o, x, t):
+        p_tok, p_mask, p_ar = mdl.embed_prefix(o)
+        return mdl.denoise_step(mdl.prefix_kv(p_tok, p_mask, p_ar), p_mask, x, t)
+
+    want = plain.apply({"params": backbone}, obs, x, t, method=plain_v)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    # and the sampler equals the plain pi0.5 sampler, also through the evaluation code's Euler loop
+    noise = jax.random.normal(jax.random.key(6), (B, H, cfg.action_dim))
+    s_plain = plain.apply({"params": backbone}, None, obs, noise=noise, num_steps=3, method="sample_actions")
+    s_fv = _apply(model, params0, None, obs, wrench=wrench, noise=noise, num_steps=3, method="sample_actions")
+    np.testing.assert_allclose(s_fv, s_plain, atol=1e-5, rtol=1e-5)
+    s_eval = euler_sample(model, params0, prefix, None, noise, jnp.zeros_like(noise), 0, 3)
+    np.testing.assert_allclose(s_eval, s_plain, atol=1e-5, rtol=1e-5)
