@@ -152,3 +152,24 @@ def test_loss_falls(stage):
     first, last = np.mean(hist[:8]), np.mean(hist[-8:])
     # B1's targets carry unpredictable noise (random slow history), so its floor is higher.
     assert last < {"b1": 0.8}.get(stage, 0.7) * first, (stage, first, last)
+
+
+@pytest.mark.parametrize("stage", ["zt", "zm", "b1", "b2"])
+def test_real_model_stage_masks_match_optimizer_state(stage):
+    from amc_jax.nn.config import get_variant
+    from amc_jax.nn.policy import model_from_config
+    from amc_jax.nn.policy import policy_param_shapes
+    from amc_jax.training import stages
+
+    shapes = policy_param_shapes(model_from_config(get_variant("tiny")))
+    mask = stages.trainable_mask(shapes, stage)
+    opt_shapes = jax.eval_shape(optim.make_optimizer(1e-3, mask).init, shapes)
+    adam = next(
+        s
+        for s in jax.tree.leaves(opt_shapes, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
+        if isinstance(s, optax.ScaleByAdamState)
+    )
+    mu = [x for x in jax.tree.leaves(adam.mu) if hasattr(x, "shape")]
+    n_scalars = sum(int(np.prod(x.shape)) for x in mu)
+    assert n_scalars == stages.count_by_stage(shapes)[stage]["trainable"]
+    assert len(mu) == sum(jax.tree.leaves(mask))
