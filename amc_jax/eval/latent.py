@@ -42,10 +42,16 @@ def collect(policy, batches: Iterable[dict], max_samples: int | None = None) -> 
     """d_M, z_M and the labels of evaluation batches: d (N, 2, Z), z_M (N, 2, Z), label_kind (N, 2), weights."""
     out: dict[str, list] = {"d": [], "z_M": [], "label_kind": [], "label_weights": []}
     n = 0
+    model = policy.model
+    images = policy.cfg.images
+
+    def coords(p, o):
+        prefix = model.apply({"params": p}, o, images=images, method="encode")
+        return model.apply({"params": p}, prefix, method="coordinates")
+
+    coords_fn = policy.jit(coords)
     for batch in batches:
-        obs = Observation.from_batch(batch)
-        prefix = policy.encode_fn(policy.params, obs)[0]
-        coords = policy.model.apply({"params": policy.params}, prefix, method="coordinates")
+        coords = coords_fn(policy.params, Observation.from_batch(batch))
         out["d"].append(np.asarray(coords.d))
         out["z_M"].append(np.asarray(coords.z_M))
         out["label_kind"].append(np.asarray(batch["label_kind"]))
@@ -141,9 +147,9 @@ def hidden_rms_change(policy, batch: dict, rng, time: float = 0.5) -> dict[str, 
     def hidden(z):
         return model.apply({"params": params}, prefix, x_t, t, z, None, return_hidden=True, method="velocity")[1]
 
-    fn = jax.jit(hidden)
+    fn = policy.jit(hidden)
     h = np.asarray(fn(z_m), np.float64)
-    h_removed = np.asarray(jax.jit(lambda: hidden(None))(), np.float64)
+    h_removed = np.asarray(policy.jit(lambda: hidden(None))(), np.float64)
     h_shuffled = np.asarray(fn(jnp.roll(z_m, 1, axis=0)), np.float64)
     rms = lambda x: float(np.sqrt(np.mean(x**2)))  # noqa: E731
     return {"removed_pct": 100.0 * rms(h_removed - h) / rms(h), "shuffled_pct": 100.0 * rms(h_shuffled - h) / rms(h)}

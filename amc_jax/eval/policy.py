@@ -192,6 +192,7 @@ class InferencePolicy:
         n = self.cfg.num_steps
         images = self.cfg.images
         jit = functools.partial(jax.jit, compiler_options=compiler_options)
+        self.jit = jit  # for protocols that jit their own pure functions of (params, ...) with the same options
         self.encode_fn = jit(lambda p, o: _encode(model, images, p, o))
         self.sample_fn = jit(lambda p, pre, z, x0, rp, off: euler_sample(model, p, pre, z, x0, rp, off, n))
         self.force_fn = jit(lambda p, z, s, f, v, off: _force(model, p, z, s, f, v, off))

@@ -190,11 +190,26 @@ def endpoint_displacements(robot, start_state: np.ndarray, chunks16: np.ndarray,
 Sampler = Callable[[dict, list[str], np.ndarray], np.ndarray]  # (obs, prompts, noise (H, A)) -> (P, H, 16)
 
 
-def policy_sampler(policy) -> Sampler:
-    """The matched sampler of an InferencePolicy: one batch of prompts, one shared noise, zero force history."""
+def prompt_bucket(n: int, minimum: int = 4) -> int:
+    """Batch size for n prompts: the next power of two >= n (>= minimum), so that states with different numbers of
+    supported modes share a few compiled shapes instead of compiling once per count."""
+    b = max(int(minimum), 1)
+    while b < n:
+        b *= 2
+    return b
+
+
+def policy_sampler(policy, *, bucket_minimum: int = 4) -> Sampler:
+    """The matched sampler of an InferencePolicy: one batch of prompts, one shared noise, zero force history.
+
+    The batch is padded to `prompt_bucket(P)` rows with copies of the Empty prompt; rows are independent (no
+    attention across the batch), so the padding never changes the real rows and is sliced off.
+    """
 
     def sample(obs: dict, prompts: list[str], noise: np.ndarray) -> np.ndarray:
-        return policy.infer_batch([obs] * len(prompts), prompts, noise=noise)
+        n = len(prompts)
+        padded = list(prompts) + [""] * (prompt_bucket(n, bucket_minimum) - n)
+        return policy.infer_batch([obs] * len(padded), padded, noise=noise)[:n]
 
     return sample
 

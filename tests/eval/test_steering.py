@@ -135,10 +135,16 @@ def test_protocol_deterministic_and_noise_fixed(tiny, robot, tmp_path):
     # one sampler call per state; every prompt row of that call got the same initial noise
     assert len(calls) == len(seen) == res1["counts"]["states"] == 4
     for x0, (prompts, noise) in zip(seen, calls):
-        assert prompts[0] == "" and len(prompts) == x0.shape[0] and len(prompts) == len(set(prompts))
+        assert prompts[0] == "" and x0.shape[0] == st.prompt_bucket(len(prompts)) and len(prompts) == len(set(prompts))
         for row in x0:
             np.testing.assert_array_equal(row, noise)
     assert not np.array_equal(calls[0][1], calls[1][1])  # different states, different noise
+    # padding the prompt batch never changes the real rows (rows are independent)
+    prompts, noise = calls[0]
+    a = st.policy_sampler(pol)(obs[0], prompts, noise)
+    b = st.policy_sampler(pol, bucket_minimum=16)(obs[0], prompts, noise)
+    assert a.shape == (len(prompts), 50, 16)
+    np.testing.assert_allclose(a, b, atol=1e-5)
     c = res1["counts"]
     assert c["pairs"] == 4 and c["pairs_single"] == 3 and c["pairs_dual"] == 1
     by_type = {r["type"]: r for r in res1["table"]}
