@@ -123,14 +123,14 @@ def _plot(per_offset: dict, path: os.PathLike) -> None:
 
 # ------------------------------------------------------------------------------------------- dataset examples
 def ablation_examples(data_cfg, stats, tokenizer, *, split="train", num_examples: int = 50, batch_size: int = 8,
-                      seed: int = 0, families: tuple[str, ...] | None = ("plug", "vase")):  # fmt: skip
+                      seed: int = 0, families: tuple[str, ...] | None = ("plug", "vase"), dataset=None):  # fmt: skip
     """(batch, shifted) pairs from a dataset: seeded frames, offsets cycling over the RTC offsets, and the force
     windows of the frame half an episode away (same episode, same offset) for the shifted condition."""
     from amc_jax.data import loader
     from amc_jax.data import transforms as tf
 
     cfg = data_cfg.replace(families=families) if families is not None else data_cfg
-    src = loader.make_source(cfg, split=split)
+    src = loader.make_source(cfg, split=split, dataset=dataset)
     frames, starts, stops = (np.asarray(getattr(src, k)) for k in ("_frames", "_starts", "_stops"))
     index_of = {int(f): i for i, f in enumerate(frames)}
     rng = np.random.default_rng(seed)
@@ -153,7 +153,9 @@ def ablation_examples(data_cfg, stats, tokenizer, *, split="train", num_examples
         g = a + (f - a + (b - a) // 2) % (b - a)
         j = index_of.get(g, int(i))
         r = np.random.default_rng(0)
-        items.append((tfs[o](src[int(i)], r), tfs[o](src[j], r)))
+        x, y = tfs[o](src[int(i)], r), tfs[o](src[j], r)
+        x["frame_index"], y["frame_index"] = np.int64(f), np.int64(frames[j])  # kept for inspection
+        items.append((x, y))
     for k in range(0, len(items), batch_size):
         chunk = items[k : k + batch_size]
         yield tuple(loader._stack([c[s] for c in chunk]) for s in (0, 1))

@@ -50,3 +50,27 @@ def test_force_ablation(setup, tmp_path):
         assert (tmp_path / f).exists()
     with pytest.raises(ValueError, match="same RTC offsets"):
         fa.run_force_ablation(pol, robot, [(b1, b2)], tmp_path)
+
+
+def test_ablation_examples_shift_half_an_episode():
+    from amc_jax.data import norm
+    from amc_jax.data.loader import DataConfig
+    from tests.data.conftest import FakeTokenizer
+    from tests.data.conftest import MemoryDataset
+
+    ds = MemoryDataset([40, 30, 20], ["train", "train", "train"], ["plug", "vase", "atomic"])
+    stats = norm.compute_norm_stats(ds)
+    cfg = DataConfig(dataset="/nonexistent", labels=None, image_size=(16, 16), max_token_len=48, normalize_wrench=False,
+                     read_threads=1)  # fmt: skip
+    pairs = list(fa.ablation_examples(cfg, stats, FakeTokenizer(48), num_examples=10, batch_size=4, dataset=ds))
+    assert [len(b["rtc_offset"]) for b, _ in pairs] == [4, 4, 2]
+    offs = np.concatenate([b["rtc_offset"] for b, _ in pairs])
+    np.testing.assert_array_equal(offs, [0, 10, 20, 30, 40] * 2)  # offsets cycle
+    for b, s in pairs:
+        np.testing.assert_array_equal(b["rtc_offset"], s["rtc_offset"])
+        for f, g, ws in zip(b["frame_index"], s["frame_index"], s["wrench_slow"]):
+            assert f < 70  # plug / vase episodes only
+            a, n = (0, 40) if f < 40 else (40, 30)
+            assert g == a + (f - a + n // 2) % n  # same episode, half its length away
+            # the newest slow sample is the shifted frame's (wrench code 1000 f + 100 k + 10 arm + c)
+            assert ws[0, -1, 0] == pytest.approx(1000 * g + 300)
