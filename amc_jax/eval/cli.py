@@ -28,6 +28,7 @@ class EvalConfig:
     closed_loop: ClosedLoopConfig = ClosedLoopConfig()
     num_steps: int = 10  # Euler steps
     closed_loop_force: bool = True  # the force route in closed loop (False: AMC without force)
+    closed_loop_oracle: str = "task_state"  # "task_state" (scripted planner on the live state) | "expert" (schedule)
     latent_samples: int = 1800
     latent_batch: int = 16
     rms_batches: int = 2  # batches of the z_M removal / shuffle check
@@ -122,8 +123,12 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
         md = out_dir / "force_ablation.md"
     else:
         from amc_jax.eval.closed_loop import run_closed_loop
+        from amc_jax.eval.closed_loop import task_state_oracle
 
-        res = run_closed_loop(policy, out_dir, ecfg.closed_loop)
+        if ecfg.closed_loop_oracle not in ("task_state", "expert"):
+            raise ValueError(f"closed_loop_oracle must be task_state|expert, got {ecfg.closed_loop_oracle!r}")
+        src = task_state_oracle() if ecfg.closed_loop_oracle == "task_state" else None  # None: expert schedule
+        res = run_closed_loop(policy, out_dir, ecfg.closed_loop, subtask_source=src)
         md = out_dir / "closed_loop.md"
     (out_dir / "eval_config.json").write_text(
         json.dumps(

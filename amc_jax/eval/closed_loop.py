@@ -9,7 +9,8 @@ until the task succeeds or `max_steps` is reached. The score is the final normal
 points, physics-only scoring in `amc_jax.sim`); the table reports its mean per task in %.
 
 Subtask sources: `expert_oracle` (the scripted expert's subtask schedule of the same layout, indexed by control
-step) or any callable (env, obs, t) -> subtask, e.g. `amc_jax.planner.planner_subtask_source(planner)`.
+step), `task_state_oracle` (the scripted planner reading the live task state at 1 Hz), or any callable
+(env, obs, t) -> subtask, e.g. `amc_jax.planner.planner_subtask_source(planner)`.
 
 Outputs: closed_loop.md, closed_loop.json (per-trial progress), closed_loop.png (per-task bars).
 """
@@ -28,7 +29,7 @@ import numpy as np
 from amc_jax.eval.policy import RTCRunner
 from amc_jax.eval.policy import WrenchHistory
 
-__all__ = ["TASKS", "ClosedLoopConfig", "expert_oracle", "run_closed_loop", "run_episode"]
+__all__ = ["TASKS", "ClosedLoopConfig", "expert_oracle", "run_closed_loop", "run_episode", "task_state_oracle"]
 
 # table column -> (family, split)
 TASKS = {
@@ -78,6 +79,22 @@ def expert_oracle(family: str, seed: int, split: str) -> SubtaskSource:
         return schedule[min(int(t), len(schedule) - 1)]
 
     source.schedule = schedule  # type: ignore[attr-defined]
+    return source
+
+
+def task_state_oracle(*, period_steps: int = 30) -> SubtaskSource:
+    """The subtask read from the live task state: the scripted planner (`amc_jax.planner.scripted`) on the trial's
+    env at 1 Hz; a fresh planner for every new env (one per trial)."""
+    from amc_jax.planner import planner_subtask_source
+    from amc_jax.planner.scripted import scripted_planner
+
+    box: dict = {"env": None, "source": None}
+
+    def source(env, obs, t: int) -> str:
+        if box["env"] is not env:
+            box["env"], box["source"] = env, planner_subtask_source(scripted_planner(env), period_steps=period_steps)
+        return box["source"](env, obs, t)
+
     return source
 
 

@@ -37,3 +37,18 @@ def test_short_plug_trial(tiny, tmp_path):
     for f in ("closed_loop.md", "closed_loop.json", "closed_loop.png"):
         assert (tmp_path / f).exists()
     assert np.isfinite(res["table"]["plug"])
+
+
+def test_oracles_name_vocabulary_subtasks():
+    from amc_jax.sim import vocab
+    from amc_jax.sim.env import SimEnv
+
+    src = cl.task_state_oracle()
+    with SimEnv.make("plug", 3, "train", render=False) as env:
+        obs = env.observe()
+        first = src(env, obs, 0)
+        assert first in vocab.PLUG_SUBTASKS
+        assert src(env, obs, 1) == first  # 1 Hz: unchanged between ticks
+    exp = cl.expert_oracle("plug", 3, "train")
+    assert exp(None, None, 0) == vocab.PLUG_SUBTASKS[0] and exp(None, None, 10**6) == exp.schedule[-1]
+    assert set(exp.schedule) <= set(vocab.PLUG_SUBTASKS)
