@@ -218,8 +218,9 @@ def _checkpoint_roundtrip(args, mesh, state, sharding, data_iter, workdir: Path)
         if sa.keys() != sb.keys() or any(sa[i].tobytes() != sb[i].tobytes() for i in sa):
             mismatched.append(k)
     opt_equal = all(
-        np.asarray(x.addressable_shards[0].data).tobytes() == np.asarray(y.addressable_shards[0].data).tobytes()
-        for x, y in zip(jax.tree.leaves(state.opt_state), jax.tree.leaves(restored.opt_state))
+        np.asarray(sx.data).tobytes() == np.asarray(sy.data).tobytes()
+        for x, y in zip(jax.tree.leaves(state.opt_state), jax.tree.leaves(restored.opt_state), strict=True)
+        for sx, sy in zip(x.addressable_shards, y.addressable_shards, strict=True)
     )
     return {
         "saved": bool(saved),
@@ -235,6 +236,30 @@ def _checkpoint_roundtrip(args, mesh, state, sharding, data_iter, workdir: Path)
         "restored_params": _param_stats(restored.params),
         "data_resume_ok": next_frames == resumed_frames,
         "next_frame_index": next_frames,
+    }
+
+
+class _Done(Exception):
+    pass
+
+
+def _via_train(args) -> dict:
+    """The CLI's own path (`amc_jax.train.train`, i.e. `run_stage`) in every process, one shared work directory."""
+    from amc_jax import config as config_lib
+    from amc_jax.train import train
+
+    overrides = [
+        f"batch_size={args.batch}", f"fsdp={args.fsdp}", "log_interval=1", "progress=false", "tensorboard=false",
+    ]  # fmt: skip
+    cfg = config_lib.load_config(str(REPO / "configs" / f"zm.py:tiny,steps={args.steps}"), overrides)
+    workdir = Path(args.workdir) / "train"
+    res = train(cfg, workdir)
+    lines = (workdir / "metrics.jsonl").read_text().splitlines() if (workdir / "metrics.jsonl").is_file() else []
+    return {
+        "step": res.step,
+        "checkpoint_steps": sorted(int(p.name) for p in res.checkpoint_dir.iterdir() if p.name.isdigit()),
+        "metrics_lines": len(lines),
+        "metrics": [json.loads(x) for x in lines],
     }
 
 
@@ -258,6 +283,10 @@ def worker(args) -> int:
             local_device_count=jax.local_device_count(), jax_version=jax.__version__,
             collectives=jax.config.values["jax_cpu_collectives_implementation"],
         )  # fmt: skip
+        if args.via_train:
+            result["via_train"] = _via_train(args)
+            result["ok"] = True
+            raise _Done
         args.built = _build(args)
         cfg, vocab = args.built[0], args.built[-1]
         mesh = shd.make_mesh(args.fsdp)
@@ -273,6 +302,8 @@ def worker(args) -> int:
         if args.process_id >= 0 and not args.skip_checkpoint:
             result["checkpoint"] = _checkpoint_roundtrip(args, mesh, state, sharding, iters[0], Path(args.workdir))
         result["ok"] = True
+    except _Done:
+        pass
     except Exception as e:  # noqa: BLE001 - reported in the JSON, the launcher decides
         result["error"] = f"{type(e).__name__}: {e}"
         result["traceback"] = traceback.format_exc()
@@ -309,7 +340,7 @@ def _spawn(args, process_id: int, devices: int, coordinator: str, out: Path, wor
         "--steps", str(args.steps), "--batch", str(args.batch), "--min-fsdp-bytes", str(args.min_fsdp_bytes),
         "--coordinator", coordinator, "--out", str(out), "--workdir", str(workdir),
         "--init-timeout", str(args.init_timeout),
-    ] + (["--async-save"] if args.async_save else [])  # fmt: skip
+    ] + (["--async-save"] if args.async_save else []) + (["--via-train"] if args.via_train else [])  # fmt: skip
     env = {
         **os.environ,
         "JAX_PLATFORMS": "cpu",
@@ -360,7 +391,10 @@ def launch(args) -> dict:
         )
         summary["ref_trouble"] = _wait([ref], time.monotonic() + args.timeout)
     summary["total_seconds"] = time.monotonic() - t0
-    summary.update(check(out, args.num_processes, reference=not args.no_reference))
+    if args.via_train:
+        summary.update(check_via_train(out, args.num_processes, args.steps))
+    else:
+        summary.update(check(out, args.num_processes, reference=not args.no_reference))
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
@@ -371,6 +405,28 @@ def load_results(out: Path, n: int) -> tuple[list[dict | None], dict | None]:
         return json.loads(p.read_text()) if p.is_file() else None
 
     return [one(f"result_{i}.json") for i in range(n)], one("result_ref.json")
+
+
+def check_via_train(out: Path, n: int, steps: int) -> dict:
+    """--via-train: every process finished the stage, one checkpoint, and the shared metrics log has one line a step."""
+    res, _ = load_results(out, n)
+    fails = [f"worker {i}: {'no result' if r is None else r.get('error')}" for i, r in enumerate(res)
+             if r is None or not r["ok"]]  # fmt: skip
+    for r in res:
+        if r is None or not r["ok"]:
+            continue
+        v = r["via_train"]
+        if v["step"] != steps or v["checkpoint_steps"] != [steps]:
+            fails.append(
+                f"worker {r['process_id']}: ended at step {v['step']} with checkpoints {v['checkpoint_steps']}"
+            )
+        if v["metrics_lines"] != steps:
+            fails.append(
+                f"metrics.jsonl has {v['metrics_lines']} lines for {steps} steps: every process appends to the shared "
+                "log (amc_jax.training.metrics.MetricsLogger should write on jax.process_index() == 0 only)"
+            )
+            break
+    return {"ok": not fails, "failures": fails}
 
 
 def check(out: Path, n: int, reference: bool = True) -> dict:
@@ -429,6 +485,10 @@ def parse(argv=None):
     p.add_argument("--init-timeout", type=int, default=60, help="jax.distributed.initialize timeout (s)")
     p.add_argument("--async-save", action="store_true", help="orbax async checkpointing in the workers")
     p.add_argument("--no-reference", action="store_true")
+    p.add_argument(
+        "--via-train", action="store_true",
+        help="instead: every process runs amc_jax.train.train (the CLI path) on one shared workdir; no checks",
+    )  # fmt: skip
     # worker-only
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--process-id", type=int, default=-1, help=argparse.SUPPRESS)
