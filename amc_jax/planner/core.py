@@ -380,30 +380,44 @@ PLANNER_PERIOD_STEPS = CONTROL_HZ
 
 
 def planner_subtask_source(
-    planner: Planner, *, period_steps: int = PLANNER_PERIOD_STEPS
+    planner: Planner | Callable[[Any], Planner], *, period_steps: int = PLANNER_PERIOD_STEPS
 ) -> Callable[[Any, Any, int], str]:
     """A callable (env, obs, t) -> subtask for closed-loop evaluation, replacing the oracle subtask.
 
-    t is the control step (30 Hz); the planner ticks on the first call and then whenever t has advanced by
-    period_steps (1 Hz of env time) since its last tick, reading env through its reader (or obs, if it is
-    Evidence / text and the planner has no reader); between ticks the current subtask is returned unchanged.
-    A call with a smaller t than the previous one (a new episode) resets the planner.
+    planner: a `Planner`, or a factory env -> Planner (e.g. `amc_jax.planner.scripted.scripted_planner`) called at
+    the start of every episode, for task texts that depend on the layout (fruit). t is the control step (30 Hz);
+    the planner ticks on the first call of an episode and then whenever t has advanced by period_steps (1 Hz of
+    env time) since its last tick, reading env through its reader (or obs, if it is Evidence / text and the
+    planner has no reader); between ticks the current subtask is returned unchanged. A new episode starts when
+    t goes back (the env's step counter restarts at reset): a given Planner is then reset, a factory called again.
+    `source.planner` is the planner of the current episode.
     """
     if period_steps < 1:
         raise ValueError(f"period_steps must be >= 1, got {period_steps}")
+    factory = None if isinstance(planner, Planner) else planner
+    if factory is not None and not callable(factory):
+        raise TypeError(f"planner_subtask_source needs a Planner or a factory env -> Planner, got {type(planner)}")
     box: dict[str, Any] = {"last_tick_t": None, "last_t": None, "subtask": None}
 
     def source(env: Any, obs: Any, t: int) -> str:
         t = int(t)
-        if box["last_t"] is not None and t < box["last_t"]:
-            planner.reset()
+        new_episode = box["last_t"] is None or t < box["last_t"]
+        if new_episode:
+            if factory is not None:
+                made = factory(env)
+                if not isinstance(made, Planner):
+                    raise TypeError(f"the planner factory returned {type(made).__name__}, not a Planner")
+                source.planner = made
+            elif box["last_t"] is not None:
+                source.planner.reset()
             box["last_tick_t"] = None
         box["last_t"] = t
+        p = source.planner
         if box["last_tick_t"] is None or t - box["last_tick_t"] >= period_steps:
-            observation = env if planner.reader is not None else obs
-            box["subtask"] = planner.tick(observation).subtask
+            observation = env if p.reader is not None else obs
+            box["subtask"] = p.tick(observation).subtask
             box["last_tick_t"] = t
         return box["subtask"]
 
-    source.planner = planner  # type: ignore[attr-defined]
+    source.planner = planner if factory is None else None  # type: ignore[attr-defined]
     return source

@@ -141,6 +141,7 @@ def sim_dataset(tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.torch
 def test_boundaries_from_dataset_and_cli(sim_dataset, tmp_path, tiny_lm):
     bs = be.boundaries_from_dataset(sim_dataset, families=("plug", "vase"))
     plug = [b for b in bs if b.family == "plug"]

@@ -252,3 +252,31 @@ def test_subtask_source_ticks_at_one_hz_of_env_time():
     assert planner.state.memory.events == ()
     with pytest.raises(ValueError, match="period_steps"):
         core.planner_subtask_source(planner, period_steps=0)
+
+
+def test_subtask_source_with_a_factory_builds_one_planner_per_episode():
+    made = []
+
+    def factory(env):
+        made.append(Planner("plug", f"task {env['id']}", OpenThenPick(), reader=CountingReader()))
+        return made[-1]
+
+    src = core.planner_subtask_source(factory)
+    env_a, env_b = {"id": "a", "t": 0}, {"id": "b", "t": 0}
+    assert src(env_a, None, 0) == "open the drawer" and src(env_a, None, 5) == "open the drawer"
+    assert len(made) == 1 and src.planner is made[0] and made[0].state.tick == 1
+    assert src(env_b, None, 0) == "open the drawer"  # t went back: a new episode
+    assert len(made) == 2 and src.planner.task == "task b" and made[1].state.tick == 1
+    with pytest.raises(TypeError, match="factory returned"):
+        core.planner_subtask_source(lambda env: "not a planner")(env_a, None, 0)
+    with pytest.raises(TypeError, match="Planner or a factory"):
+        core.planner_subtask_source(42)
+
+
+def test_core_imports_no_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, amc_jax.planner, amc_jax.planner.boundary_eval; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
