@@ -144,3 +144,35 @@ def guided_sample_actions(
         return x - dt * (gamma * v_c + (1.0 - gamma) * v_u)
 
     return jax.lax.fori_loop(0, num_steps, body, noise.astype(jnp.float32))
+
+
+# ------------------------------------------------------------------------------------------- config helpers
+def plain_flow(cfg, name: str):
+    """A `TrainConfig` with every AMC loss term off: the plain flow loss of its stage (baseline recipes).
+
+    z_M stage: teacher / Top-5 / cone weights 0, no final continuation (L_cf) or stabilization sub-phase. z_T stage:
+    Two-Way / Top-2 weights 0 and `dct_k` = H, so the DCT "low-pass" keeps every coefficient and its target is the
+    action chunk itself (the K = H DCT-II basis is orthonormal and complete). The AMC modules stay in the model
+    (the training config has no switch to build the plain backbone); with these weights they get gradient only
+    through the z they feed the action expert.
+    """
+    from amc_jax.training.losses import LossConfig
+
+    if cfg.stage not in ("zt", "zm"):
+        raise ValueError(f"plain_flow: baselines reuse the zt or zm stage, got {cfg.stage!r}")
+    loss = dataclasses.replace(cfg.loss, w_two_way=0.0, w_top2=0.0, w_teacher=0.0, w_top5=0.0, w_cone=0.0, w_cf=0.0)
+    assert isinstance(loss, LossConfig)
+    data = cfg.data
+    if cfg.stage == "zt":
+        data = dataclasses.replace(data, dct_k=data.action_horizon)
+    return dataclasses.replace(cfg, name=name, loss=loss, data=data, cf_from_frac=None, stabilize_from_frac=None)
+
+
+def forward_arg(a, keys=("variant", "dataset", "steps", "batch")) -> str:
+    """Rebuild the `configs/common.py` argument string from a parsed namespace (baseline configs add own keys)."""
+    parts = []
+    for k in keys:
+        v = getattr(a, k)
+        if v not in ("", 0, None):
+            parts.append(f"{k}={v}")
+    return ",".join(parts)

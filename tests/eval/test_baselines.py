@@ -284,3 +284,58 @@ def test_forcevla_zero_out_proj_is_plain_backbone(forcevla):
     np.testing.assert_allclose(s_fv, s_plain, atol=1e-5, rtol=1e-5)
     s_eval = euler_sample(model, params0, prefix, None, noise, jnp.zeros_like(noise), 0, 3)
     np.testing.assert_allclose(s_eval, s_plain, atol=1e-5, rtol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------- configs
+from amc_jax.config import ConfigError  # noqa: E402
+from amc_jax.config import load_config  # noqa: E402
+from amc_jax.eval.baselines import plain_flow  # noqa: E402
+from amc_jax.ops.dct import dct_lowpass  # noqa: E402
+
+AMC_WEIGHTS = ("w_two_way", "w_top2", "w_teacher", "w_top5", "w_cone", "w_cf")
+
+
+def _cfg(spec):
+    return load_config(str(CONFIGS / spec))
+
+
+@pytest.mark.parametrize("spec", ["baseline_pi05.py:tiny", "baseline_rss.py:tiny", "baseline_forcevla.py:tiny"])
+def test_zm_baselines_match_zm_budget_with_plain_flow(spec):
+    cfg, zm = _cfg(spec), _cfg("zm.py:tiny")
+    assert cfg.stage == "zm" and cfg.data.vision
+    for f in ("num_steps", "batch_size", "peak_lr", "min_lr", "warmup_steps", "model_variant"):
+        assert getattr(cfg, f) == getattr(zm, f), f
+    assert cfg.data == zm.data  # same data
+    assert all(getattr(cfg.loss, w) == 0.0 for w in AMC_WEIGHTS)
+    assert any(getattr(zm.loss, w) > 0 for w in AMC_WEIGHTS)
+    assert cfg.cf_from_frac is None and cfg.stabilize_from_frac is None
+    assert zm.cf_from_frac is not None
+    assert cfg.name.startswith("baseline_") and cfg.name.endswith("_tiny")
+
+
+def test_la4vla_stages():
+    la, vla = (
+        _cfg("baseline_la4vla.py:stage=la,variant=tiny"),
+        _cfg("baseline_la4vla.py:stage=vla,variant=tiny,steps=7"),
+    )
+    zt = _cfg("zt.py:tiny")
+    assert la.stage == "zt" and not la.data.vision and la.num_steps == zt.num_steps
+    assert all(getattr(la.loss, w) == 0.0 for w in AMC_WEIGHTS)
+    assert la.data.dct_k == la.data.action_horizon
+    assert vla.stage == "zm" and vla.data.vision and vla.num_steps == 7
+    with pytest.raises(ValueError, match="stage must be one of"):
+        _cfg("baseline_la4vla.py:stage=xx")
+    with pytest.raises(ConfigError):
+        _cfg("baseline_la4vla.py:stage=la,bogus=1")
+
+
+def test_untruncated_dct_is_identity():
+    """plain_flow on z_T keeps all H DCT modes, so the z_T flow target is the action chunk itself."""
+    y = np.random.RandomState(0).normal(size=(3, 50, 4))
+    np.testing.assert_allclose(dct_lowpass(y, 50, axis=1), y, atol=1e-10)
+    assert np.max(np.abs(dct_lowpass(y, 3, axis=1) - y)) > 0.1
+
+
+def test_plain_flow_rejects_force_stages():
+    with pytest.raises(ValueError, match="zt or zm"):
+        plain_flow(_cfg("b2.py:tiny"), "x")
