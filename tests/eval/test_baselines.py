@@ -110,6 +110,7 @@ def _null(cfg):
     return null_tok, null_mask
 
 
+@pytest.mark.slow  # 10-25 s on the shared 2-core CPU under load (tiny model compiles)
 def test_guided_sampler_limits_exact(pi05):
     model, params = pi05
     cfg = model.config
@@ -128,6 +129,7 @@ def test_guided_sampler_limits_exact(pi05):
     assert np.max(np.abs(g125 - cond)) > 1e-4
 
 
+@pytest.mark.slow  # 10-25 s on the shared 2-core CPU under load (tiny model compiles)
 def test_guided_sampler_one_step_is_extrapolation(pi05):
     """One Euler step from t=1: x0 = noise - (gamma v_c + (1 - gamma) v_u), v from the uncached full pass."""
     model, params = pi05
@@ -214,6 +216,7 @@ def _apply(model, params, *args, method, **kw):
     return model.apply({"params": params}, *args, method=method, **kw)
 
 
+@pytest.mark.slow  # 10-25 s on the shared 2-core CPU under load (tiny model compiles)
 def test_forcevla_shapes_and_routes(forcevla):
     model, params = forcevla
     cfg = model.config
@@ -240,6 +243,7 @@ def test_forcevla_shapes_and_routes(forcevla):
         _apply(model, params, obs, wrench=jnp.zeros((B, 6)), method="encode")
 
 
+@pytest.mark.slow  # 10-25 s on the shared 2-core CPU under load (tiny model compiles)
 def test_forcevla_zero_force_ablation(forcevla):
     model, params = forcevla
     obs = make_obs(model.config)
@@ -256,6 +260,7 @@ def test_forcevla_zero_force_ablation(forcevla):
     np.testing.assert_allclose(v_c, v_f, atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.slow  # 10-25 s on the shared 2-core CPU under load (tiny model compiles)
 def test_forcevla_zero_out_proj_is_plain_backbone(forcevla):
     model, params = forcevla
     cfg = model.config
