@@ -9,7 +9,8 @@ observation) the same observation is re-queried, which only differs for a sampli
 
 Boundaries come from a list of `Boundary` records (JSON: `save_boundaries` / `load_boundaries`) or from a
 dataset written by `amc_jax.sim` (`boundaries_from_dataset`): each episode is replayed in the simulation from its
-recorded seed, layout and actions (the replayed state is checked against the recorded one), the task-state
+recorded seed and layout by re-running its scripted expert (actions, subtasks and states checked against the
+recording; or by stepping the recorded actions, `replay="actions"`), the task-state
 reader gives the evidence at each query frame, and the memory is the one the loop would hold at the boundary
 (`core.update_memory` at 1 Hz ticks with the recorded subtasks, and once more on the segment's last frame).
 
@@ -41,6 +42,7 @@ from amc_jax.sim import vocab
 
 MAX_QUERIES = 5
 REPLAY_STATE_TOL = 1e-3  # rad / gripper units: replayed vs recorded observation.state (float32 storage)
+REPLAY_ACTION_TOL = 1e-5  # re-run expert's action vs the recorded float32 action
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,8 +246,15 @@ def boundaries_from_dataset(
     query_stride: int = PLANNER_PERIOD_STEPS,
     episodes: Sequence[int] | None = None,
     split: str | None = None,
+    replay: str = "expert",
 ) -> list[Boundary]:
-    """All subtask boundaries of the dataset's episodes of `families`, with evidence from a physics replay."""
+    """All subtask boundaries of the dataset's episodes of `families`, with evidence from a physics replay.
+
+    replay "expert": re-run the episode's seeded scripted expert (checked action by action against the recording);
+    "actions": step the recorded float32 actions (for episodes whose expert cannot be re-run; may drift in long
+    contact phases, which the state check then reports)."""
+    if replay not in ("expert", "actions"):
+        raise ValueError(f"replay must be 'expert' or 'actions', got {replay!r}")
     from amc_jax.planner.scripted import make_reader
     from amc_jax.sim.env import SimEnv
     from amc_jax.sim.lerobot import LeRobotDataset
@@ -281,15 +290,29 @@ def boundaries_from_dataset(
             task = env.task.task_text(env.layout)
             evid: dict[int, Evidence] = {}
             T = hi - lo
+            # Re-run the seeded expert (float64 actions, as recorded) rather than the float32-stored actions:
+            # in contact-rich segments the rounding grows to mm over a few hundred steps. Its actions, subtasks
+            # and states are checked against the recording, so this is the recorded episode.
+            expert = env.task.expert(env, env.layout, env.rng_expert) if replay == "expert" else None
             for t in range(T):
                 err = float(np.abs(env.state16() - states[lo + t]).max())
                 if err > REPLAY_STATE_TOL:
                     raise RuntimeError(
                         f"{root}: episode {ep} frame {t}: replayed state differs from the recording by {err:.2g}"
-                        " (another robot model, MuJoCo version or a non-deterministic expert?)"
+                        f" (replay={replay!r}; another robot model or MuJoCo version, or a non-deterministic expert?)"
                     )
                 evid[t] = reader.read(env)
-                env.step_action(actions[lo + t][:16], render=False)
+                if expert is None:
+                    a16 = actions[lo + t][:16]
+                else:
+                    sub, a16 = next(expert)
+                    a_err = float(np.abs(np.asarray(a16, np.float32) - actions[lo + t][:16]).max())
+                    if sub != labels[t] or a_err > REPLAY_ACTION_TOL:
+                        raise RuntimeError(
+                            f"{root}: episode {ep} frame {t}: the re-run expert gives ({sub!r}, action off by "
+                            f"{a_err:.2g}), the recording ({labels[t]!r}); try replay='actions'"
+                        )
+                env.step_action(a16, render=False)
         memory, prev = Memory(), None
         bounds = [t for t in range(1, T) if labels[t] != labels[t - 1]]
         last_b = 0

@@ -1,9 +1,9 @@
 """Boundary-level planner evaluation on the built-in simulation (CPU): scripted backend, a tiny random LM (sanity
 floor of the LM path), the uniform-guess chance level, and the timing of the scripted transitions.
 
-    python experiments/planner/run_eval.py --plug DIR --vase DIR --out experiments/planner/results
+    python experiments/planner/run_eval.py --plug DIR --vase DIR [--fruit DIR] --out experiments/planner/results
 
-DIR: datasets written by `python -m amc_jax.sim.generate --task plug|vase --episodes 10 --split both
+DIR: datasets written by `python -m amc_jax.sim.generate --task plug|vase|fruit --episodes 10 --split both
 --ood-episodes 3 --no-images --out DIR`. Writes results.json and results.md under --out.
 """
 
@@ -88,22 +88,22 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--plug", required=True)
     p.add_argument("--vase", required=True)
+    p.add_argument("--fruit", default=None)
     p.add_argument("--out", default="experiments/planner/results")
     p.add_argument("--timing-seeds", type=int, default=10)
     a = p.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     res: dict = {}
-    bs = {fam: be.boundaries_from_dataset(d, families=(fam,)) for fam, d in (("plug", a.plug), ("vase", a.vase))}
+    roots = {"plug": a.plug, "vase": a.vase} | ({"fruit": a.fruit} if a.fruit else {})
+    fams = list(roots)
+    bs = {fam: be.boundaries_from_dataset(d, families=(fam,)) for fam, d in roots.items()}
     for split in ("train", "ood", None):
         sel = [b for fam in bs for b in bs[fam] if split is None or _split(fam, b, a) == split]
         res[f"scripted_{split or 'all'}"] = be.evaluate(sel, ScriptedPlanner)
-    allb = bs["plug"] + bs["vase"]
-    res["scripted_same_frame"] = be.evaluate(
-        be.boundaries_from_dataset(a.plug, families=("plug",), query_stride=0)
-        + be.boundaries_from_dataset(a.vase, families=("vase",), query_stride=0),
-        ScriptedPlanner,
-    )
+    allb = [b for fam in fams for b in bs[fam]]
+    same = [b for fam, d in roots.items() for b in be.boundaries_from_dataset(d, families=(fam,), query_stride=0)]
+    res["scripted_same_frame"] = be.evaluate(same, ScriptedPlanner)
     import torch
 
     from amc_jax.planner.hf import TransformersPlanner
@@ -113,10 +113,8 @@ def main() -> None:
     lm = tiny_random_lm(out / "tiny_random_lm")
     res["tiny_random_lm_greedy"] = be.evaluate(allb, TransformersPlanner(str(lm)))
     res["tiny_random_lm_T1"] = be.evaluate(allb, TransformersPlanner(str(lm), temperature=1.0, seed=0))
-    res["uniform_guess_chance"] = {
-        fam: 1 - (1 - 1 / len(vocab.vocabulary(fam))) ** be.MAX_QUERIES for fam in ("plug", "vase")
-    }
-    res["timing"] = {fam: transition_timing(fam, range(a.timing_seeds)) for fam in ("plug", "vase")}
+    res["uniform_guess_chance"] = {fam: 1 - (1 - 1 / len(vocab.vocabulary(fam))) ** be.MAX_QUERIES for fam in fams}
+    res["timing"] = {fam: transition_timing(fam, range(a.timing_seeds)) for fam in fams}
     for v in res.values():
         if isinstance(v, dict) and "results" in v:
             v.pop("results")
@@ -138,7 +136,7 @@ _SPLITS: dict = {}
 def _split(fam, b, a):
     from amc_jax.sim.lerobot import LeRobotDataset
 
-    root = a.plug if fam == "plug" else a.vase
+    root = {"plug": a.plug, "vase": a.vase, "fruit": a.fruit}[fam]
     if root not in _SPLITS:
         ds = LeRobotDataset(root, image_keys=[])
         _SPLITS[root] = {e: ds.episode_meta(e)["split"] for e in range(ds.num_episodes)}
