@@ -46,9 +46,7 @@ def run(tmp_path_factory):
     return summary, res, ref
 
 
-pytestmark = pytest.mark.slow
-
-
+@pytest.mark.slow
 def test_processes_see_the_global_mesh(run):
     _, res, _ = run
     assert sorted(r["process_index"] for r in res) == list(range(N))
@@ -61,6 +59,7 @@ def test_processes_see_the_global_mesh(run):
         assert 0 < r["fsdp_sharded_leaves"] <= r["param_leaves"]
 
 
+@pytest.mark.slow
 def test_process_local_data_is_disjoint_and_lands_in_its_rows(run):
     _, res, _ = run
     per_host = 4 // N
@@ -77,6 +76,7 @@ def test_process_local_data_is_disjoint_and_lands_in_its_rows(run):
         assert {x % N for x in f} == {res[i]["process_index"]}
 
 
+@pytest.mark.slow
 def test_loss_matches_single_process_reference(run):
     _, res, ref = run
     assert ref is not None and ref["ok"], ref and ref.get("error")
@@ -94,6 +94,7 @@ def test_loss_matches_single_process_reference(run):
         assert res[0]["params"][key] == pytest.approx(ref["params"][key], rel=1e-4)
 
 
+@pytest.mark.slow
 def test_checkpoint_saved_by_all_and_restored_exactly(run):
     _, res, _ = run
     for r in res:
@@ -109,6 +110,74 @@ def test_checkpoint_saved_by_all_and_restored_exactly(run):
     assert not set(res[0]["checkpoint"]["next_frame_index"]) & set(res[1]["checkpoint"]["next_frame_index"])
 
 
+@pytest.mark.slow
 def test_launcher_summary_agrees(run):
     summary, _, _ = run
     assert summary["ok"], summary["failures"]
+
+
+# ----------------------------------------------------------------------------- the launcher's own guarantees
+def _tool():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("multihost_cpu", TOOL)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _fake_results(tmp_path, **change):
+    """Result JSONs as a passing 2-process run writes them; `change` patches worker 1 / the reference."""
+    ck = {k: True for k in ("saved", "params_equal", "shardings_equal", "opt_state_equal", "data_resume_ok")}
+    base = {"ok": True, "losses": [3.0, 2.9], "local_rows_match": [True, True], "checkpoint": ck}
+    w0 = {**base, "process_id": 0, "process_index": 0, "rows": [[0, 1]], "frame_index": [[0, 2], [4, 6]]}
+    w1 = {**base, "process_id": 1, "process_index": 1, "rows": [[2, 3]], "frame_index": [[1, 3], [5, 7]]}
+    ref = {"ok": True, "losses": [3.0, 2.9], "frame_index": [[0, 2, 1, 3], [4, 6, 5, 7]]}
+    w1.update(change.get("w1", {}))
+    ref.update(change.get("ref", {}))
+    for name, r in (("result_0", w0), ("result_1", w1), ("result_ref", ref)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(r))
+    return _tool().check(tmp_path, 2)
+
+
+def test_check_accepts_a_consistent_run(tmp_path):
+    assert _fake_results(tmp_path) == {"ok": True, "failures": []}
+
+
+@pytest.mark.parametrize(
+    "change, expect",
+    [
+        ({"w1": {"frame_index": [[0, 3], [5, 7]]}}, "overlapping samples"),
+        ({"w1": {"losses": [3.0, 2.8]}}, "disagree on the loss"),
+        ({"ref": {"losses": [3.0, 2.8]}}, "!= single-process"),
+        ({"ref": {"frame_index": [[1, 3, 0, 2], [4, 6, 5, 7]]}}, "not the processes' shards"),
+        ({"w1": {"local_rows_match": [True, False]}}, "differ from its local batch"),
+        ({"w1": {"checkpoint": {"params_equal": False}}}, "params_equal is false"),
+        ({"w1": {"ok": False, "error": "RuntimeError: boom"}}, "worker 1: RuntimeError: boom"),
+        ({"ref": {"ok": False, "error": "OOM"}}, "reference failed: OOM"),
+    ],
+)
+def test_check_names_each_failure(tmp_path, change, expect):
+    out = _fake_results(tmp_path, **change)
+    assert not out["ok"]
+    assert any(expect in f for f in out["failures"]), out["failures"]
+
+
+def test_launcher_kills_its_children_on_timeout(tmp_path):
+    """A 3 s budget per phase cannot even import jax in the workers: they are killed, nothing hangs."""
+    cmd = [sys.executable, str(TOOL), "--num-processes", "2", "--out", str(tmp_path), "--timeout", "3"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["multi_trouble"] == "timeout" and summary["ref_trouble"] == "timeout"
+    assert summary["total_seconds"] < 30
+    assert not summary["ok"] and any("missing worker results" in f for f in summary["failures"])
+
+
+def test_bad_arguments_are_named():
+    for argv, expect in (
+        (["--fsdp", "3"], "does not divide the 4 global devices"),
+        (["--batch", "6"], "not divisible by the 4 global devices"),
+    ):
+        proc = subprocess.run([sys.executable, str(TOOL), *argv], capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and expect in proc.stderr, proc.stderr
