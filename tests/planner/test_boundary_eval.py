@@ -174,3 +174,29 @@ def test_boundaries_from_dataset_and_cli(sim_dataset, tmp_path, tiny_lm):
     assert all(a in vocab.PLUG_SUBTASKS for r in rep_h["results"] for a in r["answers"])
     with pytest.raises(SystemExit, match="--model"):
         be.main(["--dataset", str(sim_dataset), "--backend", "hf"])
+
+
+@pytest.mark.slow
+def test_replay_modes_and_divergence_errors(sim_dataset, monkeypatch):
+    from amc_jax.sim.lerobot import LeRobotDataset
+
+    by_expert = be.boundaries_from_dataset(sim_dataset, families=("plug",))
+    by_actions = be.boundaries_from_dataset(sim_dataset, families=("plug",), replay="actions")
+    assert [(b.prev_subtask, b.correct_next, b.meta) for b in by_actions] == [
+        (b.prev_subtask, b.correct_next, b.meta) for b in by_expert
+    ]
+    with pytest.raises(ValueError, match="replay must be"):
+        be.boundaries_from_dataset(sim_dataset, replay="video")
+    column = LeRobotDataset.column
+
+    def tampered(self, key):
+        x = column(self, key).copy()
+        if key == "action":
+            x[20, :7] += 0.05  # a recorded action the expert never commanded
+        return x
+
+    monkeypatch.setattr(LeRobotDataset, "column", tampered)
+    with pytest.raises(RuntimeError, match="episode 0 frame 20: the re-run expert"):
+        be.boundaries_from_dataset(sim_dataset, families=("plug",))
+    with pytest.raises(RuntimeError, match="replayed state differs"):
+        be.boundaries_from_dataset(sim_dataset, families=("plug",), replay="actions")

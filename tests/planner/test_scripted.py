@@ -212,3 +212,32 @@ def test_hook_follows_the_plug_expert():
     assert collapse(hooked) == list(vocab.PLUG_SUBTASKS)
     assert len(at_boundary) == 4 and all(want == got for want, got in at_boundary)
     assert planner.state.tick == math.ceil(len(labels) / core.PLANNER_PERIOD_STEPS)
+
+
+def test_fruit_reader_on_sim():
+    from amc_jax.sim.env import SimEnv
+
+    with SimEnv.make("fruit", 2, render=False) as env:
+        r = sp.FruitReader()
+        fruits = env.layout.params["fruits"]
+        ev = r.read(env)
+        assert not any(ev.events.values())
+        assert ev.objects["order"] == ", ".join(f["name"] for f in fruits)
+        first = fruits[0]
+        assert sp.fruit_next(core.Memory(), ev, None) == vocab.fruit_pick(first["name"], first["arm"])
+        # move the first fruit into its box (its slot, resting on the floor, at rest) by editing its free joint
+        from amc_jax.sim.scene import TABLE_TOP_Z
+
+        box = next(b for b in env.layout.params["boxes"] if b["color"] == first["box"])
+        body = env.model.body(scoring.fruit_body(first["name"]))
+        adr = env.model.jnt_qposadr[env.model.body_jntadr[body.id]]
+        x, y = box["pos"][0] + first["slot"][0], box["pos"][1] + first["slot"][1]
+        env.data.qpos[adr : adr + 3] = [x, y, TABLE_TOP_Z + env.layout.params["box_floor"] + first["rest_half_extent"]]
+        env.data.qvel[:] = 0.0
+        mujoco.mj_forward(env.model, env.data)
+        ev = r.read(env)
+        assert ev.events[sp.fruit_boxed(first["name"])], scoring.fruit_in_box(
+            env.model, env.data, env.layout, first["name"]
+        )
+        second = fruits[1]
+        assert sp.fruit_next(core.Memory(), ev, None) == vocab.fruit_pick(second["name"], second["arm"])
