@@ -356,7 +356,8 @@ class Planner:
             if how == "mapped":
                 self.log.append(PlannerLogEntry(state.tick, "mapped", reason))
             subtask, source = choice, ("mapped" if how == "mapped" else "backend")
-        assert subtask in self.vocabulary  # the invariant this module exists for
+        if subtask not in self.vocabulary:  # the invariant this module exists for (not an assert: kept under -O)
+            raise RuntimeError(f"planner produced {subtask!r} outside the {self.family} vocabulary")
         memory = update_memory(state.memory, state.prev_subtask, subtask, evidence)
         changed = state.prev_subtask is not None and subtask != state.prev_subtask
         return PlannerOutput(subtask, memory, changed, state.tick, source, prompt)

@@ -108,13 +108,13 @@ class TransformersPlanner:
             mask[k, : len(s)] = 1
         with torch.no_grad():
             logits = self.model(input_ids=ids.to(self.device), attention_mask=mask.to(self.device)).logits
-        logp = torch.log_softmax(logits.float(), dim=-1).cpu()  # (K, S, V)
         out = np.empty(len(seqs), dtype=np.float64)
         n0 = len(p_ids)
         for k, c in enumerate(conts):
-            pos = torch.arange(n0 - 1, n0 - 1 + len(c))  # logits at position i predict token i + 1
-            tok = torch.tensor(c)
-            total = float(logp[k, pos, tok].double().sum())
+            # only the continuation positions go through log_softmax: (K, S, V) at once is GBs for a 150k vocab
+            pos = torch.arange(n0 - 1, n0 - 1 + len(c), device=logits.device)  # logits at i predict token i + 1
+            logp = torch.log_softmax(logits[k, pos].double(), dim=-1)  # (n_k, V)
+            total = float(logp[torch.arange(len(c)), torch.tensor(c, device=logits.device)].sum())
             out[k] = total / len(c) if self.length_normalize else total
         return out
 
