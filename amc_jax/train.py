@@ -98,7 +98,8 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
     """Run (or resume) the stage described by `cfg` in `workdir`."""
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    config_lib.save_config(cfg, workdir)
+    if jax.process_index() == 0:
+        config_lib.save_config(cfg, workdir)
     model, init_params, shapes = build_model(cfg)
     mask = trainable_mask(shapes, cfg.stage)
     mesh = shd.make_mesh(cfg.fsdp)
@@ -115,6 +116,7 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
         stabilize_from=cfg.step_of(cfg.stabilize_from_frac),
         async_save=cfg.async_save,
         xla_opt_level=cfg.xla_opt_level,
+        min_fsdp_bytes=cfg.min_fsdp_bytes,
     )
     resuming = ckpt_lib.Checkpointer(workdir / "checkpoints", async_save=False)
     has_ckpt = resuming.latest_step() is not None
@@ -151,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config_lib.config_from_args(args)
     if not isinstance(cfg, TrainConfig):
         parser.error(f"{args.config} does not build a TrainConfig (got {type(cfg).__name__})")
+    if cfg.distributed:
+        jax.distributed.initialize()  # before any JAX computation; coordinates come from the environment
     log.info("stage %s, model %s, %d devices (%s)", cfg.stage, cfg.model_variant, jax.device_count(), jax.devices()[0])
     res = train(cfg, args.workdir)
     print(f"stage {cfg.stage}: step {res.step}; checkpoints in {res.checkpoint_dir}; loss curves: {res.plot}")

@@ -26,11 +26,23 @@ class MetricsLogger:
         tensorboard: bool = True,
         progress: bool = True,
         desc: str = "train",
+        primary: bool | None = None,
     ):
+        """`primary` (default: jax.process_index() == 0): only the primary process writes, so a multi-process run on
+        a shared work directory logs each step once."""
+        if primary is None:
+            import jax
+
+            primary = jax.process_index() == 0
+        self.primary = primary
         self.workdir = Path(workdir)
-        self.workdir.mkdir(parents=True, exist_ok=True)
         self.jsonl_path = self.workdir / "metrics.jsonl"
-        self._jsonl = open(self.jsonl_path, "a")  # noqa: SIM115 - closed in close()
+        self._jsonl = None
+        if not primary:
+            tensorboard = progress = False
+        else:
+            self.workdir.mkdir(parents=True, exist_ok=True)
+            self._jsonl = open(self.jsonl_path, "a")  # noqa: SIM115 - closed in close()
         self._tb = None
         if tensorboard:
             from tensorboardX import SummaryWriter
@@ -52,6 +64,8 @@ class MetricsLogger:
         self._last_step, self._last_time = step, now
         rec = {"step": int(step), "time": time.time(), "samples_per_s": rate}
         rec.update({k: float(v) for k, v in metrics.items()})
+        if self._jsonl is None:
+            return
         self._jsonl.write(json.dumps(rec) + "\n")
         self._jsonl.flush()
         if self._tb is not None:
@@ -66,6 +80,8 @@ class MetricsLogger:
             self._bar.update(n)
 
     def close(self, plot: bool = True) -> Path | None:
+        if self._jsonl is None:
+            return None
         self._jsonl.close()
         if self._tb is not None:
             self._tb.close()

@@ -47,6 +47,8 @@ class TrainConfig:
     tensorboard: bool = True
     async_save: bool = True
     xla_opt_level: int | None = None  # 0: fastest compile (CPU smoke runs); None: XLA's default
+    min_fsdp_bytes: int = 4 * 2**20  # arrays at least this large are sharded over 'fsdp'
+    distributed: bool = False  # call jax.distributed.initialize() first (multi-host; env / SLURM provide the rest)
 
     def __post_init__(self):
         get_stage(self.stage)
