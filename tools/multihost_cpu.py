@@ -20,8 +20,10 @@ The launcher spawns N workers on 127.0.0.1 (a free port), each with `JAX_PLATFOR
 The reference builds the same global batches from all shards in one process and runs the same steps on the same
 mesh shape; the launcher compares its losses with the workers'. Each process writes `OUT/result_<id>.json`
 (`result_ref.json` for the reference) and the launcher `OUT/summary.json`; it exits 0 only if every check passes.
-Children are killed after `--timeout` seconds (and the others as soon as one fails), so a wedged collective never
-hangs the caller.
+`--via-train` instead has every process run the CLI's own `amc_jax.train.train` on one shared work directory and
+checks that the stage finishes, checkpoints once, and logs one metrics line a step.
+Children are killed after `--timeout` seconds per phase (and the others soon after one fails), so a wedged collective
+never hangs the caller.
 
 Axis legend: B global batch, b = B // N per-process batch.
 """
