@@ -13,6 +13,7 @@ import dataclasses
 
 from amc_jax.config import parse_arg
 from amc_jax.data import DataConfig
+from amc_jax.nn.force import get_force_variant
 from amc_jax.training.losses import LossConfig
 from amc_jax.training.stages import ZM_STEPS_FORCE_RECIPE
 from amc_jax.training.stages import get_stage
@@ -43,6 +44,8 @@ def make_config(stage: str, arg: str | None) -> TrainConfig:
         max_token_len=max_len,
         vision=stage != "zt",  # z_T: vision withheld (image tokens dropped)
         flow_mask="labeled_arms" if stage == "zt" else "action_dims",
+        # B1 regresses the predictor's future wrench increments: the loader must yield that many samples.
+        future_samples=get_force_variant(a.variant).predictor_steps if stage == "b1" else 0,
     )
     cfg = TrainConfig(
         name=f"{stage}_{a.variant}",
