@@ -53,7 +53,7 @@ TABLE_THICKNESS = 0.04
 CAMERAS = {"base": "base_cam", "left_wrist": "left_wrist_cam", "right_wrist": "right_wrist_cam"}
 
 # Home configuration per arm (rad): TCP 0.28 m above the table at x = 0.55, y = -/+0.25, fingers pointing down,
-# hand frame as the Panda's ready pose. Found with ArmIK (tests/sim/test_core.py checks the pose by FK).
+# hand frame as the Panda's ready pose. Found with ArmIK (tests/sim/test_sim_core.py checks the pose by FK).
 _HOME = np.array([0.0, -0.24399, 0.0, -2.55941, 0.0, 2.31542, np.pi / 4])
 HOME_Q = {"right": _HOME.copy(), "left": _HOME.copy()}
 HOME_TCP = {"right": np.array([0.55, -0.25, TABLE_TOP_Z + 0.28]), "left": np.array([0.55, 0.25, TABLE_TOP_Z + 0.28])}
