@@ -102,8 +102,12 @@ class Task(abc.ABC):
         """Which region ("train" / "ood") the layout's params fall in, judged from params alone (not layout.split).
 
         Tests use it to check that OOD layouts never occur in the train split; None = not implemented.
+        A family that defines a static `is_ood_layout(layout) -> bool` predicate gets this for free.
         """
-        return None
+        predicate = getattr(self, "is_ood_layout", None)
+        if predicate is None:
+            return None
+        return "ood" if predicate(layout) else "train"
 
     def task_text(self, layout: Layout) -> str:
         return vocab.TASK_TEXT[self.family]
