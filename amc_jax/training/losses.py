@@ -38,6 +38,7 @@ from jaxtyping import Bool
 from jaxtyping import Float
 from jaxtyping import Int
 
+from amc_jax.ops import losses as ops_losses
 from amc_jax.ops.sphere import free_cone_hinge
 from amc_jax.ops.sphere import safe_normalize
 from amc_jax.typing import Params
@@ -205,33 +206,11 @@ def _cosines(d: Float[Array, "... Z"], codebook: Float[Array, "... M Z"]) -> Flo
     return jnp.einsum("...z,...mz->...m", d, e)
 
 
-def two_way_loss(
-    d: Float[Array, "... Z"], codebook: Float[Array, "... M Z"], positive: Bool[Array, "... M"], tau: float = 0.10
-) -> Float[Array, "..."]:
-    """Multi-positive Two-Way loss, eq. (twoway): softplus[LSE_{p in P}(-s_p) + LSE_{n in N}(s_n)], s = cos / tau.
-
-    `d` and the codebook rows are normalized first. A row with no positive (or no negative) has that LSE at a large
-    negative constant, so its loss tends to 0 with a finite gradient; such rows are excluded by the caller anyway.
-    """
-    s = _cosines(d, codebook) / tau
-    neg_big = jnp.asarray(-1e9, s.dtype)
-    lse_pos = jax.nn.logsumexp(jnp.where(positive, -s, neg_big), axis=-1)
-    lse_neg = jax.nn.logsumexp(jnp.where(positive, neg_big, s), axis=-1)
-    return jax.nn.softplus(lse_pos + lse_neg)
-
-
-def mixture_direction(codebook: Float[Array, "... M Z"], weights: Float[Array, "... M"]) -> Float[Array, "... Z"]:
-    """u_P = Norm(sum_p w_p e_p) over unit codebook rows, eq. (top2-cosine)."""
-    e = safe_normalize(codebook.astype(jnp.float32))
-    return safe_normalize(jnp.einsum("...m,...mz->...z", weights.astype(jnp.float32), e))
-
-
-def weighted_cosine_loss(
-    d: Float[Array, "... Z"], codebook: Float[Array, "... M Z"], weights: Float[Array, "... M"]
-) -> Float[Array, "..."]:
-    """1 - d^T u_P with u_P the normalized weighted code mixture, eq. (top2-cosine) (Top-2 in z_T, Top-5 in z_M)."""
-    u = mixture_direction(codebook, weights)
-    return 1.0 - jnp.sum(safe_normalize(d.astype(jnp.float32)) * u, axis=-1)
+# The paper's loss terms are the pure ops (amc_jax.ops.losses), re-exported here so stage code and tests name
+# one implementation; mixture_direction is eq. (top2-cosine)'s normalized code mixture u_P.
+two_way_loss = ops_losses.two_way_loss
+weighted_cosine_loss = ops_losses.weighted_cosine_loss
+mixture_direction = ops_losses.mixture_target
 
 
 def cosine_distance(a: Float[Array, "... Z"], b: Float[Array, "... Z"]) -> Float[Array, "..."]:
@@ -239,9 +218,7 @@ def cosine_distance(a: Float[Array, "... Z"], b: Float[Array, "... Z"]) -> Float
     return 1.0 - jnp.sum(safe_normalize(a.astype(jnp.float32)) * safe_normalize(b.astype(jnp.float32)), axis=-1)
 
 
-def cf_hinge(l_corr: Float[Array, "..."], l_wrong: Float[Array, "..."], margin: float = 2e-3) -> Float[Array, "..."]:
-    """L_cf = [m + l_corr - l_wrong]_+, eq. (counterfactual)."""
-    return jax.nn.relu(margin + l_corr - l_wrong)
+cf_hinge = ops_losses.cf_hinge
 
 
 def smooth_l1(x: Float[Array, "..."], beta: float = 1.0) -> Float[Array, "..."]:
