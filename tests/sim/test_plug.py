@@ -8,7 +8,6 @@ import mujoco
 import numpy as np
 import pytest
 
-from amc_jax.sim import scene as sc
 from amc_jax.sim import scoring
 from amc_jax.sim import vocab
 from amc_jax.sim.env import SimEnv
@@ -123,27 +122,9 @@ def test_insertion_contact_shows_in_the_wrench():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("split,seeds", [("train", range(1, 9)), ("ood", range(60, 63))])
-def test_expert_inserts_the_plug(split, seeds):
-    full = 0
-    for seed in seeds:
-        env = SimEnv.make("plug", seed=seed, split=split, render=False)
-        actions = []
-        for _text, a in env.task.expert(env, env.layout, env.rng_expert):
-            env.step_action(a, render=False)
-            actions.append(a)
-        _check_actions(env, np.array(actions))
-        full += env.task.progress(env, env.layout) == 4.0
-        env.close()
+def test_expert_inserts_the_plug(split, seeds, run_checked_expert):
+    full = sum(run_checked_expert("plug", seed, split) == 4.0 for seed in seeds)
     assert full >= 0.9 * len(seeds), f"{full}/{len(seeds)} {split} plug episodes reached all four stages"
-
-
-def _check_actions(env, actions):
-    assert len(actions) < env.task.max_steps, "the expert finishes within the episode budget"
-    assert np.isfinite(actions).all()
-    for arm, (q, g) in sc.split_state16(actions).items():
-        lo, hi = env.info.arms[arm].joint_range.T
-        assert (q >= lo - 1e-9).all() and (q <= hi + 1e-9).all(), "expert targets respect the joint limits"
-        assert (g >= 0).all() and (g <= 1).all()
 
 
 def test_expert_is_deterministic_in_the_seed():
