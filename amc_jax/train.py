@@ -1,6 +1,7 @@
 """Train one AMC stage: `python -m amc_jax.train --config configs/zm.py[:tiny] --workdir DIR [--set key=value ...]`.
 
-Builds the AMCPolicy of `model_variant`, the stage mask (`amc_jax.training.stages`), the grain data iterator and the
+Builds the model of `route` and `model_variant` (`build_model`: AMCPolicy, the plain pi0.5 backbone or ForceVLA), the
+route's stage mask (`amc_jax.training.stages`), the grain data iterator and the
 ('data', 'fsdp') mesh, then runs `amc_jax.training.loop.run_stage`: it resumes from `DIR/checkpoints` when a
 checkpoint exists (the same command continues a killed run), else initializes from `init_from` (the previous stage)
 and/or `openpi_params`. Writes `DIR/config.json`, `DIR/metrics.jsonl`, TensorBoard events in `DIR/tb`,
@@ -25,10 +26,12 @@ from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import StageResult
 from amc_jax.training.loop import run_stage
-from amc_jax.training.stages import trainable_mask
+from amc_jax.training.stages import route_mask
 from amc_jax.training.train_config import TrainConfig
 
-__all__ = ["main", "train"]
+__all__ = ["FORCEVLA_FORCE_DIM", "build_model", "build_policy", "main", "train"]
+
+FORCEVLA_FORCE_DIM = 12  # ForceVLA's force token: the current wrench of both arms, [right, left] x 6
 
 log = logging.getLogger("amc_jax.train")
 
@@ -80,18 +83,48 @@ def _init_from(cfg: TrainConfig) -> dict | None:
 
 
 def build_model(cfg: TrainConfig):
-    from amc_jax.nn.config import get_variant
-    from amc_jax.nn.policy import init_policy_params
-    from amc_jax.nn.policy import model_from_config
-    from amc_jax.nn.policy import policy_param_shapes
+    """(model, init_params(rng) -> params, param shapes) of `cfg.route` on `cfg.model_variant`.
 
-    model = model_from_config(get_variant(cfg.model_variant))
+    amc: `AMCPolicy` (atomic and force routes); none: `PlainPolicy`, the plain pi0.5 backbone (no amc/, force/ or
+    amc_xattn parameters); forcevla: `ForceVLA` with a 12-channel force token (`FORCEVLA_FORCE_DIM`).
+    """
+    from amc_jax.nn.config import get_variant
+
+    if cfg.route == "amc":
+        from amc_jax.nn.policy import init_policy_params
+        from amc_jax.nn.policy import model_from_config
+        from amc_jax.nn.policy import policy_param_shapes
+
+        model = model_from_config(get_variant(cfg.model_variant))
+        init, shapes = (lambda rng: init_policy_params(model, rng)), policy_param_shapes(model)
+    elif cfg.route in ("none", "forcevla"):
+        from amc_jax.nn.pi05 import init_params
+        from amc_jax.nn.pi05 import param_shapes
+
+        if cfg.route == "none":
+            from amc_jax.nn.policy import PlainPolicy
+
+            model = PlainPolicy(get_variant(cfg.model_variant, amc_xattn=False))
+        else:
+            from amc_jax.nn.forcevla import forcevla_from_variant
+
+            model = forcevla_from_variant(cfg.model_variant, force_dim=FORCEVLA_FORCE_DIM)
+        init, shapes = (lambda rng: init_params(model, rng)), param_shapes(model)
+    else:
+        raise ValueError(f"unknown route {cfg.route!r}")
     mc = model.config
     if cfg.data.image_size != (mc.image_size, mc.image_size) and cfg.data.vision:
         raise ValueError(f"data.image_size {cfg.data.image_size} differs from the model's {mc.image_size}")
     if cfg.data.max_token_len != mc.max_token_len:
         raise ValueError(f"data.max_token_len {cfg.data.max_token_len} differs from the model's {mc.max_token_len}")
-    return model, (lambda rng: init_policy_params(model, rng)), policy_param_shapes(model)
+    return model, init, shapes
+
+
+def build_policy(cfg: TrainConfig, model) -> losses.LinenPolicy:
+    """The training objectives' view of `model` (`losses.Policy`): vision-free image mode and, for ForceVLA, the
+    current wrench as the encode input."""
+    kw = {"encode_kwargs_fn": losses.forcevla_encode_kwargs} if cfg.route == "forcevla" else {}
+    return losses.LinenPolicy(model, vision_free_images=cfg.vision_free_images, **kw)
 
 
 def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
@@ -101,7 +134,7 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
     if jax.process_index() == 0:
         config_lib.save_config(cfg, workdir)
     model, init_params, shapes = build_model(cfg)
-    mask = trainable_mask(shapes, cfg.stage)
+    mask = route_mask(shapes, cfg.stage, cfg.route)
     mesh = shd.make_mesh(cfg.fsdp)
     loop = LoopConfig(
         num_steps=cfg.num_steps,
@@ -128,7 +161,7 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
     }
     return run_stage(
         loop,
-        policy=losses.LinenPolicy(model),
+        policy=build_policy(cfg, model),
         init_params=init_params,
         mask=mask,
         loss_cfg=cfg.loss,
@@ -141,6 +174,7 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
         assets=assets,
         progress=cfg.progress,
         tensorboard=cfg.tensorboard,
+        route=cfg.route,
     )
 
 
@@ -155,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{args.config} does not build a TrainConfig (got {type(cfg).__name__})")
     if cfg.distributed:
         jax.distributed.initialize()  # before any JAX computation; coordinates come from the environment
-    log.info("stage %s, model %s, %d devices (%s)", cfg.stage, cfg.model_variant, jax.device_count(), jax.devices()[0])
+    log.info("stage %s, route %s, model %s, %d devices (%s)", cfg.stage, cfg.route, cfg.model_variant,
+             jax.device_count(), jax.devices()[0])  # fmt: skip
     res = train(cfg, args.workdir)
     print(f"stage {cfg.stage}: step {res.step}; checkpoints in {res.checkpoint_dir}; loss curves: {res.plot}")
     return 0

@@ -45,7 +45,16 @@ from amc_jax.ops.flow import interpolate
 from amc_jax.ops.flow import sample_time
 from amc_jax.ops.flow import velocity_target
 
-__all__ = ["ForceFusion", "ForceVLA", "ForceVLAPrefix", "TopOneMoE", "top1_route"]
+__all__ = ["ForceFusion", "ForceVLA", "ForceVLAPrefix", "TopOneMoE", "current_wrench", "top1_route"]
+
+
+def current_wrench(wrench_slow: Float[Array, "B 2 W C"]) -> Float[Array, "B 12"]:
+    """The force token's input: the newest 120 Hz sample of the slow window, wrench channels [fx fy fz tx ty tz] of
+    both arms flattened [right, left] (the training batch and `InferencePolicy.force_inputs` layout, normalized)."""
+    w = jnp.asarray(wrench_slow)
+    if w.ndim != 4 or w.shape[1] != 2 or w.shape[-1] < 6:
+        raise ValueError(f"current_wrench: wrench_slow must be (B, 2, W, C >= 6), got {w.shape}")
+    return w[:, :, -1, :6].reshape(w.shape[0], 12).astype(jnp.float32)
 
 
 def top1_route(logits: Float[Array, "... E"]) -> tuple[Float[Array, "... E"], Float[Array, "..."]]:
@@ -112,11 +121,13 @@ class ForceFusion(nn.Module):
 
 @flax.struct.dataclass
 class ForceVLAPrefix:
-    """What one chunk's denoising needs: the VLM KV cache, its padding mask and the fusion's last H outputs."""
+    """What one chunk's denoising needs: the VLM KV cache, its padding mask and the fusion's last H outputs; `hidden`
+    (the VLM's prefix output) lets `refuse` recompute the fusion for a newer wrench without another VLM pass."""
 
     kv: tuple
     mask: Bool[Array, "B S"]
     fusion: Float[Array, "B H D"]
+    hidden: Float[Array, "B S D0"] | None = None
 
 
 class ForceVLA(Pi05):
@@ -161,7 +172,13 @@ class ForceVLA(Pi05):
         """The VLM prefix once per chunk: KV cache, mask and the fused force term. wrench None: zero force."""
         p_tok, p_mask, p_ar = self.embed_prefix(obs, images=images)
         kv, hidden = self.prefix_kv(p_tok, p_mask, p_ar, return_hidden=True)
-        return ForceVLAPrefix(kv=kv, mask=p_mask, fusion=self.fuse(hidden, p_mask, wrench))
+        return ForceVLAPrefix(kv=kv, mask=p_mask, fusion=self.fuse(hidden, p_mask, wrench), hidden=hidden)
+
+    def refuse(self, prefix: ForceVLAPrefix, wrench) -> ForceVLAPrefix:
+        """The same prefix with the fusion recomputed for `wrench` (RTC updates with the newest force sample)."""
+        if prefix.hidden is None:
+            raise ValueError("ForceVLA.refuse needs a prefix from encode (with its hidden states)")
+        return prefix.replace(fusion=self.fuse(prefix.hidden, prefix.mask, wrench))
 
     def velocity(self, prefix: ForceVLAPrefix, x_t, time, z=None, update_mask=None) -> Float[Array, "B H A"]:
         """v_t over the cached prefix. `z` / `update_mask` are accepted for `amc_jax.eval.policy.euler_sample`'s

@@ -18,6 +18,10 @@ Methods and shapes (used by training, evaluation and the torch port; keep the na
   sample_actions(rng, obs, ...)           -> actions (B, H, A) [, z used (B, 2, Z)]
   denoise(prefix, z, noise, ...)          -> actions (B, H, A): the Euler / RTC loop on a cached prefix
 
+`PlainPolicy` is the plain pi0.5 backbone (baselines, `TrainConfig.route = "none"`) with the same encode / velocity
+surface (no latent: z must be None), so the training objectives and the evaluation's Euler loop drive it unchanged;
+`masked_image_observation` fills the camera slots that "mask"-mode encodes need when the batch carries no images.
+
 Axis legend: B batch, S prefix tokens, H action horizon, A action dim (32), D_0 / D_1 expert widths, Z latent
 width, L layers, Kh kv heads, Hd head dim, W 120 Hz samples, C force channels.
 """
@@ -48,7 +52,17 @@ from amc_jax.nn.pi05 import Observation
 from amc_jax.nn.pi05 import Pi05
 from amc_jax.nn.pi05 import fake_observation
 
-__all__ = ["AMCPolicy", "ForceInputs", "Prefix", "init_policy_params", "model_from_config", "policy_param_shapes"]
+__all__ = [
+    "AMCPolicy",
+    "ForceInputs",
+    "PlainPolicy",
+    "PlainPrefix",
+    "Prefix",
+    "init_policy_params",
+    "masked_image_observation",
+    "model_from_config",
+    "policy_param_shapes",
+]
 
 
 @flax.struct.dataclass
@@ -359,3 +373,62 @@ def init_policy_params(model: AMCPolicy, rng, batch_size: int = 1) -> dict:
 def policy_param_shapes(model: AMCPolicy) -> dict:
     """`jax.eval_shape` of `init_policy_params`: ShapeDtypeStructs only, nothing allocated."""
     return jax.eval_shape(lambda r: init_policy_params(model, r), jax.random.key(0))
+
+
+# ------------------------------------------------------------------------------------------- plain backbone
+@flax.struct.dataclass
+class PlainPrefix:
+    """The plain backbone's cached prefix: kv_cache (K, V) each (L, B, S, Kh, Hd) and prefix_mask (B, S)."""
+
+    kv_cache: tuple[Array, Array]
+    prefix_mask: Bool[Array, "B S"]
+
+
+class PlainPolicy(Pi05):
+    """pi0.5 without the AMC and force routes, with `AMCPolicy`'s encode / velocity call surface.
+
+    Parameters are exactly `Pi05`'s (no amc/, force/ or amc_xattn leaves; build with amc_xattn=False).
+    """
+
+    def setup(self):
+        if self.config.amc_xattn:
+            raise ValueError("PlainPolicy is the plain backbone: build it with ModelConfig.amc_xattn=False")
+        super().setup()
+
+    def encode(self, obs: Observation, *, images: ImageMode = "full") -> PlainPrefix:
+        """The VLM prefix once: KV cache and padding mask (images as `Pi05.embed_prefix`)."""
+        p_tok, p_mask, p_ar = self.embed_prefix(obs, images=images)
+        return PlainPrefix(self.prefix_kv(p_tok, p_mask, p_ar), p_mask)
+
+    def velocity(
+        self,
+        prefix: PlainPrefix,
+        x_t: Float[Array, "B H A"],
+        time: Float[Array, " B"] | Float[Array, "B H"],
+        z: Float[Array, "B 2 Z"] | None = None,
+        update_mask: Float[Array, "B H"] | None = None,
+        *,
+        return_hidden: bool = False,
+    ):
+        """v_t (B, H, A) over the cached prefix. There is no latent route: z must be None; `update_mask` only gates
+        the AMC residual and is ignored (RTC prefix clamping acts through the per-token time)."""
+        if z is not None:
+            raise ValueError("PlainPolicy (route none) has no latent route: z must be None")
+        del update_mask
+        return self.denoise_step(prefix.kv_cache, prefix.prefix_mask, x_t, time, return_hidden=return_hidden)
+
+
+def masked_image_observation(obs: Observation, config: ModelConfig) -> Observation:
+    """`obs` with every missing camera slot filled by zeros and a False mask (for images="mask" encodes).
+
+    A "mask" encode never reads pixels (the slots become zero tokens with padding mask 0, `Pi05.embed_prefix`), so a
+    vision-free batch need not carry images: the slots are made here, inside the jitted step, at no transfer cost.
+    """
+    b = obs.tokenized_prompt.shape[0]
+    s = config.image_size
+    images, masks = dict(obs.images), dict(obs.image_masks)
+    for k in config.camera_names:
+        if k not in images or k not in masks:
+            images[k] = jnp.zeros((b, s, s, 3), jnp.float32)
+            masks[k] = jnp.zeros((b,), bool)
+    return obs.replace(images=images, image_masks=masks)

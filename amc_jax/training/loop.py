@@ -101,12 +101,13 @@ def run_stage(
     progress: bool = True,
     tensorboard: bool = True,
     stop_after: int | None = None,
+    route: str = "amc",
 ) -> StageResult:
     """Train one stage to `loop.num_steps` updates (resuming if a checkpoint exists); returns the final state.
 
     `data_iter` yields host batches (numpy, the WORKSPACE layout); if it has `get_state` (a grain iterator) its
     position is checkpointed. `stop_after` (tests) returns after that many updates in this call without the final
-    save, as if the process had been killed.
+    save, as if the process had been killed. `route` selects the objective family (`losses.stage_loss`).
     """
     workdir = Path(workdir)
     mesh = shd.make_mesh(loop.fsdp) if mesh is None else mesh
@@ -155,7 +156,7 @@ def run_stage(
             while step < loop.num_steps:
                 phase = phase_at(step, loop)
                 if phase not in steps_fns:
-                    cfg = StageStep(loss=loss_cfg, mask=mask, lr_fn=lr_fn, phase=phase)
+                    cfg = StageStep(loss=loss_cfg, mask=mask, lr_fn=lr_fn, phase=phase, route=route)
                     steps_fns[phase] = jit_train_step(
                         policy, cfg, mesh, sharding, compiler_options=loop.compiler_options
                     )

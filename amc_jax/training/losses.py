@@ -8,6 +8,9 @@
   B2    flow loss on the unexecuted suffix at one RTC offset per example, conditioned on z_exec (eq. force),
         + 0.005 free-cone hinge on angle(z_exec, z_M)
 
+Baselines (`TrainConfig.route` "none" / "forcevla"): `flow_loss`, the plain flow-matching objective of the stage
+(z_T: the DCT target on `flow_mask`, vision withheld; z_M: the actions, full observation) with no latent (z = None).
+
 Flow convention (SPEC section 1, openpi): t=1 noise, t=0 data, x_t = t noise + (1 - t) a, target u = noise - a,
 t ~ Beta(1.5, 1) * 0.999 + 0.001.
 
@@ -59,6 +62,7 @@ __all__ = [
     "b2_loss",
     "cf_hinge",
     "flow_inputs",
+    "flow_loss",
     "masked_mean",
     "mixture_direction",
     "sample_time",
@@ -149,20 +153,34 @@ class LinenPolicy:
 
     `observation_fn` turns a training batch into the module's observation (default `Observation.from_batch`);
     vision is withheld by `encode(obs, images=vision_free_images)` ("drop": image tokens absent, as the authors'
-    code; "mask": LA4VLA-style masked slots). `codebook_path` is the "/"-joined path of the (2, M, Z) dictionaries.
+    code; "mask": LA4VLA-style masked slots; camera slots the batch lacks are filled by
+    `amc_jax.nn.policy.masked_image_observation`). `codebook_path` is the "/"-joined path of the (2, M, Z)
+    dictionaries. `encode_kwargs_fn(batch)` gives extra keyword arguments of the module's encode (ForceVLA: the
+    current wrench, `forcevla_encode_kwargs`).
     """
 
     module: Any
     observation_fn: Callable[[dict], Any] = _observation_from_batch
     codebook_path: str = "amc/codebook"
     vision_free_images: str = "drop"
+    encode_kwargs_fn: Callable[[dict], dict] | None = None
+
+    def __post_init__(self):
+        if self.vision_free_images not in ("drop", "mask"):
+            raise ValueError(f"vision_free_images must be 'drop' or 'mask', got {self.vision_free_images!r}")
 
     def _apply(self, params, *args, method, **kw):
         return self.module.apply({"params": params}, *args, method=method, **kw)
 
     def encode(self, params, batch, *, vision):
         obs = self.observation_fn(batch)
-        return self._apply(params, obs, images="full" if vision else self.vision_free_images, method="encode")
+        images = "full" if vision else self.vision_free_images
+        if images == "mask" and hasattr(obs, "image_masks"):
+            from amc_jax.nn.policy import masked_image_observation
+
+            obs = masked_image_observation(obs, self.module.config)
+        kw = self.encode_kwargs_fn(batch) if self.encode_kwargs_fn is not None else {}
+        return self._apply(params, obs, images=images, method="encode", **kw)
 
     def codebook(self, params):
         node = params
@@ -183,6 +201,14 @@ class LinenPolicy:
 
     def force_predict(self, params, wrench_slow):
         return self._apply(params, wrench_slow, method="force_predict")
+
+
+def forcevla_encode_kwargs(batch: dict) -> dict:
+    """ForceVLA's encode input from a training batch: the current wrench (newest slow-window sample, both arms)."""
+    from amc_jax.nn.forcevla import current_wrench
+
+    _check_batch(batch, ("wrench_slow",), "forcevla")
+    return {"wrench": current_wrench(batch["wrench_slow"])}
 
 
 class FlowInputs(NamedTuple):
@@ -465,6 +491,29 @@ def b2_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: Loss
     return loss, metrics
 
 
+def flow_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: LossConfig) -> tuple[Array, dict]:
+    """The baselines' plain flow-matching loss (no latent: the expert is called with z = None).
+
+    z_T: vision withheld (the policy's `vision_free_images`), the flow target on `flow_mask` is `dct_target` (the
+    plain_flow recipe keeps all H modes, so it equals the actions), as eq. (zt) without the Two-Way / Top-2 terms;
+    z_M: full observation, target the actions. Mean squared velocity error over `flow_mask` (padding removed), same
+    noise and time distribution as the AMC objectives.
+    """
+    if cfg.stage not in ("zt", "zm"):
+        raise ValueError(f"flow_loss: the plain flow objective covers stages zt and zm, got {cfg.stage!r}")
+    zt = cfg.stage == "zt"
+    _check_batch(batch, ("actions", "flow_mask") + (("dct_target",) if zt else ()), cfg.stage)
+    actions = batch["actions"].astype(jnp.float32)
+    fmask = _flow_mask(batch)
+    target_actions = jnp.where(fmask > 0, batch["dct_target"].astype(jnp.float32), actions) if zt else actions
+    noise, t = _noise_and_time(rng, actions, cfg)
+    fi = flow_inputs(target_actions, noise, jnp.broadcast_to(t[:, None], actions.shape[:2]))
+    prefix = policy.encode(params, batch, vision=not zt)
+    v = policy.velocity(params, prefix, fi.x_t, fi.time, None)
+    loss = masked_mean(jnp.square(v.astype(jnp.float32) - fi.target), fmask)
+    return loss, {"loss": loss, "flow": loss}
+
+
 def stage_loss(
     policy: Policy,
     params: Params,
@@ -472,8 +521,15 @@ def stage_loss(
     rng: PRNGKey,
     cfg: LossConfig,
     phase: Phase = Phase(),
+    route: str = "amc",
 ) -> tuple[Array, dict]:
-    """Dispatch to the objective of `cfg.stage`; returns (scalar loss, metrics)."""
+    """Dispatch to the objective of `cfg.stage` (route amc) or the plain `flow_loss` (baseline routes)."""
+    if route != "amc":
+        if route not in ("none", "forcevla"):
+            raise ValueError(f"unknown route {route!r}; known: amc, none, forcevla")
+        if phase != Phase():
+            raise ValueError(f"route {route!r} has no z_M sub-phases, got {phase}")
+        return flow_loss(policy, params, batch, rng, cfg)
     if cfg.stage == "zt":
         return zt_loss(policy, params, batch, rng, cfg)
     if cfg.stage == "zm":

@@ -35,6 +35,7 @@ class StageStep:
     mask: PyTree = dataclasses.field(compare=False)  # bool pytree with the params' structure
     lr_fn: Callable[[jax.Array], jax.Array] = dataclasses.field(compare=False, default=lambda step: jnp.zeros(()))
     phase: losses.Phase = losses.Phase()
+    route: str = "amc"  # TrainConfig.route: "amc" objectives, or the plain flow loss of the baselines
 
 
 def _split(params, mask):
@@ -58,7 +59,9 @@ def train_step(
         return jax.tree.unflatten(treedef, [next(it) if m else x for x, m in zip(leaves, mleaves)])
 
     def loss_fn(train_leaves):
-        return losses.stage_loss(model, merge(train_leaves), batch, rng, stage_cfg.loss, stage_cfg.phase)
+        return losses.stage_loss(
+            model, merge(train_leaves), batch, rng, stage_cfg.loss, stage_cfg.phase, stage_cfg.route
+        )
 
     (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable)
     git = iter(grads)

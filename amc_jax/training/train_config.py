@@ -3,20 +3,29 @@
 Defaults are the paper's (SPEC section 3; stage table `amc_jax.training.stages.STAGES`): batch 256, per-stage steps
 and warmup-cosine learning rates, AdamW as openpi. `configs/common.py` derives the per-stage data settings (vision
 withheld and the labeled-arm flow mask for z_T) and the `tiny` / `small` variants.
+
+Baselines (configs/baseline_*.py) switch the model with `route`: "amc" (AMCPolicy, the paper's method), "none" (the
+plain pi0.5 backbone, no amc/ force/ amc_xattn parameters, plain flow loss) or "forcevla" (`amc_jax.nn.forcevla`,
+force token from the current wrench); `vision_free_images` is how the vision-free stages withhold the images
+("drop" the tokens, or "mask" them: slots kept, padding mask 0, LA4VLA); `guidance` is the RSS guidance scale the
+evaluation samples with (None: the plain sampler).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from amc_jax.data import DataConfig
 from amc_jax.training import losses
 from amc_jax.training import optim
+from amc_jax.training.stages import check_route
 from amc_jax.training.stages import get_stage
 
 __all__ = ["TrainConfig"]
 
 MODEL_VARIANTS = ("paper", "small", "tiny")
+VISION_FREE_IMAGES = ("drop", "mask")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +58,9 @@ class TrainConfig:
     xla_opt_level: int | None = None  # 0: fastest compile (CPU smoke runs); None: XLA's default
     min_fsdp_bytes: int = 4 * 2**20  # arrays at least this large are sharded over 'fsdp'
     distributed: bool = False  # call jax.distributed.initialize() first (multi-host; env / SLURM provide the rest)
+    route: str = "amc"  # "amc" | "none" (plain pi0.5) | "forcevla" (amc_jax.train.build_model)
+    vision_free_images: str = "drop"  # vision-free encodes: "drop" image tokens | "mask" them (slots kept, LA4VLA)
+    guidance: float | None = None  # RSS: evaluation samples with guided_sample_actions at this gamma (route none)
 
     def __post_init__(self):
         get_stage(self.stage)
@@ -67,6 +79,20 @@ class TrainConfig:
                 raise ValueError(f"{name} applies to the zm stage only (stage is {self.stage!r})")
         if self.stage == "zt" and self.data.vision:
             raise ValueError("stage zt withholds vision: set data.vision=false")
+        check_route(self.route, self.stage)
+        if self.vision_free_images not in VISION_FREE_IMAGES:
+            raise ValueError(f"vision_free_images must be one of {VISION_FREE_IMAGES}, got {self.vision_free_images!r}")
+        if self.route != "amc":
+            for name in ("cf_from_frac", "stabilize_from_frac"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"route {self.route!r} trains the plain flow loss: {name} must be None (z_M only)")
+        if self.guidance is not None:
+            if self.route != "none":
+                raise ValueError(f"guidance (RSS guided sampling) needs route 'none', got route {self.route!r}")
+            if not self.data.prompt_dropout > 0:
+                raise ValueError("guidance needs a model trained with null prompts: set data.prompt_dropout > 0")
+            if not math.isfinite(self.guidance):
+                raise ValueError(f"guidance must be finite, got {self.guidance}")
 
     @property
     def schedule(self) -> optim.ScheduleConfig:
