@@ -13,6 +13,9 @@
 global arrays sharded over the mesh's data axes. `DataConfig(fake=True)` yields correctly shaped random batches with
 no dataset at all (benchmarks, mesh tests).
 
+`DataConfig.prompt_dropout` (RSS) replaces the task text by the null prompt "" per example in TRAINING pipelines
+only (transforms.py, step 5); fake batches use `fake_null_prompt` (one token id 0) instead.
+
 Axis legend: B batch (global_batch // shard_count per host), see spec.py for every key.
 """
 
@@ -35,7 +38,9 @@ from amc_jax.data import source as source_lib
 from amc_jax.data import spec as spec_lib
 from amc_jax.data import transforms as tf
 
-__all__ = ["DataConfig", "FakeSource", "make_dataset", "make_source", "to_global"]
+__all__ = ["FAKE_NULL_LEN", "DataConfig", "FakeSource", "make_dataset", "fake_null_prompt", "make_source", "to_global"]
+
+FAKE_NULL_LEN = 1  # fake batches have no tokenizer: their null prompt is one token id 0, the rest padding
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,6 +80,7 @@ class DataConfig:
     state_key: str = "observation.state"
     action_key: str = "action"
     fake_len: int = 1 << 20
+    prompt_dropout: float = 0.0  # RSS: per example, the task text becomes "" (the null prompt) with this probability
 
     def __post_init__(self):
         # configs loaded from JSON / --set give lists: store tuples so the config stays hashable and comparable
@@ -103,6 +109,8 @@ class DataConfig:
             )
         if self.wrench_channels < 6:
             raise ValueError(f"DataConfig.wrench_channels must be 6 or 6 + state dim, got {self.wrench_channels}")
+        if not 0.0 <= self.prompt_dropout <= 1.0:
+            raise ValueError(f"DataConfig.prompt_dropout must be in [0, 1], got {self.prompt_dropout}")
         for o in self.rtc_offsets:
             if not 0 <= o <= self.action_horizon:
                 raise ValueError(f"RTC offset {o} outside [0, action_horizon={self.action_horizon}]")
@@ -219,7 +227,8 @@ def make_dataset(
     epochs = num_epochs if num_epochs is not None else (None if train else 1)
 
     if cfg.fake:
-        ds = grain.MapDataset.source(FakeSource(cfg, seed=seed, length=cfg.fake_len))
+        fake = FakeSource(cfg, seed=seed, length=cfg.fake_len, prompt_dropout=cfg.prompt_dropout if train else 0.0)
+        ds = grain.MapDataset.source(fake)
         ds = ds[shard_index::shard_count]
     else:
         src = make_source(cfg, split=split, dataset=dataset)
@@ -249,6 +258,7 @@ def make_dataset(
             mask_rtc_prefix=cfg.mask_rtc_prefix,
             mask_padded_steps=cfg.mask_padded_steps,
             future_samples=cfg.future_samples,
+            prompt_dropout=cfg.prompt_dropout if train else 0.0,
         )
     if len(ds) < per_host and drop_remainder:
         raise ValueError(f"shard {shard_index} has {len(ds)} samples, fewer than one batch of {per_host}")
@@ -299,10 +309,14 @@ def _check_stats(stats: norm_lib.NormStats, cfg: DataConfig, src: source_lib.LeR
 class FakeSource:
     """Random examples in the batch layout, a pure function of (seed, index); no dataset, no tokenizer."""
 
-    def __init__(self, cfg: DataConfig, *, seed: int = 0, length: int = 1 << 20, vocab_size: int = 257_152):
+    def __init__(self, cfg: DataConfig, *, seed: int = 0, length: int = 1 << 20, vocab_size: int = 257_152,
+                 prompt_dropout: float = 0.0):  # fmt: skip
         self.spec = cfg.spec()
         self.seed, self.length, self.vocab_size = int(seed), int(length), int(vocab_size)
         self.offsets = tuple(cfg.rtc_offsets)
+        if not 0.0 <= prompt_dropout <= 1.0:
+            raise ValueError(f"prompt_dropout must be in [0, 1], got {prompt_dropout}")
+        self.prompt_dropout = float(prompt_dropout)
 
     def __len__(self) -> int:
         return self.length
@@ -327,7 +341,14 @@ class FakeSource:
         fv = np.arange(out["fast_valid"].shape[-1]) >= out["fast_valid"].shape[-1] - min(4 * off, 40)
         out["fast_valid"] = np.broadcast_to(fv, out["fast_valid"].shape).copy()
         out["frame_index"] = np.int32(i % (1 << 31))
+        if self.prompt_dropout > 0 and rng.random() < self.prompt_dropout:  # last draw: p = 0 stays bit-identical
+            out["tokenized_prompt"], out["tokenized_prompt_mask"] = fake_null_prompt(s_len)
         return out
+
+
+def fake_null_prompt(max_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """The null prompt of fake batches: token id 0 at the first `FAKE_NULL_LEN` slots, the rest padding."""
+    return np.zeros((max_len,), np.int32), np.arange(max_len) < FAKE_NULL_LEN
 
 
 def _fake_leaf(rng, shape, dtype, key, vocab):

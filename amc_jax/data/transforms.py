@@ -11,7 +11,11 @@ Order (`SampleTransform`, a grain RandomMap: `(sample, rng) -> example`):
                       optionally also 0 on the executed RTC prefix h < rtc_offset (B2) and on padded steps
   4. Images           resize-with-pad to the model size; augment when training (image.py); missing cameras ->
                       zeros with mask False; vision off -> no images at all (image = image_mask = {})
-  5. Tokenize         prompt + discretized normalized state (real dims) through the tokenizer
+  5. Tokenize         prompt + discretized normalized state (real dims) through the tokenizer; with prompt dropout
+                      (RSS, training only) the task text is first replaced by NULL_PROMPT ("") with probability p
+                      per example, drawn from the example's rng AFTER every other draw and only when p > 0, so the
+                      examples without dropout (and every p = 0 pipeline) are bit-identical; the null prompt keeps
+                      the discretized state, exactly what the guided sampler's null pass tokenizes at inference
   6. Finalize         exactly the batch-layout keys, dtypes cast, shapes checked (spec.BatchSpecError names the key)
 
 The low-pass is linear and reproduces constants exactly, so it commutes with the per-dim affine normalization and
@@ -41,6 +45,7 @@ from amc_jax.ops import dct_lowpass
 
 __all__ = [
     "FLOW_MASK_MODES",
+    "NULL_PROMPT",
     "output_actions",
     "FlowTargets",
     "Images",
@@ -53,6 +58,7 @@ __all__ = [
 ]
 
 FLOW_MASK_MODES = ("labeled_arms", "action_dims", "all")
+NULL_PROMPT = ""  # RSS's null prompt: no task text (the pi0.5 prompt still carries the discretized state)
 
 
 class Tokenizer(Protocol):
@@ -280,7 +286,11 @@ class SampleTransform:
         mask_rtc_prefix: bool = False,
         mask_padded_steps: bool = False,
         future_samples: int = 0,
+        prompt_dropout: float = 0.0,
     ):
+        if not 0.0 <= prompt_dropout <= 1.0:
+            raise ValueError(f"prompt_dropout must be in [0, 1], got {prompt_dropout}")
+        self.prompt_dropout = float(prompt_dropout)
         self.mask_rtc_prefix, self.mask_padded_steps = bool(mask_rtc_prefix), bool(mask_padded_steps)
         self.select = SelectRtcOffset(tuple(rtc_offsets), rtc_offset, fast_samples, wrench_channels)
         self.normalize = Normalize(stats, state_dim, normalize_wrench, slow_samples)
@@ -309,6 +319,8 @@ class SampleTransform:
         if self.mask_padded_steps:
             x["flow_mask"][np.asarray(x["action_is_pad"], bool)] = 0.0
         x = self.images(x, rng)
+        if self.prompt_dropout > 0 and rng.random() < self.prompt_dropout:  # last draw: see the module docstring
+            x["prompt"] = NULL_PROMPT
         x = self.tokenize(x)
         return finalize(x, self.spec)
 
