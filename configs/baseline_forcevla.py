@@ -1,21 +1,26 @@
 """Baseline: ForceVLA on the pi0.5 backbone (`amc_jax.nn.forcevla`; the original is on pi0).
 
-Same data and budget as the z_M stage, plain flow loss (`amc_jax.eval.baselines.plain_flow`), force token from the
-current (newest) 120 Hz wrench sample of both arms (12 channels, [right, left]). `model(variant)` builds the network;
-the training entry point builds `AMCPolicy` from `model_variant` and has no hook for another model yet, and the
-fusion parameters (force/adapter/...) must be trainable together with the VLM and action expert (a stage mask
-"vlm, action_expert, force_adapter"), so this config is usable once those two switches exist.
+`route="forcevla"`: the model is `ForceVLA` (built by `amc_jax.train.build_model`, `model(variant)` below is the
+same network), trained with the same data and budget as the z_M stage and the plain flow loss
+(`amc_jax.eval.baselines.plain_flow`). The force token is the current (newest) 120 Hz wrench sample of both arms (12
+channels, [right, left], normalized; `amc_jax.nn.forcevla.current_wrench` of the batch's `wrench_slow`), fused late
+and added before action_out_proj. Trainable: VLM, action expert and the fusion (force/adapter/..., group
+force_adapter; `amc_jax.training.stages.route_trainable`). Evaluation feeds the current wrench at every chunk and
+RTC update (`amc_jax.eval.policy.InferencePolicy`); with the force route off (steering) the token is zero, the
+official "force ablation".
 
 `python -m amc_jax.train --config configs/baseline_forcevla.py[:tiny|small][,dataset=PATH] --workdir DIR`
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 from common import make_config
 
 from amc_jax.eval.baselines import plain_flow
+from amc_jax.train import FORCEVLA_FORCE_DIM as FORCE_DIM
 
-FORCE_DIM = 12
 TRAINABLE_GROUPS = ("vlm", "action_expert", "force_adapter")
 
 
@@ -27,4 +32,4 @@ def model(variant: str = "paper", **overrides):
 
 def get_config(arg: str | None = None):
     cfg = make_config("zm", arg)
-    return plain_flow(cfg, name=f"baseline_forcevla_{cfg.model_variant}")
+    return dataclasses.replace(plain_flow(cfg, name=f"baseline_forcevla_{cfg.model_variant}"), route="forcevla")

@@ -1,16 +1,18 @@
 """Baseline: fine-tuned pi0.5 (no AMC route) on the same data and budget as the z_M stage.
 
-The z_M-stage recipe (full observation, same steps / batch / learning-rate schedule, same trainable groups) with the
-plain flow loss: every AMC term off and no final continuation / stabilization sub-phase
-(`amc_jax.eval.baselines.plain_flow`). Limitation until the training config can build the plain backbone: the AMC
-query heads and the cross-attention residual are still in the model and condition the action expert on z_M, trained
-by the flow loss alone (no codebook alignment).
+`route="none"`: the plain pi0.5 backbone (`amc_jax.nn.policy.PlainPolicy`, no amc/, force/ or amc_xattn
+parameters), trained on the full observation with the plain flow loss (`amc_jax.training.losses.flow_loss`), with the
+z_M-stage recipe otherwise (same steps / batch / learning-rate schedule, VLM and action expert trainable), no final
+continuation / stabilization sub-phase (`amc_jax.eval.baselines.plain_flow`). Evaluation samples with the plain
+Euler sampler (no z_M, no force route).
 
 `python -m amc_jax.train --config configs/baseline_pi05.py[:tiny|small][,dataset=PATH] --workdir DIR`
 (arguments as configs/common.py).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 from common import make_config
 
@@ -19,4 +21,4 @@ from amc_jax.eval.baselines import plain_flow
 
 def get_config(arg: str | None = None):
     cfg = make_config("zm", arg)
-    return plain_flow(cfg, name=f"baseline_pi05_{cfg.model_variant}")
+    return dataclasses.replace(plain_flow(cfg, name=f"baseline_pi05_{cfg.model_variant}"), route="none")

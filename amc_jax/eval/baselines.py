@@ -2,22 +2,24 @@
 
 baseline         config                               differs from AMC / fidelity notes
 ---------------  -----------------------------------  ---------------------------------------------------------------
-fine-tuned pi0.5 configs/baseline_pi05.py             z_M-stage recipe, plain flow loss on the full observation: no
-                                                      teacher / Top-5 / cone / L_cf terms, no final continuation or
-                                                      stabilization, no force route. The training config has no
-                                                      "no AMC route" switch yet: the AMC heads still feed z_M through
-                                                      the cross-attention (config docstring).
-LA4VLA-style     configs/baseline_la4vla.py           vision-MASKED atomic pretraining (image slots kept, padding mask
-                 :stage=la then :stage=vla            0) with a plain flow loss and no codebook / AMC losses, then
+fine-tuned pi0.5 configs/baseline_pi05.py             route "none": the plain pi0.5 backbone (no AMC heads, no
+                                                      cross-attention residual, no force route), z_M-stage recipe,
+                                                      plain flow loss on the full observation: no teacher / Top-5 /
+                                                      cone / L_cf terms, no final continuation or stabilization.
+LA4VLA-style     configs/baseline_la4vla.py           route "none", vision-MASKED atomic pretraining (image slots
+                 :stage=la then :stage=vla            kept, padding mask 0) with a plain flow loss, then
                                                       conventional full-observation training. Original: InternVL3-1B
                                                       + GR00T-style head on LA-33K (DROID), 10k head-only + 80k
                                                       LM+head steps; ours: pi0.5, our data, our stage budgets.
-RSS              configs/baseline_rss.py              10% prompt dropout to a null prompt in training
-                 + guided_sample_actions              (`prompt_dropout`), two-pass guided sampling with gamma 1.25
+RSS              configs/baseline_rss.py              route "none", 10% prompt dropout to the null prompt "" in the
+                 + guided_sample_actions              data pipeline (`DataConfig.prompt_dropout`; `prompt_dropout`
+                                                      below is the same rule on token arrays), two-pass guided
+                                                      sampling at evaluation (`TrainConfig.guidance`) with gamma 1.25
                                                       (the paper's best for pi0.5; code default 1.5). MCSI (LLM
                                                       paraphrase averaging) is not reproduced.
-ForceVLA         configs/baseline_forcevla.py         force token from the current wrench, late fusion (1 encoder
-                 + amc_jax.nn.forcevla                block + top-1 MoE, 4 experts) ADDED to the action expert output
+ForceVLA         configs/baseline_forcevla.py         route "forcevla": force token from the current wrench (newest
+                 + amc_jax.nn.forcevla                slow-window sample), late fusion (1 encoder block + top-1 MoE,
+                                                      4 experts) ADDED to the action expert output
                                                       before action_out_proj; force never enters its attention.
                                                       Original on pi0 (13-D state); ours on pi0.5. Plain top-1
                                                       softmax router, unbounded capacity, instead of flaxformer's
@@ -152,9 +154,9 @@ def plain_flow(cfg, name: str):
 
     z_M stage: teacher / Top-5 / cone weights 0, no final continuation (L_cf) or stabilization sub-phase. z_T stage:
     Two-Way / Top-2 weights 0 and `dct_k` = H, so the DCT "low-pass" keeps every coefficient and its target is the
-    action chunk itself (the K = H DCT-II basis is orthonormal and complete). The AMC modules stay in the model
-    (the training config has no switch to build the plain backbone); with these weights they get gradient only
-    through the z they feed the action expert.
+    action chunk itself (the K = H DCT-II basis is orthonormal and complete). The baseline configs also set
+    `route` ("none" / "forcevla"), which builds a model without the AMC modules and trains `losses.flow_loss`; with
+    route "amc" these zero weights leave the flow loss with the heads still conditioning the expert.
     """
     from amc_jax.training.losses import LossConfig
 

@@ -310,7 +310,8 @@ def test_zm_baselines_match_zm_budget_with_plain_flow(spec):
     assert cfg.stage == "zm" and cfg.data.vision
     for f in ("num_steps", "batch_size", "peak_lr", "min_lr", "warmup_steps", "model_variant"):
         assert getattr(cfg, f) == getattr(zm, f), f
-    assert cfg.data == zm.data  # same data
+    assert cfg.data.replace(prompt_dropout=0.0) == zm.data  # same data (RSS adds its training-time prompt dropout)
+    assert cfg.route == ("forcevla" if "forcevla" in spec else "none")
     assert all(getattr(cfg.loss, w) == 0.0 for w in AMC_WEIGHTS)
     assert any(getattr(zm.loss, w) > 0 for w in AMC_WEIGHTS)
     assert cfg.cf_from_frac is None and cfg.stabilize_from_frac is None
@@ -327,6 +328,7 @@ def test_la4vla_stages():
     assert la.stage == "zt" and not la.data.vision and la.num_steps == zt.num_steps
     assert all(getattr(la.loss, w) == 0.0 for w in AMC_WEIGHTS)
     assert la.data.dct_k == la.data.action_horizon
+    assert la.route == vla.route == "none" and la.vision_free_images == "mask"
     assert vla.stage == "zm" and vla.data.vision and vla.num_steps == 7
     with pytest.raises(ValueError, match="stage must be one of"):
         _cfg("baseline_la4vla.py:stage=xx")
