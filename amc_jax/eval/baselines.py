@@ -47,7 +47,14 @@ from jaxtyping import Int
 from amc_jax.nn.pi05 import Observation
 from amc_jax.nn.pi05 import Pi05
 
-__all__ = ["RSS_GAMMA", "RSS_PROMPT_DROPOUT", "guided_sample_actions", "null_observation", "prompt_dropout"]
+__all__ = [
+    "RSS_GAMMA",
+    "RSS_PROMPT_DROPOUT",
+    "guided_euler_sample",
+    "guided_sample_actions",
+    "null_observation",
+    "prompt_dropout",
+]
 
 RSS_PROMPT_DROPOUT = 0.1  # RSS `Pi0CFGConfig(cfg_dropout=0.1)`
 RSS_GAMMA = 1.25  # RSS paper's best guidance scale for pi0.5 (10 denoising steps)
@@ -146,6 +153,40 @@ def guided_sample_actions(
         return x - dt * (gamma * v_c + (1.0 - gamma) * v_u)
 
     return jax.lax.fori_loop(0, num_steps, body, noise.astype(jnp.float32))
+
+
+def guided_euler_sample(
+    model,
+    params,
+    prefix_cond,
+    prefix_null,
+    noise: Float[Array, "B H A"],
+    rtc_prefix: Float[Array, "B H A"],
+    offset,
+    num_steps: int,
+    gamma: float | Float[Array, ""],
+) -> Float[Array, "B H A"]:
+    """`guided_sample_actions` on two cached prefixes (the model's `encode` of the prompt and of the null prompt),
+    with the RTC clamp of `amc_jax.eval.policy.euler_sample`: steps h < offset are held at `rtc_prefix` with flow
+    time 0, the rest follow v = gamma v(prompt) + (1 - gamma) v(null). `model` has the `velocity(prefix, x, t, z,
+    update_mask)` surface (`amc_jax.nn.policy.PlainPolicy`); no latent (z None)."""
+    if num_steps < 1:
+        raise ValueError(f"guided_euler_sample: num_steps must be >= 1, got {num_steps}")
+    b, h, _ = noise.shape
+    offset = jnp.broadcast_to(jnp.asarray(offset, jnp.int32), (b,))
+    clamp = jnp.arange(h)[None, :] < offset[:, None]
+    gamma = jnp.asarray(gamma, jnp.float32)
+    dt = 1.0 / num_steps
+
+    def body(i, x):
+        x = jnp.where(clamp[..., None], rtc_prefix, x)
+        t = jnp.where(clamp, 0.0, 1.0 - i.astype(jnp.float32) * dt)
+        v_c = model.apply({"params": params}, prefix_cond, x, t, method="velocity")
+        v_u = model.apply({"params": params}, prefix_null, x, t, method="velocity")
+        return x - dt * (gamma * v_c + (1.0 - gamma) * v_u)
+
+    x = jax.lax.fori_loop(0, num_steps, body, noise.astype(jnp.float32))
+    return jnp.where(clamp[..., None], rtc_prefix, x)
 
 
 # ------------------------------------------------------------------------------------------- config helpers

@@ -4,6 +4,12 @@
 The checkpoint's assets give the training config (model variant, data conventions) and the norm stats; `--config`
 replaces the stored config (checkpoints written without assets). `--set` overrides fields of `EvalConfig`
 (e.g. `--set steering.num_clusters=20 --set closed_loop.trials=5 --set num_steps=5`).
+
+Baselines: the stored config's `route` picks the sampler (`amc_jax.eval.policy.InferencePolicy`): "none" the plain
+pi0.5 Euler sampler, or RSS's guided sampler when the config has `guidance` (override with `--set guidance=G`;
+G = 1 is the plain conditional sampler exactly); "forcevla" ForceVLA with its current-wrench token (zero in the
+steering protocol, the live wrench in closed loop unless closed_loop_force=false). Steering and closed loop run on
+every route; latent and force need z_M and the AMC force route and refuse baselines with a clear error.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from amc_jax.eval.steering import SteeringConfig
 __all__ = ["EvalConfig", "PROTOCOLS", "load_policy", "main"]
 
 PROTOCOLS = ("steering", "latent", "force", "closed_loop")
+AMC_ONLY = ("latent", "force")  # protocols that read z_M or the AMC force correction
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +44,7 @@ class EvalConfig:
     split: str = "train"
     seed: int = 0
     xla_opt_level: int | None = None  # e.g. 0 for fast CPU compiles of tiny models
+    guidance: float | None = None  # RSS gamma; None: the checkpoint config's TrainConfig.guidance
 
 
 def _train_config(assets: dict | None, config_spec: str | None, dataset: str):
@@ -66,13 +74,18 @@ def load_policy(checkpoint: str, dataset: str, ecfg: EvalConfig, *, config_spec:
 
     params, assets = load_params(checkpoint)
     cfg = _train_config(assets, config_spec, dataset)
+    guidance = ecfg.guidance if ecfg.guidance is not None else cfg.guidance
+    if guidance is not None and cfg.route != "none":
+        raise ValueError(f"guidance (RSS) applies to route 'none' checkpoints; this one is route {cfg.route!r}")
     model, _, _ = build_model(cfg)
     if assets and assets.get("norm_stats"):
         stats = NormStats.from_json(assets["norm_stats"])
     else:
         stats = NormStats.load(cfg.data.norm_stats_path)
-    icfg = InferenceConfig(action_mode=cfg.data.action_mode, num_steps=ecfg.num_steps, use_force=use_force,
-                           rtc_offsets=tuple(cfg.data.rtc_offsets))  # fmt: skip
+    icfg = InferenceConfig(action_mode=cfg.data.action_mode, num_steps=ecfg.num_steps,
+                           use_force=use_force and cfg.route != "none", rtc_offsets=tuple(cfg.data.rtc_offsets),
+                           route=cfg.route, guidance=guidance, wrench_channels=cfg.data.wrench_channels,
+                           normalize_wrench=cfg.data.normalize_wrench and cfg.data.wrench_key is not None)  # fmt: skip
     opts = None if ecfg.xla_opt_level is None else {"xla_backend_optimization_level": int(ecfg.xla_opt_level)}
     pol = InferencePolicy(model, params, stats, _default_tokenizer(cfg.data)(), icfg, compiler_options=opts)
     return pol, cfg
@@ -103,6 +116,8 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
     out_dir.mkdir(parents=True, exist_ok=True)
     use_force = {"steering": False, "latent": False, "force": True, "closed_loop": ecfg.closed_loop_force}[protocol]
     policy, cfg = load_policy(checkpoint, dataset, ecfg, config_spec=config_spec, use_force=use_force)
+    if protocol in AMC_ONLY:
+        policy.require_amc(f"protocol {protocol!r}")
     if protocol == "steering":
         from amc_jax.eval.steering import run_on_dataset
 

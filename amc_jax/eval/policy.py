@@ -11,6 +11,14 @@ i = 10, 20, 30, 40 recomputes z_exec = S(z_M, z_F; pi/4) from the FIXED nominal 
 the previous z_exec: the correction does not accumulate) and regenerates only the suffix h >= i, the executed prefix
 h < i hard-clamped to the committed chunk (bit-identical), with the same initial noise as the cycle's first sample.
 
+Baselines (`InferenceConfig.route`, from the checkpoint's `TrainConfig.route`): "none" samples the plain pi0.5
+backbone (`PlainPolicy`, no latent: z = None), with `guidance` = gamma the RSS two-pass guided sampler over the
+prompt's and the null prompt's prefixes (the null prompt tokenized exactly as the training pipeline's prompt
+dropout: task text "" + the discretized state); "forcevla" feeds ForceVLA's force token the current wrench (the
+newest sample of the slow window at a horizon start, of the fast window at an RTC update, whose fusion is
+recomputed without another VLM pass), zeros when the force route is off or no history is given. z_M, the force
+correction and the latent / force-ablation protocols exist for route "amc" only (`require_amc` names the problem).
+
 Every jitted function is pure (params and all inputs are arguments); the runner keeps the per-cycle values (prefix
 cache, z_M, noise, committed chunk) as plain Python attributes between calls.
 
@@ -35,6 +43,7 @@ from amc_jax.data.image import resize_with_pad
 from amc_jax.data.norm import NormStats
 from amc_jax.data.norm import normalize
 from amc_jax.data.source import CAMERA_SLOTS
+from amc_jax.data.transforms import NULL_PROMPT
 from amc_jax.data.transforms import output_actions
 from amc_jax.nn.pi05 import Observation
 from amc_jax.nn.policy import AMCPolicy
@@ -66,9 +75,19 @@ class InferenceConfig:
     rtc_offsets: tuple[int, ...] = (0, 10, 20, 30, 40)
     normalize_wrench: bool = True
     discrete_state: bool = True  # the pi0.5 prompt carries the discretized state
+    route: str = "amc"  # TrainConfig.route of the checkpoint: "amc" | "none" | "forcevla"
+    guidance: float | None = None  # route none: RSS guided sampling at this gamma (None: the plain sampler)
+    # force windows of the models without a ForceConfig (ForceVLA): the training data's layout
+    slow_samples: int = 120
+    fast_samples: int = 40
+    wrench_channels: int = 22
 
     def __post_init__(self):
         chunks.check_action_mode(self.action_mode)
+        if self.route not in ROUTES:
+            raise ValueError(f"InferenceConfig.route must be one of {ROUTES}, got {self.route!r}")
+        if self.guidance is not None and self.route != "none":
+            raise ValueError(f"InferenceConfig.guidance (RSS) needs route 'none', got {self.route!r}")
         if self.num_steps < 1:
             raise ValueError(f"InferenceConfig.num_steps must be >= 1, got {self.num_steps}")
         if self.images not in ("full", "drop", "mask"):
@@ -77,6 +96,9 @@ class InferenceConfig:
         if not offs or offs[0] != 0 or list(offs) != sorted(set(offs)):
             raise ValueError(f"rtc_offsets must start at 0 and increase strictly, got {self.rtc_offsets}")
         object.__setattr__(self, "rtc_offsets", offs)
+
+
+ROUTES = ("amc", "none", "forcevla")
 
 
 # ------------------------------------------------------------------------------------------- pure functions
@@ -119,6 +141,24 @@ def _encode(model: AMCPolicy, images: str, params, obs: Observation):
 
 def _force(model: AMCPolicy, params, z_m, slow, fast, valid, offset):
     return model.apply({"params": params}, z_m, slow, fast, valid, offset, method="force_correct")[1]
+
+
+def _encode_plain(model, images: str, params, obs: Observation):
+    return model.apply({"params": params}, obs, images=images, method="encode"), None
+
+
+def _encode_guided(model, images: str, params, obs: Observation, null_obs: Observation):
+    pre_c = model.apply({"params": params}, obs, images=images, method="encode")
+    pre_u = model.apply({"params": params}, null_obs, images=images, method="encode")
+    return (pre_c, pre_u), None
+
+
+def _encode_forcevla(model, images: str, params, obs: Observation, wrench):
+    return model.apply({"params": params}, obs, images=images, wrench=wrench, method="encode"), None
+
+
+def _refuse(model, params, prefix, wrench):
+    return model.apply({"params": params}, prefix, wrench, method="refuse")
 
 
 # ------------------------------------------------------------------------------------------- wrench history
@@ -185,17 +225,74 @@ class InferencePolicy:
                 raise ValueError(f"norm stats {key!r} width {norm_stats[key].dim} != state_dim {self.cfg.state_dim}")
         if getattr(tokenizer, "max_len", mc.max_token_len) != mc.max_token_len:
             raise ValueError(f"tokenizer max_len {tokenizer.max_len} != model max_token_len {mc.max_token_len}")
-        fc = model.force_config
-        self.slow_samples, self.fast_samples, self.channels = fc.slow_samples, fc.fast_samples, fc.channels
+        self.route = self.cfg.route
+        _check_model_route(model, self.route)
+        if self.route == "amc":
+            fc = model.force_config
+            self.slow_samples, self.fast_samples, self.channels = fc.slow_samples, fc.fast_samples, fc.channels
+        else:
+            c = self.cfg
+            self.slow_samples, self.fast_samples, self.channels = c.slow_samples, c.fast_samples, c.wrench_channels
         if self.cfg.use_force and self.cfg.normalize_wrench and "wrench" not in norm_stats:
             raise KeyError("use_force with normalize_wrench needs 'wrench' norm stats")
         n = self.cfg.num_steps
         images = self.cfg.images
         jit = functools.partial(jax.jit, compiler_options=compiler_options)
         self.jit = jit  # for protocols that jit their own pure functions of (params, ...) with the same options
-        self.encode_fn = jit(lambda p, o: _encode(model, images, p, o))
         self.sample_fn = jit(lambda p, pre, z, x0, rp, off: euler_sample(model, p, pre, z, x0, rp, off, n))
-        self.force_fn = jit(lambda p, z, s, f, v, off: _force(model, p, z, s, f, v, off))
+        self.force_fn = self.refuse_fn = None
+        if self.route == "amc":
+            self.encode_fn = jit(lambda p, o: _encode(model, images, p, o))
+            self.force_fn = jit(lambda p, z, s, f, v, off: _force(model, p, z, s, f, v, off))
+        elif self.route == "forcevla":
+            self.encode_fn = jit(lambda p, o, w: _encode_forcevla(model, images, p, o, w))
+            self.refuse_fn = jit(lambda p, pre, w: _refuse(model, p, pre, w))
+        elif self.cfg.guidance is not None:
+            from amc_jax.eval.baselines import guided_euler_sample
+
+            g = float(self.cfg.guidance)
+            self.encode_fn = jit(lambda p, o, u: _encode_guided(model, images, p, o, u))
+            self.sample_fn = jit(
+                lambda p, pre, z, x0, rp, off: guided_euler_sample(model, p, pre[0], pre[1], x0, rp, off, n, g)
+            )
+        else:
+            self.encode_fn = jit(lambda p, o: _encode_plain(model, images, p, o))
+
+    def require_amc(self, what: str) -> None:
+        """Raise a clear error when `what` needs z_M / the AMC force route and this policy is a baseline."""
+        if self.route != "amc":
+            raise ValueError(
+                f"{what} needs the AMC latent z_M and force route; this checkpoint is route {self.route!r}"
+            )
+
+    # ---- route-aware prefix, latent and conditioning
+    def encode(self, obs_dicts: Sequence[dict], prompts: Sequence[str], force_windows=None):
+        """(prefix, z_M or None, raw padded states) of B observations: one VLM pass (RSS: two, prompt and null).
+
+        ForceVLA takes its force token from `force_windows` (raw `WrenchHistory.windows` per row, offset 0: the
+        newest slow sample), zeros when it is None or the force route is off."""
+        obs, raw = self.observation(obs_dicts, prompts)
+        if self.route == "amc":
+            prefix, z_m = self.encode_fn(self.params, obs)
+        elif self.route == "forcevla":
+            prefix, z_m = self.encode_fn(self.params, obs, self.current_wrench(force_windows, len(prompts), 0))
+        elif self.cfg.guidance is not None:
+            null_obs, _ = self.observation(obs_dicts, [NULL_PROMPT] * len(prompts))
+            prefix, z_m = self.encode_fn(self.params, obs, null_obs)
+        else:
+            prefix, z_m = self.encode_fn(self.params, obs)
+        return prefix, z_m, raw
+
+    def current_wrench(self, force_windows, batch: int, offset: int) -> jax.Array:
+        """ForceVLA's force input (B, 12): the newest normalized sample, both arms [right, left] x 6 (training's
+        `current_wrench(wrench_slow)`): of the slow window at offset 0, of the fast window (frame anchor + offset)
+        at an RTC update. Zeros when the force route is off or no windows are given."""
+        from amc_jax.nn.forcevla import current_wrench
+
+        if not self.cfg.use_force or force_windows is None:
+            return jnp.zeros((batch, 12), jnp.float32)
+        slow, fast, _ = self.force_inputs(force_windows)
+        return current_wrench(slow if offset == 0 else fast)
 
     # ---- inputs
     def observation(self, obs_dicts: Sequence[dict], prompts: Sequence[str]) -> tuple[Observation, np.ndarray]:
@@ -287,17 +384,18 @@ class InferencePolicy:
         force_windows: raw windows per row (WrenchHistory.windows) when the force route is on; None: zero history.
         z_override: (B, 2, Z) replaces the coordinate (interventions, shuffles).
         """
-        obs, raw = self.observation(obs_dicts, prompts)
         b = len(prompts)
         if noise is None:
             if rng is None:
                 raise ValueError("infer needs noise or rng")
             noise = self.noise(rng, b)
         noise = self._check_noise(noise, b)
-        prefix, z_m = self.encode_fn(self.params, obs)
+        if z_override is not None:
+            self.require_amc("z_override")
+        prefix, z_m, raw = self.encode(obs_dicts, prompts, force_windows)
         z = z_m if z_override is None else jnp.asarray(z_override, jnp.float32)
         off = jnp.zeros((b,), jnp.int32)
-        if self.cfg.use_force and z_override is None:
+        if self.route == "amc" and self.cfg.use_force and z_override is None:
             if force_windows is None:
                 from amc_jax.nn.policy import ForceInputs
 
@@ -326,6 +424,7 @@ class RTCRunner:
 
     @property
     def z_m(self) -> jax.Array:
+        self.policy.require_amc("RTCRunner.z_m")
         return self._cycle["z_m"]
 
     @property
@@ -333,13 +432,22 @@ class RTCRunner:
         """The current chunk in model space (1, H, A)."""
         return np.asarray(self._cycle["chunk"])
 
-    def _z(self, offset: int, history: WrenchHistory | None):
+    def _windows(self, offset: int, history: WrenchHistory | None):
         p, c = self.policy, self._cycle
-        if not p.cfg.use_force:
-            return c["z_m"]
         if history is None:
             raise ValueError("the force route is on: pass the WrenchHistory (or set InferenceConfig.use_force=False)")
-        win = history.windows(c["anchor"], offset, p.slow_samples, p.fast_samples, p.channels > 6)
+        return history.windows(c["anchor"], offset, p.slow_samples, p.fast_samples, p.channels > 6)
+
+    def _z(self, offset: int, history: WrenchHistory | None):
+        p, c = self.policy, self._cycle
+        if p.route == "forcevla":  # the force enters through the prefix fusion, refreshed with the newest wrench
+            if p.cfg.use_force and offset > 0:
+                w = p.current_wrench([self._windows(offset, history)], 1, offset)
+                c["prefix"] = p.refuse_fn(p.params, c["prefix"], w)
+            return None
+        if not p.cfg.use_force or p.route != "amc":
+            return c["z_m"]
+        win = self._windows(offset, history)
         slow, fast, valid = p.force_inputs([win])
         # from the fixed nominal z_M of this horizon: the correction never accumulates across updates
         z = p.force_fn(p.params, c["z_m"], slow, fast, valid, jnp.full((1,), offset, jnp.int32))
@@ -349,17 +457,25 @@ class RTCRunner:
     def start(self, obs_dict: dict, prompt: str, history: WrenchHistory | None = None, *, noise=None, rng=None):
         """New horizon anchored at the newest frame of `history` (or frame 0): absolute chunk (H, 16)."""
         p = self.policy
-        obs, raw = p.observation([obs_dict], [prompt])
         if noise is None:
             if rng is None:
                 raise ValueError("start needs noise or rng")
             noise = p.noise(rng, 1)
         noise = p._check_noise(noise, 1)
-        prefix, z_m = p.encode_fn(p.params, obs)
         anchor = len(history) - 1 if history is not None else 0
+        fw = None
+        if p.route == "forcevla" and p.cfg.use_force:
+            if history is None:
+                raise ValueError(
+                    "the force route is on: pass the WrenchHistory (or set InferenceConfig.use_force=False)"
+                )
+            fw = [history.windows(anchor, 0, p.slow_samples, p.fast_samples, p.channels > 6)]
+        prefix, z_m, raw = p.encode([obs_dict], [prompt], fw)
         self._cycle = {"prefix": prefix, "z_m": z_m, "noise": noise, "raw": raw, "anchor": anchor, "offset": 0}
         z = self._z(0, history)
-        chunk = p.sample_fn(p.params, prefix, z, noise, jnp.zeros_like(noise), jnp.zeros((1,), jnp.int32))
+        chunk = p.sample_fn(
+            p.params, self._cycle["prefix"], z, noise, jnp.zeros_like(noise), jnp.zeros((1,), jnp.int32)
+        )
         self._cycle["chunk"] = chunk
         return p.to_robot(np.asarray(chunk), raw)[0]
 
@@ -373,6 +489,17 @@ class RTCRunner:
             raise ValueError(f"offsets must increase within a horizon: {self._cycle['offset']} -> {offset}")
         p, c = self.policy, self._cycle
         z = self._z(offset, history)
+        # c["prefix"] is read after _z: ForceVLA's update refreshed its fusion there
         chunk = p.sample_fn(p.params, c["prefix"], z, c["noise"], c["chunk"], jnp.full((1,), offset, jnp.int32))
         c["chunk"], c["offset"] = chunk, offset
         return p.to_robot(np.asarray(chunk), c["raw"])[0]
+
+
+def _check_model_route(model, route: str) -> None:
+    """The model class must be the one `amc_jax.train.build_model` builds for `route`."""
+    from amc_jax.nn.forcevla import ForceVLA
+    from amc_jax.nn.policy import PlainPolicy
+
+    want = {"amc": AMCPolicy, "none": PlainPolicy, "forcevla": ForceVLA}[route]
+    if not isinstance(model, want):
+        raise TypeError(f"route {route!r} needs a {want.__name__} model, got {type(model).__name__}")

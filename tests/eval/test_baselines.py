@@ -1,4 +1,6 @@
-"""Baselines: RSS prompt dropout and two-pass guided sampling, ForceVLA late fusion, the baseline configs.
+"""Baselines: RSS prompt dropout and two-pass guided sampling, ForceVLA late fusion, the baseline configs, and
+their evaluation: a trained tiny RSS / route-none checkpoint through `load_policy` and the steering protocol,
+ForceVLA's current-wrench token and RTC refresh in `InferencePolicy` / `RTCRunner`.
 
 The backbone is the tiny pi0.5 with random parameters drawn from its shape tree (no init compile), so every path,
 including the zero-initialized ones, is live.
@@ -6,6 +8,7 @@ including the zero-initialized ones, is live.
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
 import jax
@@ -346,3 +349,171 @@ def test_untruncated_dct_is_identity():
 def test_plain_flow_rejects_force_stages():
     with pytest.raises(ValueError, match="zt or zm"):
         plain_flow(_cfg("b2.py:tiny"), "x")
+
+
+# ------------------------------------------------------------------------------------------- evaluation of baselines
+from amc_jax.data.norm import normalize  # noqa: E402
+from amc_jax.data.transforms import NULL_PROMPT  # noqa: E402
+from amc_jax.data.transforms import Tokenize  # noqa: E402
+from amc_jax.eval import steering as st  # noqa: E402
+from amc_jax.eval.cli import EvalConfig  # noqa: E402
+from amc_jax.eval.cli import load_policy  # noqa: E402
+from amc_jax.eval.policy import InferenceConfig  # noqa: E402
+from amc_jax.eval.policy import InferencePolicy  # noqa: E402
+from amc_jax.eval.policy import RTCRunner  # noqa: E402
+from amc_jax.eval.policy import WrenchHistory  # noqa: E402
+from tests.eval.conftest import FAST  # noqa: E402
+from tests.eval.conftest import fake_obs  # noqa: E402
+
+QUICK = st.SteeringConfig(num_clusters=1, states_per_cluster=1, min_support=1, max_states=1)
+
+
+@pytest.fixture(scope="module")
+def eval_stats():
+    from amc_jax.data.norm import NormStats
+    from tests.eval.conftest import _stats
+
+    return NormStats({"state": _stats(16, -1.5, 1.5), "actions": _stats(16, -0.3, 0.3),
+                      "wrench": _stats(6, -20.0, 20.0)})  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def rss_checkpoint(tmp_path_factory, eval_stats):
+    """A tiny RSS checkpoint as the trainer writes it (params + the config / norm-stats assets), with random
+    parameters (every path live; training it is covered by tests/training/test_baselines.py), and a dataset dir."""
+    import optax
+
+    from amc_jax.config import config_to_dict
+    from amc_jax.train import build_model
+    from amc_jax.training.checkpoints import Checkpointer
+    from amc_jax.training.state import TrainState
+
+    root = tmp_path_factory.mktemp("rss")
+    cfg = load_config(str(CONFIGS / "baseline_rss.py:tiny"))
+    _, _, shapes = build_model(cfg)
+    params = random_params(shapes, seed=3)
+    state = TrainState(step=jnp.int32(1), params=params, opt_state={"count": jnp.zeros((), jnp.int32)},
+                       ema_params=None, tx=optax.identity())  # fmt: skip
+    ck = Checkpointer(root / "ckpt" / "checkpoints", async_save=False)
+    ck.save(state, assets={"config": config_to_dict(cfg), "norm_stats": eval_stats.to_json()})
+    ck.wait()
+    ck.close()
+    (root / "data").mkdir()
+    return root / "ckpt", root / "data"
+
+
+def _memory_dataset():
+    from tests.data.conftest import MemoryDataset
+
+    ds = MemoryDataset([12, 10], ["train", "train"], ["plug", "plug"])
+    n = ds.num_frames
+    atoms = np.full((n, 2, 2), -1, np.int32)
+    atoms[:, :, 0] = 4  # "+z" on both arms everywhere: one supported single mode per arm
+    return ds, {"label_kind": np.ones((n, 2), np.int32), "label_atoms": atoms}
+
+
+@pytest.mark.slow  # compiles the tiny backbone's samplers (~20 s on the shared 2-core CPU)
+def test_rss_and_plain_checkpoints_run_the_steering_protocol(rss_checkpoint, tmp_path):
+    ckpt, data = rss_checkpoint
+    ecfg = EvalConfig(num_steps=2, xla_opt_level=0)
+    rss, cfg = load_policy(str(ckpt), str(data), ecfg, use_force=False)
+    assert cfg.route == "none" and rss.route == "none" and rss.cfg.guidance == 1.25  # from the checkpoint config
+    assert not any(k in rss.params for k in ("amc", "force"))
+    plain_cfg = dataclasses.replace(rss.cfg, guidance=None)
+    plain = InferencePolicy(rss.model, rss.params, rss.stats, rss.tokenizer, plain_cfg, compiler_options=FAST)
+
+    # the null prompt the guided sampler feeds is exactly the training pipeline's dropped prompt
+    o = fake_obs(np.random.default_rng(0), wrench=False)
+    obs_null, _ = rss.observation([o], [NULL_PROMPT])
+    state16 = np.asarray(normalize(np.asarray(o["state"], np.float32), rss.stats["state"]))
+    train_side = Tokenize(rss.tokenizer, max_len=cfg.data.max_token_len)({"prompt": NULL_PROMPT, "state": state16})
+    np.testing.assert_array_equal(np.asarray(obs_null.tokenized_prompt[0]), train_side["tokenized_prompt"])
+    np.testing.assert_array_equal(np.asarray(obs_null.tokenized_prompt_mask[0]), train_side["tokenized_prompt_mask"])
+
+    noise = rss.noise(jax.random.key(1), 1)[0]
+    prompts = ["move the right arm up", "move the left arm forward"]
+    a_plain = plain.infer_batch([o] * 2, prompts, noise=noise)
+    a_rss = rss.infer_batch([o] * 2, prompts, noise=noise)
+    one, _ = load_policy(str(ckpt), str(data), dataclasses.replace(ecfg, guidance=1.0), use_force=False)
+    np.testing.assert_allclose(one.infer_batch([o] * 2, prompts, noise=noise), a_plain, atol=1e-5)  # gamma 1 = plain
+    assert np.max(np.abs(a_rss - a_plain)) > 1e-6  # the null-prompt pass is used
+    with pytest.raises(ValueError, match="z_M"):
+        rss.infer_batch([o], prompts[:1], noise=noise, z_override=np.zeros((1, 2, 32)))
+
+    ds, labels = _memory_dataset()
+    for name, pol in (("rss", rss), ("plain", plain)):
+        res = st.run_on_dataset(pol, ds, tmp_path / name, QUICK, labels=labels)
+        assert len(res["records"]) == 2 and (tmp_path / name / "steering.md").exists()  # one state x two arms
+        assert all(np.all(np.isfinite(r["disp"])) and r["prompt"] for r in res["records"])
+
+
+@pytest.fixture(scope="module")
+def forcevla_policy(eval_stats):
+    stats = eval_stats
+    model = forcevla_from_variant("tiny", force_dim=12)
+    params = random_params(param_shapes(model), seed=11)
+    cfg = get_variant("tiny")
+    from amc_jax.tokenizer import PaligemmaTokenizer
+
+    tok = PaligemmaTokenizer(max_len=cfg.max_token_len)
+    icfg = InferenceConfig(route="forcevla", num_steps=2, rtc_offsets=(0, 10))
+    return InferencePolicy(model, params, stats, tok, icfg, compiler_options=FAST)
+
+
+def _history(seed, frames, tail_seed=None, tail_from=None):
+    h = WrenchHistory()
+    for f in range(frames):
+        s = tail_seed if (tail_from is not None and f >= tail_from) else seed
+        h.append(fake_obs(np.random.default_rng(1000 * s + f), size=8))
+    return h
+
+
+@pytest.mark.slow  # tiny ForceVLA compiles (~25 s)
+def test_forcevla_current_wrench_token_and_rtc_refresh(forcevla_policy):
+    pol = forcevla_policy
+    anchor = 5
+    h = _history(0, anchor + 11)
+    win0 = h.windows(anchor, 0, pol.slow_samples, pol.fast_samples, True)
+    w0 = np.asarray(pol.current_wrench([win0], 1, 0))
+    want = np.asarray(normalize(h.wrench[anchor][-1], pol.stats["wrench"])).reshape(1, 12)  # [right, left] x 6
+    np.testing.assert_allclose(w0, want, rtol=1e-6, atol=1e-6)
+    win10 = h.windows(anchor, 10, pol.slow_samples, pol.fast_samples, True)
+    w10 = np.asarray(pol.current_wrench([win10], 1, 10))
+    want10 = np.asarray(normalize(h.wrench[anchor + 10][-1], pol.stats["wrench"])).reshape(1, 12)
+    np.testing.assert_allclose(w10, want10, rtol=1e-6, atol=1e-6)
+
+    # two histories equal up to the anchor, different after it: same chunk at the start, the RTC update regenerates
+    # the suffix with the newest wrench (the executed prefix bit-identical)
+    obs = fake_obs(np.random.default_rng(5), size=8)
+    noise = pol.noise(jax.random.key(2), 1)
+    out = {}
+    for tag, hist in (
+        ("a", _history(0, anchor + 11)),
+        ("b", _history(0, anchor + 11, tail_seed=9, tail_from=anchor + 1)),
+    ):
+        r = RTCRunner(pol)
+        short = WrenchHistory()
+        short.wrench, short.states = hist.wrench[: anchor + 1], hist.states[: anchor + 1]
+        c0 = r.start(obs, "move the right arm up", short, noise=noise)
+        c10 = r.update(10, hist)
+        out[tag] = (c0, c10, r.committed)
+        np.testing.assert_array_equal(c10[:10], c0[:10])
+        with pytest.raises(ValueError, match="z_M"):
+            _ = r.z_m
+    np.testing.assert_array_equal(out["a"][0], out["b"][0])
+    assert np.max(np.abs(out["a"][1][10:] - out["b"][1][10:])) > 1e-6  # force reaches the regenerated suffix
+
+    # force route off: the token is zero and the history is never read
+    off = InferencePolicy(pol.model, pol.params, pol.stats, pol.tokenizer,
+                          dataclasses.replace(pol.cfg, use_force=False), compiler_options=FAST)  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(off.current_wrench([win0], 1, 0)), np.zeros((1, 12)))
+    a = off.infer(obs, "move the right arm up", noise=noise[0])
+    b = off.infer(obs, "move the right arm up", noise=noise[0], force_windows=win0)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_inference_config_routes():
+    with pytest.raises(ValueError, match="route"):
+        InferenceConfig(route="pi0")
+    with pytest.raises(ValueError, match="guidance"):
+        InferenceConfig(route="forcevla", guidance=1.25)

@@ -47,3 +47,48 @@ def test_dispatch_force_flags(monkeypatch, tmp_path):
 def test_config_asset_required():
     with pytest.raises(ValueError, match="--config"):
         cli._train_config({}, None, "data")
+
+
+def test_baseline_routes_dispatch(monkeypatch, tmp_path):
+    """Steering and closed loop run on a baseline policy; latent and force refuse it, naming z_M and the route."""
+    from amc_jax.eval import closed_loop
+    from amc_jax.eval import steering
+    from amc_jax.eval.policy import InferencePolicy
+
+    class Stub:
+        route = "none"
+        require_amc = InferencePolicy.require_amc
+
+    ran = []
+    monkeypatch.setattr(cli, "load_policy", lambda *a, **k: (Stub(), None))
+
+    def fake_steering(policy, dataset, out_dir, cfg):
+        ran.append(("steering", policy.route))
+        (out_dir / "steering.md").write_text("table")
+
+    def fake_closed_loop(policy, out_dir, cfg, subtask_source=None):
+        ran.append(("closed_loop", policy.route))
+        (out_dir / "closed_loop.md").write_text("table")
+
+    monkeypatch.setattr(steering, "run_on_dataset", fake_steering)
+    monkeypatch.setattr(closed_loop, "run_closed_loop", fake_closed_loop)
+    cli.run("steering", "ckpt", "data", str(tmp_path), cli.EvalConfig())
+    cli.run("closed_loop", "ckpt", "data", str(tmp_path), cli.EvalConfig(closed_loop_oracle="expert"))
+    assert ran == [("steering", "none"), ("closed_loop", "none")]
+    for proto in ("latent", "force"):
+        with pytest.raises(ValueError, match=r"z_M.*route 'none'"):
+            cli.run(proto, "ckpt", "data", str(tmp_path), cli.EvalConfig())
+
+
+def test_guidance_override_needs_route_none(monkeypatch):
+    """--set guidance=G on a non-RSS-able checkpoint fails before any model is built."""
+    import dataclasses
+
+    from amc_jax.config import load_config
+    from amc_jax.training import checkpoints
+
+    cfg = load_config("configs/baseline_forcevla.py:tiny")
+    monkeypatch.setattr(checkpoints, "load_params", lambda path: ({}, {"config": {}}))
+    monkeypatch.setattr(cli, "_train_config", lambda assets, spec, dataset: cfg)
+    with pytest.raises(ValueError, match="guidance"):
+        cli.load_policy("ckpt", "data", dataclasses.replace(cli.EvalConfig(), guidance=1.5))
