@@ -83,7 +83,9 @@ for stage in zt zm b1 b2; do
   prev=$stage
 done
 evaluate force b2 force --set force_examples=40
-evaluate closed_loop b2 closed_loop --set closed_loop.trials="$TRIALS"
+# Closed loop: "AMC" without the force route on all four tasks, "AMC + Force" on the contact tasks (paper Tab. main).
+evaluate closed_loop b2 closed_loop --set closed_loop.trials="$TRIALS" --set "closed_loop.tasks=[plug,vase]"
+evaluate closed_loop b2 closed_loop_noforce --set closed_loop.trials="$TRIALS" --set closed_loop_force=false
 fi
 
 if [[ $PIPELINE == baselines || $PIPELINE == all ]]; then
