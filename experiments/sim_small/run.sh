@@ -15,6 +15,7 @@
 set -uo pipefail
 VARIANT=${VARIANT:-small}
 PIPELINE=${PIPELINE:-amc}
+BASELINES=${BASELINES:-pi05 rss la4vla forcevla}  # which baselines PIPELINE=baselines runs
 EPISODES=${EPISODES:-16}
 STEPS=${STEPS:-400}
 WORKERS=${WORKERS:-8}
@@ -93,19 +94,20 @@ if [[ $PIPELINE == baselines || $PIPELINE == all ]]; then
   # contact columns for pi0.5 and ForceVLA (the paper's "--" cells are not run).
   fruit=(--set "closed_loop.tasks=[fruit,fruit_ood]" --set closed_loop.trials="$TRIALS")
   contact=(--set "closed_loop.tasks=[plug,vase]" --set closed_loop.trials="$TRIALS")
-  if train pi05 baseline_pi05.py; then
+  want() { [[ " $BASELINES " == *" $1 "* ]]; }
+  if want pi05 && train pi05 baseline_pi05.py; then
     evaluate steering pi05 steering_pi05 --set steering.num_clusters="$CLUSTERS"
     evaluate closed_loop pi05 closed_loop_pi05 --set closed_loop.trials="$TRIALS"
   fi
-  if train rss baseline_rss.py; then
+  if want rss && train rss baseline_rss.py; then
     evaluate steering rss steering_rss --set steering.num_clusters="$CLUSTERS"
     evaluate closed_loop rss closed_loop_rss "${fruit[@]}"
   fi
-  if train la baseline_la4vla.py "" stage=la, && train la4vla baseline_la4vla.py la stage=vla,; then
+  if want la4vla && train la baseline_la4vla.py "" stage=la, && train la4vla baseline_la4vla.py la stage=vla,; then
     evaluate steering la4vla steering_la4vla --set steering.num_clusters="$CLUSTERS"
     evaluate closed_loop la4vla closed_loop_la4vla "${fruit[@]}"
   fi
-  if train forcevla baseline_forcevla.py; then
+  if want forcevla && train forcevla baseline_forcevla.py; then
     evaluate closed_loop forcevla closed_loop_forcevla "${contact[@]}"
   fi
 fi
