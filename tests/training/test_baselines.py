@@ -237,18 +237,19 @@ def test_plain_baselines_train(tmp_path, spec):
 
 @pytest.mark.slow  # a tiny ForceVLA compile, ~20 s
 def test_forcevla_baseline_trains_fusion(tmp_path):
-    cfg = _cfg("baseline_forcevla.py:tiny", *SMOKE)
-    model, init, shapes = train_lib.build_model(cfg)
-    # run_stage's init rng: split(key(seed))[0]
-    before = flatten_params(jax.jit(init, compiler_options=FAST)(jax.random.split(jax.random.key(cfg.seed))[0]))
-    res = train_lib.train(cfg, tmp_path)
-    after = flatten_params(res.state.params)
+    from amc_jax.training.checkpoints import load_params
+
+    _train(tmp_path, "baseline_forcevla.py:tiny", "save_interval=1")  # checkpoints after steps 1 and 2
+    before = flatten_params(load_params(tmp_path, step=1)[0])
+    after = flatten_params(load_params(tmp_path, step=2)[0])
     fusion = [p for p in after if p.startswith("force/adapter/")]
     assert fusion and set(after) == set(before)
-    moved = [p for p in fusion if not np.array_equal(np.asarray(after[p]), np.asarray(before[p]))]
-    assert len(moved) >= len(fusion) // 2, (len(moved), len(fusion))  # the fusion is trained (router ties aside)
+    moved = [p for p in fusion if not np.array_equal(after[p], before[p])]
+    # step 2 updates the fusion (a never-routed MoE expert may keep a zero gradient, so not necessarily every leaf)
+    assert len(moved) >= len(fusion) // 2, (len(moved), len(fusion))
     assert not np.array_equal(after["force/adapter/force_proj/kernel"], before["force/adapter/force_proj/kernel"])
-    assert not any(p.startswith("amc/") for p in after)
+    assert not np.array_equal(after["force/adapter/out_proj/kernel"], before["force/adapter/out_proj/kernel"])
+    assert not any(p.startswith("amc/") or "/amc_xattn/" in p for p in after)
 
 
 @pytest.mark.slow  # two tiny compiles, ~30 s
