@@ -233,7 +233,7 @@ class InferencePolicy:
         else:
             c = self.cfg
             self.slow_samples, self.fast_samples, self.channels = c.slow_samples, c.fast_samples, c.wrench_channels
-        if self.cfg.use_force and self.cfg.normalize_wrench and "wrench" not in norm_stats:
+        if self.cfg.use_force and self.route != "none" and self.cfg.normalize_wrench and "wrench" not in norm_stats:
             raise KeyError("use_force with normalize_wrench needs 'wrench' norm stats")
         n = self.cfg.num_steps
         images = self.cfg.images

@@ -440,6 +440,13 @@ def test_rss_and_plain_checkpoints_run_the_steering_protocol(rss_checkpoint, tmp
     with pytest.raises(ValueError, match="z_M"):
         rss.infer_batch([o], prompts[:1], noise=noise, z_override=np.zeros((1, 2, 32)))
 
+    # RTC on the guided sampler: the executed prefix stays bit-identical, the suffix is regenerated
+    runner = RTCRunner(rss)
+    c0 = runner.start(o, prompts[0], None, noise=noise)
+    c10 = runner.update(10, None)
+    np.testing.assert_array_equal(c10[:10], c0[:10])
+    assert np.all(np.isfinite(c10))
+
     ds, labels = _memory_dataset()
     for name, pol in (("rss", rss), ("plain", plain)):
         res = st.run_on_dataset(pol, ds, tmp_path / name, QUICK, labels=labels)
