@@ -260,3 +260,22 @@ def test_la4vla_la_then_vla(tmp_path):
     vla, res2 = _train(vla_dir, "baseline_la4vla.py:stage=vla,variant=tiny", f"init_from={la_dir}")
     assert vla.stage == "zm" and vla.data.vision
     assert _top(res.state.params) == _top(res2.state.params)
+
+
+def test_plain_policy_and_current_wrench_refuse_bad_input():
+    from amc_jax.nn import get_variant
+    from amc_jax.nn.forcevla import current_wrench
+    from amc_jax.nn.policy import PlainPolicy
+    from amc_jax.nn.policy import PlainPrefix
+
+    model = PlainPolicy(get_variant("tiny"))
+    pre = PlainPrefix((jnp.zeros((1,)), jnp.zeros((1,))), jnp.ones((1, 3), bool))
+    with pytest.raises(ValueError, match="z must be None"):
+        model.apply({"params": {}}, pre, jnp.zeros((1, 50, 32)), jnp.ones((1,)), jnp.zeros((1, 2, 32)),
+                    method="velocity")  # fmt: skip
+    with pytest.raises(ValueError, match="amc_xattn=False"):
+        PlainPolicy(get_variant("tiny", amc_xattn=True)).apply({"params": {}}, pre, method="encode")
+    with pytest.raises(ValueError, match=r"\(B, 2, W, C >= 6\)"):
+        current_wrench(jnp.zeros((2, 3, 5, 6)))
+    with pytest.raises(ValueError, match="vision_free_images"):
+        losses.LinenPolicy(model, vision_free_images="blur")
