@@ -3,7 +3,9 @@
 1. generates the built-in simulation dataset (`amc_jax.sim.generate.quickstart_dataset`) into WORKDIR/data,
 2. writes its FK atomic labels (`amc_jax.labels`) and quantile norm stats (train split),
 3. trains z_T -> z_M -> B1 -> B2 with the tiny model (a few hundred updates in all; each stage starts from the
-   previous stage's params), in WORKDIR/{zt,zm,b1,b2},
+   previous stage's params), in WORKDIR/{zt,zm,b1,b2}, and prints each stage's objective on one fixed batch
+   (training episodes, no augmentation, fixed flow noise and time) before and after the stage, so that a falling
+   loss is visible through the batch-to-batch noise of the logged losses (batch 8-32),
 4. prints where the checkpoints and loss-curve plots are, and (`--eval`, default on) the atomic steering table via
    `amc_jax.eval.steering.run_quick` when that module is available.
 
@@ -21,6 +23,9 @@ from pathlib import Path
 import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
 
 STAGES = ("zt", "zm", "b1", "b2")
+EVAL_BATCH = 16  # examples in the fixed evaluation batch
+EVAL_SEED = 1234  # its shuffle and its flow noise / time
+FAST = {"xla_backend_optimization_level": 0}
 
 
 def _dataset(data_dir: Path, regenerate: bool) -> None:
@@ -74,6 +79,45 @@ def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | No
     return load_config(f"{stage}.py:{arg}", overrides)
 
 
+def _start_params(cfg, prev: Path | None):
+    """The params a stage starts from: the previous stage's checkpoint, else the loop's random init (same rng)."""
+    import jax
+
+    from amc_jax.train import build_model
+    from amc_jax.training.checkpoints import load_params
+
+    if prev is not None:
+        return load_params(prev)[0]
+    _, init_params, _ = build_model(cfg)
+    init_rng, _ = jax.random.split(jax.random.key(cfg.seed))  # as amc_jax.training.loop.run_stage
+    return jax.jit(init_params, compiler_options=FAST)(init_rng)
+
+
+def _fixed_batch_losses(cfg, params_list) -> list[float]:
+    """The stage objective (z_M: its base phase) of each params tree on one fixed batch with fixed noise and time."""
+    import jax
+
+    from amc_jax.data import make_dataset
+    from amc_jax.train import build_model
+    from amc_jax.training import losses
+
+    model, _, _ = build_model(cfg)
+    policy = losses.LinenPolicy(model)
+    batch = next(iter(make_dataset(cfg.data, split="train", seed=EVAL_SEED, global_batch=EVAL_BATCH, train=False)))
+    rng = jax.random.key(EVAL_SEED)
+    fn = jax.jit(lambda p, b: losses.stage_loss(policy, p, b, rng, cfg.loss)[0], compiler_options=FAST)
+    return [float(fn(p, batch)) for p in params_list]
+
+
+def _logged_losses(workdir: Path) -> tuple[float, float] | None:
+    """First and last logged (single-batch) training loss of a stage, from its metrics.jsonl."""
+    from amc_jax.training.metrics import read_jsonl
+
+    path = workdir / "metrics.jsonl"
+    recs = [r for r in read_jsonl(path) if "loss" in r] if path.exists() else []
+    return (recs[0]["loss"], recs[-1]["loss"]) if recs else None
+
+
 def _evaluate(workdir: Path, data_dir: Path) -> None:
     try:
         from amc_jax.eval.steering import run_quick
@@ -122,15 +166,25 @@ def main(argv: list[str] | None = None) -> int:
     for stage in STAGES:
         t0 = time.time()
         cfg = _stage_config(stage, data_dir, prev, args.steps)
+        start = _start_params(cfg, prev)
         res = train(cfg, workdir / stage)
-        results[stage] = (res, time.time() - t0)
+        dt_train = time.time() - t0
+        before, after = _fixed_batch_losses(cfg, [start, res.state.params])
+        dt = time.time() - t0
+        results[stage] = (res, dt, before, after)
         prev = workdir / stage
-        print(f"[quickstart] {stage}: {res.step} updates in {time.time() - t0:.0f} s")
-    print("\n[quickstart] done in %.0f s. Outputs:" % (time.time() - t_start))
-    for stage, (res, dt) in results.items():
-        plot = res.workdir / "loss_curves.png"
         print(
-            f"  {stage}: checkpoints {res.checkpoint_dir}  loss curves {plot if plot.exists() else '-'}  ({dt:.0f} s)"
+            f"[quickstart] {stage}: {res.step} updates in {dt_train:.0f} s; fixed-batch loss {before:.4f} -> "
+            f"{after:.4f} ({100 * (after / before - 1):+.0f}%, evaluated in {dt - dt_train:.0f} s)"
+        )
+    print("\n[quickstart] done in %.0f s. Outputs:" % (time.time() - t_start))
+    for stage, (res, dt, before, after) in results.items():
+        plot = res.workdir / "loss_curves.png"
+        logged = _logged_losses(res.workdir)
+        logged_txt = f"logged batch loss {logged[0]:.4f} -> {logged[1]:.4f}; " if logged else ""
+        print(
+            f"  {stage}: fixed-batch loss {before:.4f} -> {after:.4f}; {logged_txt}checkpoints {res.checkpoint_dir}  "
+            f"loss curves {plot if plot.exists() else '-'}  ({dt:.0f} s)"
         )
     if args.eval:
         _evaluate(workdir, data_dir)

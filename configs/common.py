@@ -42,7 +42,8 @@ def make_config(stage: str, arg: str | None) -> TrainConfig:
         fake=not a.dataset,
         image_size=image_size,
         max_token_len=max_len,
-        vision=stage != "zt",  # z_T: vision withheld (image tokens dropped)
+        # z_T: vision withheld (image tokens dropped); B1 reads only the wrench, so its loader decodes no frames.
+        vision=stage not in ("zt", "b1"),
         flow_mask="labeled_arms" if stage == "zt" else "action_dims",
         # B1 regresses the predictor's future wrench increments: the loader must yield that many samples.
         future_samples=get_force_variant(a.variant).predictor_steps if stage == "b1" else 0,

@@ -19,7 +19,7 @@ def test_stage_configs_chain(tmp_path):
         assert cfg.stage == stage and cfg.model_variant == "tiny"
         assert cfg.data.dataset == str(data) and not cfg.data.fake
         assert cfg.init_from == (None if prev is None else str(prev))
-        assert cfg.data.vision == (stage != "zt")
+        assert cfg.data.vision == (stage not in ("zt", "b1"))  # B1 trains on the wrench alone
         assert cfg.xla_opt_level == 0
         prev = tmp_path / stage
     zm = quickstart._stage_config("zm", data, None, None)
