@@ -167,15 +167,16 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.time()
         cfg = _stage_config(stage, data_dir, prev, args.steps)
         start = _start_params(cfg, prev)
+        t1 = time.time()
         res = train(cfg, workdir / stage)
-        dt_train = time.time() - t0
+        t2 = time.time()
         before, after = _fixed_batch_losses(cfg, [start, res.state.params])
         dt = time.time() - t0
         results[stage] = (res, dt, before, after)
         prev = workdir / stage
         print(
-            f"[quickstart] {stage}: {res.step} updates in {dt_train:.0f} s; fixed-batch loss {before:.4f} -> "
-            f"{after:.4f} ({100 * (after / before - 1):+.0f}%, evaluated in {dt - dt_train:.0f} s)"
+            f"[quickstart] {stage}: {res.step} updates in {t2 - t1:.0f} s; fixed-batch loss {before:.4f} -> "
+            f"{after:.4f} ({100 * (after / before - 1):+.0f}%, evaluated in {dt - (t2 - t1):.0f} s)"
         )
     print("\n[quickstart] done in %.0f s. Outputs:" % (time.time() - t_start))
     for stage, (res, dt, before, after) in results.items():

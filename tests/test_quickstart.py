@@ -39,3 +39,15 @@ def test_eval_hook_skips_when_missing(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(builtins, "__import__", fake_import)
     quickstart._evaluate(tmp_path, tmp_path / "data")
     assert "steering evaluation skipped" in capsys.readouterr().out
+
+
+def test_logged_losses_first_and_last(tmp_path):
+    assert quickstart._logged_losses(tmp_path) is None  # no metrics.jsonl yet
+    lines = [
+        '{"step": 20, "loss": 0.5}',
+        '{"step": 10, "loss": 0.9}',
+        '{"step": 30, "lr": 0.1}',
+        '{"step": 40, "loss": 0.7}',
+    ]
+    (tmp_path / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    assert quickstart._logged_losses(tmp_path) == (0.9, 0.7)  # sorted by step; records without a loss skipped
