@@ -167,23 +167,28 @@ def _reverse(atoms: tuple[int, int]) -> tuple[int, int]:
 def endpoint_displacements(robot, start_state: np.ndarray, chunks16: np.ndarray, *, path: bool = False) -> np.ndarray:
     """[dp, rotvec] per prompt and arm of the horizon endpoint (P, 2, 6) (path=True: every step, (P, H, 2, 6)).
 
-    FK (MuJoCo C, float64) of the predicted absolute joints relative to the FK of the horizon-start state.
+    FK (MuJoCo C, float64) of the predicted absolute joints relative to the FK of the horizon-start state. The
+    rotation is the spatial (base-frame) rotation vector accumulated along the chunk, sum_h log(R_h R_{h-1}^T)
+    with R_0 the start: it equals log(R_H R_0^T) whenever the chunk turns about a fixed axis by less than pi, and
+    stays signed beyond pi, where the endpoint log wraps to the opposite sign (a 190 deg turn about +z would read
+    as 170 deg about -z and fail a +rz prompt it obeyed). Per-step increments are far below pi at 30 Hz.
     """
     from scipy.spatial.transform import Rotation
 
     chunks16 = np.asarray(chunks16, np.float64)
     if chunks16.ndim != 3 or chunks16.shape[-1] != 16:
         raise ValueError(f"chunks must be (P, H, 16) absolute joint targets, got {chunks16.shape}")
-    sel = chunks16 if path else chunks16[:, -1:]
+    n_p, h = chunks16.shape[:2]
     q0 = np.asarray(robot.qpos_from_state(np.asarray(start_state, np.float64)[:16]))
-    qs = np.asarray(robot.qpos_from_state(sel.reshape(-1, 16)))
+    qs = np.asarray(robot.qpos_from_state(chunks16.reshape(-1, 16)))
     p0, r0 = robot.fk_numpy(q0)
-    p, r = robot.fk_numpy(qs)  # (n, 2, 3), (n, 2, 3, 3)
-    dp = p - p0[None]
-    rel = np.einsum("naij,akj->naik", r, r0)  # R_H R_0^T
-    rv = Rotation.from_matrix(rel.reshape(-1, 3, 3)).as_rotvec().reshape(dp.shape)
-    out = np.concatenate([dp, rv], axis=-1).reshape(sel.shape[:2] + (2, 6))
-    return out if path else out[:, 0]
+    p, r = robot.fk_numpy(qs)  # (P*H, 2, 3), (P*H, 2, 3, 3)
+    p, r = p.reshape(n_p, h, 2, 3), r.reshape(n_p, h, 2, 3, 3)
+    prev = np.concatenate([np.broadcast_to(r0, (n_p, 1, 2, 3, 3)), r[:, :-1]], axis=1)
+    step = np.einsum("phaij,phakj->phaik", r, prev)  # R_h R_{h-1}^T
+    rv = np.cumsum(Rotation.from_matrix(step.reshape(-1, 3, 3)).as_rotvec().reshape(n_p, h, 2, 3), axis=1)
+    out = np.concatenate([p - p0[None, None], rv], axis=-1)
+    return out if path else out[:, -1]
 
 
 # ------------------------------------------------------------------------------------------- running

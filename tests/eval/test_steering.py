@@ -98,6 +98,28 @@ def test_endpoint_displacements(robot):
     np.testing.assert_allclose(path[0, -1], d, atol=1e-12)
 
 
+def test_endpoint_rotation_is_unwrapped_beyond_pi(robot):
+    """A wrist turning +z by more than pi over the chunk stays +rz (the endpoint log alone would wrap to -rz)."""
+    rng = np.random.default_rng(5)
+    s0 = rng.uniform(-0.3, 0.3, 16)
+    # the right arm's last joint (state dim 14) sweeps 3.6 rad; with the upper joints at rest its axis is nearly
+    # vertical, so the TCP turns steadily about base z
+    s0[8:15] = [0.0, 0.0, 0.0, -1.6, 0.0, 1.6, 0.0]
+    chunk = np.repeat(s0[None], 50, 0)
+    chunk[:, 14] = s0[14] + np.linspace(0, 3.6, 51)[1:]
+    path = st.endpoint_displacements(robot, s0, chunk[None], path=True)[0, :, 0]
+    p0, r0 = robot.fk_numpy(np.asarray(robot.qpos_from_state(jnp.asarray(s0))))
+    p1, r1 = robot.fk_numpy(np.asarray(robot.qpos_from_state(jnp.asarray(chunk[-1]))))
+    end = Rotation.from_matrix(r1[0] @ r0[0].T).as_rotvec()
+    total = path[-1, 3:]
+    # same rotation as the endpoint, but the accumulated vector keeps turning the same way past pi
+    np.testing.assert_allclose(Rotation.from_rotvec(total).as_matrix(), r1[0] @ r0[0].T, atol=1e-9)
+    assert abs(np.linalg.norm(total) - 3.6) < 0.2 and np.linalg.norm(end) < np.pi
+    axis = total / np.linalg.norm(total)
+    assert np.dot(end, axis) < 0  # the endpoint log alone points the other way
+    assert np.all(np.diff(np.linalg.norm(path[:, 3:], axis=-1)) > 0)  # monotone: no wrap anywhere on the path
+
+
 @pytest.mark.slow
 def test_protocol_deterministic_and_noise_fixed(tiny, robot, tmp_path):
     model, params, stats, tok = tiny
