@@ -121,6 +121,29 @@ def test_endpoint_rotation_is_unwrapped_beyond_pi(robot):
 
 
 @pytest.mark.slow
+def test_fk_labels_and_endpoint_criterion_agree_past_pi(robot):
+    """A horizon the SPEC gate labels single (from its 10-step blocks) passes Absolute for that label, also when the
+    wrist turns more than pi in 50 steps (the built-in vase task does): labels and the steering metric agree."""
+    from amc_jax.eval import metrics as M
+    from amc_jax.labels.gate import LabelConfig
+    from amc_jax.labels.gate import label_poses
+
+    s0 = np.zeros(16)
+    s0[8:15] = [0.0, 0.0, 0.0, -1.6, 0.0, 1.6, 0.0]
+    for sweep in (0.8, 3.4, -3.4):
+        horizon = np.repeat(s0[None], 51, 0)  # H + 1 states: the anchor and the 50 steps after it
+        horizon[:, 14] = s0[14] + np.linspace(0, sweep, 51)
+        pos, rot = robot.fk_numpy(np.asarray(robot.qpos_from_state(horizon)))  # MuJoCo C: (P, arm, 3 [, 3])
+        lab = label_poses(jnp.asarray(pos.swapaxes(0, 1)), jnp.asarray(rot.swapaxes(0, 1)), LabelConfig())
+        assert int(lab.kind[0]) == 1, f"sweep {sweep}: gate gave kind {int(lab.kind[0])}"
+        atoms = np.asarray(lab.atoms[0])
+        assert atoms[0] in (10, 11)  # +rz / -rz
+        disp = st.endpoint_displacements(robot, s0, horizon[None, 1:])[0]
+        assert M.absolute_success(disp[0], atoms), (sweep, atoms, disp[0])
+        assert not M.absolute_success(disp[0], M.reversed_mode(atoms))
+
+
+@pytest.mark.slow
 def test_protocol_deterministic_and_noise_fixed(tiny, robot, tmp_path):
     model, params, stats, tok = tiny
     pol = InferencePolicy(model, params, stats, tok, InferenceConfig(num_steps=2, use_force=False),
