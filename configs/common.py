@@ -22,10 +22,11 @@ from amc_jax.training.train_config import TrainConfig
 # Model input sizes per variant (amc_jax.nn.config.get_variant): SigLIP image side and prompt length.
 _INPUTS = {"paper": ((224, 224), 200), "small": ((112, 112), 96), "tiny": ((32, 32), 96)}
 # Small-scale runs: (batch, steps, peak lr, warmup, log, save) per stage; the tiny model needs a larger lr to move
-# in a few hundred updates.
+# in a few hundred updates. Tiny B2 (action expert + force adapter only) needs 3x z_M's lr: on a fixed batch of the
+# quickstart data its loss moved 0.648 -> 0.588 in 60 updates of batch 8 at 1e-3, 0.648 -> 0.448 at 3e-3 x 100 x 16.
 _SMALL = {
     "tiny": {"zt": (8, 120, 1e-3, 10, 10, 60), "zm": (8, 120, 1e-3, 10, 10, 60),
-             "b1": (32, 60, 3e-3, 5, 10, 30), "b2": (16, 100, 3e-3, 10, 10, 50)},
+             "b1": (8, 60, 3e-3, 5, 10, 30), "b2": (16, 100, 3e-3, 10, 10, 50)},
     "small": {"zt": (32, 3000, 1e-4, 100, 50, 500), "zm": (32, 3000, 1e-4, 100, 50, 500),
               "b1": (32, 1000, 3e-4, 50, 50, 500), "b2": (32, 1000, 5e-5, 50, 50, 500)},
 }  # fmt: skip
