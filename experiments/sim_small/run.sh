@@ -16,6 +16,7 @@ set -uo pipefail
 VARIANT=${VARIANT:-small}
 PIPELINE=${PIPELINE:-amc}
 BASELINES=${BASELINES:-pi05 rss la4vla forcevla}  # which baselines PIPELINE=baselines runs
+read -ra TRAIN_SET <<< "${TRAIN_SET:-}"  # extra overrides for every training run, e.g. "peak_lr=3e-3 min_lr=3e-4"
 EPISODES=${EPISODES:-16}
 STEPS=${STEPS:-400}
 WORKERS=${WORKERS:-8}
@@ -61,7 +62,8 @@ train() {  # train NAME CONFIG [init_from] [extra config args, e.g. "stage=la,"]
   [[ -n ${3:-} ]] && init=(--set "init_from=$W/$3")
   phase "train_$name" "${LIMIT_TRAIN:-110}" $PY -m amc_jax.train \
     --config "configs/$config:${4:-}variant=$VARIANT,dataset=$D,steps=$STEPS" \
-    --workdir "$W/$name" "${init[@]}" --set progress=false --set data.num_workers="${DATA_WORKERS:-6}" || return 1
+    --workdir "$W/$name" "${init[@]}" --set progress=false --set data.num_workers="${DATA_WORKERS:-6}" \
+    "${TRAIN_SET[@]/#/--set=}" || return 1
   cp "$W/$name/loss_curves.png" "$RES/loss_$name.png" 2>/dev/null
   return 0
 }
