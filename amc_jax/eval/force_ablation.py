@@ -64,6 +64,8 @@ def suffix_errors(policy, robot, batch: dict, x: np.ndarray) -> tuple[np.ndarray
 
 def run_force_ablation(policy, robot, pairs: Iterable[tuple[dict, dict]], out_dir, *, seed: int = 0) -> dict:
     """pairs: (batch, shifted) with `shifted` holding the half-episode-shifted force windows of the same examples."""
+    if hasattr(policy, "require_amc"):  # the ablation switches the AMC force route
+        policy.require_amc("the force-route ablation")
     errs = {c: {"joint": [], "tcp": []} for c in CONDITIONS}
     offsets = []
     for k, (batch, shifted) in enumerate(pairs):

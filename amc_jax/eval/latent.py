@@ -175,6 +175,8 @@ def markdown(report: dict, rms: dict | None) -> str:
 def run_latent(policy, batches: Iterable[dict], out_dir: str | os.PathLike, *, max_samples: int | None = None,
                rms_batches: Iterable[dict] = (), seed: int = 0) -> dict:  # fmt: skip
     """The whole analysis; writes latent.md, latent.json and the t-SNE PNGs into out_dir."""
+    if hasattr(policy, "require_amc"):  # baselines have no z_M to analyse
+        policy.require_amc("the latent analysis")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     data = collect(policy, batches, max_samples)

@@ -74,3 +74,19 @@ def test_run_latent_outputs(policy, tmp_path):
     with pytest.raises(ValueError, match="at least 2"):
         one = {k: ({c: x[:1] for c, x in v.items()} if isinstance(v, dict) else v[:1]) for k, v in batches[0].items()}
         lt.hidden_rms_change(policy, one, jax.random.key(0))
+
+
+def test_latent_and_force_protocols_refuse_baselines(tmp_path):
+    """Called directly (not through the CLI), both protocols name the problem instead of failing inside jit."""
+    from amc_jax.eval.force_ablation import run_force_ablation
+    from amc_jax.eval.latent import run_latent
+    from amc_jax.eval.policy import InferencePolicy
+
+    class Baseline:
+        route = "none"
+        require_amc = InferencePolicy.require_amc
+
+    with pytest.raises(ValueError, match="latent analysis needs the AMC latent z_M.*route 'none'"):
+        run_latent(Baseline(), [], tmp_path)
+    with pytest.raises(ValueError, match="force-route ablation needs the AMC latent z_M.*route 'none'"):
+        run_force_ablation(Baseline(), None, [], tmp_path)
