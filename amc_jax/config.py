@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import copy
 import dataclasses
 import difflib
 import enum
@@ -430,7 +431,7 @@ def _unknown_key(root: Any, key: str, section: str) -> ConfigError:
     return ConfigError(msg)
 
 
-def _set(root: Any, obj: Any, parts: list[str], raw: str, key: str, done: str) -> Any:
+def _set(root: Any, obj: Any, parts: list[str], raw: str, key: str, done: str, deferred: list | None = None) -> Any:
     name = parts[0]
     fields = {f.name: f for f in dataclasses.fields(obj)}
     if name not in fields:
@@ -462,13 +463,27 @@ def _set(root: Any, obj: Any, parts: list[str], raw: str, key: str, done: str) -
                 raise ConfigError(
                     f"cannot set '{key}': '{here}' is not a config section (its type is {_type_name(tp)})"
                 ) from None
-        value = _set(root, cur, parts[1:], raw, key, here)
+        value = _set(root, cur, parts[1:], raw, key, here, deferred)
     try:
         return dataclasses.replace(obj, **{name: value})
     except ConfigError:
         raise
     except (ValueError, TypeError) as e:  # from the section's __post_init__ validation
-        raise ConfigError(f"invalid value for config key '{key}': {e}") from e
+        if deferred is None:
+            raise ConfigError(f"invalid value for config key '{key}': {e}") from e
+        # A cross-field rule may hold only once a later override lands (`--set num_processes=2 --set process_id=0`):
+        # keep the value unvalidated and validate the final config as a whole (apply_overrides).
+        deferred.append(key)
+        new = copy.copy(obj)
+        object.__setattr__(new, name, value)
+        return new
+
+
+def _revalidate(x: Any) -> Any:
+    """Rebuild a dataclass tree through its constructors, so every __post_init__ check runs on the final values."""
+    if not (dataclasses.is_dataclass(x) and not isinstance(x, type)):
+        return x
+    return type(x)(**{f.name: _revalidate(getattr(x, f.name)) for f in dataclasses.fields(x) if f.init})
 
 
 def _allows_none(tp: Any) -> bool:
@@ -476,11 +491,15 @@ def _allows_none(tp: Any) -> bool:
 
 
 def apply_overrides(cfg: Any, overrides: Sequence[str] = ()) -> Any:
-    """Apply `["a.b=value", ...]` in order (later ones win) with recursive dataclasses.replace; see module doc."""
+    """Apply `["a.b=value", ...]` in order (later ones win) with recursive dataclasses.replace; see module doc.
+
+    Validation that fails part-way (a rule spanning several keys) is re-checked on the final config, so the order of
+    related overrides does not matter; the error names the last key whose section failed."""
     if isinstance(overrides, str):
         raise ConfigError("overrides must be a sequence of 'key=value' strings, not a single string")
     if not (dataclasses.is_dataclass(cfg) and not isinstance(cfg, type)):
         raise ConfigError(f"overrides apply to a dataclass config, got {type(cfg).__name__}")
+    deferred: list[str] = []  # keys whose section failed validation before the remaining overrides were applied
     for item in overrides:
         key, sep, raw = str(item).partition("=")
         key = key.strip()
@@ -489,7 +508,12 @@ def apply_overrides(cfg: Any, overrides: Sequence[str] = ()) -> Any:
         parts = key.split(".")
         if any(not p for p in parts):
             raise ConfigError(f"malformed config key '{key}' in override {item!r}")
-        cfg = _set(cfg, cfg, parts, raw, key, "")
+        cfg = _set(cfg, cfg, parts, raw, key, "", deferred)
+    if deferred:
+        try:
+            cfg = _revalidate(cfg)
+        except (ValueError, TypeError) as e:
+            raise ConfigError(f"invalid value for config key '{deferred[-1]}': {e}") from e
     return cfg
 
 

@@ -29,7 +29,7 @@ from amc_jax.training.loop import run_stage
 from amc_jax.training.stages import route_mask
 from amc_jax.training.train_config import TrainConfig
 
-__all__ = ["FORCEVLA_FORCE_DIM", "build_model", "build_policy", "main", "train"]
+__all__ = ["FORCEVLA_FORCE_DIM", "build_model", "build_policy", "initialize_distributed", "main", "train"]
 
 FORCEVLA_FORCE_DIM = 12  # ForceVLA's force token: the current wrench of both arms, [right, left] x 6
 
@@ -178,6 +178,17 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
     )
 
 
+def initialize_distributed(cfg: TrainConfig) -> None:
+    """`jax.distributed.initialize` before any JAX computation: explicit coordinates for a hand launch, otherwise
+    whatever the cluster environment provides (JAX auto-detects SLURM, Open MPI and Cloud TPU)."""
+    kw = {}
+    if cfg.coordinator_address is not None:
+        kw = {"coordinator_address": cfg.coordinator_address, "num_processes": cfg.num_processes,
+              "process_id": cfg.process_id}  # fmt: skip
+    jax.distributed.initialize(**kw)
+    log.info("process %d of %d, %d local devices", jax.process_index(), jax.process_count(), jax.local_device_count())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m amc_jax.train", description=__doc__.splitlines()[0])
     config_lib.add_config_flags(parser)
@@ -188,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     if not isinstance(cfg, TrainConfig):
         parser.error(f"{args.config} does not build a TrainConfig (got {type(cfg).__name__})")
     if cfg.distributed:
-        jax.distributed.initialize()  # before any JAX computation; coordinates come from the environment
+        initialize_distributed(cfg)
     log.info("stage %s, route %s, model %s, %d devices (%s)", cfg.stage, cfg.route, cfg.model_variant,
              jax.device_count(), jax.devices()[0])  # fmt: skip
     res = train(cfg, args.workdir)

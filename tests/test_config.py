@@ -316,3 +316,30 @@ def test_flatten_config_keys_are_settable(cfg):
             continue
         text = json.dumps(value) if isinstance(value, list | dict) else ("none" if value is None else str(value))
         assert C.flatten_config(C.apply_overrides(cfg, [f"{key}={text}"]))[key] == value, key
+
+
+@dataclasses.dataclass(frozen=True)
+class _Pair:
+    lo: int = 0
+    hi: int = 1
+
+    def __post_init__(self):
+        if not self.lo < self.hi:
+            raise ValueError(f"need lo < hi, got {self.lo}, {self.hi}")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Outer:
+    pair: _Pair = _Pair()
+    name: str = "x"
+
+
+def test_cross_field_rules_hold_in_any_override_order():
+    """lo=5 alone breaks lo < hi; with hi=9 after it the final config is valid, in either order."""
+    for order in (["pair.lo=5", "pair.hi=9"], ["pair.hi=9", "pair.lo=5"]):
+        cfg = C.apply_overrides(_Outer(), order)
+        assert cfg.pair == _Pair(5, 9) and type(cfg.pair) is _Pair
+    with pytest.raises(ConfigError, match=r"invalid value for config key 'pair.hi': need lo < hi, got 5, 3"):
+        C.apply_overrides(_Outer(), ["pair.lo=5", "pair.hi=3"])
+    with pytest.raises(ConfigError, match=r"config key 'pair.lo'"):
+        C.apply_overrides(_Outer(), ["pair.lo=5", "name=y"])  # never repaired: the final check names the key

@@ -57,7 +57,12 @@ class TrainConfig:
     async_save: bool = True
     xla_opt_level: int | None = None  # 0: fastest compile (CPU smoke runs); None: XLA's default
     min_fsdp_bytes: int = 4 * 2**20  # arrays at least this large are sharded over 'fsdp'
-    distributed: bool = False  # call jax.distributed.initialize() first (multi-host; env / SLURM provide the rest)
+    distributed: bool = False  # call jax.distributed.initialize() first (multi-host)
+    # Hand launches set all three (one process per host: `--set process_id=$RANK`); left None, JAX reads them from
+    # the cluster environment (SLURM, Open MPI, Cloud TPU, or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / ...).
+    coordinator_address: str | None = None  # host:port of process 0
+    num_processes: int | None = None
+    process_id: int | None = None
     route: str = "amc"  # "amc" | "none" (plain pi0.5) | "forcevla" (amc_jax.train.build_model)
     vision_free_images: str = "drop"  # vision-free encodes: "drop" image tokens | "mask" them (slots kept, LA4VLA)
     guidance: float | None = None  # RSS: evaluation samples with guided_sample_actions at this gamma (route none)
@@ -77,6 +82,18 @@ class TrainConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {v}")
             if v is not None and self.stage != "zm":
                 raise ValueError(f"{name} applies to the zm stage only (stage is {self.stage!r})")
+        hand = {k: getattr(self, k) for k in ("coordinator_address", "num_processes", "process_id")}
+        given = [k for k, v in hand.items() if v is not None]
+        if given and not self.distributed:
+            raise ValueError(f"{given} apply to multi-host runs only: also set distributed=true")
+        if given and len(given) != 3:
+            missing = sorted(set(hand) - set(given))
+            raise ValueError(
+                f"a hand-launched multi-host run needs coordinator_address, num_processes and process_id "
+                f"together; missing {missing} (or set none and let JAX read the cluster environment)"
+            )
+        if len(given) == 3 and not (self.num_processes >= 1 and 0 <= self.process_id < self.num_processes):
+            raise ValueError(f"process_id must be in [0, num_processes), got {self.process_id} of {self.num_processes}")
         if self.stage == "zt" and self.data.vision:
             raise ValueError("stage zt withholds vision: set data.vision=false")
         check_route(self.route, self.stage)
