@@ -10,10 +10,11 @@ of the state with step 0, returns the loss of the params it was given (no second
 The fixed batches come from the training episodes (no augmentation, their own shuffle). Held-out episodes do not
 measure optimization at this size: with 4 training episodes the quantile-normalized actions of an unseen episode
 reach |x| ~ 9 (train range [-1, 1]), and the loss on 2 unseen atomic episodes rose or barely moved (z_T 7.15 ->
-6.39, z_M 4.96 -> 5.29, B2 6.84 -> 7.50; on the OOD episode z_M 1.32 -> 1.41, B2 1.22 -> 1.27) while the fixed
-training batches fell as below. What this test guards is that the optimizer moves the stage's trainable parameters
-in the direction that lowers its own objective: it fails if the update were zero, the mask froze the wrong groups,
-or the loss read the wrong tensors.
+6.39, z_M 4.96 -> 5.29, B2 6.84 -> 7.50; on an OOD episode z_M 1.32 -> 1.41, B2 1.22 -> 1.27; 60/60/40/60
+updates) while the fixed training batches fell as below. What this test guards is that each stage's update lowers
+its own objective through the stage's trainable groups: it fails if the update were zero, if the mask froze the
+groups the loss depends on, or if the loss read tensors the trained parameters do not reach (a batch key, a stopped
+gradient). The formulas themselves are checked against references in test_losses.py.
 
 z_M runs its base objective only: its final continuation / stabilization phases would each add a compile, and their
 terms are checked in test_step.py and test_losses.py.
@@ -45,9 +46,9 @@ STEPS = {"zt": 50, "zm": 40, "b1": 30, "b2": 50}
 BATCH = 8
 EVAL_BATCHES = 2  # fixed batches of BATCH examples (the training shape: the eval reuses the step's compile)
 EVAL_KEY = 1234
-# Held fixed-batch loss after / before, must be below these. Measured (this file's settings, 2-core CPU):
-#   zt 0.43 (3.32 -> 1.44), zm 0.66 (1.27 -> 0.84), b1 0.25 (0.23 -> 0.057), b2 0.56 (0.85 -> 0.48)  [60/60/40/60 steps]
-# An optimizer that did nothing gives 1.0; the bounds leave ~0.15 of headroom over the measurements.
+# Fixed-batch loss after / before must stay below these. Measured with this file's settings (2-core CPU, seed 0):
+#   zt 0.480 (3.295 -> 1.581), zm 0.747 (1.342 -> 1.002), b1 0.268 (0.216 -> 0.058), b2 0.617 (1.046 -> 0.646).
+# An optimizer that did nothing gives 1.0; the bounds leave about 0.1 of headroom over the measurements.
 MAX_RATIO = {"zt": 0.6, "zm": 0.85, "b1": 0.5, "b2": 0.75}
 
 
