@@ -151,6 +151,7 @@ def run_stage(
     data_sharding = shd.batch_sharding(mesh)
     done = 0
     step = start
+    window: list[dict] = []  # device metrics since the last log: the logged value is their mean (one batch is noise)
     try:
         with jax.set_mesh(mesh):
             while step < loop.num_steps:
@@ -169,8 +170,10 @@ def run_stage(
                 step += 1
                 done += 1
                 logger.advance()
+                window.append(metrics)
                 if step % loop.log_interval == 0 or step == loop.num_steps:
-                    host = jax.device_get(metrics)
+                    host = _window_mean(jax.device_get(window))
+                    window = []
                     if not np.isfinite(host["loss"]):
                         raise FloatingPointError(f"loss is {host['loss']} at step {step} ({workdir})")
                     logger.log(step, host)
@@ -184,6 +187,13 @@ def run_stage(
         plot = logger.close(plot=stop_after is None)
         ckpt.close()
     return StageResult(state, workdir, ckpt.directory, step, plot, resumed_from)
+
+
+def _window_mean(window: list[dict]) -> dict:
+    """Per key, the mean over the steps of a log interval that report it (a z_M sub-phase adds keys mid-run); a
+    non-finite value anywhere in the window makes the mean non-finite, so the loop still stops on it."""
+    keys = dict.fromkeys(k for m in window for k in m)
+    return {k: float(np.mean([np.asarray(m[k], np.float64) for m in window if k in m])) for k in keys}
 
 
 def _to_device(batch: dict, mesh, data_sharding) -> dict:

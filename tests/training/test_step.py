@@ -173,3 +173,14 @@ def test_real_model_stage_masks_match_optimizer_state(stage):
     n_scalars = sum(int(np.prod(x.shape)) for x in mu)
     assert n_scalars == stages.count_by_stage(shapes)[stage]["trainable"]
     assert len(mu) == sum(jax.tree.leaves(mask))
+
+
+def test_logged_metrics_are_the_interval_mean():
+    """The loop logs the mean of each key over the steps that report it, and a NaN anywhere stays visible."""
+    import math
+
+    from amc_jax.training.loop import _window_mean
+
+    w = [{"loss": 1.0, "lr": 0.1}, {"loss": 3.0, "lr": 0.3, "cf": 2.0}]
+    assert _window_mean(w) == {"loss": 2.0, "lr": 0.2, "cf": 2.0}
+    assert math.isnan(_window_mean([{"loss": 1.0}, {"loss": float("nan")}])["loss"])
