@@ -259,7 +259,8 @@ def run_steering(
         noise = state_noise(cfg.seed, f, noise_shape)
         obs = get_obs(f)
         chunks16 = np.asarray(sampler(obs, prompts, noise))
-        disp = endpoint_displacements(robot, states[f], chunks16)  # (P, 2, 6)
+        path_all = endpoint_displacements(robot, states[f], chunks16, path=True)  # (P, H, 2, 6)
+        disp = path_all[:, -1]  # (P, 2, 6)
         at = {k: i for i, k in enumerate(keys)}
         for it in by_frame[f]:
             i = at[(it.arm, it.atoms)]
@@ -286,8 +287,7 @@ def run_steering(
             pair = (f, it.arm, frozenset((it.atoms, _reverse(it.atoms))))
             if it.reversal_supported and len(paths) < cfg.figure_examples and pair not in plotted:
                 j = at[(it.arm, _reverse(it.atoms))]
-                sub = chunks16[[i, 0, j]]
-                path = endpoint_displacements(robot, states[f], sub, path=True)[:, :, it.arm]
+                path = path_all[[i, 0, j], :, it.arm]
                 paths.append({"frame": f, "arm": it.arm, "labels": [prompts[i], "Empty", prompts[j]], "path": path,
                               "modes": (it.atoms, _reverse(it.atoms))})  # fmt: skip
     counts = {"clusters": int(cfg.num_clusters), "pairs": len(supported),

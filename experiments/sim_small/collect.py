@@ -67,6 +67,25 @@ def _copy(src: Path, dst: Path, names: tuple[str, ...]) -> list[str]:
     return copied
 
 
+def _write_table(out: Path, header: str, caption: str, columns: list[str], rows: list[str], slim: dict | None,
+                 left: int = 1) -> bool:  # fmt: skip
+    """table.md (header, caption, a markdown table of `columns`, the first `left` left-aligned, and `rows`) and
+    table.json (`slim`, when given); False if there are no rows."""
+    if not rows:
+        return False
+    align = "|" + "|".join("---" if i < left else "---:" for i in range(len(columns))) + "|"
+    md = [header, "", caption, "", "| " + " | ".join(columns) + " |", align]
+    (out / "table.md").write_text("\n".join(md + rows) + "\n")
+    if slim is not None:
+        (out / "table.json").write_text(json.dumps(slim, indent=1))
+    return True
+
+
+def _file_run(res: Path, out: Path, folder: str, names: tuple[str, ...]) -> None:
+    (out / folder).mkdir(parents=True, exist_ok=True)
+    _copy(res / folder, out / folder, names)
+
+
 def steering(res: Path, out: Path, header: str) -> bool:
     rows, slim = [], {}
     for method, folder in STEERING_RUNS.items():
@@ -80,17 +99,10 @@ def steering(res: Path, out: Path, header: str) -> bool:
                 f"| {method} | {r['type']} | {r['n']} | {_fmt(r['absolute'])} ({p[0]}) "
                 f"| {_fmt(r['vs_empty'])} ({p[1]}) | {_fmt(r['pair_sep'])} ({p[2]}) | {r['n_pair']} |"
             )
-        sub = out / folder
-        sub.mkdir(parents=True, exist_ok=True)
-        _copy(res / folder, sub, ("steering.md", "steering_paths.png", "eval_config.json"))
-    if not rows:
-        return False
-    md = [header, "", "Matched horizon-50 atomic steering at 10 mm / 2 deg (%): ours (paper).", "",
-          "| Method | Atom type | n | Absolute | Vs. Empty | Pair sep. | n (pair) |",
-          "|---|---|---:|---:|---:|---:|---:|"]  # fmt: skip
-    (out / "table.md").write_text("\n".join(md + rows) + "\n")
-    (out / "table.json").write_text(json.dumps(slim, indent=1))
-    return True
+        _file_run(res, out, folder, ("steering.md", "steering_paths.png", "eval_config.json"))
+    cols = ["Method", "Atom type", "n", "Absolute", "Vs. Empty", "Pair sep.", "n (pair)"]
+    caption = "Matched horizon-50 atomic steering at 10 mm / 2 deg (%): ours (paper)."
+    return _write_table(out, header, caption, cols, rows, slim, left=2)
 
 
 def closed_loop(res: Path, out: Path, header: str) -> bool:
@@ -105,17 +117,10 @@ def closed_loop(res: Path, out: Path, header: str) -> bool:
         cells = [f"{_fmt(d['table'].get(t))} ({_fmt(paper[t])})" if t in d["table"] else f"- ({_fmt(paper[t])})"
                  for t in TASKS]  # fmt: skip
         rows.append(f"| {method} | {trials} | " + " | ".join(cells) + " |")
-        sub = out / folder
-        sub.mkdir(parents=True, exist_ok=True)
-        _copy(res / folder, sub, ("closed_loop.md", "closed_loop.png", "eval_config.json"))
-    if not rows:
-        return False
-    md = [header, "", "Mean normalized task progress (%): ours (paper). Trials per task in the second column.", "",
-          "| Method | trials | Fruit / multi-sort | Fruit OOD | Plug | Vase |",
-          "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
-    (out / "table.md").write_text("\n".join(md + rows) + "\n")
-    (out / "table.json").write_text(json.dumps(slim, indent=1))
-    return True
+        _file_run(res, out, folder, ("closed_loop.md", "closed_loop.png", "eval_config.json"))
+    cols = ["Method", "trials", "Fruit / multi-sort", "Fruit OOD", "Plug", "Vase"]
+    caption = "Mean normalized task progress (%): ours (paper). Trials per task in the second column."
+    return _write_table(out, header, caption, cols, rows, slim)
 
 
 def force(res: Path, out: Path, header: str) -> bool:
@@ -124,9 +129,8 @@ def force(res: Path, out: Path, header: str) -> bool:
         return False
     rows = [f"| {r['condition']} | {r['joint_rad']:.4f} ({PAPER_FORCE[r['condition']][0]}) | "
             f"{r['tcp_mm']:.2f} ({PAPER_FORCE[r['condition']][1]}) |" for r in d["table"]]  # fmt: skip
-    md = [header, "", f"Force-route ablation, suffix-length weighted RMSE, {d['n']} examples: ours (paper).", "",
-          "| Force condition | Joint (rad) | TCP (mm) |", "|---|---:|---:|"]  # fmt: skip
-    (out / "table.md").write_text("\n".join(md + rows) + "\n")
+    caption = f"Force-route ablation, suffix-length weighted RMSE, {d['n']} examples: ours (paper)."
+    _write_table(out, header, caption, ["Force condition", "Joint (rad)", "TCP (mm)"], rows, None)
     _copy(res / "force", out, ("force_ablation.md", "force_ablation.json", "force_ablation.png", "eval_config.json"))
     return True
 

@@ -23,8 +23,7 @@ from amc_jax.nn import Pi05
 from amc_jax.nn import get_variant
 from amc_jax.nn import param_shapes
 from amc_jax.nn.pi05 import Observation
-from amc_jax.weights import flatten
-from amc_jax.weights import unflatten
+from tests.nn.conftest import random_params
 
 B, H, S_TXT = 2, 6, 8
 CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs"
@@ -32,17 +31,6 @@ CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs"
 
 def tiny_config(**kw):
     return get_variant("tiny", action_horizon=H, max_token_len=S_TXT, **kw)
-
-
-def random_params(shapes, seed=0):
-    rs = np.random.RandomState(seed)
-    flat = flatten(shapes)
-    out = {}
-    for k in sorted(flat):
-        shp = flat[k].shape
-        std = 0.1 if len(shp) < 2 else min(0.2, 1 / np.sqrt(shp[-2]))
-        out[k] = jnp.asarray(rs.normal(0, std, shp), flat[k].dtype)
-    return unflatten(out)
 
 
 def make_obs(cfg, seed=0, batch=B):

@@ -20,24 +20,13 @@ from amc_jax.nn import param_shapes
 from amc_jax.nn.masks import make_attn_mask
 from amc_jax.weights import flatten
 from amc_jax.weights import unflatten
+from tests.nn.conftest import random_params
 
 B, H, S_TXT = 2, 10, 12
 
 
 def tiny_config(**kw):
     return get_variant("tiny", action_horizon=H, max_token_len=S_TXT, amc_xattn=True, **kw)
-
-
-def random_params(shapes, seed=0):
-    """Random values for every leaf from the shape tree (no init compile): std 1/sqrt(fan-in axis), <= 0.2."""
-    rs = np.random.RandomState(seed)
-    flat = flatten(shapes)
-    out = {}
-    for k in sorted(flat):
-        shp = flat[k].shape
-        std = 0.1 if len(shp) < 2 else min(0.2, 1 / np.sqrt(shp[-2]))
-        out[k] = jnp.asarray(rs.normal(0, std, shp), flat[k].dtype)
-    return unflatten(out)
 
 
 def randomize(params, seed=0, scale=0.05):
