@@ -54,7 +54,7 @@ def _labels(data_dir: Path) -> None:
 def _norm_stats(data_dir: Path) -> Path:
     from amc_jax.data import compute_norm_stats
     from amc_jax.data.norm import STATS_FILENAME
-    from amc_jax.sim.lerobot import LeRobotDataset
+    from amc_jax.lerobot import LeRobotDataset
 
     out = data_dir / STATS_FILENAME
     if out.exists():

@@ -38,7 +38,7 @@ def main(argv=None, *, dataset=None) -> str:
     from amc_jax.data import norm
 
     if dataset is None:
-        from amc_jax.sim.lerobot import LeRobotDataset
+        from amc_jax.lerobot import LeRobotDataset
 
         dataset = LeRobotDataset(args.dataset)
     t0 = time.time()

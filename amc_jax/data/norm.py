@@ -290,7 +290,7 @@ def compute_norm_stats(
 ) -> NormStats:
     """Stats of state / actions / wrench over the episodes of `splits` (training split only by default).
 
-    `dataset` follows the `amc_jax.sim.lerobot.LeRobotDataset` interface (num_episodes, episode_bounds,
+    `dataset` follows the `amc_jax.lerobot.LeRobotDataset` interface (num_episodes, episode_bounds,
     episode_meta, column). Action stats use exactly the chunks the data source yields (same action mode and
     horizon), excluding steps padded past the episode end.
     """

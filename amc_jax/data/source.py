@@ -55,8 +55,8 @@ PROMPT_SOURCES = ("subtask", "task", "label")
 
 
 def open_dataset(root, *, image_keys=None):
-    """Open a LeRobot v3.0 dataset with the project reader (`amc_jax.sim.lerobot.LeRobotDataset`)."""
-    from amc_jax.sim.lerobot import LeRobotDataset
+    """Open a LeRobot v3.0 dataset with the project reader (`amc_jax.lerobot.LeRobotDataset`)."""
+    from amc_jax.lerobot import LeRobotDataset
 
     return LeRobotDataset(root, image_keys=image_keys)
 

@@ -383,7 +383,7 @@ def source_arrays(dataset, labels: dict | None = None, split: str | None = "trai
     (default: read from `ROOT/amc_labels`).
     """
     from amc_jax.labels.sidecar import load_sidecar
-    from amc_jax.sim.lerobot import LeRobotDataset
+    from amc_jax.lerobot import LeRobotDataset
 
     ds = LeRobotDataset(dataset) if isinstance(dataset, (str, os.PathLike)) else dataset
     if labels is None:

@@ -97,7 +97,7 @@ def read_states(root: str | Path, state_key: str = "observation.state") -> State
     root = Path(root)
     info = _check_info(root, state_key)
     try:
-        from amc_jax.sim.lerobot import LeRobotDataset
+        from amc_jax.lerobot import LeRobotDataset
     except ImportError:  # pragma: no cover - the simulation room ships the reader
         LeRobotDataset = None
     if LeRobotDataset is not None:

@@ -257,7 +257,7 @@ def boundaries_from_dataset(
         raise ValueError(f"replay must be 'expert' or 'actions', got {replay!r}")
     from amc_jax.planner.scripted import make_reader
     from amc_jax.sim.env import SimEnv
-    from amc_jax.sim.lerobot import LeRobotDataset
+    from amc_jax.lerobot import LeRobotDataset
     from amc_jax.sim.tasks.base import Layout
 
     ds = LeRobotDataset(root, image_keys=[])

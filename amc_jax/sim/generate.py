@@ -109,7 +109,7 @@ def generate(
     """Record `jobs` with `workers` processes and write them to out_dir; returns the generation report."""
     from tqdm import tqdm
 
-    from amc_jax.sim.lerobot import DatasetWriter
+    from amc_jax.lerobot import DatasetWriter
     from amc_jax.sim.recorder import FEATURE_NAMES
     from amc_jax.sim.recorder import INFO_EXTRA
 

@@ -2,7 +2,7 @@
 
     python -m amc_jax.sim.preview DATASET_DIR [--episode E] [--frames 8] [--out sheet.png]
 
-Reads through `amc_jax.sim.lerobot.LeRobotDataset`, so it also shows what the training pipeline will decode.
+Reads through `amc_jax.lerobot.LeRobotDataset`, so it also shows what the training pipeline will decode.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 from PIL import Image
 from PIL import ImageDraw
 
-from amc_jax.sim.lerobot import LeRobotDataset
+from amc_jax.lerobot import LeRobotDataset
 
 
 def contact_sheet(ds: LeRobotDataset, episode: int, *, n_frames: int = 8, scale: int = 2) -> Image.Image:

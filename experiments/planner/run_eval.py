@@ -134,7 +134,7 @@ _SPLITS: dict = {}
 
 
 def _split(fam, b, a):
-    from amc_jax.sim.lerobot import LeRobotDataset
+    from amc_jax.lerobot import LeRobotDataset
 
     root = {"plug": a.plug, "vase": a.vase, "fruit": a.fruit}[fam]
     if root not in _SPLITS:

@@ -15,7 +15,7 @@ IMAGE_KEYS = ("observation.images.base", "observation.images.left_wrist", "obser
 
 
 class MemoryDataset:
-    """Read-only dataset with the `amc_jax.sim.lerobot.LeRobotDataset` interface, held in numpy arrays."""
+    """Read-only dataset with the `amc_jax.lerobot.LeRobotDataset` interface, held in numpy arrays."""
 
     def __init__(self, lengths, splits, families, *, seed=0, image_hw=(12, 16), image_keys=IMAGE_KEYS,
                  state_dim=16, ood_scale=None):  # fmt: skip

@@ -1,4 +1,4 @@
-"""End to end on a real LeRobot v3.0 folder written by amc_jax.sim.lerobot: stats CLI, pipeline, tokenizer."""
+"""End to end on a real LeRobot v3.0 folder written by amc_jax.lerobot: stats CLI, pipeline, tokenizer."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from amc_jax.data import make_dataset
 from amc_jax.data import norm
 from amc_jax.data import spec as spec_lib
 
-lerobot = pytest.importorskip("amc_jax.sim.lerobot")
+lerobot = pytest.importorskip("amc_jax.lerobot")
 
 CAMS = ("observation.images.base", "observation.images.left_wrist", "observation.images.right_wrist")
 

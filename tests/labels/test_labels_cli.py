@@ -43,8 +43,8 @@ def _episode_states(ep: int, n: int) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from amc_jax.sim.lerobot import EpisodeData
-    from amc_jax.sim.lerobot import write_dataset
+    from amc_jax.lerobot import EpisodeData
+    from amc_jax.lerobot import write_dataset
 
     root = tmp_path_factory.mktemp("ds") / "tiny"
     eps = [
@@ -208,8 +208,8 @@ THREE_DOF_XML = """
 
 
 def test_single_arm_robot_fills_its_slot_only(tmp_path):
-    from amc_jax.sim.lerobot import EpisodeData
-    from amc_jax.sim.lerobot import write_dataset
+    from amc_jax.lerobot import EpisodeData
+    from amc_jax.lerobot import write_dataset
 
     (tmp_path / "three.xml").write_text(THREE_DOF_XML)
     spec = {

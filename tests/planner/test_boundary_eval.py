@@ -178,7 +178,7 @@ def test_boundaries_from_dataset_and_cli(sim_dataset, tmp_path, tiny_lm):
 
 @pytest.mark.slow
 def test_replay_modes_and_divergence_errors(sim_dataset, monkeypatch):
-    from amc_jax.sim.lerobot import LeRobotDataset
+    from amc_jax.lerobot import LeRobotDataset
 
     by_expert = be.boundaries_from_dataset(sim_dataset, families=("plug",))
     by_actions = be.boundaries_from_dataset(sim_dataset, families=("plug",), replay="actions")

@@ -11,11 +11,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from amc_jax.sim.lerobot import DatasetFormatError
-from amc_jax.sim.lerobot import DatasetWriter
-from amc_jax.sim.lerobot import EpisodeData
-from amc_jax.sim.lerobot import LeRobotDataset
-from amc_jax.sim.lerobot import write_dataset
+from amc_jax.lerobot import DatasetFormatError
+from amc_jax.lerobot import DatasetWriter
+from amc_jax.lerobot import EpisodeData
+from amc_jax.lerobot import LeRobotDataset
+from amc_jax.lerobot import write_dataset
 
 H, W = 24, 32
 
