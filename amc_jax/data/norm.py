@@ -35,6 +35,7 @@ import numpy as np
 from jaxtyping import Float
 
 from amc_jax.data import chunks
+from amc_jax.lerobot import select_episodes
 
 __all__ = [
     "EPS",
@@ -362,30 +363,3 @@ def _valid_steps(length: int, horizon: int) -> int:
     """Unpadded chunk steps of an episode of `length` frames: sum over f of min(H, length - f)."""
     f = np.arange(length)
     return int(np.minimum(horizon, length - f).sum())
-
-
-def select_episodes(dataset, *, splits: Sequence[str] | None = ("train",), families: Sequence[str] | None = None):
-    """Episode indices whose meta `split` is in `splits` (None: any) and `family` in `families` (None: any)."""
-    out = []
-    for ep in range(int(dataset.num_episodes)):
-        meta = dataset.episode_meta(ep)
-        if splits is not None:
-            if "split" not in meta:
-                raise KeyError(f"episode {ep} meta has no 'split' (keys: {sorted(meta)}); cannot filter by split")
-            if meta["split"] not in splits:
-                continue
-        if families is not None and _family(meta, ep) not in families:
-            continue
-        out.append(ep)
-    return out
-
-
-def _family(meta: dict, ep: int) -> str:
-    if "family" in meta:
-        return meta["family"]
-    layout = meta.get("layout")
-    if isinstance(layout, str):
-        layout = json.loads(layout)
-    if isinstance(layout, dict) and "family" in layout:
-        return layout["family"]
-    raise KeyError(f"episode {ep} meta has no 'family' (keys: {sorted(meta)}); cannot filter by family")

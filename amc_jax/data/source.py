@@ -38,7 +38,8 @@ from amc_jax.atoms import HOLD
 from amc_jax.atoms import atom_prompt
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
-from amc_jax.data import norm as norm_lib
+from amc_jax.lerobot import LeRobotDataset
+from amc_jax.lerobot import select_episodes
 
 __all__ = ["DEFAULT_CAMERA_MAP", "PROMPT_SOURCES", "CAMERA_SLOTS", "LeRobotSource", "open_dataset"]
 
@@ -56,8 +57,6 @@ PROMPT_SOURCES = ("subtask", "task", "label")
 
 def open_dataset(root, *, image_keys=None):
     """Open a LeRobot v3.0 dataset with the project reader (`amc_jax.lerobot.LeRobotDataset`)."""
-    from amc_jax.lerobot import LeRobotDataset
-
     return LeRobotDataset(root, image_keys=image_keys)
 
 
@@ -163,7 +162,7 @@ class LeRobotSource:
         if len(self.labels) != n:
             raise ValueError(f"label source has {len(self.labels)} frames, the dataset has {n}")
 
-        self.episodes = norm_lib.select_episodes(dataset, splits=splits, families=families)
+        self.episodes = select_episodes(dataset, splits=splits, families=families)
         if not self.episodes:
             raise ValueError(f"no episodes with split in {splits} and family in {families}")
         frames, eps, starts, stops = [], [], [], []

@@ -33,6 +33,8 @@ from amc_jax.atoms import ARMS
 from amc_jax.atoms import ATOM_NAMES
 from amc_jax.atoms import atom_prompt
 from amc_jax.eval import metrics as M
+from amc_jax.lerobot import LeRobotDataset
+from amc_jax.lerobot import select_episodes
 
 __all__ = [
     "Intervention",
@@ -383,7 +385,6 @@ def source_arrays(dataset, labels: dict | None = None, split: str | None = "trai
     (default: read from `ROOT/amc_labels`).
     """
     from amc_jax.labels.sidecar import load_sidecar
-    from amc_jax.lerobot import LeRobotDataset
 
     ds = LeRobotDataset(dataset) if isinstance(dataset, (str, os.PathLike)) else dataset
     if labels is None:
@@ -396,8 +397,7 @@ def source_arrays(dataset, labels: dict | None = None, split: str | None = "trai
         raise ValueError(f"label sidecar has {len(kind)} frames, the dataset {len(states)}")
     frames = np.arange(len(states))
     if split is not None:
-        n_eps = int(getattr(ds, "num_episodes", None) or ds.info["total_episodes"])
-        eps = [e for e in range(n_eps) if ds.episode_meta(e).get("split", "train") == split]
+        eps = select_episodes(ds, splits=(split,))
         frames = np.concatenate([np.arange(*ds.episode_bounds(e)) for e in eps]) if eps else np.zeros(0, int)
     if not len(frames):
         raise ValueError(f"no frames in split {split!r}")

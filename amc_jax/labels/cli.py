@@ -31,6 +31,7 @@ from amc_jax.labels.gate import LabelConfig
 from amc_jax.labels.labeler import shared_labeler
 from amc_jax.labels.sidecar import empty_fields
 from amc_jax.labels.sidecar import write_sidecar
+from amc_jax.lerobot import LeRobotDataset
 
 __all__ = ["DatasetError", "label_dataset", "main", "read_states", "summary_table"]
 
@@ -65,57 +66,23 @@ def _check_info(root: Path, state_key: str) -> dict:
     return info
 
 
-def _read_parquet_direct(root: Path, state_key: str, info: dict):
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    files = sorted((root / "data").glob("**/*.parquet"))
-    if not files:
-        raise DatasetError(f"{root}: no data/**/*.parquet files")
-    tables = []
-    for f in files:
-        t = pq.read_table(f)
-        for k in (state_key, "episode_index", "frame_index"):
-            if k not in t.column_names:
-                raise DatasetError(f"{f}: column {k!r} is missing; columns: {t.column_names}")
-        tables.append(t)
-    table = pa.concat_tables(tables, promote_options="default")
-    ep = np.asarray(table.column("episode_index").to_numpy(zero_copy_only=False)).reshape(-1)
-    fr = np.asarray(table.column("frame_index").to_numpy(zero_copy_only=False)).reshape(-1)
-    order = np.lexsort((fr, ep))
-    states = np.asarray(table.column(state_key).to_pylist(), dtype=np.float32)[order]
-    ep, fr = ep[order], fr[order]
-    if "index" in table.column_names:
-        index = np.asarray(table.column("index").to_numpy(zero_copy_only=False)).reshape(-1)[order]
-    else:
-        index = np.arange(len(ep))
-    return states, ep, fr, index
-
-
 def read_states(root: str | Path, state_key: str = "observation.state") -> StateData:
-    """States and episode structure of a LeRobot v3.0 dataset (the official reader when available)."""
+    """States and episode structure of a LeRobot v3.0 dataset, read with `amc_jax.lerobot.LeRobotDataset`."""
     root = Path(root)
     info = _check_info(root, state_key)
     try:
-        from amc_jax.lerobot import LeRobotDataset
-    except ImportError:  # pragma: no cover - the simulation room ships the reader
-        LeRobotDataset = None
-    if LeRobotDataset is not None:
-        try:
-            ds = LeRobotDataset(root)
-        except (ValueError, KeyError, OSError) as e:
-            raise DatasetError(f"{root}: cannot read the dataset: {e}") from e
-        states = np.asarray(ds.column(state_key), dtype=np.float32)
-        n = len(states)
-        ep = np.zeros(n, np.int64)
-        fr = np.zeros(n, np.int64)
-        for e in range(ds.num_episodes):
-            a, b = ds.episode_bounds(e)
-            ep[a:b] = e
-            fr[a:b] = np.arange(b - a)
-        index = np.arange(n)
-    else:  # pragma: no cover
-        states, ep, fr, index = _read_parquet_direct(root, state_key, info)
+        ds = LeRobotDataset(root, image_keys=[])
+    except (ValueError, KeyError, OSError) as e:
+        raise DatasetError(f"{root}: cannot read the dataset: {e}") from e
+    states = np.asarray(ds.column(state_key), dtype=np.float32)
+    n = len(states)
+    ep = np.zeros(n, np.int64)
+    fr = np.zeros(n, np.int64)
+    for e in range(ds.num_episodes):
+        a, b = ds.episode_bounds(e)
+        ep[a:b] = e
+        fr[a:b] = np.arange(b - a)
+    index = np.arange(n)
     if states.ndim != 2:
         raise DatasetError(f"{root}: {state_key!r} must be a vector per frame, got shape {states.shape[1:]}")
     n = len(states)

@@ -1,41 +1,18 @@
-"""LeRobot dataset v3.0 writer and reader with pyarrow and PyAV only (no lerobot, no torch, no pandas).
+"""LeRobot v3.0 writer with pyarrow and PyAV only (no lerobot, no torch, no pandas): the layout of `format.py`.
 
-Layout written (and expected on read), as LeRobot v3.0 defines it:
-
-    meta/info.json                     codebase_version "v3.0", fps, features {key: {dtype, shape, names}},
-                                       data_path / video_path templates, totals, splits {"train": "0:40", ...}
-    meta/stats.json                    per feature: min, max, mean, std, count, q01, q10, q50, q90, q99 (train split)
-    meta/tasks.parquet                 task text (pandas index "task") -> task_index
-    meta/subtasks.parquet              subtask text (index "subtask") -> subtask_index   (AMC extension, optional)
-    meta/episodes/chunk-000/file-000.parquet   per episode: episode_index, tasks, length, data/chunk_index,
-                                       data/file_index, dataset_from_index, dataset_to_index (global frame index,
-                                       stop exclusive), videos/{key}/{chunk_index,file_index,from_timestamp,
-                                       to_timestamp}, meta/episodes/{chunk_index,file_index}, split (AMC)
-    data/chunk-000/file-000.parquet    one row per frame: features + timestamp, frame_index, episode_index, index,
-                                       task_index (+ subtask_index); dtype "image" features are struct<bytes, path>
-                                       PNG cells; dtype "video" features live in
-    videos/{key}/chunk-000/file-000.mp4   episodes concatenated; a frame is found by timestamp
-                                       (episode from_timestamp + frame timestamp), as LeRobot does.
-
-AMC features (WORKSPACE "Dataset"): observation.state (16), action (32), observation.images.{base,left_wrist,
-right_wrist}, observation.wrench (4, 2, 6) = four 120 Hz samples per 30 Hz frame, arm axis [right, left],
-task_index, subtask_index. A dataset from a user may lack some of them: `LeRobotDataset.missing_amc_features()`
-says which, and `image_keys={"base": "observation.images.top", ...}` renames cameras.
+Episodes arrive one at a time (`DatasetWriter.add_episode`), grouped by split; data parquet and camera mp4 files
+roll over at their size limits; `finalize()` writes meta/episodes, tasks, subtasks, info.json and stats.json (the
+statistics of the `stats_split` episodes only).
 
 Axis legend: N frames, T frames of one episode, H, W image height and width.
 """
 
 from __future__ import annotations
 
-import bisect
 import collections
-import dataclasses
 import io
 import json
-import os
-import re
 import shutil
-import threading
 from collections.abc import Iterable
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,100 +21,26 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from PIL import Image
 
-os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration to stderr otherwise
-
-CODEBASE_VERSION = "v3.0"
-DEFAULT_CHUNK_SIZE = 1000
-DEFAULT_DATA_FILE_SIZE_IN_MB = 100
-DEFAULT_VIDEO_FILE_SIZE_IN_MB = 200
-DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-INFO_PATH = "meta/info.json"
-STATS_PATH = "meta/stats.json"
-TASKS_PATH = "meta/tasks.parquet"
-SUBTASKS_PATH = "meta/subtasks.parquet"
-
-INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-VISUAL_DTYPES = ("image", "video")
-QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-
-# What the AMC training pipeline reads (WORKSPACE "Dataset").
-AMC_FEATURES = {
-    "observation.state": (16,),
-    "action": (32,),
-    "observation.images.base": None,
-    "observation.images.left_wrist": None,
-    "observation.images.right_wrist": None,
-    "observation.wrench": (4, 2, 6),
-    "subtask_index": (1,),
-}
-AMC_CAMERAS = {
-    "base": "observation.images.base",
-    "left_wrist": "observation.images.left_wrist",
-    "right_wrist": "observation.images.right_wrist",
-}
-VIDEO_CODECS = {"libsvtav1": "av1", "av1": "av1", "libx264": "h264", "h264": "h264"}
-
-
-class DatasetFormatError(ValueError):
-    """The folder is not a readable LeRobot v3.0 dataset; the message says what is wrong and where."""
-
-
-# ============================================================================ writing
-
-
-@dataclasses.dataclass
-class EpisodeData:
-    """One recorded episode: per-frame arrays (T, ...) keyed by feature name, its task, per-frame subtasks."""
-
-    frames: dict[str, np.ndarray]
-    task: str
-    subtasks: Sequence[str] | None = None
-    split: str = "train"
-    meta: dict[str, Any] = dataclasses.field(default_factory=dict)  # extra JSON-able episode columns
-
-    @property
-    def length(self) -> int:
-        lengths = {k: len(v) for k, v in self.frames.items()}
-        if not lengths:
-            raise ValueError("episode has no frames")
-        if len(set(lengths.values())) != 1:
-            raise ValueError(f"episode features have different lengths: {lengths}")
-        return next(iter(lengths.values()))
-
-
-def _is_visual(arr: np.ndarray) -> bool:
-    return arr.dtype == np.uint8 and arr.ndim == 4 and arr.shape[-1] == 3
-
-
-def infer_features(ep: EpisodeData, image_mode: str, names: dict[str, Any] | None = None) -> dict[str, dict]:
-    """LeRobot feature specs for the arrays of one episode (numeric: float32/int64/bool; uint8 (T,H,W,3): visual)."""
-    names = names or {}
-    feats = {}
-    for key, arr in ep.frames.items():
-        arr = np.asarray(arr)
-        if key in INDEX_FEATURES or key == "subtask_index":
-            raise ValueError(f"feature name {key!r} is reserved (the writer fills it)")
-        if _is_visual(arr):
-            feats[key] = {
-                "dtype": "image" if image_mode == "png" else "video",
-                "shape": [int(arr.shape[1]), int(arr.shape[2]), 3],
-                "names": ["height", "width", "channels"],
-            }
-            continue
-        if arr.dtype.kind == "f":
-            dtype = "float32"
-        elif arr.dtype.kind in "iu":
-            dtype = "int64"
-        elif arr.dtype.kind == "b":
-            dtype = "bool"
-        else:
-            raise ValueError(f"feature {key!r}: unsupported dtype {arr.dtype} (numeric, bool or uint8 images)")
-        shape = [int(s) for s in arr.shape[1:]] or [1]
-        feats[key] = {"dtype": dtype, "shape": shape, "names": names.get(key)}
-    return feats
+from amc_jax.lerobot.format import CODEBASE_VERSION
+from amc_jax.lerobot.format import DATA_PATH
+from amc_jax.lerobot.format import DEFAULT_CHUNK_SIZE
+from amc_jax.lerobot.format import DEFAULT_DATA_FILE_SIZE_IN_MB
+from amc_jax.lerobot.format import DEFAULT_VIDEO_FILE_SIZE_IN_MB
+from amc_jax.lerobot.format import EPISODES_PATH
+from amc_jax.lerobot.format import INDEX_FEATURES
+from amc_jax.lerobot.format import INFO_PATH
+from amc_jax.lerobot.format import QUANTILES
+from amc_jax.lerobot.format import STATS_PATH
+from amc_jax.lerobot.format import SUBTASKS_PATH
+from amc_jax.lerobot.format import TASKS_PATH
+from amc_jax.lerobot.format import VIDEO_PATH
+from amc_jax.lerobot.format import VISUAL_DTYPES
+from amc_jax.lerobot.format import EpisodeData
+from amc_jax.lerobot.format import infer_features
+from amc_jax.lerobot.video import VIDEO_CODECS
+from amc_jax.lerobot.video import VideoEncoder
 
 
 def _arrow_numeric(arr: np.ndarray, shape: Sequence[int], dtype: str) -> pa.Array:
@@ -153,8 +56,6 @@ def _arrow_numeric(arr: np.ndarray, shape: Sequence[int], dtype: str) -> pa.Arra
 
 
 def _png_bytes(img: np.ndarray) -> bytes:
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(img, dtype=np.uint8)).save(buf, format="PNG", compress_level=1)
     return buf.getvalue()
@@ -184,45 +85,6 @@ def _write_index_table(path: Path, texts: list[str], index_name: str, value_name
     table = table.replace_schema_metadata({b"pandas": _pandas_index_metadata(index_name, value_name)})
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(table, path)
-
-
-class _VideoFile:
-    """One open mp4 of one camera; episodes are appended and addressed by timestamp."""
-
-    def __init__(self, path: Path, fps: int, height: int, width: int, codec: str, crf: int, gop: int):
-        import av
-
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.path = path
-        self.container = av.open(str(path), mode="w")
-        self.stream = self.container.add_stream(codec, rate=fps)
-        self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, "yuv420p"
-        opts = {"g": str(gop), "crf": str(crf)}
-        if codec in ("libsvtav1", "av1"):
-            opts["preset"] = "12"
-        self.stream.options = opts
-        self.frames = 0
-        self.fps = fps
-
-    def add(self, images: np.ndarray) -> tuple[float, float]:
-        import av
-
-        start = self.frames
-        for img in images:
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img, dtype=np.uint8), format="rgb24")
-            frame.pts = self.frames
-            for packet in self.stream.encode(frame):
-                self.container.mux(packet)
-            self.frames += 1
-        return start / self.fps, self.frames / self.fps
-
-    def size_mb(self) -> float:
-        return self.path.stat().st_size / 2**20 if self.path.exists() else 0.0
-
-    def close(self) -> None:
-        for packet in self.stream.encode():
-            self.container.mux(packet)
-        self.container.close()
 
 
 def _file_location(counter: int, chunks_size: int) -> tuple[int, int]:
@@ -285,7 +147,7 @@ class DatasetWriter:
         self._data_writer: pq.ParquetWriter | None = None
         self._data_path: Path | None = None
         self._video_counter: dict[str, int] = {}
-        self._videos: dict[str, _VideoFile] = {}
+        self._videos: dict[str, VideoEncoder] = {}
         self._stats_rows: dict[str, list[np.ndarray]] = collections.defaultdict(list)
         self._stats_images: dict[str, list[np.ndarray]] = collections.defaultdict(list)
         self._use_subtasks: bool | None = None
@@ -407,7 +269,7 @@ class DatasetWriter:
             h, w = images.shape[1:3]
             if h % 2 or w % 2:
                 raise ValueError(f"{key}: video frames need even height and width (yuv420p), got {h}x{w}; use png")
-            vf = self._videos[key] = _VideoFile(path, self.fps, h, w, self.video_codec, self.crf, self.gop)
+            vf = self._videos[key] = VideoEncoder(path, self.fps, h, w, self.video_codec, self.crf, self.gop)
         t0, t1 = vf.add(images)
         return {
             f"videos/{key}/chunk_index": chunk,
@@ -539,399 +401,3 @@ def write_dataset(
         for ep in episodes:
             w.add_episode(ep)
     return Path(root)
-
-
-# ============================================================================ reading
-
-
-def _flatten_to_numpy(col: pa.ChunkedArray | pa.Array, n: int, shape: Sequence[int], key: str) -> np.ndarray:
-    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
-    if isinstance(arr, pa.ExtensionArray):  # e.g. Hugging Face Array2D/3D
-        arr = arr.storage
-    while pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) or pa.types.is_large_list(arr.type):
-        arr = arr.flatten()
-        if isinstance(arr, pa.ExtensionArray):
-            arr = arr.storage
-    values = arr.to_numpy(zero_copy_only=False)
-    size = int(np.prod(shape))
-    if values.size != n * size:
-        raise DatasetFormatError(f"column {key!r}: {values.size} values for {n} frames of shape {tuple(shape)}")
-    return values.reshape(n, *shape)
-
-
-def _index_table_texts(path: Path, value_name: str, index_name: str) -> list[str]:
-    table = pq.read_table(path)
-    names = table.column_names
-    text_col = None
-    if index_name in names:
-        text_col = index_name
-    else:
-        meta = table.schema.metadata or {}
-        if b"pandas" in meta:
-            idx = json.loads(meta[b"pandas"]).get("index_columns", [])
-            text_col = next((c for c in idx if isinstance(c, str) and c in names), None)
-        if text_col is None and "__index_level_0__" in names:
-            text_col = "__index_level_0__"
-    if text_col is None or value_name not in names:
-        raise DatasetFormatError(f"{path}: expected columns {index_name!r} (or a pandas index) and {value_name!r}")
-    pairs = {int(i): str(t) for i, t in zip(table.column(value_name).to_pylist(), table.column(text_col).to_pylist())}
-    if sorted(pairs) != list(range(len(pairs))):
-        raise DatasetFormatError(f"{path}: {value_name} must be 0..{len(pairs) - 1}, got {sorted(pairs)[:10]}...")
-    return [pairs[i] for i in range(len(pairs))]
-
-
-def _parse_splits(splits: dict[str, str], num_episodes: int) -> dict[int, str]:
-    out = {}
-    for name, rng in (splits or {}).items():
-        m = re.fullmatch(r"\s*(\d+)\s*:\s*(\d+)\s*", str(rng))
-        if not m:
-            continue
-        for e in range(int(m.group(1)), min(int(m.group(2)), num_episodes)):
-            out[e] = name
-    return out
-
-
-class _VideoDecoder:
-    """Random access into one mp4 by timestamp, as LeRobot's PyAV backend does: seek to the keyframe at or before
-    the first query, decode forward, keep the frame nearest each query and check it lies within tolerance."""
-
-    def __init__(self, path: Path, tolerance_s: float):
-        import av
-
-        self.path = path
-        self.container = av.open(str(path))
-        self.stream = self.container.streams.video[0]
-        self.stream.thread_type = "AUTO"
-        self.tolerance_s = tolerance_s
-
-    def frames_at(self, timestamps: np.ndarray) -> np.ndarray:
-        ts = np.asarray(timestamps, dtype=np.float64)
-        first, last = float(ts.min()), float(ts.max())
-        tb = float(self.stream.time_base)
-        self.container.seek(max(0, int(first / tb) - 1), stream=self.stream, backward=True, any_frame=False)
-        got_t, got_img = [], []
-        for frame in self.container.decode(self.stream):
-            t = float(frame.pts * tb)
-            if t < first - self.tolerance_s:
-                continue
-            got_t.append(t)
-            got_img.append(frame.to_ndarray(format="rgb24"))
-            if t >= last - 1e-9:
-                break
-        if not got_t:
-            raise DatasetFormatError(f"{self.path}: no frame decoded near t = {first:.4f} s")
-        got_t = np.asarray(got_t)
-        nearest = np.abs(got_t[None, :] - ts[:, None]).argmin(axis=1)
-        err = np.abs(got_t[nearest] - ts)
-        if err.max() > self.tolerance_s:
-            i = int(err.argmax())
-            raise DatasetFormatError(
-                f"{self.path}: query t = {ts[i]:.4f} s, nearest decoded frame at {got_t[nearest[i]]:.4f} s"
-                f" (tolerance {self.tolerance_s:.4f} s): timestamps and video disagree"
-            )
-        return np.stack([got_img[j] for j in nearest])
-
-    def close(self) -> None:
-        self.container.close()
-
-
-class LeRobotDataset:
-    """Read-only LeRobot v3.0 dataset with random access by global frame index; numpy only, no torch.
-
-    image_keys: None (every image/video feature under its own key), a list of feature keys, or a dict
-    {alias: feature key} that renames cameras (e.g. {"base": "observation.images.top"}); `frame()` and `images()`
-    then accept and return the aliases.
-    """
-
-    def __init__(self, root: str | Path, *, image_keys: Sequence[str] | dict[str, str] | None = None, tolerance_s=None):
-        self.root = Path(root)
-        info_path = self.root / INFO_PATH
-        if not info_path.exists():
-            raise DatasetFormatError(f"{self.root}: not a LeRobot dataset ({INFO_PATH} is missing)")
-        self.info: dict = json.loads(info_path.read_text())
-        version = str(self.info.get("codebase_version", ""))
-        if not version.startswith("v3"):
-            raise DatasetFormatError(
-                f"{info_path}: codebase_version {version!r}; only LeRobot v3.x datasets are read (convert v2.x with "
-                "lerobot's convert_dataset_v21_to_v30)"
-            )
-        for k in ("fps", "features", "data_path", "total_episodes", "total_frames"):
-            if k not in self.info:
-                raise DatasetFormatError(f"{info_path}: required key {k!r} is missing")
-        self.fps = int(self.info["fps"])
-        self.features: dict[str, dict] = self.info["features"]
-        for key, spec in self.features.items():
-            if "dtype" not in spec or "shape" not in spec:
-                raise DatasetFormatError(f"{info_path}: feature {key!r} needs 'dtype' and 'shape'")
-        self.tolerance_s = float(tolerance_s) if tolerance_s is not None else 0.5 / self.fps
-
-        self._load_episodes()
-        self._load_data()
-        self._load_texts()
-        visual = [k for k, s in self.features.items() if s["dtype"] in VISUAL_DTYPES]
-        if image_keys is None:
-            self.image_keys = {k: k for k in visual}
-        else:
-            mapping = dict(image_keys) if isinstance(image_keys, dict) else {k: k for k in image_keys}
-            bad = [v for v in mapping.values() if v not in visual]
-            if bad:
-                raise KeyError(f"image keys {bad} are not image/video features of {self.root}; it has {visual}")
-            self.image_keys = mapping
-        self._decoders: dict[Path, _VideoDecoder] = {}
-        self._lock = threading.Lock()
-        self.stats = json.loads((self.root / STATS_PATH).read_text()) if (self.root / STATS_PATH).exists() else None
-
-    # ---------------------------------------------------------------- loading
-    def _load_episodes(self) -> None:
-        files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
-        if not files:
-            raise DatasetFormatError(f"{self.root}: no episode metadata (meta/episodes/chunk-*/file-*.parquet)")
-        tables = [pq.read_table(f) for f in files]
-        cols = sorted(set().union(*[t.column_names for t in tables]))
-        rows: list[dict] = []
-        for t in tables:
-            d = t.to_pydict()
-            for i in range(t.num_rows):
-                rows.append({c: (d[c][i] if c in d else None) for c in cols if not c.startswith("stats/")})
-        need = ("episode_index", "dataset_from_index", "dataset_to_index", "data/chunk_index", "data/file_index")
-        for k in need:
-            if k not in cols:
-                raise DatasetFormatError(f"{self.root}/meta/episodes: column {k!r} is missing")
-        rows.sort(key=lambda r: r["episode_index"])
-        self._episodes = rows
-        self.num_episodes = len(rows)
-        self._from = np.array([r["dataset_from_index"] for r in rows], dtype=np.int64)
-        self._to = np.array([r["dataset_to_index"] for r in rows], dtype=np.int64)
-        if self.num_episodes != int(self.info["total_episodes"]):
-            raise DatasetFormatError(
-                f"{self.root}: info.json says {self.info['total_episodes']} episodes, meta/episodes has {len(rows)}"
-            )
-        self._split_of = _parse_splits(self.info.get("splits", {}), self.num_episodes)
-
-    def _load_data(self) -> None:
-        locs = sorted({(int(r["data/chunk_index"]), int(r["data/file_index"])) for r in self._episodes})
-        self._data_files = []
-        for chunk, file in locs:
-            path = self.root / self.info["data_path"].format(chunk_index=chunk, file_index=file)
-            if not path.exists():
-                raise DatasetFormatError(f"{self.root}: data file {path.relative_to(self.root)} is missing")
-            self._data_files.append(path)
-        table = self._read_table()
-        self.num_frames = table.num_rows
-        if self.num_frames != int(self.info["total_frames"]):
-            raise DatasetFormatError(
-                f"{self.root}: info.json says {self.info['total_frames']} frames, the data files hold {self.num_frames}"
-            )
-        self._table = table
-        self._numeric: dict[str, np.ndarray] = {}
-        for key, spec in self.features.items():
-            if spec["dtype"] == "video":
-                continue
-            if key not in table.column_names:
-                raise DatasetFormatError(f"{self.root}: feature {key!r} is declared in info.json but not in the data")
-            if spec["dtype"] == "image":
-                continue
-            if spec["dtype"] == "string":
-                self._numeric[key] = np.asarray(table.column(key).to_pylist(), dtype=object)
-                continue
-            shape = [int(s) for s in spec["shape"]]
-            col = _flatten_to_numpy(table.column(key), self.num_frames, shape, key)
-            self._numeric[key] = col.reshape(self.num_frames) if shape == [1] else col  # LeRobot: (1,) is a scalar
-
-    def _read_table(self) -> pa.Table:
-        """All data files as one table ordered by global frame index (memory-mapped, image bytes stay on disk)."""
-        tables = [pq.read_table(path, memory_map=True) for path in self._data_files]
-        table = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
-        if "index" in table.column_names:
-            order = np.argsort(table.column("index").to_numpy(), kind="stable")
-            if not np.array_equal(order, np.arange(len(order))):
-                table = table.take(pa.array(order))
-        return table
-
-    def _load_texts(self) -> None:
-        path = self.root / TASKS_PATH
-        if not path.exists():
-            raise DatasetFormatError(f"{self.root}: {TASKS_PATH} is missing")
-        self.tasks = _index_table_texts(path, "task_index", "task")
-        sub = self.root / SUBTASKS_PATH
-        self.subtasks = _index_table_texts(sub, "subtask_index", "subtask") if sub.exists() else []
-
-    # ---------------------------------------------------------------- metadata
-    def __len__(self) -> int:
-        return self.num_frames
-
-    @property
-    def camera_keys(self) -> list[str]:
-        return list(self.image_keys)
-
-    def missing_amc_features(self) -> list[str]:
-        """AMC features (WORKSPACE "Dataset") that this dataset lacks or stores with another shape."""
-        out = []
-        for alias, key in AMC_CAMERAS.items():
-            if alias not in self.image_keys and key not in self.image_keys.values():
-                out.append(key)
-        for key, shape in AMC_FEATURES.items():
-            if key.startswith("observation.images."):
-                continue
-            spec = self.features.get(key)
-            if spec is None:
-                out.append(key)
-            elif tuple(spec["shape"]) != shape:
-                out.append(f"{key} (shape {tuple(spec['shape'])}, expected {shape})")
-        return out
-
-    def episode_bounds(self, ep: int) -> tuple[int, int]:
-        """Global frame range [start, stop) of episode ep."""
-        self._check_episode(ep)
-        return int(self._from[ep]), int(self._to[ep])
-
-    def episode_of(self, i: int) -> int:
-        return bisect.bisect_right(self._from.tolist(), int(i)) - 1
-
-    def episode_meta(self, ep: int) -> dict[str, Any]:
-        """The episode's metadata row (tasks, length, split, data/video locations, AMC extras)."""
-        self._check_episode(ep)
-        out = dict(self._episodes[ep])
-        out.setdefault("length", int(self._to[ep] - self._from[ep]))
-        if out.get("split") is None:
-            out["split"] = self._split_of.get(ep, "train")
-        return out
-
-    def episodes_in_split(self, split: str) -> list[int]:
-        return [e for e in range(self.num_episodes) if self.episode_meta(e)["split"] == split]
-
-    def _check_episode(self, ep: int) -> None:
-        if not 0 <= int(ep) < self.num_episodes:
-            raise IndexError(f"episode {ep} out of range [0, {self.num_episodes})")
-
-    # ---------------------------------------------------------------- frames
-    def _resolve_image_key(self, key: str) -> str:
-        if key in self.image_keys:
-            return self.image_keys[key]
-        raise KeyError(f"{key!r} is not an image key of this dataset; available: {list(self.image_keys)}")
-
-    def column(self, key: str) -> np.ndarray:
-        """The whole numeric column (N, *shape), e.g. observation.state, action, observation.wrench; features of
-        shape (1,) (task_index, subtask_index, timestamp, ...) come back as (N,), as LeRobot treats them as scalars."""
-        if key not in self._numeric:
-            if key in self.features and self.features[key]["dtype"] in VISUAL_DTYPES:
-                raise KeyError(f"{key!r} is an image feature: use images(key, indices)")
-            raise KeyError(f"no numeric feature {key!r}; available: {sorted(self._numeric)}")
-        return self._numeric[key]
-
-    def frame(self, i: int, keys: Sequence[str] | None = None) -> dict[str, Any]:
-        """One frame: numeric features with their shapes, images uint8 (H, W, 3), "task" and "subtask" text
-        (subtask falls back to the task text when the dataset has no subtask annotation)."""
-        i = int(i)
-        if not 0 <= i < self.num_frames:
-            raise IndexError(f"frame {i} out of range [0, {self.num_frames})")
-        if keys is None:
-            keys = [k for k in self._numeric] + list(self.image_keys) + ["task", "subtask"]
-        out: dict[str, Any] = {}
-        for key in keys:
-            if key == "task":
-                out[key] = self.tasks[int(self._numeric["task_index"][i])]
-            elif key == "subtask":
-                if "subtask_index" in self._numeric and self.subtasks:
-                    out[key] = self.subtasks[int(self._numeric["subtask_index"][i])]
-                else:
-                    out[key] = self.tasks[int(self._numeric["task_index"][i])]
-            elif key in self.image_keys:
-                out[key] = self.images(key, [i])[0]
-            elif key in self._numeric:
-                out[key] = self._numeric[key][i]
-            else:
-                raise KeyError(f"{key!r} is not a feature of {self.root}; features: {sorted(self.features)}")
-        return out
-
-    def images(self, key: str, indices: Sequence[int] | np.ndarray) -> np.ndarray:
-        """Frames (n, H, W, 3) uint8 of camera `key` (an alias if image_keys renamed it) at global indices."""
-        fkey = self._resolve_image_key(key)
-        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
-        if idx.size and (idx.min() < 0 or idx.max() >= self.num_frames):
-            raise IndexError(f"frame indices out of range [0, {self.num_frames})")
-        if self.features[fkey]["dtype"] == "image":
-            return self._png_frames(fkey, idx)
-        return self._video_frames(fkey, idx)
-
-    def _png_frames(self, key: str, idx: np.ndarray) -> np.ndarray:
-        from PIL import Image
-
-        if self._table is None:  # dropped when pickled to a worker process
-            self._table = self._read_table()
-        col = self._table.column(key)
-        out = []
-        for i in idx:
-            cell = col[int(i)].as_py()
-            if isinstance(cell, dict):
-                data, path = cell.get("bytes"), cell.get("path")
-            else:
-                data, path = cell, None
-            if data is None:
-                if path is None:
-                    raise DatasetFormatError(f"{key}: frame {i} has neither bytes nor path")
-                p = Path(path) if Path(path).is_absolute() else self.root / path
-                data = p.read_bytes()
-            out.append(np.asarray(Image.open(io.BytesIO(data)).convert("RGB")))
-        return np.stack(out) if out else np.zeros((0, *self.features[key]["shape"]), np.uint8)
-
-    def _video_frames(self, key: str, idx: np.ndarray) -> np.ndarray:
-        out: list[np.ndarray | None] = [None] * len(idx)
-        eps = np.searchsorted(self._from, idx, side="right") - 1
-        ts = self._numeric["timestamp"][idx].astype(np.float64) if "timestamp" in self._numeric else None
-        for ep in np.unique(eps):
-            sel = np.nonzero(eps == ep)[0]
-            meta = self._episodes[int(ep)]
-            ck, fk = meta.get(f"videos/{key}/chunk_index"), meta.get(f"videos/{key}/file_index")
-            if ck is None or fk is None:
-                raise DatasetFormatError(f"episode {ep}: meta/episodes lacks videos/{key}/chunk_index or file_index")
-            t0 = float(meta.get(f"videos/{key}/from_timestamp") or 0.0)
-            local = ts[sel] if ts is not None else (idx[sel] - self._from[ep]) / self.fps
-            path = self.root / self.info["video_path"].format(video_key=key, chunk_index=int(ck), file_index=int(fk))
-            order = np.argsort(local)
-            with self._lock:  # a PyAV container is not thread-safe
-                dec = self._decoders.get(path)
-                if dec is None:
-                    if not path.exists():
-                        raise DatasetFormatError(f"{self.root}: video {path.relative_to(self.root)} is missing")
-                    dec = self._decoders[path] = _VideoDecoder(path, self.tolerance_s)
-                frames = dec.frames_at(t0 + local[order])
-            for j, f in zip(sel[order], frames):
-                out[j] = f
-        if not out:
-            return np.zeros((0, *self.features[key]["shape"]), np.uint8)
-        return np.stack(out)
-
-    def wrench_stream(self, ep: int, key: str = "observation.wrench") -> tuple[np.ndarray, np.ndarray]:
-        """The episode's wrench at its native rate: (times (T*S,), samples (T*S, 2, 6)) from (T, S, 2, 6) frames;
-        sample s of frame t was taken at the end of sub-interval s of the step that led to frame t."""
-        a, b = self.episode_bounds(ep)
-        w = self.column(key)[a:b]
-        if w.ndim != 4:
-            raise DatasetFormatError(f"{key}: expected (frames, samples, arms, 6), got {w.shape[1:]}")
-        s = w.shape[1]
-        t = (np.arange(b - a)[:, None] + (np.arange(1, s + 1)[None, :] / s) - 1.0) / self.fps
-        return t.reshape(-1), w.reshape(-1, *w.shape[2:])
-
-    # ---------------------------------------------------------------- lifecycle
-    def close(self) -> None:
-        for d in self._decoders.values():
-            d.close()
-        self._decoders = {}
-
-    def __getstate__(self):  # picklable for multiprocess data loaders: decoders reopen lazily
-        state = dict(self.__dict__)
-        state["_decoders"] = {}
-        state["_table"] = None  # re-read (memory-mapped) on first image access instead of pickling image bytes
-        del state["_lock"]
-        return state
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._lock = threading.Lock()
-
-    def __repr__(self) -> str:
-        return (
-            f"LeRobotDataset({str(self.root)!r}, episodes={self.num_episodes}, frames={self.num_frames}, "
-            f"fps={self.fps}, cameras={self.camera_keys})"
-        )

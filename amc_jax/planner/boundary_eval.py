@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from amc_jax.lerobot import LeRobotDataset
+from amc_jax.lerobot import select_episodes
 from amc_jax.planner.core import PLANNER_PERIOD_STEPS
 from amc_jax.planner.core import Evidence
 from amc_jax.planner.core import Memory
@@ -257,7 +259,6 @@ def boundaries_from_dataset(
         raise ValueError(f"replay must be 'expert' or 'actions', got {replay!r}")
     from amc_jax.planner.scripted import make_reader
     from amc_jax.sim.env import SimEnv
-    from amc_jax.lerobot import LeRobotDataset
     from amc_jax.sim.tasks.base import Layout
 
     ds = LeRobotDataset(root, image_keys=[])
@@ -266,12 +267,9 @@ def boundaries_from_dataset(
     sub_idx = ds.column("subtask_index")
     actions = ds.column("action")
     states = ds.column("observation.state")
-    eps = range(ds.num_episodes) if episodes is None else episodes
     out: list[Boundary] = []
-    for ep in eps:
+    for ep in select_episodes(ds, splits=None if split is None else (split,), episodes=episodes):
         meta = ds.episode_meta(ep)
-        if split is not None and meta["split"] != split:
-            continue
         fam = meta.get("family")
         if fam is None or meta.get("layout") is None or meta.get("seed") is None:
             raise ValueError(

@@ -10,6 +10,7 @@ DIR: datasets written by `python -m amc_jax.sim.generate --task plug|vase|fruit 
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import json
 import re
@@ -17,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from amc_jax.lerobot import LeRobotDataset
+from amc_jax.lerobot import select_episodes
 from amc_jax.planner import boundary_eval as be
 from amc_jax.planner import core
 from amc_jax.planner.scripted import ScriptedPlanner
@@ -99,7 +102,7 @@ def main() -> None:
     fams = list(roots)
     bs = {fam: be.boundaries_from_dataset(d, families=(fam,)) for fam, d in roots.items()}
     for split in ("train", "ood", None):
-        sel = [b for fam in bs for b in bs[fam] if split is None or _split(fam, b, a) == split]
+        sel = [b for fam in bs for b in bs[fam] if split is None or b.meta["episode"] in _episodes(roots[fam], split)]
         res[f"scripted_{split or 'all'}"] = be.evaluate(sel, ScriptedPlanner)
     allb = [b for fam in fams for b in bs[fam]]
     same = [b for fam, d in roots.items() for b in be.boundaries_from_dataset(d, families=(fam,), query_stride=0)]
@@ -130,17 +133,10 @@ def main() -> None:
     print("\n".join(md))
 
 
-_SPLITS: dict = {}
-
-
-def _split(fam, b, a):
-    from amc_jax.lerobot import LeRobotDataset
-
-    root = {"plug": a.plug, "vase": a.vase, "fruit": a.fruit}[fam]
-    if root not in _SPLITS:
-        ds = LeRobotDataset(root, image_keys=[])
-        _SPLITS[root] = {e: ds.episode_meta(e)["split"] for e in range(ds.num_episodes)}
-    return _SPLITS[root][b.meta["episode"]]
+@functools.cache
+def _episodes(root: str, split: str) -> frozenset[int]:
+    """The dataset's episodes of one split (the reader's selection, as the data pipeline makes it)."""
+    return frozenset(select_episodes(LeRobotDataset(root, image_keys=[]), splits=(split,)))
 
 
 if __name__ == "__main__":

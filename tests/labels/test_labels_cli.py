@@ -1,5 +1,5 @@
 """`python -m amc_jax.labels` on tiny datasets written here: the sidecar's contents, truncation at episode ends,
-meta.json, the summary, the direct-parquet fallback reader, and clear errors for bad input."""
+meta.json, the summary, `read_states` against a direct read of the parquet rows, and clear errors for bad input."""
 
 import hashlib
 import json
@@ -20,7 +20,6 @@ from amc_jax.labels import KIND_SINGLE
 from amc_jax.labels import LabelConfig
 from amc_jax.labels import load_sidecar
 from amc_jax.labels import load_sidecar_meta
-from amc_jax.labels.cli import _read_parquet_direct
 from amc_jax.labels.cli import main
 from amc_jax.labels.cli import read_states
 from amc_jax.labels.labeler import shared_labeler
@@ -133,8 +132,21 @@ def test_data_pipeline_reader_accepts_the_sidecar(dataset, labeled):
     assert row["label_kind"][0] == KIND_SINGLE and row["label_horizon"][0] == 50
 
 
-def test_direct_parquet_reader_matches(tmp_path, dataset):
-    # a hand-written data file in the LeRobot layout (rows shuffled), read without amc_jax.sim
+def _read_parquet_direct(root, state_key):
+    """Reference: (states, episode_index, frame_index) of every data/**/*.parquet row, ordered by (episode, frame),
+    read with pyarrow alone (no meta/episodes, no amc_jax reader)."""
+    files = sorted((root / "data").glob("**/*.parquet"))
+    assert files, f"{root}: no data/**/*.parquet files"
+    table = pa.concat_tables([pq.read_table(f) for f in files], promote_options="default")
+    ep = np.asarray(table.column("episode_index").to_numpy(zero_copy_only=False)).reshape(-1)
+    fr = np.asarray(table.column("frame_index").to_numpy(zero_copy_only=False)).reshape(-1)
+    order = np.lexsort((fr, ep))
+    states = np.asarray(table.column(state_key).to_pylist(), dtype=np.float32)[order]
+    return states, ep[order], fr[order]
+
+
+def test_read_states_matches_a_direct_parquet_read(tmp_path, dataset):
+    # a hand-written data file in the LeRobot layout (rows shuffled), read without amc_jax.lerobot
     root = tmp_path / "raw"
     (root / "data" / "chunk-000").mkdir(parents=True)
     (root / "meta").mkdir()
@@ -152,8 +164,7 @@ def test_direct_parquet_reader_matches(tmp_path, dataset):
         }
     )
     pq.write_table(table, root / "data" / "chunk-000" / "file-000.parquet")
-    info = {"fps": 30, "features": {"observation.state": {"dtype": "float32", "shape": [16]}}}
-    states, ep, fr, _ = _read_parquet_direct(root, "observation.state", info)
+    states, ep, fr = _read_parquet_direct(root, "observation.state")
     ref = read_states(dataset)
     np.testing.assert_array_equal(states, ref.states)
     np.testing.assert_array_equal(ep, ref.episode_index)
