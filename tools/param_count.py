@@ -74,8 +74,8 @@ def main(argv=None) -> None:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--policy", action="store_true", help="the full AMCPolicy: also per group / route / stage budget")
     args = ap.parse_args(argv)
-    if args.policy:  # amc_jax.nn.budget: groups and stages of amc_jax.training.stages, paper targets alongside
-        from amc_jax.nn.budget import policy_budget
+    if args.policy:  # amc_jax.training.budget: groups and stages of amc_jax.training.stages, paper targets alongside
+        from amc_jax.training.budget import policy_budget
 
         print(policy_budget(args.variant).table())
         return

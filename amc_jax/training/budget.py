@@ -2,7 +2,7 @@
 
 Paper Sec. "Training and Model Size": the deployed atomic route adds 34.56M and the force route 12.40M parameters,
 46.96M in all (1.40% over the 3.353B pi0.5 backbone); the B1 GRU predictor is training-only. Groups and stages are
-those of `amc_jax.training.stages`.
+those of `amc_jax.training.stages`, which is why the budget lives in `training/` and not beside the networks.
 
 Our paper-variant widths (AMCConfig / ForceConfig defaults) give, line by line:
   atomic route 34.73M (+0.5%): per-block cross-attention 18 x 1.577M = 28.39M (LN 2048, q 1024->2x256 with bias,
@@ -22,6 +22,8 @@ from amc_jax.nn.amc import AMCConfig
 from amc_jax.nn.config import ModelConfig
 from amc_jax.nn.config import get_variant
 from amc_jax.nn.force import ForceConfig
+from amc_jax.nn.policy import model_from_config
+from amc_jax.nn.policy import policy_param_shapes
 from amc_jax.training import stages
 
 PAPER_TARGETS = {"atomic": 34.56e6, "force": 12.40e6, "total_added": 46.96e6, "backbone": 3.353e9}
@@ -83,9 +85,6 @@ def policy_budget(
     force_config: ForceConfig | None = None,
 ) -> Budget:
     """Budget of `model_from_config(...)` via `jax.eval_shape` (a few seconds for the paper variant, no memory)."""
-    from amc_jax.nn.policy import model_from_config
-    from amc_jax.nn.policy import policy_param_shapes
-
     if isinstance(model_config, str):
         model_config = get_variant(model_config)
     model = model_from_config(model_config, amc_config, force_config)

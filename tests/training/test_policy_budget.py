@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from amc_jax.nn import budget
+from amc_jax.training import budget
 from amc_jax.training import stages
 
 
