@@ -289,7 +289,8 @@ def compute_norm_stats(
     bins: int = 20_000,
     progress: bool = False,
 ) -> NormStats:
-    """Stats of state / actions / wrench over the episodes of `splits` (training split only by default).
+    """Stats of state / actions / wrench over the episodes of `splits` (training split only by default), picked by
+    `amc_jax.lerobot.select_episodes` as the data source picks them.
 
     `dataset` follows the `amc_jax.lerobot.LeRobotDataset` interface (num_episodes, episode_bounds,
     episode_meta, column). Action stats use exactly the chunks the data source yields (same action mode and
