@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from amc_jax.lerobot import EpisodeData
 from amc_jax.sim import scene as sc
 from amc_jax.sim.env import SimEnv
-from amc_jax.lerobot import EpisodeData
 
 STATE_NAMES = [f"left_joint{i}" for i in range(1, 8)] + ["left_gripper"]
 STATE_NAMES += [f"right_joint{i}" for i in range(1, 8)] + ["right_gripper"]

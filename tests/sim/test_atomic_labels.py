@@ -11,9 +11,9 @@ import json
 import pytest
 
 from amc_jax import atoms
+from amc_jax.lerobot import LeRobotDataset
 from amc_jax.sim.generate import generate
 from amc_jax.sim.generate import make_jobs
-from amc_jax.lerobot import LeRobotDataset
 
 KIND_SINGLE, KIND_DUAL, KIND_HOLD = 1, 2, 4
 

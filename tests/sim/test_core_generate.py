@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from amc_jax.lerobot import LeRobotDataset
 from amc_jax.sim import scene as sc
 from amc_jax.sim.env import SimEnv
 from amc_jax.sim.generate import generate
 from amc_jax.sim.generate import main
 from amc_jax.sim.generate import make_jobs
-from amc_jax.lerobot import LeRobotDataset
 from amc_jax.sim.preview import preview_dataset
 from amc_jax.sim.recorder import record_episode
 from amc_jax.sim.tasks import available_families

@@ -57,9 +57,9 @@ def sim_data(tmp_path_factory):
     from amc_jax.data import compute_norm_stats
     from amc_jax.data.norm import STATS_FILENAME
     from amc_jax.labels.cli import main as labels_main
+    from amc_jax.lerobot import LeRobotDataset
     from amc_jax.sim.generate import generate
     from amc_jax.sim.generate import make_jobs
-    from amc_jax.lerobot import LeRobotDataset
 
     out = tmp_path_factory.mktemp("loss_falls") / "ds"
     jobs = make_jobs(["atomic"], {"atomic": 4}, {}, seed=0, image_size=(32, 32), render=True)
