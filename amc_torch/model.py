@@ -21,8 +21,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from amc_torch.ops import apply_rope
+from amc_torch.ops import euler_integrate
 from amc_torch.ops import phase_embedding
 from amc_torch.ops import posemb_sincos
+from amc_torch.ops import rtc_clamp_mask
 from amc_torch.ops import safe_normalize
 from amc_torch.ops import spherical_update
 from amc_torch.ops import tangent_basis
@@ -504,27 +506,14 @@ class AMCPolicy(nn.Module):
         b, h, a = noise.shape
         if (b, h, a) != (prefix.prefix_mask.shape[0], self.m["action_horizon"], self.m["action_dim"]):
             raise ValueError(f"noise {tuple(noise.shape)} does not match (B, H, A) of the prefix and model")
-        if num_steps < 1:
-            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-        if rtc_prefix is not None:
-            if rtc_offset is None:
-                raise ValueError("denoise: rtc_prefix needs rtc_offset")
-            if tuple(rtc_prefix.shape) != (b, h, a):
-                raise ValueError(f"rtc_prefix must be {(b, h, a)}, got {tuple(rtc_prefix.shape)}")
-            offset = torch.as_tensor(rtc_offset, dtype=torch.int32).expand(b)
-            clamp = torch.arange(h)[None, :] < offset[:, None]
-            rtc_prefix = rtc_prefix.to(torch.float32)
-        else:
-            clamp = torch.zeros(b, h, dtype=torch.bool)
-            rtc_prefix = torch.zeros(b, h, a)
-        upd = 1.0 - clamp.to(torch.float32)
-        dt = torch.tensor(1.0 / num_steps, dtype=torch.float32)
-        x = noise.to(torch.float32)
-        for i in range(num_steps):
-            x = torch.where(clamp[..., None], rtc_prefix, x)
-            t = torch.where(clamp, torch.tensor(0.0), 1.0 - torch.tensor(float(i), dtype=torch.float32) * dt)
-            x = x - dt * self.velocity(prefix, x, t, z, None if z is None else upd)
-        return torch.where(clamp[..., None], rtc_prefix, x)
+        if rtc_prefix is not None and rtc_offset is None:
+            raise ValueError("denoise: rtc_prefix needs rtc_offset")
+        if rtc_prefix is None:
+            rtc_offset = None  # an offset alone (the force route's phase) holds nothing
+        hold = torch.zeros(b, h, dtype=torch.bool) if rtc_prefix is None else rtc_clamp_mask(rtc_offset, b, h)
+        upd = None if z is None else 1.0 - hold.to(torch.float32)
+        return euler_integrate(lambda x, t: self.velocity(prefix, x, t, z, upd), noise, num_steps,
+                               rtc_prefix=rtc_prefix, rtc_offset=rtc_offset)  # fmt: skip
 
     @inference
     def sample_actions(

@@ -1,15 +1,18 @@
-"""Spherical geometry and positional encodings in torch (ports of amc_jax.ops.sphere and amc_jax.nn.posemb).
+"""Spherical geometry, positional encodings and the flow sampler in torch (ports of amc_jax.ops.sphere,
+amc_jax.nn.posemb and amc_jax.ops.flow.euler_integrate).
 
 Paper, Sec. "Full-Observation Motion Latent": eq. (spherical-update) S(b, r; theta_max) and the tangent basis
 B_perp built from learned seeds. Same formulas and the same float32 operation order as the JAX versions, so the
 parity tests can hold them to 1e-5; computed in float32 (float64 for float64 inputs).
 
-Axis legend: `...` batch axes; Z latent width; K tangent seeds; B batch, S sequence, N heads, Hd head dim.
+Axis legend: `...` batch axes; Z latent width; K tangent seeds; B batch, S sequence, N heads, Hd head dim;
+H action horizon, A action dim.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -117,3 +120,44 @@ def phase_embedding(offset: torch.Tensor, dim: int, max_offset: int = 50) -> tor
     period = 1.0 * (4.0 * max_offset) ** fraction
     angle = offset.to(torch.float32)[..., None] * (2 * math.pi / period)
     return torch.cat([torch.sin(angle), torch.cos(angle)], dim=-1)
+
+
+def rtc_clamp_mask(rtc_offset, batch: int, horizon: int) -> torch.Tensor:
+    """(B, H) bool, True at the steps h < offset that RTC holds fixed (port of amc_jax.ops.rtc_clamp_mask)."""
+    offset = torch.as_tensor(rtc_offset, dtype=torch.int32).expand(batch)
+    return torch.arange(horizon)[None, :] < offset[:, None]
+
+
+def euler_integrate(
+    velocity_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    noise: torch.Tensor,
+    num_steps: int,
+    *,
+    rtc_prefix: torch.Tensor | None = None,
+    rtc_offset=None,
+) -> torch.Tensor:
+    """x_0 from x_1 = noise by num_steps Euler steps x <- x - dt velocity_fn(x, t), t (B, H) per token, with the RTC
+    clamp: steps h < rtc_offset held at rtc_prefix before every step and in the result, at flow time 0. The twin of
+    amc_jax.ops.euler_integrate (same signature, same float32 operation order)."""
+    if noise.ndim != 3:
+        raise ValueError(f"noise must be (B, H, A), got shape {tuple(noise.shape)}")
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    b, h, a = noise.shape
+    if (rtc_prefix is None) != (rtc_offset is None):
+        raise ValueError("euler_integrate: rtc_prefix and rtc_offset go together (the offset says how much to hold)")
+    if rtc_prefix is None:
+        clamp = torch.zeros(b, h, dtype=torch.bool)
+        rtc_prefix = torch.zeros(b, h, a)
+    else:
+        if tuple(rtc_prefix.shape) != tuple(noise.shape):
+            raise ValueError(f"rtc_prefix {tuple(rtc_prefix.shape)} must have the noise's shape {tuple(noise.shape)}")
+        clamp = rtc_clamp_mask(rtc_offset, b, h)
+        rtc_prefix = rtc_prefix.to(torch.float32)
+    dt = torch.tensor(1.0 / num_steps, dtype=torch.float32)
+    x = noise.to(torch.float32)
+    for i in range(num_steps):
+        x = torch.where(clamp[..., None], rtc_prefix, x)
+        t = torch.where(clamp, torch.tensor(0.0), 1.0 - torch.tensor(float(i), dtype=torch.float32) * dt)
+        x = x - dt * velocity_fn(x, t)
+    return torch.where(clamp[..., None], rtc_prefix, x)

@@ -129,6 +129,11 @@ class ForceVLAPrefix:
     fusion: Float[Array, "B H D"]
     hidden: Float[Array, "B S D0"] | None = None
 
+    @property
+    def prefix_mask(self) -> Bool[Array, "B S"]:
+        """The name the other routes' prefixes use (`Pi05.denoise` reads the batch size from it)."""
+        return self.mask
+
 
 class ForceVLA(Pi05):
     """pi0.5 + ForceVLA late force fusion. `force_dim` 6 (one arm) or 12 (both arms, [right, left] flattened)."""
@@ -181,8 +186,8 @@ class ForceVLA(Pi05):
         return prefix.replace(fusion=self.fuse(prefix.hidden, prefix.mask, wrench))
 
     def velocity(self, prefix: ForceVLAPrefix, x_t, time, z=None, update_mask=None) -> Float[Array, "B H A"]:
-        """v_t over the cached prefix. `z` / `update_mask` are accepted for `amc_jax.eval.policy.euler_sample`'s
-        call signature and ignored (no latent route); per-step time (B, H) gives RTC prefix clamping."""
+        """v_t over the cached prefix. `z` / `update_mask` are accepted for the shared `Pi05.denoise` call signature
+        and ignored (no latent route); per-step time (B, H) gives RTC prefix clamping."""
         del z, update_mask
         _, out = self.denoise_step(prefix.kv, prefix.mask, x_t, time, return_hidden=True)
         h = self.config.action_horizon
@@ -212,18 +217,13 @@ class ForceVLA(Pi05):
         return jnp.mean(jnp.square(v - velocity_target(noise, actions)), axis=-1)
 
     def sample_actions(self, rng, obs: Observation, *, wrench=None, num_steps: int = 10, noise=None, images="full"):
-        """Euler t = 1 -> 0 over one cached prefix (the same grid and update as `Pi05.sample_actions`)."""
+        """Euler t = 1 -> 0 over one cached prefix (`Pi05.denoise`, the same integrator as every other sampler)."""
         c = self.config
         b = obs.tokenized_prompt.shape[0]
         if noise is None:
             noise = jax.random.normal(rng, (b, c.action_horizon, c.action_dim), jnp.float32)
         prefix = self.encode(obs, images=images, wrench=wrench)
-        dt = 1.0 / num_steps
-        x = noise.astype(jnp.float32)
-        for i in range(num_steps):  # unrolled: num_steps is small and static
-            t = 1.0 - jnp.float32(i) * dt
-            x = x - dt * self.velocity(prefix, x, jnp.full((b,), t))
-        return x
+        return self.denoise(prefix, None, noise, num_steps=num_steps)
 
 
 class _ForceContainer(nn.Module):

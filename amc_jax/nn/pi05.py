@@ -34,7 +34,9 @@ from amc_jax.nn.masks import make_attn_mask
 from amc_jax.nn.masks import suffix_attn_mask
 from amc_jax.nn.posemb import posemb_sincos
 from amc_jax.nn.siglip import SigLIP
+from amc_jax.ops.flow import euler_integrate
 from amc_jax.ops.flow import interpolate
+from amc_jax.ops.flow import rtc_clamp_mask
 from amc_jax.ops.flow import sample_time
 from amc_jax.ops.flow import velocity_target
 
@@ -297,25 +299,81 @@ class Pi05(nn.Module):
         images: ImageMode = "full",
         xattn_cond=None,
     ) -> Float[Array, "B H A"]:
-        """Euler integration of the flow from t = 1 (noise) to t = 0, prefix computed once as a KV cache."""
+        """Euler integration of the flow from t = 1 (noise) to t = 0 (`ops.flow.euler_integrate`), prefix computed
+        once as a KV cache."""
         c = self.config
         b = obs.tokenized_prompt.shape[0]
         if noise is None:
             noise = jax.random.normal(rng, (b, c.action_horizon, c.action_dim), jnp.float32)
         p_tok, p_mask, p_ar = self.embed_prefix(obs, images=images)
         kv = self.prefix_kv(p_tok, p_mask, p_ar)
-        dt = 1.0 / num_steps
+        return self.integrate(
+            lambda mdl, x, t: mdl.denoise_step(kv, p_mask, x, t, xattn_cond=xattn_cond), noise, num_steps
+        )
 
-        def body(mdl, carry):
-            i, x = carry
-            t = 1.0 - i.astype(jnp.float32) * dt
-            v = mdl.denoise_step(kv, p_mask, x, jnp.full((b,), t), xattn_cond=xattn_cond)
-            return i + 1, x - dt * v
+    def denoise(
+        self,
+        prefix,
+        z: Float[Array, "B 2 Z"] | None,
+        noise: Float[Array, "B H A"],
+        *,
+        num_steps: int | Int[Array, ""] = 10,
+        rtc_prefix: Float[Array, "B H A"] | None = None,
+        rtc_offset: Int[Array, " B"] | Int[Array, ""] | None = None,
+    ) -> Float[Array, "B H A"]:
+        """The Euler / RTC loop on a cached prefix: `integrate` over `self.velocity(prefix, x_t, t, z, update_mask)`.
 
-        if self.is_initializing():  # parameters must exist before the lifted loop (flax.linen.while_loop doc)
-            return body(self, (jnp.int32(0), noise))[1]
-        _, x0 = nn.while_loop(lambda mdl, c: c[0] < num_steps, body, self, (jnp.int32(0), noise.astype(jnp.float32)))
-        return x0
+        For the models with that cached-prefix surface (AMCPolicy, PlainPolicy, ForceVLA; the plain `Pi05` samples
+        with `sample_actions`). With a latent z the update mask is 1 - the RTC clamp (0 on the committed prefix),
+        so the cross-attention residual leaves the executed steps alone; z None: no latent. RTC serving calls it
+        once per offset i in {0, 10, 20, 30, 40} with the same prefix (the VLM runs once per horizon), the same
+        noise, z = z_exec recomputed from the fixed z_M, and the executed actions as rtc_prefix; the offset is a
+        traced value, so one compile serves every offset.
+        """
+        if not hasattr(self, "velocity"):
+            raise TypeError(f"{type(self).__name__} has no cached-prefix velocity(); sample with sample_actions")
+        b, h, a = noise.shape
+        c = self.config
+        if (b, h, a) != (prefix.prefix_mask.shape[0], c.action_horizon, c.action_dim):
+            raise ValueError(f"noise {noise.shape} does not match (B, H, A) of the prefix and model")
+        if rtc_prefix is not None and rtc_offset is None:
+            raise ValueError("denoise: rtc_prefix needs rtc_offset")
+        if rtc_prefix is None:
+            rtc_offset = None  # an offset alone (the force route's phase) holds nothing
+        hold = jnp.zeros((b, h), bool) if rtc_prefix is None else rtc_clamp_mask(rtc_offset, b, h)
+        upd = None if z is None else 1.0 - hold.astype(jnp.float32)
+        return self.integrate(
+            lambda mdl, x, t: mdl.velocity(prefix, x, t, z, upd),
+            noise,
+            num_steps,
+            rtc_prefix=rtc_prefix,
+            rtc_offset=rtc_offset,
+        )
+
+    def integrate(
+        self,
+        velocity,
+        noise: Float[Array, "B H A"],
+        num_steps: int | Int[Array, ""],
+        *,
+        rtc_prefix: Float[Array, "B H A"] | None = None,
+        rtc_offset: Int[Array, " B"] | Int[Array, ""] | None = None,
+    ) -> Float[Array, "B H A"]:
+        """`ops.flow.euler_integrate` over `velocity(module, x_t, t)`, a function of this (bound) module.
+
+        The Euler loop is a plain jax loop over a pure velocity_fn: the module is unbound (`Module.unbind`) and
+        re-applied per step, so every sampler of the backbone, AMCPolicy, PlainPolicy and ForceVLA runs the one
+        integrator of `amc_jax.ops.flow`.
+        """
+        if self.is_initializing():  # unbind() needs the parameters: one velocity call creates them
+            b, h, _ = noise.shape
+            velocity(self, jnp.asarray(noise, jnp.float32), jnp.ones((b, h), jnp.float32))
+        module, variables = self.unbind()
+
+        def velocity_fn(x, t):
+            return module.apply(variables, x, t, method=velocity)
+
+        return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=rtc_offset)
 
 
 def _fast_init_key(rng):

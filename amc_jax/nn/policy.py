@@ -17,9 +17,11 @@ Methods and shapes (used by training, evaluation and the torch port; keep the na
   velocity(prefix, x_t, time, z, upd)     -> v (B, H, A) [, final action-expert hidden (B, H, D_1)]
   sample_actions(rng, obs, ...)           -> actions (B, H, A) [, z used (B, 2, Z)]
   denoise(prefix, z, noise, ...)          -> actions (B, H, A): the Euler / RTC loop on a cached prefix
+                                             (`Pi05.denoise`: `amc_jax.ops.flow.euler_integrate` over velocity)
 
-`PlainPolicy` is the plain pi0.5 backbone (baselines, `TrainConfig.route = "none"`) with the same encode / velocity
-surface (no latent: z must be None), so the training objectives and the evaluation's Euler loop drive it unchanged;
+`PlainPolicy` is the plain pi0.5 backbone (baselines, `TrainConfig.route = "plain"`) with the same encode / velocity
+/ denoise surface (no latent: z must be None), so the training objectives and the evaluation's sampler drive it
+unchanged;
 `masked_image_observation` fills the camera slots that "mask"-mode encodes need when the batch carries no images.
 
 Axis legend: B batch, S prefix tokens, H action horizon, A action dim (32), D_0 / D_1 expert widths, Z latent
@@ -28,7 +30,6 @@ width, L layers, Kh kv heads, Hd head dim, W 120 Hz samples, C force channels.
 
 from __future__ import annotations
 
-import flax.linen as nn
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -215,7 +216,7 @@ class AMCPolicy(Pi05):
         rtc_offset: Int[Array, " B"] | None = None,
         return_latent: bool = False,
     ):
-        """Euler from t = 1 to 0 with the prefix KV cache computed once.
+        """Euler from t = 1 to 0 with the prefix KV cache computed once (`denoise`: `ops.flow.euler_integrate`).
 
         z = z_override if given, else z_M of the heads; with `force`, z = z_exec = S(z_M, z_F) at `rtc_offset`
         (0 if not given). With `rtc_prefix` and offset i, the first i actions are hard-clamped to the prefix before
@@ -241,54 +242,6 @@ class AMCPolicy(Pi05):
             _, z = self.force_correct(z, force.wrench_slow, force.wrench_fast, force.fast_valid, f_off)
         x = self.denoise(prefix, z, noise, num_steps=num_steps, rtc_prefix=rtc_prefix, rtc_offset=offset)
         return (x, z) if return_latent else x
-
-    def denoise(
-        self,
-        prefix: Prefix,
-        z: Float[Array, "B 2 Z"] | None,
-        noise: Float[Array, "B H A"],
-        *,
-        num_steps: int = 10,
-        rtc_prefix: Float[Array, "B H A"] | None = None,
-        rtc_offset: Int[Array, " B"] | None = None,
-    ) -> Float[Array, "B H A"]:
-        """The Euler loop of `sample_actions` on a given prefix and latent (z None: plain pi0.5 expert).
-
-        RTC serving calls it once per offset i in {0, 10, 20, 30, 40} with the same prefix (the VLM runs once per
-        horizon), the same noise, z = z_exec recomputed from the fixed z_M, and the executed actions as rtc_prefix.
-        """
-        b, h, a = noise.shape
-        if (b, h, a) != (prefix.prefix_mask.shape[0], self.config.action_horizon, self.config.action_dim):
-            raise ValueError(f"noise {noise.shape} does not match (B, H, A) of the prefix and model")
-        if num_steps < 1:
-            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
-        if rtc_prefix is not None:
-            if rtc_offset is None:
-                raise ValueError("denoise: rtc_prefix needs rtc_offset")
-            if rtc_prefix.shape != (b, h, a):
-                raise ValueError(f"rtc_prefix must be {(b, h, a)}, got {rtc_prefix.shape}")
-            offset = jnp.broadcast_to(jnp.asarray(rtc_offset, jnp.int32), (b,))
-            clamp = jnp.arange(h)[None, :] < offset[:, None]  # (B, H)
-            rtc_prefix = jnp.asarray(rtc_prefix, jnp.float32)
-        else:
-            clamp = jnp.zeros((b, h), bool)
-            rtc_prefix = jnp.zeros((b, h, a), jnp.float32)
-        upd = 1.0 - clamp.astype(jnp.float32)
-        dt = 1.0 / num_steps
-
-        def body(mdl, carry):
-            i, x = carry
-            x = jnp.where(clamp[..., None], rtc_prefix, x)
-            t = jnp.where(clamp, 0.0, 1.0 - i.astype(jnp.float32) * dt)
-            v = mdl.velocity(prefix, x, t, z, None if z is None else upd)
-            return i + 1, x - dt * v
-
-        x = noise.astype(jnp.float32)
-        if self.is_initializing():
-            x = body(self, (jnp.int32(0), x))[1]
-        else:
-            _, x = nn.while_loop(lambda mdl, cr: cr[0] < num_steps, body, self, (jnp.int32(0), x))
-        return jnp.where(clamp[..., None], rtc_prefix, x)
 
     # ------------------------------------------------------------------ init
     def __call__(self, obs: Observation, x_t, time, force: ForceInputs | None = None, rtc_offset=None):
@@ -413,7 +366,7 @@ class PlainPolicy(Pi05):
         """v_t (B, H, A) over the cached prefix. There is no latent route: z must be None; `update_mask` only gates
         the AMC residual and is ignored (RTC prefix clamping acts through the per-token time)."""
         if z is not None:
-            raise ValueError("PlainPolicy (route none) has no latent route: z must be None")
+            raise ValueError("PlainPolicy (route plain) has no latent route: z must be None")
         del update_mask
         return self.denoise_step(prefix.kv_cache, prefix.prefix_mask, x_t, time, return_hidden=return_hidden)
 

@@ -1,16 +1,18 @@
 """Pure AMC math, batched over leading axes; each function cites its equation label in shared/paper/amc.tex.
 
 sphere: eq. (spherical-update), tangent basis, free-cone hinge; losses: eq. (twoway), eq. (top2-cosine),
-eq. (counterfactual); dct: the DCT-II low-pass flow target of eq. (zt); flow: openpi-convention flow matching;
-so3: rotation-vector maps for the FK labels.
+eq. (counterfactual); dct: the DCT-II low-pass flow target of eq. (zt); flow: openpi-convention flow matching and
+the one RTC-clamped Euler sampler; so3: rotation-vector maps for the FK labels.
 """
 
 from amc_jax.ops.dct import dct_basis
 from amc_jax.ops.dct import dct_coeffs
 from amc_jax.ops.dct import dct_lowpass
+from amc_jax.ops.flow import euler_integrate
 from amc_jax.ops.flow import euler_step
 from amc_jax.ops.flow import interpolate
 from amc_jax.ops.flow import masked_flow_loss
+from amc_jax.ops.flow import rtc_clamp_mask
 from amc_jax.ops.flow import sample_time
 from amc_jax.ops.flow import velocity_target
 from amc_jax.ops.losses import cf_hinge
@@ -40,6 +42,7 @@ __all__ = [
     "dct_basis",
     "dct_coeffs",
     "dct_lowpass",
+    "euler_integrate",
     "euler_step",
     "free_cone_hinge",
     "geodesic_angle",
@@ -50,6 +53,7 @@ __all__ = [
     "matrix_to_quat",
     "mixture_target",
     "quat_to_rotvec",
+    "rtc_clamp_mask",
     "safe_norm",
     "safe_normalize",
     "sample_time",

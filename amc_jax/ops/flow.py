@@ -5,18 +5,39 @@
 
 The flow terms of eq. (zt) (with the DCT target) and of the z_M / B2 stages use `masked_flow_loss`.
 
+`euler_integrate` is THE sampler: every JAX sampling path (the pi0.5 backbone, AMCPolicy, the plain and ForceVLA
+baselines, RSS guidance, the inference policy's RTC runner) integrates its own `velocity_fn(x_t, t) -> v` with it,
+and `amc_torch.ops.euler_integrate` is its torch twin. RTC (paper Fig. overview (d)): at an offset i > 0 the first
+i action steps are the committed prefix of the previous chunk; they are held at that prefix before every step and
+at the end, and carry flow time 0 (already data), so only the suffix h >= i is regenerated.
+
 Axis legend: B batch, H action horizon (50), A action dim (32); `...` any further trailing axes.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array
+from jaxtyping import ArrayLike
+from jaxtyping import Bool
 from jaxtyping import Float
+from jaxtyping import Int
 from jaxtyping import PRNGKeyArray
 
-__all__ = ["euler_step", "interpolate", "masked_flow_loss", "sample_time", "velocity_target"]
+__all__ = [
+    "euler_integrate",
+    "euler_step",
+    "interpolate",
+    "masked_flow_loss",
+    "rtc_clamp_mask",
+    "sample_time",
+    "velocity_target",
+]
+
+VelocityFn = Callable[[Float[Array, "B H A"], Float[Array, "B H"]], Float[Array, "B H A"]]
 
 
 def sample_time(rng: PRNGKeyArray, shape: tuple[int, ...], dtype=jnp.float32) -> Float[Array, "..."]:
@@ -81,6 +102,70 @@ def masked_flow_loss(
     return jnp.sum(m * err, axis=axes) / jnp.maximum(jnp.sum(m, axis=axes), 1.0)
 
 
-def euler_step(x: Float[Array, "B H A"], v: Float[Array, "B H A"], dt: float) -> Float[Array, "B H A"]:
+def euler_step(
+    x: Float[Array, "B H A"], v: Float[Array, "B H A"], dt: float | Float[Array, ""]
+) -> Float[Array, "B H A"]:
     """One Euler step toward the data end: x_{t - dt} = x_t - dt * v (dt > 0)."""
     return x - dt * v
+
+
+def rtc_clamp_mask(
+    rtc_offset: Int[ArrayLike, ""] | Int[ArrayLike, " B"], batch: int, horizon: int
+) -> Bool[Array, "B H"]:
+    """True at the action steps h < offset: the committed prefix RTC holds fixed (offset 0: nothing is held).
+
+    The offset may be traced (one compile serves every RTC offset), a scalar or one per row (B,).
+    """
+    offset = jnp.broadcast_to(jnp.asarray(rtc_offset, jnp.int32), (batch,))
+    return jnp.arange(horizon)[None, :] < offset[:, None]
+
+
+def euler_integrate(
+    velocity_fn: VelocityFn,
+    noise: Float[Array, "B H A"],
+    num_steps: int | Int[Array, ""],
+    *,
+    rtc_prefix: Float[Array, "B H A"] | None = None,
+    rtc_offset: Int[ArrayLike, ""] | Int[ArrayLike, " B"] | None = None,
+) -> Float[Array, "B H A"]:
+    """x_0 from x_1 = noise by `num_steps` Euler steps x <- x - dt v, dt = 1 / num_steps, t_i = 1 - i dt.
+
+    `velocity_fn(x_t, t)` gets the per-token flow time t (B, H) in float32 and returns v (B, H, A). With
+    `rtc_prefix` and `rtc_offset` i (traced or static, scalar or (B,)), the steps h < i are set to the prefix
+    before every velocity call and in the result (bit-identical to it) and carry t = 0: the model sees the
+    committed actions as data and regenerates only the suffix. A velocity that needs the clamp itself (AMC's
+    update mask) builds it with `rtc_clamp_mask` from the same offset.
+
+    `num_steps` is a Python int (the loop is a scan) or a traced int32 scalar (a while loop): neither the offset
+    nor a traced step count retraces a jitted caller. Computes in float32.
+    """
+    if noise.ndim != 3:
+        raise ValueError(f"noise must be (B, H, A), got shape {noise.shape}")
+    b, h, _ = noise.shape
+    if isinstance(num_steps, int):
+        if num_steps < 1:
+            raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+        dt = 1.0 / num_steps
+    else:
+        num_steps = jnp.asarray(num_steps, jnp.int32)
+        if num_steps.shape != ():
+            raise ValueError(f"num_steps must be a scalar, got shape {num_steps.shape}")
+        dt = 1.0 / num_steps.astype(jnp.float32)
+    if (rtc_prefix is None) != (rtc_offset is None):
+        raise ValueError("euler_integrate: rtc_prefix and rtc_offset go together (the offset says how much to hold)")
+    if rtc_prefix is None:
+        clamp = jnp.zeros((b, h), bool)
+        rtc_prefix = jnp.zeros((b, h, noise.shape[-1]), jnp.float32)
+    else:
+        if rtc_prefix.shape != noise.shape:
+            raise ValueError(f"rtc_prefix {rtc_prefix.shape} must have the noise's shape {noise.shape}")
+        clamp = rtc_clamp_mask(rtc_offset, b, h)
+        rtc_prefix = jnp.asarray(rtc_prefix, jnp.float32)
+
+    def body(i, x):
+        x = jnp.where(clamp[..., None], rtc_prefix, x)
+        t = jnp.where(clamp, 0.0, 1.0 - jnp.asarray(i, jnp.float32) * dt)  # i is a Python int under disable_jit
+        return euler_step(x, velocity_fn(x, t), dt)
+
+    x = jax.lax.fori_loop(0, num_steps, body, jnp.asarray(noise, jnp.float32))
+    return jnp.where(clamp[..., None], rtc_prefix, x)
