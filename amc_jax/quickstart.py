@@ -83,7 +83,7 @@ def _start_params(cfg, prev: Path | None):
     """The params a stage starts from: the previous stage's checkpoint, else the loop's random init (same rng)."""
     import jax
 
-    from amc_jax.train import build_model
+    from amc_jax.nn.routes import build_model
     from amc_jax.training.checkpoints import load_params
 
     if prev is not None:
@@ -98,7 +98,7 @@ def _fixed_batch_losses(cfg, params_list) -> list[float]:
     import jax
 
     from amc_jax.data import make_dataset
-    from amc_jax.train import build_model
+    from amc_jax.nn.routes import build_model
     from amc_jax.training import losses
 
     model, _, _ = build_model(cfg)
@@ -128,7 +128,7 @@ def _evaluate(workdir: Path, data_dir: Path) -> None:
     from amc_jax.data import NormStats
     from amc_jax.data.loader import _default_tokenizer
     from amc_jax.eval.policy import InferencePolicy
-    from amc_jax.train import build_model
+    from amc_jax.nn.routes import build_model
     from amc_jax.training.checkpoints import load_params
 
     cfg = load_config(f"zm.py:tiny,dataset={data_dir}")

@@ -1,7 +1,7 @@
 """Train one AMC stage: `python -m amc_jax.train --config configs/zm.py[:tiny] --workdir DIR [--set key=value ...]`.
 
-Builds the model of `route` and `model_variant` (`build_model`: AMCPolicy, the plain pi0.5 backbone or ForceVLA), the
-route's stage mask (`amc_jax.training.stages`), the grain data iterator and the
+Builds the model of `route` and `model_variant` (the route registry `amc_jax.nn.routes.build_model`: AMCPolicy, the
+plain pi0.5 backbone or ForceVLA), the route's stage mask (`amc_jax.training.stages`), the grain data iterator and the
 ('data', 'fsdp') mesh, then runs `amc_jax.training.loop.run_stage`: it resumes from `DIR/checkpoints` when a
 checkpoint exists (the same command continues a killed run), else initializes from `init_from` (the previous stage)
 and/or `openpi_params`. Writes `DIR/config.json`, `DIR/metrics.jsonl`, TensorBoard events in `DIR/tb`,
@@ -20,6 +20,8 @@ import jax
 
 import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
 from amc_jax import config as config_lib
+from amc_jax.nn.routes import build_model
+from amc_jax.nn.routes import get_route
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import losses
 from amc_jax.training import sharding as shd
@@ -29,9 +31,7 @@ from amc_jax.training.loop import run_stage
 from amc_jax.training.stages import route_mask
 from amc_jax.training.train_config import TrainConfig
 
-__all__ = ["FORCEVLA_FORCE_DIM", "build_model", "build_policy", "initialize_distributed", "main", "train"]
-
-FORCEVLA_FORCE_DIM = 12  # ForceVLA's force token: the current wrench of both arms, [right, left] x 6
+__all__ = ["build_policy", "initialize_distributed", "main", "train"]
 
 log = logging.getLogger("amc_jax.train")
 
@@ -82,49 +82,12 @@ def _init_from(cfg: TrainConfig) -> dict | None:
     return unflatten_params(flat)
 
 
-def build_model(cfg: TrainConfig):
-    """(model, init_params(rng) -> params, param shapes) of `cfg.route` on `cfg.model_variant`.
-
-    amc: `AMCPolicy` (atomic and force routes); none: `PlainPolicy`, the plain pi0.5 backbone (no amc/, force/ or
-    amc_xattn parameters); forcevla: `ForceVLA` with a 12-channel force token (`FORCEVLA_FORCE_DIM`).
-    """
-    from amc_jax.nn.config import get_variant
-
-    if cfg.route == "amc":
-        from amc_jax.nn.policy import init_policy_params
-        from amc_jax.nn.policy import model_from_config
-        from amc_jax.nn.policy import policy_param_shapes
-
-        model = model_from_config(get_variant(cfg.model_variant))
-        init, shapes = (lambda rng: init_policy_params(model, rng)), policy_param_shapes(model)
-    elif cfg.route in ("none", "forcevla"):
-        from amc_jax.nn.pi05 import init_params
-        from amc_jax.nn.pi05 import param_shapes
-
-        if cfg.route == "none":
-            from amc_jax.nn.policy import PlainPolicy
-
-            model = PlainPolicy(get_variant(cfg.model_variant, amc_xattn=False))
-        else:
-            from amc_jax.nn.forcevla import forcevla_from_variant
-
-            model = forcevla_from_variant(cfg.model_variant, force_dim=FORCEVLA_FORCE_DIM)
-        init, shapes = (lambda rng: init_params(model, rng)), param_shapes(model)
-    else:
-        raise ValueError(f"unknown route {cfg.route!r}")
-    mc = model.config
-    if cfg.data.image_size != (mc.image_size, mc.image_size) and cfg.data.vision:
-        raise ValueError(f"data.image_size {cfg.data.image_size} differs from the model's {mc.image_size}")
-    if cfg.data.max_token_len != mc.max_token_len:
-        raise ValueError(f"data.max_token_len {cfg.data.max_token_len} differs from the model's {mc.max_token_len}")
-    return model, init, shapes
-
-
 def build_policy(cfg: TrainConfig, model) -> losses.LinenPolicy:
-    """The training objectives' view of `model` (`losses.Policy`): vision-free image mode and, for ForceVLA, the
-    current wrench as the encode input."""
-    kw = {"encode_kwargs_fn": losses.forcevla_encode_kwargs} if cfg.route == "forcevla" else {}
-    return losses.LinenPolicy(model, vision_free_images=cfg.vision_free_images, **kw)
+    """The training objectives' view of `model` (`losses.Policy`): vision-free image mode and the route's extra
+    encode inputs (ForceVLA: the current wrench)."""
+    route = get_route(cfg.route)
+    route.check_model(model)
+    return losses.LinenPolicy(model, vision_free_images=cfg.vision_free_images, encode_kwargs_fn=route.encode_kwargs)
 
 
 def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:

@@ -32,6 +32,16 @@ _SMALL = {
 }  # fmt: skip
 
 
+def forward_arg(a, keys=("variant", "dataset", "steps", "batch")) -> str:
+    """Rebuild the `make_config` argument string from a parsed namespace (baseline configs add their own keys)."""
+    parts = []
+    for k in keys:
+        v = getattr(a, k)
+        if v not in ("", 0, None):
+            parts.append(f"{k}={v}")
+    return ",".join(parts)
+
+
 def make_config(stage: str, arg: str | None) -> TrainConfig:
     a = parse_arg(arg, variant="paper", dataset="", steps=0, batch=0, recipe="")
     if a.variant not in _INPUTS:

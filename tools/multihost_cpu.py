@@ -7,7 +7,7 @@ The launcher spawns N workers on 127.0.0.1 (a free port), each with `JAX_PLATFOR
 
   1. `jax.distributed.initialize` with gloo CPU collectives; builds the ('data', 'fsdp') mesh over all N*D global
      devices (`amc_jax.training.sharding.make_mesh`);
-  2. builds the tiny z_M train state with the project's init path (`amc_jax.train.build_model`, stage mask,
+  2. builds the tiny z_M train state with the project's init path (`amc_jax.nn.routes.build_model`, stage mask,
      `optim.make_optimizer`, `init_train_state`), with the FSDP threshold lowered so that parameters really are
      split over the fsdp axis (hence across processes);
   3. reads its own disjoint shard of the fake data (`make_dataset(..., shard_index=process_index, shard_count=N)`)
@@ -62,7 +62,7 @@ def _setup_env(devices: int) -> None:
 def _build(args):
     """The tiny z_M stage as `amc_jax.train` builds it: (cfg, policy, init_params, mask, tx, lr_fn)."""
     from amc_jax import config as config_lib
-    from amc_jax.train import build_model
+    from amc_jax.nn.routes import build_model
     from amc_jax.training import losses
     from amc_jax.training import optim
     from amc_jax.training.stages import trainable_mask

@@ -2,16 +2,16 @@
 
 baseline         config                               differs from AMC / fidelity notes
 ---------------  -----------------------------------  ---------------------------------------------------------------
-fine-tuned pi0.5 configs/baseline_pi05.py             route "none": the plain pi0.5 backbone (no AMC heads, no
+fine-tuned pi0.5 configs/baseline_pi05.py             route "plain": the plain pi0.5 backbone (no AMC heads, no
                                                       cross-attention residual, no force route), z_M-stage recipe,
                                                       plain flow loss on the full observation: no teacher / Top-5 /
                                                       cone / L_cf terms, no final continuation or stabilization.
-LA4VLA-style     configs/baseline_la4vla.py           route "none", vision-MASKED atomic pretraining (image slots
+LA4VLA-style     configs/baseline_la4vla.py           route "plain", vision-MASKED atomic pretraining (image slots
                  :stage=la then :stage=vla            kept, padding mask 0) with a plain flow loss, then
                                                       conventional full-observation training. Original: InternVL3-1B
                                                       + GR00T-style head on LA-33K (DROID), 10k head-only + 80k
                                                       LM+head steps; ours: pi0.5, our data, our stage budgets.
-RSS              configs/baseline_rss.py              route "none", 10% prompt dropout to the null prompt "" in the
+RSS              configs/baseline_rss.py              route "plain", 10% prompt dropout to the null prompt "" in the
                  + guided_sample_actions              data pipeline (`DataConfig.prompt_dropout`; `prompt_dropout`
                                                       below is the same rule on token arrays), two-pass guided
                                                       sampling at evaluation (`TrainConfig.guidance`) with gamma 1.25
@@ -28,7 +28,11 @@ ForceVLA         configs/baseline_forcevla.py         route "forcevla": force to
 Guided sampling (RSS "RAS"): two prefix passes (the conditional prompt and the null prompt) give two KV caches; at
 each Euler step v = v_uncond + gamma (v_cond - v_uncond), written as gamma v_cond + (1 - gamma) v_uncond so that
 gamma = 1 is the plain conditional sampler and gamma = 0 the unconditional one exactly (in floating point
-v_u + (v_c - v_u) need not equal v_c).
+v_u + (v_c - v_u) need not equal v_c). It is one more `velocity_fn` of the one integrator,
+`amc_jax.ops.flow.euler_integrate`, RTC clamp included.
+
+The recipe constants (`RSS_GAMMA`, `RSS_PROMPT_DROPOUT`) live with the route registry (`amc_jax.nn.routes`) and the
+config helper `plain_flow` with `TrainConfig` (`amc_jax.training.train_config`), so configs need not import eval.
 
 Axis legend: B batch, S prompt tokens, H action horizon, A action dim (32).
 """
@@ -46,6 +50,9 @@ from jaxtyping import Int
 
 from amc_jax.nn.pi05 import Observation
 from amc_jax.nn.pi05 import Pi05
+from amc_jax.nn.routes import RSS_GAMMA
+from amc_jax.nn.routes import RSS_PROMPT_DROPOUT
+from amc_jax.ops.flow import euler_integrate
 
 __all__ = [
     "RSS_GAMMA",
@@ -55,10 +62,6 @@ __all__ = [
     "null_observation",
     "prompt_dropout",
 ]
-
-RSS_PROMPT_DROPOUT = 0.1  # RSS `Pi0CFGConfig(cfg_dropout=0.1)`
-RSS_GAMMA = 1.25  # RSS paper's best guidance scale for pi0.5 (10 denoising steps)
-
 
 def _broadcast_null(x: Array, like: Array, name: str) -> Array:
     x = jnp.asarray(x)
@@ -144,15 +147,13 @@ def guided_sample_actions(
     kv_c, m_c = model.apply(variables, obs, images, method=_prefix)
     kv_u, m_u = model.apply(variables, null_obs, images, method=_prefix)
     gamma = jnp.asarray(gamma, jnp.float32)
-    dt = 1.0 / num_steps
 
-    def body(i, x):
-        t = jnp.full((b,), 1.0 - i.astype(jnp.float32) * dt)
+    def velocity_fn(x, t):
         v_c = model.apply(variables, kv_c, m_c, x, t, xattn_cond, method=_velocity)
         v_u = model.apply(variables, kv_u, m_u, x, t, xattn_cond, method=_velocity)
-        return x - dt * (gamma * v_c + (1.0 - gamma) * v_u)
+        return gamma * v_c + (1.0 - gamma) * v_u
 
-    return jax.lax.fori_loop(0, num_steps, body, noise.astype(jnp.float32))
+    return euler_integrate(velocity_fn, noise, num_steps)
 
 
 def guided_euler_sample(
@@ -167,55 +168,16 @@ def guided_euler_sample(
     gamma: float | Float[Array, ""],
 ) -> Float[Array, "B H A"]:
     """`guided_sample_actions` on two cached prefixes (the model's `encode` of the prompt and of the null prompt),
-    with the RTC clamp of `amc_jax.eval.policy.euler_sample`: steps h < offset are held at `rtc_prefix` with flow
+    with the RTC clamp of `amc_jax.ops.flow.euler_integrate`: steps h < offset are held at `rtc_prefix` with flow
     time 0, the rest follow v = gamma v(prompt) + (1 - gamma) v(null). `model` has the `velocity(prefix, x, t, z,
     update_mask)` surface (`amc_jax.nn.policy.PlainPolicy`); no latent (z None)."""
-    if num_steps < 1:
+    if isinstance(num_steps, int) and num_steps < 1:
         raise ValueError(f"guided_euler_sample: num_steps must be >= 1, got {num_steps}")
-    b, h, _ = noise.shape
-    offset = jnp.broadcast_to(jnp.asarray(offset, jnp.int32), (b,))
-    clamp = jnp.arange(h)[None, :] < offset[:, None]
     gamma = jnp.asarray(gamma, jnp.float32)
-    dt = 1.0 / num_steps
 
-    def body(i, x):
-        x = jnp.where(clamp[..., None], rtc_prefix, x)
-        t = jnp.where(clamp, 0.0, 1.0 - i.astype(jnp.float32) * dt)
+    def velocity_fn(x, t):
         v_c = model.apply({"params": params}, prefix_cond, x, t, method="velocity")
         v_u = model.apply({"params": params}, prefix_null, x, t, method="velocity")
-        return x - dt * (gamma * v_c + (1.0 - gamma) * v_u)
+        return gamma * v_c + (1.0 - gamma) * v_u
 
-    x = jax.lax.fori_loop(0, num_steps, body, noise.astype(jnp.float32))
-    return jnp.where(clamp[..., None], rtc_prefix, x)
-
-
-# ------------------------------------------------------------------------------------------- config helpers
-def plain_flow(cfg, name: str):
-    """A `TrainConfig` with every AMC loss term off: the plain flow loss of its stage (baseline recipes).
-
-    z_M stage: teacher / Top-5 / cone weights 0, no final continuation (L_cf) or stabilization sub-phase. z_T stage:
-    Two-Way / Top-2 weights 0 and `dct_k` = H, so the DCT "low-pass" keeps every coefficient and its target is the
-    action chunk itself (the K = H DCT-II basis is orthonormal and complete). The baseline configs also set
-    `route` ("none" / "forcevla"), which builds a model without the AMC modules and trains `losses.flow_loss`; with
-    route "amc" these zero weights leave the flow loss with the heads still conditioning the expert.
-    """
-    from amc_jax.training.losses import LossConfig
-
-    if cfg.stage not in ("zt", "zm"):
-        raise ValueError(f"plain_flow: baselines reuse the zt or zm stage, got {cfg.stage!r}")
-    loss = dataclasses.replace(cfg.loss, w_two_way=0.0, w_top2=0.0, w_teacher=0.0, w_top5=0.0, w_cone=0.0, w_cf=0.0)
-    assert isinstance(loss, LossConfig)
-    data = cfg.data
-    if cfg.stage == "zt":
-        data = dataclasses.replace(data, dct_k=data.action_horizon)
-    return dataclasses.replace(cfg, name=name, loss=loss, data=data, cf_from_frac=None, stabilize_from_frac=None)
-
-
-def forward_arg(a, keys=("variant", "dataset", "steps", "batch")) -> str:
-    """Rebuild the `configs/common.py` argument string from a parsed namespace (baseline configs add own keys)."""
-    parts = []
-    for k in keys:
-        v = getattr(a, k)
-        if v not in ("", 0, None):
-            parts.append(f"{k}={v}")
-    return ",".join(parts)
+    return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=offset)

@@ -5,11 +5,12 @@ The checkpoint's assets give the training config (model variant, data convention
 replaces the stored config (checkpoints written without assets). `--set` overrides fields of `EvalConfig`
 (e.g. `--set steering.num_clusters=20 --set closed_loop.trials=5 --set num_steps=5`).
 
-Baselines: the stored config's `route` picks the sampler (`amc_jax.eval.policy.InferencePolicy`): "none" the plain
-pi0.5 Euler sampler, or RSS's guided sampler when the config has `guidance` (override with `--set guidance=G`;
-G = 1 is the plain conditional sampler exactly); "forcevla" ForceVLA with its current-wrench token (zero in the
-steering protocol, the live wrench in closed loop unless closed_loop_force=false). Steering and closed loop run on
-every route; latent and force need z_M and the AMC force route and refuse baselines with a clear error.
+Baselines: the stored config's `route` (`amc_jax.nn.routes`; old checkpoints saying none load as "plain") builds the
+model and picks the sampler (`amc_jax.eval.policy.InferencePolicy`): "plain" the plain pi0.5 Euler sampler, or RSS's
+guided sampler when the config has `guidance` (override with `--set guidance=G`; G = 1 is the plain conditional
+sampler exactly); "forcevla" ForceVLA with its current-wrench token (zero in the steering protocol, the live wrench
+in closed loop unless closed_loop_force=false). Steering and closed loop run on every route; latent and force need
+z_M and the AMC force route and refuse baselines with a clear error.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ class EvalConfig:
     steering: SteeringConfig = SteeringConfig()
     closed_loop: ClosedLoopConfig = ClosedLoopConfig()
     num_steps: int = 10  # Euler steps
-    closed_loop_force: bool = True  # the force route in closed loop (False: AMC without force)
+    closed_loop_force: bool = True  # the force route on during closed loop (False: AMC without force)
     closed_loop_oracle: str = "task_state"  # "task_state" (scripted planner on the live state) | "expert" (schedule)
     latent_samples: int = 1800
     latent_batch: int = 16
@@ -69,21 +70,23 @@ def load_policy(checkpoint: str, dataset: str, ecfg: EvalConfig, *, config_spec:
     from amc_jax.data.loader import _default_tokenizer
     from amc_jax.eval.policy import InferenceConfig
     from amc_jax.eval.policy import InferencePolicy
-    from amc_jax.train import build_model
+    from amc_jax.nn.routes import build_model
+    from amc_jax.nn.routes import get_route
     from amc_jax.training.checkpoints import load_params
 
     params, assets = load_params(checkpoint)
     cfg = _train_config(assets, config_spec, dataset)
     guidance = ecfg.guidance if ecfg.guidance is not None else cfg.guidance
-    if guidance is not None and cfg.route != "none":
-        raise ValueError(f"guidance (RSS) applies to route 'none' checkpoints; this one is route {cfg.route!r}")
+    route = get_route(cfg.route)
+    if guidance is not None and not route.guidance:
+        raise ValueError(f"guidance (RSS) needs a route with guided sampling; this checkpoint is route {route.name!r}")
     model, _, _ = build_model(cfg)
     if assets and assets.get("norm_stats"):
         stats = NormStats.from_json(assets["norm_stats"])
     else:
         stats = NormStats.load(cfg.data.norm_stats_path)
     icfg = InferenceConfig(action_mode=cfg.data.action_mode, num_steps=ecfg.num_steps,
-                           use_force=use_force and cfg.route != "none", rtc_offsets=tuple(cfg.data.rtc_offsets),
+                           use_force=use_force and route.uses_force, rtc_offsets=tuple(cfg.data.rtc_offsets),
                            route=cfg.route, guidance=guidance, wrench_channels=cfg.data.wrench_channels,
                            normalize_wrench=cfg.data.normalize_wrench and cfg.data.wrench_key is not None)  # fmt: skip
     opts = None if ecfg.xla_opt_level is None else {"xla_backend_optimization_level": int(ecfg.xla_opt_level)}

@@ -11,13 +11,16 @@ i = 10, 20, 30, 40 recomputes z_exec = S(z_M, z_F; pi/4) from the FIXED nominal 
 the previous z_exec: the correction does not accumulate) and regenerates only the suffix h >= i, the executed prefix
 h < i hard-clamped to the committed chunk (bit-identical), with the same initial noise as the cycle's first sample.
 
-Baselines (`InferenceConfig.route`, from the checkpoint's `TrainConfig.route`): "none" samples the plain pi0.5
-backbone (`PlainPolicy`, no latent: z = None), with `guidance` = gamma the RSS two-pass guided sampler over the
-prompt's and the null prompt's prefixes (the null prompt tokenized exactly as the training pipeline's prompt
-dropout: task text "" + the discretized state); "forcevla" feeds ForceVLA's force token the current wrench (the
-newest sample of the slow window at a horizon start, of the fast window at an RTC update, whose fusion is
-recomputed without another VLM pass), zeros when the force route is off or no history is given. z_M, the force
-correction and the latent / force-ablation protocols exist for route "amc" only (`require_amc` names the problem).
+Routes (`InferenceConfig.route`, from the checkpoint's `TrainConfig.route`; the registry `amc_jax.nn.routes` says
+what each supports, this module compares no route names): every route encodes with its `Route.encode` and samples
+with `routes.sample` (one RTC-clamped Euler integrator, `amc_jax.ops.flow.euler_integrate`). "plain" samples the
+plain pi0.5 backbone (`PlainPolicy`, no latent: z = None), with `guidance` = gamma the RSS two-pass guided sampler
+over the prompt's and the null prompt's prefixes (the null prompt tokenized exactly as the training pipeline's
+prompt dropout: task text "" + the discretized state); "forcevla" (`force_token`) feeds ForceVLA's force token the
+current wrench (the newest sample of the slow window at a horizon start, of the fast window at an RTC update, whose
+fusion is recomputed without another VLM pass), zeros when the force route is off or no history is given. z_M, the
+force correction and the latent / force-ablation protocols exist for the route with a `latent` ("amc") only
+(`require_amc` names the problem).
 
 Every jitted function is pure (params and all inputs are arguments); the runner keeps the per-cycle values (prefix
 cache, z_M, noise, committed chunk) as plain Python attributes between calls.
@@ -35,8 +38,6 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array
-from jaxtyping import Float
 
 from amc_jax.data import chunks
 from amc_jax.data.image import resize_with_pad
@@ -45,11 +46,17 @@ from amc_jax.data.norm import normalize
 from amc_jax.data.source import CAMERA_SLOTS
 from amc_jax.data.transforms import NULL_PROMPT
 from amc_jax.data.transforms import output_actions
+from amc_jax.eval.baselines import guided_euler_sample
+from amc_jax.nn.forcevla import current_wrench
 from amc_jax.nn.pi05 import Observation
-from amc_jax.nn.policy import AMCPolicy
-from amc_jax.nn.policy import Prefix
+from amc_jax.nn.pi05 import Pi05
+from amc_jax.nn.policy import ForceInputs
+from amc_jax.nn.routes import ROUTES
+from amc_jax.nn.routes import Route
+from amc_jax.nn.routes import canonical_route
+from amc_jax.nn.routes import get_route
 
-__all__ = ["CAMERA_ALIASES", "InferenceConfig", "InferencePolicy", "RTCRunner", "WrenchHistory", "euler_sample"]
+__all__ = ["CAMERA_ALIASES", "InferenceConfig", "InferencePolicy", "RTCRunner", "WrenchHistory"]
 
 # The simulator's camera names (SimEnv obs) and the dataset's keys, mapped to the model's camera slots.
 CAMERA_ALIASES = {
@@ -75,8 +82,8 @@ class InferenceConfig:
     rtc_offsets: tuple[int, ...] = (0, 10, 20, 30, 40)
     normalize_wrench: bool = True
     discrete_state: bool = True  # the pi0.5 prompt carries the discretized state
-    route: str = "amc"  # TrainConfig.route of the checkpoint: "amc" | "none" | "forcevla"
-    guidance: float | None = None  # route none: RSS guided sampling at this gamma (None: the plain sampler)
+    route: str = "amc"  # TrainConfig.route of the checkpoint: "amc" | "plain" | "forcevla" (amc_jax.nn.routes)
+    guidance: float | None = None  # route plain: RSS guided sampling at this gamma (None: the plain sampler)
     # force windows of the models without a ForceConfig (ForceVLA): the training data's layout
     slow_samples: int = 120
     fast_samples: int = 40
@@ -84,10 +91,13 @@ class InferenceConfig:
 
     def __post_init__(self):
         chunks.check_action_mode(self.action_mode)
-        if self.route not in ROUTES:
-            raise ValueError(f"InferenceConfig.route must be one of {ROUTES}, got {self.route!r}")
-        if self.guidance is not None and self.route != "none":
-            raise ValueError(f"InferenceConfig.guidance (RSS) needs route 'none', got {self.route!r}")
+        try:
+            object.__setattr__(self, "route", canonical_route(self.route))
+        except ValueError as e:
+            raise ValueError(f"InferenceConfig.route: {e}") from None
+        if self.guidance is not None and not get_route(self.route).guidance:
+            need = " or ".join(repr(r.name) for r in ROUTES.values() if r.guidance)
+            raise ValueError(f"InferenceConfig.guidance (RSS) needs route {need}, got {self.route!r}")
         if self.num_steps < 1:
             raise ValueError(f"InferenceConfig.num_steps must be >= 1, got {self.num_steps}")
         if self.images not in ("full", "drop", "mask"):
@@ -98,67 +108,20 @@ class InferenceConfig:
         object.__setattr__(self, "rtc_offsets", offs)
 
 
-ROUTES = ("amc", "none", "forcevla")
-
-
 # ------------------------------------------------------------------------------------------- pure functions
-def euler_sample(
-    model: AMCPolicy,
-    params,
-    prefix: Prefix,
-    z: Float[Array, "B 2 Z"] | None,
-    noise: Float[Array, "B H A"],
-    rtc_prefix: Float[Array, "B H A"],
-    offset: jax.Array,
-    num_steps: int,
-) -> Float[Array, "B H A"]:
-    """Euler t = 1 -> 0 over a cached prefix; steps h < offset clamped to rtc_prefix at time 0 with update mask 0.
-
-    The same integration as `AMCPolicy.sample_actions` (tests check equality) but on a given prefix, so the VLM pass
-    is not repeated at each RTC offset.
-    """
-    b, h, _ = noise.shape
-    offset = jnp.broadcast_to(jnp.asarray(offset, jnp.int32), (b,))
-    clamp = jnp.arange(h)[None, :] < offset[:, None]
-    upd = 1.0 - clamp.astype(jnp.float32)
-    dt = 1.0 / num_steps
-
-    def body(i, x):
-        x = jnp.where(clamp[..., None], rtc_prefix, x)
-        t = jnp.where(clamp, 0.0, 1.0 - i.astype(jnp.float32) * dt)
-        v = model.apply({"params": params}, prefix, x, t, z, upd, method="velocity")
-        return x - dt * v
-
-    x = jax.lax.fori_loop(0, num_steps, body, noise.astype(jnp.float32))
-    return jnp.where(clamp[..., None], rtc_prefix, x)
-
-
-def _encode(model: AMCPolicy, images: str, params, obs: Observation):
-    prefix = model.apply({"params": params}, obs, images=images, method="encode")
-    z_m = model.apply({"params": params}, prefix, method="coordinates").z_M
-    return prefix, z_m
-
-
-def _force(model: AMCPolicy, params, z_m, slow, fast, valid, offset):
+def _force(model, params, z_m, slow, fast, valid, offset):
     return model.apply({"params": params}, z_m, slow, fast, valid, offset, method="force_correct")[1]
-
-
-def _encode_plain(model, images: str, params, obs: Observation):
-    return model.apply({"params": params}, obs, images=images, method="encode"), None
-
-
-def _encode_guided(model, images: str, params, obs: Observation, null_obs: Observation):
-    pre_c = model.apply({"params": params}, obs, images=images, method="encode")
-    pre_u = model.apply({"params": params}, null_obs, images=images, method="encode")
-    return (pre_c, pre_u), None
-
-
-def _encode_forcevla(model, images: str, params, obs: Observation, wrench):
-    return model.apply({"params": params}, obs, images=images, wrench=wrench, method="encode"), None
 
 
 def _refuse(model, params, prefix, wrench):
     return model.apply({"params": params}, prefix, wrench, method="refuse")
+
+
+def _encode_guided(route: Route, model, images: str, params, obs: Observation, wrench, null_obs: Observation):
+    """RSS: the route's encode of the prompt and of the null prompt (two prefixes, no latent)."""
+    pre_c, _ = route.encode(model, params, obs, images, wrench)
+    pre_u, _ = route.encode(model, params, null_obs, images, wrench)
+    return (pre_c, pre_u), None
 
 
 # ------------------------------------------------------------------------------------------- wrench history
@@ -205,7 +168,7 @@ class InferencePolicy:
 
     def __init__(
         self,
-        model: AMCPolicy,
+        model: Pi05,
         params,
         norm_stats: NormStats,
         tokenizer,
@@ -225,42 +188,36 @@ class InferencePolicy:
                 raise ValueError(f"norm stats {key!r} width {norm_stats[key].dim} != state_dim {self.cfg.state_dim}")
         if getattr(tokenizer, "max_len", mc.max_token_len) != mc.max_token_len:
             raise ValueError(f"tokenizer max_len {tokenizer.max_len} != model max_token_len {mc.max_token_len}")
-        self.route = self.cfg.route
-        _check_model_route(model, self.route)
-        if self.route == "amc":
+        self.route = self.cfg.route  # the registry name
+        rd = self.route_def = get_route(self.route)
+        rd.check_model(model)
+        if rd.latent:  # the AMC force route reads the windows its ForceConfig was trained on
             fc = model.force_config
             self.slow_samples, self.fast_samples, self.channels = fc.slow_samples, fc.fast_samples, fc.channels
         else:
             c = self.cfg
             self.slow_samples, self.fast_samples, self.channels = c.slow_samples, c.fast_samples, c.wrench_channels
-        if self.cfg.use_force and self.route != "none" and self.cfg.normalize_wrench and "wrench" not in norm_stats:
+        if self.cfg.use_force and rd.uses_force and self.cfg.normalize_wrench and "wrench" not in norm_stats:
             raise KeyError("use_force with normalize_wrench needs 'wrench' norm stats")
         n = self.cfg.num_steps
         images = self.cfg.images
         jit = functools.partial(jax.jit, compiler_options=compiler_options)
         self.jit = jit  # for protocols that jit their own pure functions of (params, ...) with the same options
-        self.sample_fn = jit(lambda p, pre, z, x0, rp, off: euler_sample(model, p, pre, z, x0, rp, off, n))
-        self.force_fn = self.refuse_fn = None
-        if self.route == "amc":
-            self.encode_fn = jit(lambda p, o: _encode(model, images, p, o))
-            self.force_fn = jit(lambda p, z, s, f, v, off: _force(model, p, z, s, f, v, off))
-        elif self.route == "forcevla":
-            self.encode_fn = jit(lambda p, o, w: _encode_forcevla(model, images, p, o, w))
-            self.refuse_fn = jit(lambda p, pre, w: _refuse(model, p, pre, w))
-        elif self.cfg.guidance is not None:
-            from amc_jax.eval.baselines import guided_euler_sample
-
+        if self.cfg.guidance is None:
+            self.encode_fn = jit(lambda p, o, w: rd.encode(model, p, o, images, w))
+            self.sample_fn = jit(lambda p, pre, z, x0, rp, off: rd.sample(model, p, pre, z, x0, rp, off, n))
+        else:
             g = float(self.cfg.guidance)
-            self.encode_fn = jit(lambda p, o, u: _encode_guided(model, images, p, o, u))
+            self.encode_fn = jit(lambda p, o, w, u: _encode_guided(rd, model, images, p, o, w, u))
             self.sample_fn = jit(
                 lambda p, pre, z, x0, rp, off: guided_euler_sample(model, p, pre[0], pre[1], x0, rp, off, n, g)
             )
-        else:
-            self.encode_fn = jit(lambda p, o: _encode_plain(model, images, p, o))
+        self.force_fn = jit(lambda p, z, s, f, v, off: _force(model, p, z, s, f, v, off)) if rd.latent else None
+        self.refuse_fn = jit(lambda p, pre, w: _refuse(model, p, pre, w)) if rd.force_token else None
 
     def require_amc(self, what: str) -> None:
         """Raise a clear error when `what` needs z_M / the AMC force route and this policy is a baseline."""
-        if self.route != "amc":
+        if not get_route(self.route).latent:
             raise ValueError(
                 f"{what} needs the AMC latent z_M and force route; this checkpoint is route {self.route!r}"
             )
@@ -272,25 +229,19 @@ class InferencePolicy:
         ForceVLA takes its force token from `force_windows` (raw `WrenchHistory.windows` per row, offset 0: the
         newest slow sample), zeros when it is None or the force route is off."""
         obs, raw = self.observation(obs_dicts, prompts)
-        if self.route == "amc":
-            prefix, z_m = self.encode_fn(self.params, obs)
-        elif self.route == "forcevla":
-            prefix, z_m = self.encode_fn(self.params, obs, self.current_wrench(force_windows, len(prompts), 0))
-        elif self.cfg.guidance is not None:
-            null_obs, _ = self.observation(obs_dicts, [NULL_PROMPT] * len(prompts))
-            prefix, z_m = self.encode_fn(self.params, obs, null_obs)
-        else:
-            prefix, z_m = self.encode_fn(self.params, obs)
+        wrench = self.current_wrench(force_windows, len(prompts), 0) if self.route_def.force_token else None
+        args = (self.params, obs, wrench)
+        if self.cfg.guidance is not None:
+            args += (self.observation(obs_dicts, [NULL_PROMPT] * len(prompts))[0],)
+        prefix, z_m = self.encode_fn(*args)
         return prefix, z_m, raw
 
     def current_wrench(self, force_windows, batch: int, offset: int) -> jax.Array:
         """ForceVLA's force input (B, 12): the newest normalized sample, both arms [right, left] x 6 (training's
         `current_wrench(wrench_slow)`): of the slow window at offset 0, of the fast window (frame anchor + offset)
         at an RTC update. Zeros when the force route is off or no windows are given."""
-        from amc_jax.nn.forcevla import current_wrench
-
         if not self.cfg.use_force or force_windows is None:
-            return jnp.zeros((batch, 12), jnp.float32)
+            return jnp.zeros((batch, self.model.force_dim), jnp.float32)
         slow, fast, _ = self.force_inputs(force_windows)
         return current_wrench(slow if offset == 0 else fast)
 
@@ -395,10 +346,8 @@ class InferencePolicy:
         prefix, z_m, raw = self.encode(obs_dicts, prompts, force_windows)
         z = z_m if z_override is None else jnp.asarray(z_override, jnp.float32)
         off = jnp.zeros((b,), jnp.int32)
-        if self.route == "amc" and self.cfg.use_force and z_override is None:
+        if self.route_def.latent and self.cfg.use_force and z_override is None:
             if force_windows is None:
-                from amc_jax.nn.policy import ForceInputs
-
                 f = ForceInputs.zeros(self.model.force_config, b, rtc_offset=off)
                 slow, fast, valid = f.wrench_slow, f.wrench_fast, f.fast_valid
             else:
@@ -440,12 +389,12 @@ class RTCRunner:
 
     def _z(self, offset: int, history: WrenchHistory | None):
         p, c = self.policy, self._cycle
-        if p.route == "forcevla":  # the force enters through the prefix fusion, refreshed with the newest wrench
+        if p.route_def.force_token:  # the force enters through the prefix fusion, refreshed with the newest wrench
             if p.cfg.use_force and offset > 0:
                 w = p.current_wrench([self._windows(offset, history)], 1, offset)
                 c["prefix"] = p.refuse_fn(p.params, c["prefix"], w)
             return None
-        if not p.cfg.use_force or p.route != "amc":
+        if not p.cfg.use_force or not p.route_def.latent:
             return c["z_m"]
         win = self._windows(offset, history)
         slow, fast, valid = p.force_inputs([win])
@@ -464,7 +413,7 @@ class RTCRunner:
         noise = p._check_noise(noise, 1)
         anchor = len(history) - 1 if history is not None else 0
         fw = None
-        if p.route == "forcevla" and p.cfg.use_force:
+        if p.route_def.force_token and p.cfg.use_force:
             if history is None:
                 raise ValueError(
                     "the force route is on: pass the WrenchHistory (or set InferenceConfig.use_force=False)"
@@ -493,13 +442,3 @@ class RTCRunner:
         chunk = p.sample_fn(p.params, c["prefix"], z, c["noise"], c["chunk"], jnp.full((1,), offset, jnp.int32))
         c["chunk"], c["offset"] = chunk, offset
         return p.to_robot(np.asarray(chunk), c["raw"])[0]
-
-
-def _check_model_route(model, route: str) -> None:
-    """The model class must be the one `amc_jax.train.build_model` builds for `route`."""
-    from amc_jax.nn.forcevla import ForceVLA
-    from amc_jax.nn.policy import PlainPolicy
-
-    want = {"amc": AMCPolicy, "none": PlainPolicy, "forcevla": ForceVLA}[route]
-    if not isinstance(model, want):
-        raise TypeError(f"route {route!r} needs a {want.__name__} model, got {type(model).__name__}")

@@ -8,7 +8,7 @@
   B2    flow loss on the unexecuted suffix at one RTC offset per example, conditioned on z_exec (eq. force),
         + 0.005 free-cone hinge on angle(z_exec, z_M)
 
-Baselines (`TrainConfig.route` "none" / "forcevla"): `flow_loss`, the plain flow-matching objective of the stage
+Baselines (`TrainConfig.route` "plain" / "forcevla"): `flow_loss`, the plain flow-matching objective of the stage
 (z_T: the DCT target on `flow_mask`, vision withheld; z_M: the actions, full observation) with no latent (z = None).
 
 Flow convention (SPEC section 1, openpi): t=1 noise, t=0 data, x_t = t noise + (1 - t) a, target u = noise - a,
@@ -41,6 +41,7 @@ from jaxtyping import Bool
 from jaxtyping import Float
 from jaxtyping import Int
 
+from amc_jax.nn.routes import get_route
 from amc_jax.ops import losses as ops_losses
 from amc_jax.ops.sphere import free_cone_hinge
 from amc_jax.ops.sphere import safe_normalize
@@ -156,7 +157,7 @@ class LinenPolicy:
     code; "mask": LA4VLA-style masked slots; camera slots the batch lacks are filled by
     `amc_jax.nn.policy.masked_image_observation`). `codebook_path` is the "/"-joined path of the (2, M, Z)
     dictionaries. `encode_kwargs_fn(batch)` gives extra keyword arguments of the module's encode (ForceVLA: the
-    current wrench, `forcevla_encode_kwargs`).
+    current wrench, its route's `encode_kwargs` in `amc_jax.nn.routes`).
     """
 
     module: Any
@@ -201,14 +202,6 @@ class LinenPolicy:
 
     def force_predict(self, params, wrench_slow):
         return self._apply(params, wrench_slow, method="force_predict")
-
-
-def forcevla_encode_kwargs(batch: dict) -> dict:
-    """ForceVLA's encode input from a training batch: the current wrench (newest slow-window sample, both arms)."""
-    from amc_jax.nn.forcevla import current_wrench
-
-    _check_batch(batch, ("wrench_slow",), "forcevla")
-    return {"wrench": current_wrench(batch["wrench_slow"])}
 
 
 class FlowInputs(NamedTuple):
@@ -524,9 +517,9 @@ def stage_loss(
     route: str = "amc",
 ) -> tuple[Array, dict]:
     """Dispatch to the objective of `cfg.stage` (route amc) or the plain `flow_loss` (baseline routes)."""
-    if route != "amc":
-        if route not in ("none", "forcevla"):
-            raise ValueError(f"unknown route {route!r}; known: amc, none, forcevla")
+    r = get_route(route)  # raises for an unknown route, listing the known ones
+    if not r.amc_objectives:
+        route = r.name
         if phase != Phase():
             raise ValueError(f"route {route!r} has no z_M sub-phases, got {phase}")
         return flow_loss(policy, params, batch, rng, cfg)

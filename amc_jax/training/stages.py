@@ -20,10 +20,11 @@ Stages (whitelists of trainable groups; everything else is frozen):
   b2  action expert + force adapter             action_expert, force_adapter
       (VLM, queries, heads, codebooks, atomic cross-attention and the B1 encoder frozen)
 
-Routes (`TrainConfig.route`, the model `amc_jax.train.build_model` builds) own different groups, so a stage's
-trainable set is the stage's whitelist restricted to the route's groups (`route_trainable`), plus what a route adds:
+Routes (`TrainConfig.route`; the registry `amc_jax.nn.routes` holds each route's groups, stages and extra trainable
+groups) own different groups, so a stage's trainable set is the stage's whitelist restricted to the route's groups
+(`route_trainable`), plus what a route adds:
   amc       AMCPolicy: every group; stages zt, zm, b1, b2 as above
-  none      plain pi0.5 backbone (baselines pi0.5, RSS, LA4VLA): vlm, action_expert; stages zt, zm
+  plain     plain pi0.5 backbone (baselines pi0.5, RSS, LA4VLA): vlm, action_expert; stages zt, zm
   forcevla  ForceVLA late fusion: vlm, action_expert, force_adapter; stage zm, its fusion trained with the VLM and
             the action expert (related-work.md section 1.4)
 `route_mask` refuses a trainable group that matches no parameter of the model, a model holding groups its route
@@ -38,6 +39,8 @@ import re
 import jax
 import numpy as np
 from flax import traverse_util
+
+from amc_jax.nn.routes import get_route
 
 _LLM = "PaliGemma/llm/"
 # A path component ending in "_1": openpi names every expert-1 module that way (q_einsum_1, mlp_1, final_norm_1).
@@ -111,50 +114,40 @@ def get_stage(stage: str | StageConfig) -> StageConfig:
         raise KeyError(f"unknown stage {stage!r}; known: {sorted(STAGES)}") from None
 
 
-ROUTES = ("amc", "none", "forcevla")
-ROUTE_GROUPS: dict[str, tuple[str, ...]] = {
-    "amc": tuple(GROUPS),
-    "none": ("vlm", "action_expert"),
-    "forcevla": ("vlm", "action_expert", "force_adapter"),
-}
-ROUTE_STAGES: dict[str, tuple[str, ...]] = {"amc": tuple(STAGES), "none": ("zt", "zm"), "forcevla": ("zm",)}
-# Groups a route trains on top of the stage whitelist: ForceVLA's fusion learns together with the VLA.
-ROUTE_EXTRA_TRAINABLE: dict[str, tuple[str, ...]] = {"forcevla": ("force_adapter",)}
-
-
 def check_route(route: str, stage: str | StageConfig | None = None) -> None:
-    """Raise unless `route` is known and (when given) `stage` is one it trains."""
-    if route not in ROUTES:
-        raise ValueError(f"unknown route {route!r}; known: {ROUTES}")
+    """Raise unless `route` is known (`amc_jax.nn.routes`) and (when given) `stage` is one it trains."""
+    r = get_route(route)
     if stage is not None:
-        name = get_stage(stage).name
-        if name not in ROUTE_STAGES[route]:
-            raise ValueError(f"route {route!r} trains stages {ROUTE_STAGES[route]} only, got stage {name!r}")
+        r.check_stage(get_stage(stage).name)
 
 
 def route_trainable(stage: str | StageConfig, route: str = "amc") -> tuple[str, ...]:
-    """The trainable groups of `stage` for the model of `route` (the stage whitelist for route amc)."""
+    """The trainable groups of `stage` for the model of `route` (the stage whitelist for route amc, which owns every
+    group)."""
     check_route(route, stage)
-    st = get_stage(stage)
-    if route == "amc":
-        return tuple(st.trainable)
-    want = tuple(st.trainable) + ROUTE_EXTRA_TRAINABLE.get(route, ())
-    return tuple(dict.fromkeys(g for g in want if g in ROUTE_GROUPS[route]))
+    r = get_route(route)
+    unknown = [g for g in r.groups + r.extra_trainable if g not in GROUPS]
+    if unknown:
+        raise ValueError(f"route {r.name!r} names unknown parameter groups {unknown}; known {sorted(GROUPS)}")
+    want = tuple(get_stage(stage).trainable) + r.extra_trainable
+    return tuple(dict.fromkeys(g for g in want if g in r.groups))
 
 
 def route_mask(params_or_shapes, stage: str | StageConfig, route: str = "amc"):
     """`trainable_mask` for the model of `route`, with checks that the mask trains what it says.
 
     Raises if the trainable set is empty, if a trainable group matches no leaf, or if the tree holds a group the
-    route does not own (e.g. `amc/...` leaves in a route-none model). For route amc on the AMCPolicy the mask equals
+    route does not own (e.g. `amc/...` leaves in a route-plain model). For route amc on the AMCPolicy the mask equals
     `trainable_mask(params_or_shapes, stage)`.
     """
     groups = route_trainable(stage, route)
+    r = get_route(route)
+    route = r.name
     st = get_stage(stage)
     if not groups:
         raise ValueError(f"route {route!r}, stage {st.name!r}: no trainable group (stage trains {st.trainable})")
     counts = count_by_group(params_or_shapes)
-    foreign = [g for g, n in counts.items() if n and g not in ROUTE_GROUPS[route]]
+    foreign = [g for g, n in counts.items() if n and g not in r.groups]
     if foreign:
         raise ValueError(f"route {route!r}: the model has parameters of groups {foreign}, which the route does not own")
     empty = [g for g in groups if counts[g] == 0]

@@ -4,11 +4,12 @@ Defaults are the paper's (SPEC section 3; stage table `amc_jax.training.stages.S
 and warmup-cosine learning rates, AdamW as openpi. `configs/common.py` derives the per-stage data settings (vision
 withheld and the labeled-arm flow mask for z_T) and the `tiny` / `small` variants.
 
-Baselines (configs/baseline_*.py) switch the model with `route`: "amc" (AMCPolicy, the paper's method), "none" (the
-plain pi0.5 backbone, no amc/ force/ amc_xattn parameters, plain flow loss) or "forcevla" (`amc_jax.nn.forcevla`,
-force token from the current wrench); `vision_free_images` is how the vision-free stages withhold the images
-("drop" the tokens, or "mask" them: slots kept, padding mask 0, LA4VLA); `guidance` is the RSS guidance scale the
-evaluation samples with (None: the plain sampler).
+Baselines (configs/baseline_*.py) switch the model with `route` (the registry `amc_jax.nn.routes`): "amc" (AMCPolicy,
+the paper's method), "plain" (the plain pi0.5 backbone, no amc/ force/ amc_xattn parameters, plain flow loss; its old
+name none still loads and is stored as "plain") or "forcevla" (`amc_jax.nn.forcevla`, force token from the
+current wrench); `plain_flow` turns a stage config into a baseline recipe; `vision_free_images` is how the
+vision-free stages withhold the images ("drop" the tokens, or "mask" them: slots kept, padding mask 0, LA4VLA);
+`guidance` is the RSS guidance scale the evaluation samples with (None: the plain sampler).
 """
 
 from __future__ import annotations
@@ -17,12 +18,15 @@ import dataclasses
 import math
 
 from amc_jax.data import DataConfig
+from amc_jax.nn.routes import ROUTES
+from amc_jax.nn.routes import canonical_route
+from amc_jax.nn.routes import get_route
 from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training.stages import check_route
 from amc_jax.training.stages import get_stage
 
-__all__ = ["TrainConfig"]
+__all__ = ["TrainConfig", "plain_flow"]
 
 MODEL_VARIANTS = ("paper", "small", "tiny")
 VISION_FREE_IMAGES = ("drop", "mask")
@@ -63,11 +67,13 @@ class TrainConfig:
     coordinator_address: str | None = None  # host:port of process 0
     num_processes: int | None = None
     process_id: int | None = None
-    route: str = "amc"  # "amc" | "none" (plain pi0.5) | "forcevla" (amc_jax.train.build_model)
+    route: str = "amc"  # "amc" | "plain" (plain pi0.5; old name none) | "forcevla" (amc_jax.nn.routes)
     vision_free_images: str = "drop"  # vision-free encodes: "drop" image tokens | "mask" them (slots kept, LA4VLA)
-    guidance: float | None = None  # RSS: evaluation samples with guided_sample_actions at this gamma (route none)
+    guidance: float | None = None  # RSS: evaluation samples with guided_sample_actions at this gamma (route plain)
 
     def __post_init__(self):
+        # configs and checkpoints written before the rename say route none: store the registry name
+        object.__setattr__(self, "route", canonical_route(self.route))
         get_stage(self.stage)
         if self.loss.stage != self.stage:
             raise ValueError(f"loss.stage {self.loss.stage!r} differs from stage {self.stage!r}")
@@ -99,13 +105,16 @@ class TrainConfig:
         check_route(self.route, self.stage)
         if self.vision_free_images not in VISION_FREE_IMAGES:
             raise ValueError(f"vision_free_images must be one of {VISION_FREE_IMAGES}, got {self.vision_free_images!r}")
-        if self.route != "amc":
+        route = get_route(self.route)
+        if not route.amc_objectives:
             for name in ("cf_from_frac", "stabilize_from_frac"):
                 if getattr(self, name) is not None:
                     raise ValueError(f"route {self.route!r} trains the plain flow loss: {name} must be None (z_M only)")
         if self.guidance is not None:
-            if self.route != "none":
-                raise ValueError(f"guidance (RSS guided sampling) needs route 'none', got route {self.route!r}")
+            if not route.guidance:
+                supported = [r.name for r in ROUTES.values() if r.guidance]
+                need = " or ".join(repr(n) for n in supported)
+                raise ValueError(f"guidance (RSS guided sampling) needs route {need}, got route {self.route!r}")
             if not self.data.prompt_dropout > 0:
                 raise ValueError("guidance needs a model trained with null prompts: set data.prompt_dropout > 0")
             if not math.isfinite(self.guidance):
@@ -117,3 +126,21 @@ class TrainConfig:
 
     def step_of(self, frac: float | None) -> int | None:
         return None if frac is None else int(round(frac * self.num_steps))
+
+
+def plain_flow(cfg: TrainConfig, name: str) -> TrainConfig:
+    """A `TrainConfig` with every AMC loss term off: the plain flow loss of its stage (baseline recipes).
+
+    z_M stage: teacher / Top-5 / cone weights 0, no final continuation (L_cf) or stabilization sub-phase. z_T stage:
+    Two-Way / Top-2 weights 0 and `dct_k` = H, so the DCT "low-pass" keeps every coefficient and its target is the
+    action chunk itself (the K = H DCT-II basis is orthonormal and complete). The baseline configs also set
+    `route` ("plain" / "forcevla"), which builds a model without the AMC modules and trains `losses.flow_loss`; with
+    route "amc" these zero weights leave the flow loss with the heads still conditioning the expert.
+    """
+    if cfg.stage not in ("zt", "zm"):
+        raise ValueError(f"plain_flow: baselines reuse the zt or zm stage, got {cfg.stage!r}")
+    loss = dataclasses.replace(cfg.loss, w_two_way=0.0, w_top2=0.0, w_teacher=0.0, w_top5=0.0, w_cone=0.0, w_cf=0.0)
+    data = cfg.data
+    if cfg.stage == "zt":
+        data = dataclasses.replace(data, dct_k=data.action_horizon)
+    return dataclasses.replace(cfg, name=name, loss=loss, data=data, cf_from_frac=None, stabilize_from_frac=None)

@@ -1,5 +1,6 @@
 """Baselines: RSS prompt dropout and two-pass guided sampling, ForceVLA late fusion, the baseline configs, and
-their evaluation: a trained tiny RSS / route-none checkpoint through `load_policy` and the steering protocol,
+their evaluation: a trained tiny RSS / route-plain checkpoint (written as before the rename, with route none in its
+config asset) through `load_policy` and the steering protocol,
 ForceVLA's current-wrench token and RTC refresh in `InferencePolicy` / `RTCRunner`.
 
 The backbone is the tiny pi0.5 with random parameters drawn from its shape tree (no init compile), so every path,
@@ -150,10 +151,10 @@ def test_guided_sampler_bad_input(pi05):
 
 
 # ------------------------------------------------------------------------------------------- ForceVLA
-from amc_jax.eval.policy import euler_sample  # noqa: E402
 from amc_jax.nn.forcevla import TopOneMoE  # noqa: E402
 from amc_jax.nn.forcevla import forcevla_from_variant  # noqa: E402
 from amc_jax.nn.forcevla import top1_route  # noqa: E402
+from amc_jax.nn.routes import sample as route_sample  # noqa: E402
 
 
 def test_top1_moe_matches_brute_force():
@@ -278,15 +279,15 @@ def test_forcevla_zero_out_proj_is_plain_backbone(forcevla):
     s_plain = plain.apply({"params": backbone}, None, obs, noise=noise, num_steps=3, method="sample_actions")
     s_fv = _apply(model, params0, None, obs, wrench=wrench, noise=noise, num_steps=3, method="sample_actions")
     np.testing.assert_allclose(s_fv, s_plain, atol=1e-5, rtol=1e-5)
-    s_eval = euler_sample(model, params0, prefix, None, noise, jnp.zeros_like(noise), 0, 3)
+    s_eval = route_sample(model, params0, prefix, None, noise, jnp.zeros_like(noise), 0, 3)
     np.testing.assert_allclose(s_eval, s_plain, atol=1e-5, rtol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------- configs
 from amc_jax.config import ConfigError  # noqa: E402
 from amc_jax.config import load_config  # noqa: E402
-from amc_jax.eval.baselines import plain_flow  # noqa: E402
 from amc_jax.ops.dct import dct_lowpass  # noqa: E402
+from amc_jax.training.train_config import plain_flow  # noqa: E402
 
 AMC_WEIGHTS = ("w_two_way", "w_top2", "w_teacher", "w_top5", "w_cone", "w_cf")
 
@@ -302,7 +303,7 @@ def test_zm_baselines_match_zm_budget_with_plain_flow(spec):
     for f in ("num_steps", "batch_size", "peak_lr", "min_lr", "warmup_steps", "model_variant"):
         assert getattr(cfg, f) == getattr(zm, f), f
     assert cfg.data.replace(prompt_dropout=0.0) == zm.data  # same data (RSS adds its training-time prompt dropout)
-    assert cfg.route == ("forcevla" if "forcevla" in spec else "none")
+    assert cfg.route == ("forcevla" if "forcevla" in spec else "plain")
     assert all(getattr(cfg.loss, w) == 0.0 for w in AMC_WEIGHTS)
     assert any(getattr(zm.loss, w) > 0 for w in AMC_WEIGHTS)
     assert cfg.cf_from_frac is None and cfg.stabilize_from_frac is None
@@ -319,7 +320,7 @@ def test_la4vla_stages():
     assert la.stage == "zt" and not la.data.vision and la.num_steps == zt.num_steps
     assert all(getattr(la.loss, w) == 0.0 for w in AMC_WEIGHTS)
     assert la.data.dct_k == la.data.action_horizon
-    assert la.route == vla.route == "none" and la.vision_free_images == "mask"
+    assert la.route == vla.route == "plain" and la.vision_free_images == "mask"
     assert vla.stage == "zm" and vla.data.vision and vla.num_steps == 7
     with pytest.raises(ValueError, match="stage must be one of"):
         _cfg("baseline_la4vla.py:stage=xx")
@@ -367,12 +368,13 @@ def eval_stats():
 
 @pytest.fixture(scope="module")
 def rss_checkpoint(tmp_path_factory, eval_stats):
-    """A tiny RSS checkpoint as the trainer writes it (params + the config / norm-stats assets), with random
-    parameters (every path live; training it is covered by tests/training/test_baselines.py), and a dataset dir."""
+    """A tiny RSS checkpoint as the trainer wrote it before the route rename (params + the config / norm-stats
+    assets, the config saying route none), with random parameters (every path live; training it is covered by
+    tests/training/test_baselines.py), and a dataset dir."""
     import optax
 
     from amc_jax.config import config_to_dict
-    from amc_jax.train import build_model
+    from amc_jax.nn.routes import build_model
     from amc_jax.training.checkpoints import Checkpointer
     from amc_jax.training.state import TrainState
 
@@ -383,7 +385,8 @@ def rss_checkpoint(tmp_path_factory, eval_stats):
     state = TrainState(step=jnp.int32(1), params=params, opt_state={"count": jnp.zeros((), jnp.int32)},
                        ema_params=None, tx=optax.identity())  # fmt: skip
     ck = Checkpointer(root / "ckpt" / "checkpoints", async_save=False)
-    ck.save(state, assets={"config": config_to_dict(cfg), "norm_stats": eval_stats.to_json()})
+    old_config = {**config_to_dict(cfg), "route": "none"}  # the plain route's name before the rename
+    ck.save(state, assets={"config": old_config, "norm_stats": eval_stats.to_json()})
     ck.wait()
     ck.close()
     (root / "data").mkdir()
@@ -405,7 +408,7 @@ def test_rss_and_plain_checkpoints_run_the_steering_protocol(rss_checkpoint, tmp
     ckpt, data = rss_checkpoint
     ecfg = EvalConfig(num_steps=2, xla_opt_level=0)
     rss, cfg = load_policy(str(ckpt), str(data), ecfg, use_force=False)
-    assert cfg.route == "none" and rss.route == "none" and rss.cfg.guidance == 1.25  # from the checkpoint config
+    assert cfg.route == "plain" and rss.route == "plain" and rss.cfg.guidance == 1.25  # from the checkpoint config
     assert not any(k in rss.params for k in ("amc", "force"))
     plain_cfg = dataclasses.replace(rss.cfg, guidance=None)
     plain = InferencePolicy(rss.model, rss.params, rss.stats, rss.tokenizer, plain_cfg, compiler_options=FAST)

@@ -56,7 +56,7 @@ def test_baseline_routes_dispatch(monkeypatch, tmp_path):
     from amc_jax.eval.policy import InferencePolicy
 
     class Stub:
-        route = "none"
+        route = "plain"
         require_amc = InferencePolicy.require_amc
 
     ran = []
@@ -74,13 +74,13 @@ def test_baseline_routes_dispatch(monkeypatch, tmp_path):
     monkeypatch.setattr(closed_loop, "run_closed_loop", fake_closed_loop)
     cli.run("steering", "ckpt", "data", str(tmp_path), cli.EvalConfig())
     cli.run("closed_loop", "ckpt", "data", str(tmp_path), cli.EvalConfig(closed_loop_oracle="expert"))
-    assert ran == [("steering", "none"), ("closed_loop", "none")]
+    assert ran == [("steering", "plain"), ("closed_loop", "plain")]
     for proto in ("latent", "force"):
-        with pytest.raises(ValueError, match=r"z_M.*route 'none'"):
+        with pytest.raises(ValueError, match=r"z_M.*route 'plain'"):
             cli.run(proto, "ckpt", "data", str(tmp_path), cli.EvalConfig())
 
 
-def test_guidance_override_needs_route_none(monkeypatch):
+def test_guidance_override_needs_route_plain(monkeypatch):
     """--set guidance=G on a non-RSS-able checkpoint fails before any model is built."""
     import dataclasses
 

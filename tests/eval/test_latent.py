@@ -83,10 +83,10 @@ def test_latent_and_force_protocols_refuse_baselines(tmp_path):
     from amc_jax.eval.policy import InferencePolicy
 
     class Baseline:
-        route = "none"
+        route = "plain"
         require_amc = InferencePolicy.require_amc
 
-    with pytest.raises(ValueError, match="latent analysis needs the AMC latent z_M.*route 'none'"):
+    with pytest.raises(ValueError, match="latent analysis needs the AMC latent z_M.*route 'plain'"):
         run_latent(Baseline(), [], tmp_path)
-    with pytest.raises(ValueError, match="force-route ablation needs the AMC latent z_M.*route 'none'"):
+    with pytest.raises(ValueError, match="force-route ablation needs the AMC latent z_M.*route 'plain'"):
         run_force_ablation(Baseline(), None, [], tmp_path)

@@ -297,3 +297,27 @@ def test_gradients_reach_the_intended_modules(setup):
         assert norm(sub) > 0, name
     assert norm(g["force"]["predictor"]) == 0.0  # B1 predictor is off this path
     assert norm(g["amc"]["codebook"]) == 0.0  # the codebook only enters the losses
+
+
+@pytest.mark.slow
+def test_cached_prefix_sampler_compiles_once_across_rtc_offsets(setup):
+    """RTC serving calls the sampler at offsets 0, 10, 20, 30, 40 (and any step count) with one compile: the offset
+    and the step count are traced values. The committed prefix comes back exactly at every offset."""
+    import chex
+
+    from amc_jax.nn.routes import sample
+
+    model, params, _, obs = setup
+    p = _loud_xattn(params)
+    c = model.config
+    noise = jax.random.normal(jax.random.key(11), (B, c.action_horizon, c.action_dim))
+    committed = jax.random.normal(jax.random.key(12), noise.shape)
+    pre = _jit(lambda p: model.apply({"params": p}, obs, method=AMCPolicy.encode))(p)
+    z = _jit(lambda p, pre: model.apply({"params": p}, pre, method=AMCPolicy.coordinates).z_M)(p, pre)
+    fn = _jit(chex.assert_max_traces(lambda p, pre, z, x, rp, off, n: sample(model, p, pre, z, x, rp, off, n), n=1))
+    outs = {o: np.asarray(fn(p, pre, z, noise, committed, jnp.int32(o), jnp.int32(3))) for o in (0, 10, 20, 30, 40)}
+    fn(p, pre, z, noise, committed, jnp.int32(10), jnp.int32(2))
+    assert fn._cache_size() == 1
+    for o, x in outs.items():
+        np.testing.assert_array_equal(x[:, :o], np.asarray(committed)[:, :o])
+    assert not np.allclose(outs[10][:, 10:], outs[0][:, 10:], atol=1e-4)  # the suffix sees the committed prefix

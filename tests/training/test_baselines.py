@@ -1,4 +1,5 @@
-"""Baseline routes in the trainer: `TrainConfig.route` builds the right model (plain pi0.5 / ForceVLA / AMC), the
+"""Baseline routes in the trainer: `TrainConfig.route` builds the right model (plain pi0.5 / ForceVLA / AMC, through
+the registry `amc_jax.nn.routes`), the
 route's stage mask trains what it says (and refuses empty or foreign sets), the plain flow loss equals an
 independent uncached computation, vision-free "mask" encodes keep the image slots masked, and each baseline config
 trains 2 steps on the tiny variant with fake data through `amc_jax.train.train`.
@@ -18,6 +19,7 @@ from amc_jax import train as train_lib
 from amc_jax.config import load_config
 from amc_jax.data import make_dataset
 from amc_jax.data.loader import fake_null_prompt
+from amc_jax.nn import routes
 from amc_jax.training import losses
 from amc_jax.training import stages
 from amc_jax.training.state import flatten_params
@@ -43,25 +45,25 @@ def _top(shapes) -> set[str]:
 
 
 # ------------------------------------------------------------------------------------------- models and masks
-def test_route_none_is_the_plain_backbone():
+def test_route_plain_is_the_plain_backbone():
     from amc_jax.nn import Pi05
     from amc_jax.nn import get_variant
     from amc_jax.nn import param_shapes
 
-    model, _, shapes = train_lib.build_model(_zm("none"))
+    model, _, shapes = routes.build_model(_zm("plain"))
     paths = _top(shapes)
     assert not any(p.startswith(("amc/", "force/")) or "/amc_xattn/" in p for p in paths)
     # exactly the parameter tree of pi0.5 (openpi names), so openpi / init_from checkpoints load unchanged
     assert paths == _top(param_shapes(Pi05(get_variant("tiny"))))
     groups = stages.count_by_group(shapes)
     assert {g for g, n in groups.items() if n} == {"vlm", "action_expert"}
-    mask = flatten_params(stages.route_mask(shapes, "zm", "none"))
+    mask = flatten_params(stages.route_mask(shapes, "zm", "plain"))
     assert all(mask.values())  # zm trains vlm + action_expert: everything the plain backbone has
     assert type(model).__name__ == "PlainPolicy"
 
 
 def test_route_forcevla_trains_its_fusion():
-    model, _, shapes = train_lib.build_model(_zm("forcevla"))
+    model, _, shapes = routes.build_model(_zm("forcevla"))
     groups = stages.count_by_group(shapes)
     assert {g for g, n in groups.items() if n} == {"vlm", "action_expert", "force_adapter"}
     assert not any(p.startswith("amc/") or "/amc_xattn/" in p for p in _top(shapes))
@@ -72,27 +74,28 @@ def test_route_forcevla_trains_its_fusion():
 
 
 def test_route_amc_mask_unchanged():
-    _, _, shapes = train_lib.build_model(_cfg("zm.py:tiny"))
+    _, _, shapes = routes.build_model(_cfg("zm.py:tiny"))
     for st in stages.STAGES:
         want = flatten_params(stages.trainable_mask(shapes, st))
         assert flatten_params(stages.route_mask(shapes, st, "amc")) == want
 
 
 def test_route_mask_refuses_empty_foreign_and_missing():
-    _, _, plain = train_lib.build_model(_zm("none"))
-    _, _, amc = train_lib.build_model(_cfg("zm.py:tiny"))
+    _, _, plain = routes.build_model(_zm("plain"))
+    _, _, amc = routes.build_model(_cfg("zm.py:tiny"))
     with pytest.raises(ValueError, match="trains stages"):
-        stages.route_mask(plain, "b1", "none")
+        stages.route_mask(plain, "b1", "plain")
     with pytest.raises(ValueError, match="does not own"):
-        stages.route_mask(amc, "zm", "none")  # an AMC tree trained as if it were the plain backbone
+        stages.route_mask(amc, "zm", "plain")  # an AMC tree trained as if it were the plain backbone
     with pytest.raises(ValueError, match="match no parameter"):
         stages.route_mask(plain, "zm", "forcevla")  # force_adapter is trainable but absent
     empty = stages.StageConfig("zt", ("atomic",), 10, 1e-4, 1e-5, 1)  # a z_T variant training only AMC groups
     with pytest.raises(ValueError, match="no trainable group"):
-        stages.route_mask(plain, empty, "none")
+        stages.route_mask(plain, empty, "plain")
     with pytest.raises(ValueError, match="unknown route"):
         stages.route_trainable("zm", "pi0")
-    assert stages.route_trainable("zt", "none") == ("vlm", "action_expert")
+    assert stages.route_trainable("zt", "plain") == ("vlm", "action_expert")
+    assert stages.route_trainable("zt", "none") == ("vlm", "action_expert")  # the old name of plain
     assert stages.route_trainable("zm", "forcevla") == ("vlm", "action_expert", "force_adapter")
 
 
@@ -100,17 +103,54 @@ def test_train_config_route_validation():
     with pytest.raises(ValueError, match="unknown route"):
         _zm("pi0")
     with pytest.raises(ValueError, match="trains stages"):
-        dataclasses.replace(_cfg("b2.py:tiny"), route="none")
+        dataclasses.replace(_cfg("b2.py:tiny"), route="plain")
     with pytest.raises(ValueError, match="cf_from_frac must be None"):
-        dataclasses.replace(_cfg("zm.py:tiny"), route="none")
+        dataclasses.replace(_cfg("zm.py:tiny"), route="plain")
     with pytest.raises(ValueError, match="vision_free_images"):
         dataclasses.replace(_cfg("zm.py:tiny"), vision_free_images="blur")
     with pytest.raises(ValueError, match="prompt_dropout"):
-        _zm("none", guidance=1.25)  # guidance without null-prompt training
-    cfg = _zm("none")
-    with pytest.raises(ValueError, match="route 'none'"):
+        _zm("plain", guidance=1.25)  # guidance without null-prompt training
+    cfg = _zm("plain")
+    with pytest.raises(ValueError, match="route 'plain'"):
         _zm("forcevla", guidance=1.25, data=cfg.data.replace(prompt_dropout=0.1))
-    assert _zm("none", guidance=1.25, data=cfg.data.replace(prompt_dropout=0.1)).guidance == 1.25
+    assert _zm("plain", guidance=1.25, data=cfg.data.replace(prompt_dropout=0.1)).guidance == 1.25
+
+
+def test_registry_groups_are_the_stage_groups():
+    """The registry names groups by string (nn sits below training): they must be `stages.GROUPS` names, and the
+    AMC route owns every group."""
+    for r in routes.ROUTES.values():
+        assert set(r.groups) <= set(stages.GROUPS) and set(r.extra_trainable) <= set(r.groups), r.name
+        assert set(r.stages) <= set(stages.STAGES), r.name
+    assert set(routes.get_route("amc").groups) == set(stages.GROUPS)
+
+
+def test_configs_written_with_route_none_still_load(tmp_path):
+    """Configs and checkpoints written before the rename say route none: they load as route plain."""
+    import json
+
+    from amc_jax.config import apply_overrides
+    from amc_jax.config import config_from_dict
+    from amc_jax.config import load_saved_config
+    from amc_jax.config import save_config
+    from amc_jax.training.train_config import TrainConfig
+
+    cfg = _cfg("baseline_pi05.py:tiny")
+    path = save_config(cfg, tmp_path)
+    old = json.loads(path.read_text())
+    assert old["route"] == "plain"
+    old["route"] = "none"
+    path.write_text(json.dumps(old))
+    loaded = load_saved_config(TrainConfig, tmp_path)
+    assert loaded.route == "plain" and loaded == cfg
+    assert config_from_dict(TrainConfig, old) == cfg  # the checkpoint config asset path (amc_jax.eval.cli)
+    assert (
+        apply_overrides(_cfg("zm.py:tiny", "cf_from_frac=null", "stabilize_from_frac=null"), ["route=none"]).route
+        == "plain"
+    )
+    assert dataclasses.replace(cfg, route="none").route == "plain"
+    with pytest.raises(ValueError, match="known: \\('amc', 'plain', 'forcevla'\\)"):
+        dataclasses.replace(cfg, route="pi0")
 
 
 # ------------------------------------------------------------------------------------------- the plain flow loss
@@ -123,8 +163,8 @@ def _fake_batch(cfg, n=2, seed=0):
 
 @pytest.fixture(scope="module")
 def plain():
-    cfg = _zm("none")
-    model, init, _ = train_lib.build_model(cfg)
+    cfg = _zm("plain")
+    model, init, _ = routes.build_model(cfg)
     params = jax.jit(init, compiler_options=FAST)(jax.random.key(0))
     return cfg, model, params
 
@@ -157,14 +197,14 @@ def test_flow_loss_matches_uncached_reference(plain):
     np.testing.assert_allclose(float(loss), want, rtol=2e-4)
     assert float(metrics["flow"]) == float(loss)
     with pytest.raises(ValueError, match="no z_M sub-phases"):
-        losses.stage_loss(policy, params, batch, rng, cfg.loss, losses.Phase(counterfactual=True), "none")
+        losses.stage_loss(policy, params, batch, rng, cfg.loss, losses.Phase(counterfactual=True), "plain")
 
 
 def test_mask_mode_keeps_masked_image_slots(plain):
     """LA4VLA's la stage: the vision-free batch has no images; "mask" encodes keep every image slot with mask 0."""
     cfg, model, params = plain
     la = _cfg("baseline_la4vla.py:stage=la,variant=tiny")
-    assert la.vision_free_images == "mask" and not la.data.vision and la.route == "none"
+    assert la.vision_free_images == "mask" and not la.data.vision and la.route == "plain"
     batch = _fake_batch(la)
     assert batch["image"] == {} and batch["image_mask"] == {}
     mc = model.config
@@ -189,17 +229,18 @@ def test_mask_mode_keeps_masked_image_slots(plain):
 
 def test_forcevla_policy_reads_the_current_wrench():
     batch = {"wrench_slow": np.arange(2 * 2 * 5 * 8, dtype=np.float32).reshape(2, 2, 5, 8)}
-    w = np.asarray(losses.forcevla_encode_kwargs(batch)["wrench"])
+    encode_kwargs = routes.get_route("forcevla").encode_kwargs
+    w = np.asarray(encode_kwargs(batch)["wrench"])
     want = np.concatenate([batch["wrench_slow"][:, 0, -1, :6], batch["wrench_slow"][:, 1, -1, :6]], axis=1)
     np.testing.assert_array_equal(w, want)
     with pytest.raises(KeyError, match="wrench_slow"):
-        losses.forcevla_encode_kwargs({})
+        encode_kwargs({})
 
 
 # ------------------------------------------------------------------------------------------- RSS data
 def test_rss_config_drops_prompts_in_training_only():
     cfg = _cfg("baseline_rss.py:tiny")
-    assert cfg.data.prompt_dropout == 0.1 and cfg.guidance == 1.25 and cfg.route == "none"
+    assert cfg.data.prompt_dropout == 0.1 and cfg.guidance == 1.25 and cfg.route == "plain"
     n, s = 400, cfg.data.max_token_len
     null_t, null_m = fake_null_prompt(s)
     b = next(iter(make_dataset(cfg.data, global_batch=n, seed=4)))
@@ -231,7 +272,7 @@ def test_plain_baselines_train(tmp_path, spec):
     from amc_jax.training.checkpoints import load_params
 
     params, assets = load_params(tmp_path)
-    assert assets["config"]["route"] == "none" and assets["config"]["guidance"] == cfg.guidance
+    assert assets["config"]["route"] == "plain" and assets["config"]["guidance"] == cfg.guidance
     assert _top(params) == paths
 
 

@@ -29,7 +29,7 @@ import pytest
 
 from amc_jax.config import load_config
 from amc_jax.data import make_dataset
-from amc_jax.train import build_model
+from amc_jax.nn.routes import build_model
 from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training import sharding as shd

@@ -1,0 +1,72 @@
+"""The route registry: names (the old name none maps to plain, unknown names list the known ones), each route
+builds its own network, `build_model` checks the data's input sizes, and the capability flags say what each route
+supports. (Stage masks from the registry: tests/training/test_baselines.py; sampling: tests/nn/test_sampling_pins.py.)
+"""
+
+from __future__ import annotations
+
+import types
+
+import pytest
+
+from amc_jax.nn import routes
+from amc_jax.nn.forcevla import ForceVLA
+from amc_jax.nn.policy import AMCPolicy
+from amc_jax.nn.policy import PlainPolicy
+
+
+def test_names_and_aliases():
+    assert tuple(routes.ROUTES) == ("amc", "plain", "forcevla")
+    assert routes.canonical_route("none") == "plain"  # configs and checkpoints written before the rename
+    assert routes.get_route("none") is routes.get_route("plain") is routes.ROUTES["plain"]
+    assert routes.get_route(routes.ROUTES["amc"]).name == "amc"
+    with pytest.raises(ValueError, match=r"unknown route 'pi0'; known: \('amc', 'plain', 'forcevla'\)"):
+        routes.get_route("pi0")
+
+
+def test_capabilities():
+    amc, plain, fv = (routes.get_route(n) for n in ("amc", "plain", "forcevla"))
+    assert amc.amc_objectives and amc.latent and amc.uses_force and not amc.guidance and not amc.force_token
+    assert not plain.amc_objectives and not plain.latent and not plain.uses_force and plain.guidance
+    assert fv.force_token and fv.uses_force and not fv.latent and not fv.guidance and fv.encode_kwargs is not None
+    assert set(plain.groups) < set(fv.groups) < set(amc.groups)
+    assert fv.extra_trainable == ("force_adapter",) and not amc.extra_trainable and not plain.extra_trainable
+    with pytest.raises(ValueError, match=r"route 'forcevla' trains stages \('zm',\) only, got stage 'zt'"):
+        fv.check_stage("zt")
+
+
+@pytest.mark.parametrize(("name", "cls"), [("amc", AMCPolicy), ("plain", PlainPolicy), ("forcevla", ForceVLA)])
+def test_each_route_builds_its_network(name, cls):
+    r = routes.get_route(name)
+    model = r.build("tiny")
+    assert type(model) is cls and r.model_class is cls
+    r.check_model(model)
+    other = routes.get_route("plain" if name != "plain" else "amc").build("tiny")
+    with pytest.raises(TypeError, match=f"route '{name}' needs a {cls.__name__} model"):
+        r.check_model(other)
+    if name == "forcevla":
+        assert model.force_dim == routes.FORCEVLA_FORCE_DIM == 12
+    if name == "plain":
+        assert not model.config.amc_xattn
+
+
+def _cfg(route, image_size=(32, 32), vision=True, max_token_len=96):
+    data = types.SimpleNamespace(image_size=image_size, vision=vision, max_token_len=max_token_len)
+    return types.SimpleNamespace(route=route, model_variant="tiny", data=data)
+
+
+def test_build_model_checks_the_data():
+    model, init, shapes = routes.build_model(_cfg("none", image_size=(64, 64), vision=False))  # no images read
+    assert isinstance(model, PlainPolicy) and callable(init)
+    assert "PaliGemma" in shapes and "amc" not in shapes
+    with pytest.raises(ValueError, match="image_size"):
+        routes.build_model(_cfg("amc", image_size=(64, 64)))
+    with pytest.raises(ValueError, match="max_token_len"):
+        routes.build_model(_cfg("forcevla", max_token_len=10))
+    with pytest.raises(ValueError, match="unknown route"):
+        routes.build_model(_cfg("pi0"))
+
+
+def test_forcevla_encode_kwargs_needs_the_wrench():
+    with pytest.raises(KeyError, match="wrench_slow"):
+        routes.get_route("forcevla").encode_kwargs({"actions": None})
