@@ -63,6 +63,7 @@ __all__ = [
     "prompt_dropout",
 ]
 
+
 def _broadcast_null(x: Array, like: Array, name: str) -> Array:
     x = jnp.asarray(x)
     if x.shape == like.shape[1:]:

@@ -203,12 +203,16 @@ class InferencePolicy:
         images = self.cfg.images
         jit = functools.partial(jax.jit, compiler_options=compiler_options)
         self.jit = jit  # for protocols that jit their own pure functions of (params, ...) with the same options
+        # encode_fn(params, obs, wrench=None, null_obs=None) -> (prefix, z_M or None); sample_fn(params, prefix, z,
+        # noise, rtc_prefix, offset) -> actions. The wrench is read by force-token routes, null_obs by RSS guidance.
         if self.cfg.guidance is None:
-            self.encode_fn = jit(lambda p, o, w: rd.encode(model, p, o, images, w))
+            encode = jit(lambda p, o, w: rd.encode(model, p, o, images, w))
+            self.encode_fn = lambda p, o, wrench=None, null_obs=None: encode(p, o, wrench)
             self.sample_fn = jit(lambda p, pre, z, x0, rp, off: rd.sample(model, p, pre, z, x0, rp, off, n))
         else:
             g = float(self.cfg.guidance)
-            self.encode_fn = jit(lambda p, o, w, u: _encode_guided(rd, model, images, p, o, w, u))
+            encode = jit(lambda p, o, w, u: _encode_guided(rd, model, images, p, o, w, u))
+            self.encode_fn = lambda p, o, wrench=None, null_obs=None: encode(p, o, wrench, null_obs)
             self.sample_fn = jit(
                 lambda p, pre, z, x0, rp, off: guided_euler_sample(model, p, pre[0], pre[1], x0, rp, off, n, g)
             )
@@ -230,10 +234,10 @@ class InferencePolicy:
         newest slow sample), zeros when it is None or the force route is off."""
         obs, raw = self.observation(obs_dicts, prompts)
         wrench = self.current_wrench(force_windows, len(prompts), 0) if self.route_def.force_token else None
-        args = (self.params, obs, wrench)
+        null_obs = None
         if self.cfg.guidance is not None:
-            args += (self.observation(obs_dicts, [NULL_PROMPT] * len(prompts))[0],)
-        prefix, z_m = self.encode_fn(*args)
+            null_obs, _ = self.observation(obs_dicts, [NULL_PROMPT] * len(prompts))
+        prefix, z_m = self.encode_fn(self.params, obs, wrench, null_obs)
         return prefix, z_m, raw
 
     def current_wrench(self, force_windows, batch: int, offset: int) -> jax.Array:
