@@ -74,18 +74,7 @@ ENTRY_POINTS = {"amc_jax.train": ("train", "main"), "amc_jax.quickstart": ("main
 
 # (importer, imported module) pairs that break a rule today and are being removed on another branch. Each entry
 # must still break a rule (test_known_breaks_still_exist), so the list empties as the fixes land.
-KNOWN_BREAKS = {
-    # branch routes-flow moves the route -> model builder (build_model, FORCEVLA_FORCE_DIM) out of train.py into a
-    # route registry under nn/, and the baselines' sampling settings out of eval.baselines
-    ("amc_jax.eval.cli", "amc_jax.train"): "build_model",
-    ("amc_jax.quickstart", "amc_jax.train"): "build_model",
-    ("tools.multihost_cpu", "amc_jax.train"): "build_model",
-    ("configs.baseline_forcevla", "amc_jax.train"): "FORCEVLA_FORCE_DIM",
-    ("configs.baseline_forcevla", "amc_jax.eval.baselines"): "plain_flow",
-    ("configs.baseline_la4vla", "amc_jax.eval.baselines"): "plain_flow, forward_arg",
-    ("configs.baseline_pi05", "amc_jax.eval.baselines"): "plain_flow",
-    ("configs.baseline_rss", "amc_jax.eval.baselines"): "plain_flow, RSS_GAMMA, RSS_PROMPT_DROPOUT",
-}
+KNOWN_BREAKS: dict[tuple[str, str], str] = {}
 
 
 @dataclasses.dataclass(frozen=True)
