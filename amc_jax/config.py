@@ -99,9 +99,7 @@ class ConfigError(ValueError):
 
 def default_config_dir() -> pathlib.Path:
     """The repository's `configs/` directory (next to the `amc_jax` package)."""
-    import amc_jax
-
-    return pathlib.Path(amc_jax.__file__).resolve().parent.parent / "configs"
+    return pathlib.Path(__file__).resolve().parent.parent / "configs"
 
 
 def _search_dirs() -> list[pathlib.Path]:

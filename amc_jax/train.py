@@ -16,10 +16,24 @@ import logging
 import sys
 from pathlib import Path
 
+import amc_jax._env  # noqa: F401  (the CPU XLA flag must be set before jax is first imported, below)
+
+# isort: split
 import jax
 
-import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
 from amc_jax import config as config_lib
+from amc_jax.data import NormStats
+from amc_jax.data import make_dataset
+from amc_jax.nn.config import get_variant
+from amc_jax.nn.forcevla import forcevla_from_variant
+from amc_jax.nn.pi05 import init_params
+from amc_jax.nn.pi05 import param_shapes
+from amc_jax.nn.policy import PlainPolicy
+from amc_jax.nn.policy import init_policy_params
+from amc_jax.nn.policy import model_from_config
+from amc_jax.nn.policy import policy_param_shapes
+from amc_jax.paths import flatten
+from amc_jax.paths import unflatten
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import losses
 from amc_jax.training import sharding as shd
@@ -28,6 +42,7 @@ from amc_jax.training.loop import StageResult
 from amc_jax.training.loop import run_stage
 from amc_jax.training.stages import route_mask
 from amc_jax.training.train_config import TrainConfig
+from amc_jax.weights import restore_checkpoint
 
 __all__ = ["FORCEVLA_FORCE_DIM", "build_model", "build_policy", "initialize_distributed", "main", "train"]
 
@@ -46,8 +61,6 @@ def _robot_hash(path: str | None) -> str:
 
 
 def _data_iterator(cfg: TrainConfig, vocab_size: int):
-    from amc_jax.data import make_dataset
-
     ds = make_dataset(cfg.data, split="train", seed=cfg.seed, global_batch=cfg.batch_size)
     if cfg.data.fake:
         # Fake batches draw token ids from the full PaliGemma vocabulary; the tiny / small models embed a smaller
@@ -59,27 +72,19 @@ def _data_iterator(cfg: TrainConfig, vocab_size: int):
 def _norm_stats_json(cfg: TrainConfig) -> dict | None:
     if cfg.data.fake:
         return None
-    from amc_jax.data import NormStats
-
     return NormStats.load(cfg.data.norm_stats_path).to_json()
 
 
 def _init_from(cfg: TrainConfig) -> dict | None:
-    from amc_jax.training.state import flatten_params
-
     flat: dict = {}
     if cfg.openpi_params:
-        from amc_jax.weights import restore_checkpoint
-
         flat.update(restore_checkpoint(cfg.openpi_params))
     if cfg.init_from:
         params, _ = ckpt_lib.load_params(cfg.init_from)
-        flat.update(flatten_params(params))
+        flat.update(flatten(params))
     if not flat:
         return None
-    from amc_jax.training.state import unflatten_params
-
-    return unflatten_params(flat)
+    return unflatten(flat)
 
 
 def build_model(cfg: TrainConfig):
@@ -88,26 +93,13 @@ def build_model(cfg: TrainConfig):
     amc: `AMCPolicy` (atomic and force routes); none: `PlainPolicy`, the plain pi0.5 backbone (no amc/, force/ or
     amc_xattn parameters); forcevla: `ForceVLA` with a 12-channel force token (`FORCEVLA_FORCE_DIM`).
     """
-    from amc_jax.nn.config import get_variant
-
     if cfg.route == "amc":
-        from amc_jax.nn.policy import init_policy_params
-        from amc_jax.nn.policy import model_from_config
-        from amc_jax.nn.policy import policy_param_shapes
-
         model = model_from_config(get_variant(cfg.model_variant))
         init, shapes = (lambda rng: init_policy_params(model, rng)), policy_param_shapes(model)
     elif cfg.route in ("none", "forcevla"):
-        from amc_jax.nn.pi05 import init_params
-        from amc_jax.nn.pi05 import param_shapes
-
         if cfg.route == "none":
-            from amc_jax.nn.policy import PlainPolicy
-
             model = PlainPolicy(get_variant(cfg.model_variant, amc_xattn=False))
         else:
-            from amc_jax.nn.forcevla import forcevla_from_variant
-
             model = forcevla_from_variant(cfg.model_variant, force_dim=FORCEVLA_FORCE_DIM)
         init, shapes = (lambda rng: init_params(model, rng)), param_shapes(model)
     else:

@@ -1,12 +1,11 @@
-"""Loading openpi `params` checkpoints into our pure-dict parameter tree, plus "/"-path tree helpers.
+"""Loading openpi `params` checkpoints into our pure-dict parameter tree, validated path by path.
 
 An openpi checkpoint directory `<step>/params` is an orbax PyTree checkpoint of `{"params": tree}` (openpi.md
 section c). Training-saved trees (nnx.State) end every leaf path in `value`; released ones do not. We restore to
 numpy, strip the trailing `value`, cast each leaf to the target dtype, and validate against the target shapes
 (`jax.eval_shape` of the model init) with a diff that names every missing, unexpected or mismatching path.
 
-Path helpers (`flatten`, `unflatten`) live here and are reused by the export and stage-mask code:
-`flatten({"a": {"b": x}}) == {"a/b": x}`.
+Trees are compared as "/"-paths (`amc_jax.paths.flatten`, shared with the stage masks, train state and export).
 """
 
 from __future__ import annotations
@@ -18,44 +17,8 @@ from typing import Literal
 import jax
 import numpy as np
 
-SEP = "/"
-
-
-def flatten(tree: Mapping, sep: str = SEP) -> dict[str, object]:
-    """Nested dict -> {"a/b/c": leaf}. Keys must be strings without `sep`; empty dicts are dropped."""
-    out: dict[str, object] = {}
-
-    def rec(node, prefix):
-        for k, v in node.items():
-            if not isinstance(k, str):
-                raise TypeError(f"flatten: non-string key {k!r} under {prefix!r}")
-            if sep in k:
-                raise ValueError(f"flatten: key {k!r} under {prefix!r} contains the separator {sep!r}")
-            path = f"{prefix}{sep}{k}" if prefix else k
-            if isinstance(v, Mapping):
-                rec(v, path)
-            else:
-                out[path] = v
-
-    rec(tree, "")
-    return out
-
-
-def unflatten(flat: Mapping[str, object], sep: str = SEP) -> dict:
-    """{"a/b/c": leaf} -> nested dict (plain dicts)."""
-    out: dict = {}
-    for path, v in flat.items():
-        parts = path.split(sep)
-        node = out
-        for p in parts[:-1]:
-            nxt = node.setdefault(p, {})
-            if not isinstance(nxt, dict):
-                raise ValueError(f"unflatten: {path!r} lies under the leaf {p!r}")
-            node = nxt
-        if parts[-1] in node:
-            raise ValueError(f"unflatten: duplicate or conflicting path {path!r}")
-        node[parts[-1]] = v
-    return out
+from amc_jax.paths import flatten
+from amc_jax.paths import unflatten
 
 
 def to_pure_dict(tree) -> dict:

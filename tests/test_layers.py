@@ -25,8 +25,8 @@ SCANNED = ("amc_jax", "amc_torch", "configs", "tools", "experiments")
 # covers the module or package and everything under it; the bare package root `amc_jax` (its __init__ holds only
 # the version) covers itself alone, so a new room must be placed here before its imports pass.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    # ground floor: shared facts and helpers with no amc_jax dependencies beyond each other; conventions.py is
-    # the cross-cutting constants module that lands beside atoms.py (issue 15, item 4)
+    # ground floor: shared facts and helpers with no amc_jax dependencies beyond each other; conventions.py holds
+    # the cross-cutting constants beside atoms.py (issue 15, item 4), paths.py the one "/"-path flattener
     (
         "ground",
         (
@@ -34,6 +34,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "amc_jax.atoms",
             "amc_jax.conventions",
             "amc_jax.typing",
+            "amc_jax.paths",
             "amc_jax.config",
             "amc_jax._env",
             "amc_jax.lerobot",
@@ -245,9 +246,8 @@ def test_every_module_is_on_a_floor():
 
 
 def test_every_floor_member_exists():
-    """A typo in LAYERS would silently place nothing; conventions.py is the one member allowed to be pending."""
-    pending = {"amc_jax.conventions"}
-    missing = [m for _, ms in LAYERS for m in ms if m not in pending and not _is_module(m) and not (REPO / m).is_dir()]
+    """A typo in LAYERS would silently place nothing."""
+    missing = [m for _, ms in LAYERS for m in ms if not _is_module(m) and not (REPO / m).is_dir()]
     assert not missing, f"LAYERS names modules that do not exist: {missing}"
 
 

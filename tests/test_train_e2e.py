@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from amc_jax import train
+from amc_jax.paths import flatten
 from amc_jax.training import checkpoints as ck
 from amc_jax.training.metrics import read_jsonl
-from amc_jax.training.state import flatten_params
 
 
 @pytest.mark.slow
@@ -29,7 +29,7 @@ def test_cli_two_steps_then_resume_to_four(tmp_path):
     steps = ck.Checkpointer(wd / "checkpoints").all_steps()
     assert steps == [2, 4]
     p4, _ = ck.load_params(wd)
-    f2, f4 = flatten_params(p2), flatten_params(p4)
+    f2, f4 = flatten(p2), flatten(p4)
     moved = {k for k in f4 if not np.array_equal(f4[k], f2[k])}
     assert moved and all(k.startswith(("force/encoder", "force/predictor")) for k in moved)  # only B1's groups
     recs = read_jsonl(wd / "metrics.jsonl")

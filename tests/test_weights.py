@@ -10,13 +10,13 @@ import pytest
 from amc_jax.nn import Pi05
 from amc_jax.nn import get_variant
 from amc_jax.nn import param_shapes
+from amc_jax.paths import flatten
+from amc_jax.paths import unflatten
 from amc_jax.weights import CheckpointMismatchError
-from amc_jax.weights import flatten
 from amc_jax.weights import load_params
 from amc_jax.weights import restore_checkpoint
 from amc_jax.weights import save_openpi_checkpoint
 from amc_jax.weights import tree_diff
-from amc_jax.weights import unflatten
 
 
 @pytest.fixture(scope="module")

@@ -192,9 +192,9 @@ def _checkpoint_roundtrip(args, mesh, state, sharding, data_iter, workdir: Path)
     import jax
     import numpy as np
 
+    from amc_jax.paths import flatten
     from amc_jax.training.checkpoints import Checkpointer
     from amc_jax.training.state import abstract_train_state
-    from amc_jax.training.state import flatten_params
 
     cfg, _, init_params, _, tx, _, vocab = args.built
     ckdir = workdir / "checkpoints"
@@ -210,7 +210,7 @@ def _checkpoint_roundtrip(args, mesh, state, sharding, data_iter, workdir: Path)
     ck2.close()
     resumed_frames = [int(v) for v in next(fresh_iter)["frame_index"]]
 
-    a, b = flatten_params(state.params), flatten_params(restored.params)
+    a, b = flatten(state.params), flatten(restored.params)
     mismatched, wrong_sharding = [], []
     for k in a:
         if b[k].sharding != a[k].sharding:

@@ -19,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from amc_jax.weights import flatten  # noqa: E402
+from amc_jax.paths import flatten  # noqa: E402
 
 BACKBONE_GROUPS = {
     "siglip (img, incl. head)": r"^PaliGemma/img/",

@@ -5,7 +5,6 @@ sidecar; source.py the random-access source; image.py resize and augmentation; t
 chain; spec.py the batch layout; loader.py DataConfig, make_dataset, to_global.
 """
 
-from amc_jax.data.chunks import StateLayout
 from amc_jax.data.chunks import to_absolute
 from amc_jax.data.loader import DataConfig
 from amc_jax.data.loader import make_dataset
@@ -23,7 +22,6 @@ __all__ = [
     "BatchSpecError",
     "DataConfig",
     "NormStats",
-    "StateLayout",
     "batch_spec",
     "compute_norm_stats",
     "make_dataset",

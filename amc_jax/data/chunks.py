@@ -4,8 +4,8 @@ All functions are pure numpy over whole-dataset columns, indexed by global frame
 [start, stop) bounds given explicitly so nothing ever reads across an episode boundary.
 
 State / action layout (SPEC section 1): [q_L(J), g_L, q_R(J), g_R] (J = 7 for the built-in robot), padded to 32.
-`StateLayout` is the one place in `amc_jax.data` that knows where each arm's joints and gripper sit; labels and
-wrench use the arm order [right, left] (index 0 = right).
+`amc_jax.conventions.StateLayout` knows where each arm's joints and gripper sit (callers pass its `delta_mask`);
+labels and wrench use the arm order [right, left] (index 0 = right).
 
 Action chunk (SPEC section 1, "actions"): for anchor frame f, steps h = 0..H-1 take action[f + h]; steps past the
 episode end repeat the episode's last action and are flagged in `action_is_pad`. In delta mode the arm-joint dims
@@ -33,16 +33,18 @@ arm axis 2 = [right, left].
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 from jaxtyping import Bool
 from jaxtyping import Float
 
+from amc_jax.conventions import FAST_SAMPLES
+from amc_jax.conventions import FUTURE_SAMPLES
+from amc_jax.conventions import SAMPLES_PER_FRAME
+from amc_jax.conventions import SLOW_SAMPLES
+from amc_jax.conventions import WRENCH_DIM
+
 __all__ = [
     "ACTION_MODES",
-    "SAMPLES_PER_FRAME",
-    "StateLayout",
     "action_chunks",
     "check_action_mode",
     "fast_window",
@@ -52,48 +54,11 @@ __all__ = [
 ]
 
 ACTION_MODES = ("absolute", "delta")
-SAMPLES_PER_FRAME = 4  # 120 Hz wrench / 30 Hz frames
-WRENCH_DIM = 6
 
 
 def check_action_mode(mode: str) -> None:
     if mode not in ACTION_MODES:
         raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {mode!r}")
-
-
-@dataclasses.dataclass(frozen=True)
-class StateLayout:
-    """Where each arm's joints and gripper sit in the state/action vector [q_L(J), g_L, q_R(J), g_R]."""
-
-    state_dim: int = 16
-
-    def __post_init__(self):
-        if self.state_dim < 4 or self.state_dim % 2:
-            raise ValueError(f"state_dim must be even and >= 4 ([q_L, g_L, q_R, g_R]), got {self.state_dim}")
-
-    @property
-    def joints_per_arm(self) -> int:
-        return self.state_dim // 2 - 1
-
-    def joint_dims(self, arm: int) -> np.ndarray:
-        """Joint dims of arm 0 = right or 1 = left (arm order [right, left]; the vector starts with the left arm)."""
-        if arm not in (0, 1):
-            raise ValueError(f"arm index must be 0 (right) or 1 (left), got {arm}")
-        j = self.joints_per_arm
-        start = j + 1 if arm == 0 else 0
-        return np.arange(start, start + j)
-
-    def gripper_dim(self, arm: int) -> int:
-        j = self.joints_per_arm
-        return 2 * j + 1 if arm == 0 else j
-
-    def delta_mask(self, width: int | None = None) -> np.ndarray:
-        """Bool mask over `width` (default state_dim) dims: True on arm joints (delta-encoded), False elsewhere."""
-        width = self.state_dim if width is None else width
-        m = np.zeros(width, dtype=bool)
-        for arm in (0, 1):
-            m[self.joint_dims(arm)] = True
-        return m
 
 
 def action_chunks(
@@ -164,7 +129,7 @@ def slow_window(
     states: Float[np.ndarray, "N S"],
     anchor: int,
     start: int,
-    samples: int = 120,
+    samples: int = SLOW_SAMPLES,
     with_state: bool = True,
 ) -> tuple[Float[np.ndarray, "2 W C"], Bool[np.ndarray, "2 W"]]:
     """The newest `samples` force-state samples up to the anchor frame; pre-episode slots zero and invalid."""
@@ -180,7 +145,7 @@ def fast_window(
     anchor: int,
     stop: int,
     offset: int,
-    samples: int = 40,
+    samples: int = FAST_SAMPLES,
     with_state: bool = True,
 ) -> tuple[Float[np.ndarray, "2 W C"], Bool[np.ndarray, "2 W"]]:
     """The newest `samples` force-state samples up to frame anchor + offset; valid only post-anchor and in-episode."""
@@ -197,7 +162,7 @@ def future_window(
     states: Float[np.ndarray, "N S"],
     anchor: int,
     stop: int,
-    samples: int = 200,
+    samples: int = FUTURE_SAMPLES,
     with_state: bool = True,
 ) -> tuple[Float[np.ndarray, "2 W C"], Bool[np.ndarray, "2 W"]]:
     """The `samples` force-state samples after the anchor frame (slot j = future step j + 1); past the end invalid."""

@@ -23,11 +23,10 @@ from typing import runtime_checkable
 import numpy as np
 
 from amc_jax.atoms import NUM_ATOMS
+from amc_jax.conventions import NUM_LABEL_KINDS
+from amc_jax.labels.sidecar import load_sidecar
 
 __all__ = ["LABEL_FIELDS", "ArrayLabels", "LabelSource", "NoLabels", "load_labels"]
-
-KIND_NONE, KIND_SINGLE, KIND_DUAL, KIND_DROP, KIND_HOLD = 0, 1, 2, 3, 4
-NUM_KINDS = 5
 
 # field -> (per-frame shape, dtype, fill value for "no label")
 LABEL_FIELDS: dict[str, tuple[tuple[int, ...], np.dtype, float]] = {
@@ -77,8 +76,10 @@ class ArrayLabels:
             else:
                 self._arrays[field] = np.full((n, *shape), fill, dtype=dtype)
         kind = self._arrays["label_kind"]
-        if kind.size and (kind.min() < 0 or kind.max() >= NUM_KINDS):
-            raise ValueError(f"label_kind values must lie in [0, {NUM_KINDS}), found [{kind.min()}, {kind.max()}]")
+        if kind.size and (kind.min() < 0 or kind.max() >= NUM_LABEL_KINDS):
+            raise ValueError(
+                f"label_kind values must lie in [0, {NUM_LABEL_KINDS}), found [{kind.min()}, {kind.max()}]"
+            )
         self._n = n
 
     def __len__(self) -> int:
@@ -129,10 +130,6 @@ def load_labels(root: str | os.PathLike, num_frames: int) -> LabelSource:
 def _read_with_labels_package(side: str):
     """The labels package's own reader (`amc_jax.labels.sidecar.load_sidecar`), for sidecars it wrote (meta.json)."""
     if not os.path.exists(os.path.join(side, "meta.json")):
-        return None
-    try:
-        from amc_jax.labels.sidecar import load_sidecar
-    except ImportError:
         return None
     out = dict(load_sidecar(side))
     if "index" in out and not np.array_equal(np.asarray(out["index"]), np.arange(len(out["index"]))):

@@ -31,6 +31,13 @@ import grain
 import jax
 import numpy as np
 
+from amc_jax import tokenizer as tok_lib
+from amc_jax.conventions import ACTION_DIM
+from amc_jax.conventions import ATOMIC_LABEL_KINDS
+from amc_jax.conventions import NUM_LABEL_KINDS
+from amc_jax.conventions import RTC_OFFSETS
+from amc_jax.conventions import SAMPLES_PER_FRAME
+from amc_jax.conventions import WRENCH_DIM
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
 from amc_jax.data import norm as norm_lib
@@ -55,7 +62,7 @@ class DataConfig:
     prompt_source: str = "subtask"  # "subtask" | "task" | "label" (atomic prompt from the FK label)
     action_mode: str = "delta"  # "absolute" | "delta" (arm joints relative to the anchor state, grippers absolute)
     action_horizon: int = 50
-    action_dim: int = 32
+    action_dim: int = ACTION_DIM
     max_token_len: int = 200
     camera_map: tuple[tuple[str, str | None], ...] = source_lib.DEFAULT_CAMERA_MAP
     image_size: tuple[int, int] = (224, 224)
@@ -64,11 +71,11 @@ class DataConfig:
     wrench_key: str | None = "observation.wrench"  # None: dataset without wrench (zero windows, nothing valid)
     wrench_channels: int = 22  # 6 (wrench only) or 6 + state dim (wrench + state per 120 Hz sample)
     normalize_wrench: bool = True
-    rtc_offsets: tuple[int, ...] = (0, 10, 20, 30, 40)
+    rtc_offsets: tuple[int, ...] = RTC_OFFSETS
     future_samples: int = 0  # > 0: also yield wrench_future / future_valid, the samples after the anchor (B1: 200)
     flow_mask: str = "action_dims"  # "labeled_arms" (z_T: needs FK labels) | "action_dims" (z_M, B2) | "all"
     dct_k: int = 3
-    dct_label_kinds: tuple[int, ...] = (1, 2, 4)  # label kinds whose arm is "labeled" (single, dual, hold)
+    dct_label_kinds: tuple[int, ...] = ATOMIC_LABEL_KINDS  # label kinds whose arm is "labeled" (single, dual, hold)
     mask_rtc_prefix: bool = False  # flow_mask 0 on steps h < rtc_offset (B2: the executed prefix has no loss)
     mask_padded_steps: bool = False  # flow_mask 0 on steps padded past the episode end
     families: tuple[str, ...] | None = None  # episode family filter (None: all)
@@ -103,12 +110,16 @@ class DataConfig:
             raise ValueError("DataConfig needs a dataset path (or fake=True)")
         if len(self.image_size) != 2 or min(self.image_size) < 1:
             raise ValueError(f"DataConfig.image_size must be (h, w), got {self.image_size}")
-        if self.future_samples < 0 or self.future_samples % 4:
+        if self.future_samples < 0 or self.future_samples % SAMPLES_PER_FRAME:
             raise ValueError(
-                f"DataConfig.future_samples must be a non-negative multiple of 4, got {self.future_samples}"
+                f"DataConfig.future_samples must be a non-negative multiple of {SAMPLES_PER_FRAME}, "
+                f"got {self.future_samples}"
             )
-        if self.wrench_channels < 6:
-            raise ValueError(f"DataConfig.wrench_channels must be 6 or 6 + state dim, got {self.wrench_channels}")
+        if self.wrench_channels < WRENCH_DIM:
+            raise ValueError(
+                f"DataConfig.wrench_channels must be {WRENCH_DIM} or {WRENCH_DIM} + state dim, "
+                f"got {self.wrench_channels}"
+            )
         if not 0.0 <= self.prompt_dropout <= 1.0:
             raise ValueError(f"DataConfig.prompt_dropout must be in [0, 1], got {self.prompt_dropout}")
         for o in self.rtc_offsets:
@@ -182,8 +193,6 @@ def make_source(cfg: DataConfig, *, split="train", dataset=None) -> source_lib.L
 
 def _default_tokenizer(cfg: DataConfig) -> Callable:
     """A picklable factory of PaligemmaTokenizer(cfg.tokenizer or the simulation model, cfg.max_token_len)."""
-    from amc_jax import tokenizer as tok_lib
-
     path = cfg.tokenizer if cfg.tokenizer is not None else tok_lib.SIM_MODEL_PATH
     if not os.path.isfile(path):
         raise FileNotFoundError(f"DataConfig.tokenizer: SentencePiece model not found at {path}")
@@ -333,12 +342,13 @@ class FakeSource:
         n_tok = int(rng.integers(1, s_len + 1))
         out["tokenized_prompt_mask"] = np.arange(s_len) < n_tok
         out["tokenized_prompt"] = np.where(out["tokenized_prompt_mask"], out["tokenized_prompt"], 0).astype(np.int32)
-        out["label_kind"] = rng.integers(0, labels_lib.NUM_KINDS, size=2).astype(np.int32)
+        out["label_kind"] = rng.integers(0, NUM_LABEL_KINDS, size=2).astype(np.int32)
         w = rng.random(out["label_weights"].shape).astype(np.float32)
         out["label_weights"] = (w / w.sum(-1, keepdims=True) * (out["label_kind"] > 0)[:, None]).astype(np.float32)
         off = self.offsets[int(rng.integers(len(self.offsets)))]
         out["rtc_offset"] = np.int32(off)
-        fv = np.arange(out["fast_valid"].shape[-1]) >= out["fast_valid"].shape[-1] - min(4 * off, 40)
+        w = out["fast_valid"].shape[-1]  # the newest min(4 i, W) samples exist at offset i (nn.force.fast_valid_mask)
+        fv = np.arange(w) >= w - min(SAMPLES_PER_FRAME * off, w)
         out["fast_valid"] = np.broadcast_to(fv, out["fast_valid"].shape).copy()
         out["frame_index"] = np.int32(i % (1 << 31))
         if self.prompt_dropout > 0 and rng.random() < self.prompt_dropout:  # last draw: p = 0 stays bit-identical

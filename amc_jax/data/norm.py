@@ -34,6 +34,9 @@ from collections.abc import Sequence
 import numpy as np
 from jaxtyping import Float
 
+from amc_jax.conventions import SAMPLES_PER_FRAME
+from amc_jax.conventions import WRENCH_DIM
+from amc_jax.conventions import StateLayout
 from amc_jax.data import chunks
 from amc_jax.lerobot import select_episodes
 
@@ -310,7 +313,7 @@ def compute_norm_stats(
     actions_all = actions_all[:, :state_dim]
     bounds = [dataset.episode_bounds(ep) for ep in episodes]
     n_frames = int(sum(b - a for a, b in bounds))
-    layout = chunks.StateLayout(state_dim)
+    layout = StateLayout.from_dims(state_dim)
     delta_mask = layout.delta_mask() if action_mode == "delta" else None
 
     def _iter(seq, desc):
@@ -337,15 +340,17 @@ def compute_norm_stats(
     }
     if wrench_key is not None:
         wrench = np.asarray(dataset.column(wrench_key), dtype=np.float32)
-        if wrench.ndim != 4 or wrench.shape[-1] != 6:
-            raise ValueError(f"{wrench_key!r}: expected shape (N, 4, 2, 6), found {wrench.shape}")
+        if wrench.ndim != 4 or wrench.shape[-1] != WRENCH_DIM:
+            raise ValueError(
+                f"{wrench_key!r}: expected shape (N, {SAMPLES_PER_FRAME}, 2, {WRENCH_DIM}), found {wrench.shape}"
+            )
 
         def wrench_blocks():
             for a, b in bounds:
-                yield wrench[a:b].reshape(-1, 6)
+                yield wrench[a:b].reshape(-1, WRENCH_DIM)
 
         n_w = n_frames * wrench.shape[1] * wrench.shape[2]
-        out["wrench"] = _stats_from_blocks(wrench_blocks, 6, n_w, max_exact_values, bins)
+        out["wrench"] = _stats_from_blocks(wrench_blocks, WRENCH_DIM, n_w, max_exact_values, bins)
     meta = {
         "action_mode": action_mode,
         "action_horizon": int(action_horizon),

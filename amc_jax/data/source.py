@@ -36,22 +36,28 @@ import numpy as np
 from amc_jax.atoms import ARMS
 from amc_jax.atoms import HOLD
 from amc_jax.atoms import atom_prompt
+from amc_jax.conventions import ACTION_DIM
+from amc_jax.conventions import CAMERA_SLOTS
+from amc_jax.conventions import FAST_SAMPLES
+from amc_jax.conventions import RTC_OFFSETS
+from amc_jax.conventions import SAMPLES_PER_FRAME
+from amc_jax.conventions import SLOT_OF_CAMERA
+from amc_jax.conventions import SLOW_SAMPLES
+from amc_jax.conventions import WRENCH_DIM
+from amc_jax.conventions import LabelKind
+from amc_jax.conventions import StateLayout
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
 from amc_jax.lerobot import LeRobotDataset
 from amc_jax.lerobot import select_episodes
 
-__all__ = ["DEFAULT_CAMERA_MAP", "PROMPT_SOURCES", "CAMERA_SLOTS", "LeRobotSource", "open_dataset"]
+__all__ = ["DEFAULT_CAMERA_MAP", "PROMPT_SOURCES", "LeRobotSource", "open_dataset"]
 
 log = logging.getLogger(__name__)
 
-CAMERA_SLOTS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
-WRIST_SLOTS = ("left_wrist_0_rgb", "right_wrist_0_rgb")
-DEFAULT_CAMERA_MAP = (
-    ("base_0_rgb", "observation.images.base"),
-    ("left_wrist_0_rgb", "observation.images.left_wrist"),
-    ("right_wrist_0_rgb", "observation.images.right_wrist"),
-)
+WRIST_SLOTS = tuple(s for s in CAMERA_SLOTS if s != SLOT_OF_CAMERA["base"])
+# Model slot -> dataset feature: the simulator records view v as `observation.images.{v}` (WORKSPACE "Dataset").
+DEFAULT_CAMERA_MAP = tuple((slot, f"observation.images.{view}") for view, slot in SLOT_OF_CAMERA.items())
 PROMPT_SOURCES = ("subtask", "task", "label")
 
 
@@ -82,13 +88,13 @@ class LeRobotSource:
         prompt_source: str = "subtask",
         action_mode: str = "delta",
         action_horizon: int = 50,
-        action_dim: int = 32,
+        action_dim: int = ACTION_DIM,
         labels: labels_lib.LabelSource | None = None,
         wrench_key: str | None = "observation.wrench",
         wrench_with_state: bool = True,
-        slow_samples: int = 120,
-        fast_samples: int = 40,
-        rtc_offsets: Sequence[int] = (0, 10, 20, 30, 40),
+        slow_samples: int = SLOW_SAMPLES,
+        fast_samples: int = FAST_SAMPLES,
+        rtc_offsets: Sequence[int] = RTC_OFFSETS,
         future_samples: int = 0,
         state_key: str = "observation.state",
         action_key: str = "action",
@@ -113,7 +119,7 @@ class LeRobotSource:
         self.state_dim = self._states.shape[1]
         if self.state_dim > self.action_dim:
             raise ValueError(f"{state_key!r}: state width {self.state_dim} exceeds the action width {self.action_dim}")
-        self.layout = chunks.StateLayout(self.state_dim)
+        self.layout = StateLayout.from_dims(self.state_dim)
         actions = self._load_column(dataset, features, action_key, ndim=2)
         if actions.shape[1] < self.state_dim or actions.shape[1] > self.action_dim:
             raise ValueError(
@@ -125,14 +131,14 @@ class LeRobotSource:
         self._delta_mask = self.layout.delta_mask() if action_mode == "delta" else None
 
         self._wrench = None
-        self.wrench_channels = 6 + (self.state_dim if wrench_with_state else 0)
+        self.wrench_channels = WRENCH_DIM + (self.state_dim if wrench_with_state else 0)
         self._with_state = bool(wrench_with_state)
         if wrench_key is not None:
             w = self._load_column(dataset, features, wrench_key, ndim=4,
                                   hint=" (a dataset without wrench: set DataConfig.wrench_key=None)")  # fmt: skip
-            if w.shape[1:] != (chunks.SAMPLES_PER_FRAME, 2, 6):
+            if w.shape[1:] != (SAMPLES_PER_FRAME, 2, WRENCH_DIM):
                 raise ValueError(
-                    f"{wrench_key!r}: expected shape (N, {chunks.SAMPLES_PER_FRAME}, 2, 6), found {w.shape}"
+                    f"{wrench_key!r}: expected shape (N, {SAMPLES_PER_FRAME}, 2, {WRENCH_DIM}), found {w.shape}"
                 )
             self._wrench = w
 
@@ -303,8 +309,8 @@ def label_prompt(label: dict) -> str:
     kind, atom_idx = np.asarray(label["label_kind"]), np.asarray(label["label_atoms"])
     parts = []
     for arm, name in enumerate(ARMS):
-        if int(kind[arm]) in (labels_lib.KIND_SINGLE, labels_lib.KIND_DUAL):
+        if int(kind[arm]) in (LabelKind.SINGLE, LabelKind.DUAL):
             parts += [atom_prompt({name: int(k)}) for k in atom_idx[arm] if k >= 0]
     if not parts:
-        parts = [atom_prompt({name: HOLD}) for arm, name in enumerate(ARMS) if int(kind[arm]) == labels_lib.KIND_HOLD]
+        parts = [atom_prompt({name: HOLD}) for arm, name in enumerate(ARMS) if int(kind[arm]) == LabelKind.HOLD]
     return " and ".join(parts)

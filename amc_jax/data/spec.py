@@ -19,10 +19,12 @@ from collections.abc import Mapping
 import numpy as np
 
 from amc_jax.atoms import NUM_ATOMS
+from amc_jax.conventions import ACTION_DIM
+from amc_jax.conventions import CAMERA_SLOTS
+from amc_jax.conventions import FAST_SAMPLES
+from amc_jax.conventions import SLOW_SAMPLES
 
 __all__ = ["BatchSpecError", "batch_spec", "check_batch", "check_example"]
-
-CAMERA_SLOTS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
 
 
 class BatchSpecError(ValueError):
@@ -35,10 +37,10 @@ def batch_spec(
     vision: bool = True,
     max_token_len: int = 200,
     action_horizon: int = 50,
-    action_dim: int = 32,
+    action_dim: int = ACTION_DIM,
     wrench_channels: int = 22,
-    slow_samples: int = 120,
-    fast_samples: int = 40,
+    slow_samples: int = SLOW_SAMPLES,
+    fast_samples: int = FAST_SAMPLES,
     cameras: tuple[str, ...] = CAMERA_SLOTS,
     future_samples: int = 0,
 ) -> dict:

@@ -33,13 +33,20 @@ from typing import Protocol
 
 import numpy as np
 
+from amc_jax.conventions import ACTION_DIM
+from amc_jax.conventions import ATOMIC_LABEL_KINDS
+from amc_jax.conventions import CAMERA_SLOTS
+from amc_jax.conventions import FAST_SAMPLES
+from amc_jax.conventions import RTC_OFFSETS
+from amc_jax.conventions import SLOW_SAMPLES
+from amc_jax.conventions import STATE_DIM
+from amc_jax.conventions import StateLayout
 from amc_jax.data import chunks
 from amc_jax.data import image as image_lib
 from amc_jax.data import spec as spec_lib
 from amc_jax.data.norm import NormStats
 from amc_jax.data.norm import normalize
 from amc_jax.data.norm import unnormalize
-from amc_jax.data.source import CAMERA_SLOTS
 from amc_jax.data.source import WRIST_SLOTS
 from amc_jax.ops import dct_lowpass
 
@@ -83,9 +90,9 @@ def require(sample: dict, key: str, shape: tuple | None = None, where: str = "sa
 class SelectRtcOffset:
     """Pick the fast window of one RTC offset. offset=None: uniform over `offsets` from rng."""
 
-    offsets: tuple[int, ...] = (0, 10, 20, 30, 40)
+    offsets: tuple[int, ...] = RTC_OFFSETS
     offset: int | None = None
-    fast_samples: int = 40
+    fast_samples: int = FAST_SAMPLES
     channels: int = 22
 
     def __call__(self, sample: dict, rng: np.random.Generator) -> dict:
@@ -114,9 +121,9 @@ class Normalize:
     """Quantile normalization (no clip) of state, actions and force-state windows; padding dims untouched."""
 
     stats: NormStats
-    state_dim: int = 16
+    state_dim: int = STATE_DIM
     normalize_wrench: bool = True
-    slow_samples: int = 120
+    slow_samples: int = SLOW_SAMPLES
 
     def __call__(self, sample: dict) -> dict:
         out = dict(sample)
@@ -152,10 +159,10 @@ class Normalize:
 class FlowTargets:
     """dct_target and flow_mask from the normalized chunk and the labels (see module docstring)."""
 
-    state_dim: int = 16
+    state_dim: int = STATE_DIM
     k: int = 3
     mode: str = "labeled_arms"
-    label_kinds: tuple[int, ...] = (1, 2, 4)
+    label_kinds: tuple[int, ...] = ATOMIC_LABEL_KINDS
 
     def __post_init__(self):
         if self.mode not in FLOW_MASK_MODES:
@@ -165,7 +172,7 @@ class FlowTargets:
         out = dict(sample)
         actions = require(out, "actions")
         kind = require(out, "label_kind", (2,))
-        layout = chunks.StateLayout(self.state_dim)
+        layout = StateLayout.from_dims(self.state_dim)
         target = np.zeros_like(actions, dtype=np.float32)
         mask = np.zeros_like(actions, dtype=np.float32)
         for arm in (0, 1):
@@ -267,22 +274,22 @@ class SampleTransform:
         *,
         stats: NormStats,
         tokenizer,
-        state_dim: int = 16,
+        state_dim: int = STATE_DIM,
         image_size: tuple[int, int] = (224, 224),
         vision: bool = True,
         augment: bool = False,
         max_token_len: int = 200,
         action_horizon: int = 50,
-        action_dim: int = 32,
+        action_dim: int = ACTION_DIM,
         wrench_channels: int = 22,
-        rtc_offsets: Sequence[int] = (0, 10, 20, 30, 40),
+        rtc_offsets: Sequence[int] = RTC_OFFSETS,
         rtc_offset: int | None = None,
         normalize_wrench: bool = True,
         flow_mask: str = "labeled_arms",
         dct_k: int = 3,
-        dct_label_kinds: tuple[int, ...] = (1, 2, 4),
-        slow_samples: int = 120,
-        fast_samples: int = 40,
+        dct_label_kinds: tuple[int, ...] = ATOMIC_LABEL_KINDS,
+        slow_samples: int = SLOW_SAMPLES,
+        fast_samples: int = FAST_SAMPLES,
         mask_rtc_prefix: bool = False,
         mask_padded_steps: bool = False,
         future_samples: int = 0,
@@ -339,7 +346,7 @@ def finalize(sample: dict, spec: dict) -> dict:
 
 
 def output_actions(
-    actions: np.ndarray, state: np.ndarray, stats: NormStats, action_mode: str, state_dim: int = 16
+    actions: np.ndarray, state: np.ndarray, stats: NormStats, action_mode: str, state_dim: int = STATE_DIM
 ) -> np.ndarray:
     """Model-space actions (..., H, A) -> absolute joint targets in the state layout (the inverse of the pipeline).
 
@@ -350,6 +357,6 @@ def output_actions(
     out = np.asarray(unnormalize(np.asarray(actions, np.float32), stats["actions"]))
     if action_mode == "delta":
         out = chunks.to_absolute(
-            out, np.asarray(state, np.float32)[..., :state_dim], chunks.StateLayout(state_dim).delta_mask()
+            out, np.asarray(state, np.float32)[..., :state_dim], StateLayout.from_dims(state_dim).delta_mask()
         )
     return out

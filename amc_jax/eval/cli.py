@@ -20,8 +20,26 @@ import json
 import sys
 from pathlib import Path
 
+from amc_jax.config import apply_overrides
+from amc_jax.config import config_from_dict
+from amc_jax.config import load_config
+from amc_jax.data import NormStats
+from amc_jax.data import make_dataset
+from amc_jax.data.loader import _default_tokenizer
 from amc_jax.eval.closed_loop import ClosedLoopConfig
+from amc_jax.eval.closed_loop import run_closed_loop
+from amc_jax.eval.closed_loop import task_state_oracle
+from amc_jax.eval.force_ablation import ablation_examples
+from amc_jax.eval.force_ablation import run_force_ablation
+from amc_jax.eval.latent import run_latent
+from amc_jax.eval.policy import InferenceConfig
+from amc_jax.eval.policy import InferencePolicy
 from amc_jax.eval.steering import SteeringConfig
+from amc_jax.eval.steering import run_on_dataset
+from amc_jax.kinematics import Robot
+from amc_jax.train import build_model
+from amc_jax.training.checkpoints import load_params
+from amc_jax.training.train_config import TrainConfig
 
 __all__ = ["EvalConfig", "PROTOCOLS", "load_policy", "main"]
 
@@ -48,10 +66,6 @@ class EvalConfig:
 
 
 def _train_config(assets: dict | None, config_spec: str | None, dataset: str):
-    from amc_jax.config import config_from_dict
-    from amc_jax.config import load_config
-    from amc_jax.training.train_config import TrainConfig
-
     if config_spec is not None:
         cfg = load_config(config_spec, [f"data.dataset={dataset}"])
     elif assets and "config" in assets:
@@ -65,12 +79,6 @@ def _train_config(assets: dict | None, config_spec: str | None, dataset: str):
 def load_policy(checkpoint: str, dataset: str, ecfg: EvalConfig, *, config_spec: str | None = None,
                 use_force: bool = True):  # fmt: skip
     """(InferencePolicy, TrainConfig) from a checkpoint directory (params + assets) and the dataset."""
-    from amc_jax.data import NormStats
-    from amc_jax.data.loader import _default_tokenizer
-    from amc_jax.eval.policy import InferenceConfig
-    from amc_jax.eval.policy import InferencePolicy
-    from amc_jax.train import build_model
-    from amc_jax.training.checkpoints import load_params
 
     params, assets = load_params(checkpoint)
     cfg = _train_config(assets, config_spec, dataset)
@@ -92,9 +100,6 @@ def load_policy(checkpoint: str, dataset: str, ecfg: EvalConfig, *, config_spec:
 
 
 def _latent(policy, cfg, ecfg: EvalConfig, out: Path) -> dict:
-    from amc_jax.data import make_dataset
-    from amc_jax.eval.latent import run_latent
-
     def batches():
         return make_dataset(cfg.data, split=ecfg.split, global_batch=ecfg.latent_batch, train=False, num_epochs=1,
                             drop_remainder=False, norm_stats=policy.stats, tokenizer=policy.tokenizer, rtc_offset=0,
@@ -119,27 +124,18 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
     if protocol in AMC_ONLY:
         policy.require_amc(f"protocol {protocol!r}")
     if protocol == "steering":
-        from amc_jax.eval.steering import run_on_dataset
-
         res = run_on_dataset(policy, dataset, out_dir, ecfg.steering)
         md = out_dir / "steering.md"
     elif protocol == "latent":
         res = _latent(policy, cfg, ecfg, out_dir)
         md = out_dir / "latent.md"
     elif protocol == "force":
-        from amc_jax.eval.force_ablation import ablation_examples
-        from amc_jax.eval.force_ablation import run_force_ablation
-        from amc_jax.kinematics import Robot
-
         pairs = ablation_examples(cfg.data, policy.stats, policy.tokenizer, split=ecfg.split,
                                   num_examples=ecfg.force_examples, seed=ecfg.seed,
                                   families=ecfg.force_families or None)  # fmt: skip
         res = run_force_ablation(policy, Robot.builtin(), pairs, out_dir, seed=ecfg.seed)
         md = out_dir / "force_ablation.md"
     else:
-        from amc_jax.eval.closed_loop import run_closed_loop
-        from amc_jax.eval.closed_loop import task_state_oracle
-
         if ecfg.closed_loop_oracle not in ("task_state", "expert"):
             raise ValueError(f"closed_loop_oracle must be task_state|expert, got {ecfg.closed_loop_oracle!r}")
         src = task_state_oracle() if ecfg.closed_loop_oracle == "task_state" else None  # None: expert schedule
@@ -181,8 +177,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from amc_jax.config import apply_overrides
-
     args = build_parser().parse_args(argv)
     ecfg = apply_overrides(EvalConfig(), args.overrides)
     run(args.protocol, args.checkpoint, args.dataset, args.out, ecfg, config_spec=args.config)

@@ -28,6 +28,9 @@ import numpy as np
 
 from amc_jax.eval.policy import RTCRunner
 from amc_jax.eval.policy import WrenchHistory
+from amc_jax.planner import planner_subtask_source
+from amc_jax.planner.scripted import scripted_planner
+from amc_jax.sim.env import SimEnv
 
 __all__ = ["TASKS", "ClosedLoopConfig", "expert_oracle", "run_closed_loop", "run_episode", "task_state_oracle"]
 
@@ -63,8 +66,6 @@ class ClosedLoopConfig:
 
 def expert_oracle(family: str, seed: int, split: str) -> SubtaskSource:
     """The scripted expert's subtask at control step t for this layout (its own rollout, physics only, no images)."""
-    from amc_jax.sim.env import SimEnv
-
     with SimEnv.make(family, seed, split, render=False) as env:
         schedule = []
         for subtask, action in env.task.expert(env, env.layout, env.rng_expert):
@@ -85,9 +86,6 @@ def expert_oracle(family: str, seed: int, split: str) -> SubtaskSource:
 def task_state_oracle(*, period_steps: int = 30) -> SubtaskSource:
     """The subtask read from the live task state: the scripted planner (`amc_jax.planner.scripted`) on the trial's
     env at 1 Hz; a fresh planner for every new env (one per trial)."""
-    from amc_jax.planner import planner_subtask_source
-    from amc_jax.planner.scripted import scripted_planner
-
     box: dict = {"env": None, "source": None}
 
     def source(env, obs, t: int) -> str:
@@ -141,8 +139,6 @@ def run_closed_loop(
     """All tasks x trials. subtask_source: one callable (env, obs, t) -> subtask shared by every trial (e.g. a
     planner source, which resets itself per episode); None: a fresh `subtask_factory(family, seed, split)` per trial
     (default: the expert oracle of that layout)."""
-    from amc_jax.sim.env import SimEnv
-
     runner = RTCRunner(policy)
     results: dict[str, list[dict]] = {}
     for task in cfg.tasks:

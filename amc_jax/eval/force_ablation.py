@@ -25,6 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from amc_jax.conventions import StateLayout
+from amc_jax.data import loader
+from amc_jax.data import transforms as tf
 from amc_jax.data.norm import unnormalize
 from amc_jax.eval import metrics as M
 from amc_jax.nn.pi05 import Observation
@@ -32,7 +35,6 @@ from amc_jax.nn.pi05 import Observation
 __all__ = ["CONDITIONS", "ablation_examples", "regenerate", "run_force_ablation", "suffix_errors"]
 
 CONDITIONS = ("disabled", "shifted", "matched")
-JOINT_DIMS = np.r_[0:7, 8:15]
 
 
 def regenerate(policy, batch: dict, force: tuple | None, noise) -> np.ndarray:
@@ -54,10 +56,12 @@ def suffix_errors(policy, robot, batch: dict, x: np.ndarray) -> tuple[np.ndarray
     raw_state = np.asarray(unnormalize(np.asarray(batch["state"]), policy.stats["state"]))
     pred = policy.to_robot(x, raw_state)
     true = policy.to_robot(np.asarray(batch["actions"]), raw_state)
-    joint = pred[..., JOINT_DIMS] - true[..., JOINT_DIMS]
+    s = robot.spec.state_dim
+    dims = StateLayout.from_dims(s).arm_joint_dims  # [q_L, q_R], grippers excluded
+    joint = pred[..., dims] - true[..., dims]
     b, h = pred.shape[:2]
-    pp, _ = robot.fk_numpy(np.asarray(robot.qpos_from_state(pred.reshape(-1, 16).astype(np.float64))))
-    pt, _ = robot.fk_numpy(np.asarray(robot.qpos_from_state(true.reshape(-1, 16).astype(np.float64))))
+    pp, _ = robot.fk_numpy(np.asarray(robot.qpos_from_state(pred.reshape(-1, s).astype(np.float64))))
+    pt, _ = robot.fk_numpy(np.asarray(robot.qpos_from_state(true.reshape(-1, s).astype(np.float64))))
     tcp = 1000.0 * np.linalg.norm(pp - pt, axis=-1).reshape(b, h, 2)
     return joint, tcp
 
@@ -128,8 +132,6 @@ def ablation_examples(data_cfg, stats, tokenizer, *, split="train", num_examples
                       seed: int = 0, families: tuple[str, ...] | None = ("plug", "vase"), dataset=None):  # fmt: skip
     """(batch, shifted) pairs from a dataset: seeded frames, offsets cycling over the RTC offsets, and the force
     windows of the frame half an episode away (same episode, same offset) for the shifted condition."""
-    from amc_jax.data import loader
-    from amc_jax.data import transforms as tf
 
     cfg = data_cfg.replace(families=families) if families is not None else data_cfg
     src = loader.make_source(cfg, split=split, dataset=dataset)

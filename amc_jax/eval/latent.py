@@ -30,12 +30,11 @@ import numpy as np
 
 from amc_jax.atoms import ARMS
 from amc_jax.atoms import ATOM_NAMES
+from amc_jax.conventions import LabelKind
 from amc_jax.eval import metrics as M
 from amc_jax.nn.pi05 import Observation
 
 __all__ = ["collect", "hidden_rms_change", "latent_report", "plot_tsne", "run_latent"]
-
-KIND_SINGLE, KIND_DUAL = 1, 2
 
 
 def collect(policy, batches: Iterable[dict], max_samples: int | None = None) -> dict[str, np.ndarray]:
@@ -76,8 +75,8 @@ def latent_report(d: np.ndarray, kind: np.ndarray, weights: np.ndarray, codebook
     rows = {}
     for a, arm in enumerate(ARMS):
         cb = codebook[a]
-        single = kind[:, a] == KIND_SINGLE
-        dual = kind[:, a] == KIND_DUAL
+        single = kind[:, a] == LabelKind.SINGLE
+        dual = kind[:, a] == LabelKind.DUAL
         r = {"n_single": int(single.sum()), "n_dual": int(dual.sum()),
              "codebook_separation_deg": M.codebook_separation_deg(cb)}  # fmt: skip
         if single.any():
@@ -107,14 +106,14 @@ def plot_tsne(d: np.ndarray, kind: np.ndarray, weights: np.ndarray, out_dir, see
     paths = []
     cmap = plt.get_cmap("tab20")
     for a, arm in enumerate(ARMS):
-        keep = np.isin(kind[:, a], (KIND_SINGLE, KIND_DUAL))
+        keep = np.isin(kind[:, a], (LabelKind.SINGLE, LabelKind.DUAL))
         fig, ax = plt.subplots(figsize=(5, 5))
         if keep.sum() >= 3:
             x = d[keep, a]
             emb = TSNE(n_components=2, perplexity=min(30.0, (len(x) - 1) / 3.0), init="pca",
                        random_state=seed).fit_transform(x)  # fmt: skip
             top = np.argsort(-weights[keep, a], axis=-1, kind="stable")[:, :2]
-            is_dual = kind[keep, a] == KIND_DUAL
+            is_dual = kind[keep, a] == LabelKind.DUAL
             for k in range(len(ATOM_NAMES)):
                 m = (top[:, 0] == k) & ~is_dual
                 if m.any():

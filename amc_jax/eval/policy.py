@@ -38,11 +38,18 @@ import numpy as np
 from jaxtyping import Array
 from jaxtyping import Float
 
+from amc_jax.conventions import CAMERA_SLOTS
+from amc_jax.conventions import FAST_SAMPLES
+from amc_jax.conventions import RTC_OFFSETS
+from amc_jax.conventions import SAMPLES_PER_FRAME
+from amc_jax.conventions import SLOT_OF_CAMERA
+from amc_jax.conventions import SLOW_SAMPLES
+from amc_jax.conventions import STATE_DIM
+from amc_jax.conventions import WRENCH_DIM
 from amc_jax.data import chunks
 from amc_jax.data.image import resize_with_pad
 from amc_jax.data.norm import NormStats
 from amc_jax.data.norm import normalize
-from amc_jax.data.source import CAMERA_SLOTS
 from amc_jax.data.transforms import NULL_PROMPT
 from amc_jax.data.transforms import output_actions
 from amc_jax.nn.pi05 import Observation
@@ -53,12 +60,8 @@ __all__ = ["CAMERA_ALIASES", "InferenceConfig", "InferencePolicy", "RTCRunner", 
 
 # The simulator's camera names (SimEnv obs) and the dataset's keys, mapped to the model's camera slots.
 CAMERA_ALIASES = {
-    "base": "base_0_rgb",
-    "left_wrist": "left_wrist_0_rgb",
-    "right_wrist": "right_wrist_0_rgb",
-    "observation.images.base": "base_0_rgb",
-    "observation.images.left_wrist": "left_wrist_0_rgb",
-    "observation.images.right_wrist": "right_wrist_0_rgb",
+    **SLOT_OF_CAMERA,
+    **{f"observation.images.{view}": slot for view, slot in SLOT_OF_CAMERA.items()},
     **{s: s for s in CAMERA_SLOTS},
 }
 
@@ -68,18 +71,18 @@ class InferenceConfig:
     """What inference needs beyond the model: the data conventions the checkpoint was trained with."""
 
     action_mode: str = "delta"  # "absolute" | "delta" (SPEC section 1)
-    state_dim: int = 16
+    state_dim: int = STATE_DIM
     num_steps: int = 10  # Euler steps (SPEC section 1)
     images: str = "full"  # "full" | "drop" | "mask" (AMCPolicy.encode)
     use_force: bool = True  # False: the force route is disabled (z = z_M)
-    rtc_offsets: tuple[int, ...] = (0, 10, 20, 30, 40)
+    rtc_offsets: tuple[int, ...] = RTC_OFFSETS
     normalize_wrench: bool = True
     discrete_state: bool = True  # the pi0.5 prompt carries the discretized state
     route: str = "amc"  # TrainConfig.route of the checkpoint: "amc" | "none" | "forcevla"
     guidance: float | None = None  # route none: RSS guided sampling at this gamma (None: the plain sampler)
     # force windows of the models without a ForceConfig (ForceVLA): the training data's layout
-    slow_samples: int = 120
-    fast_samples: int = 40
+    slow_samples: int = SLOW_SAMPLES
+    fast_samples: int = FAST_SAMPLES
     wrench_channels: int = 22
 
     def __post_init__(self):
@@ -179,14 +182,17 @@ class WrenchHistory:
 
     def append(self, obs: dict) -> None:
         w = np.asarray(obs.get("wrench"), np.float32) if "wrench" in obs else None
-        if w is None or w.shape != (chunks.SAMPLES_PER_FRAME, 2, 6):
+        if w is None or w.shape != (SAMPLES_PER_FRAME, 2, WRENCH_DIM):
             raise ValueError(
-                f"observation 'wrench' must be ({chunks.SAMPLES_PER_FRAME}, 2, 6), got {None if w is None else w.shape}"
+                f"observation 'wrench' must be ({SAMPLES_PER_FRAME}, 2, {WRENCH_DIM}), "
+                f"got {None if w is None else w.shape}"
             )
         self.wrench.append(w)
         self.states.append(np.asarray(obs["state"], np.float32))
 
-    def windows(self, anchor: int, offset: int, slow: int = 120, fast: int = 40, with_state: bool = True):
+    def windows(
+        self, anchor: int, offset: int, slow: int = SLOW_SAMPLES, fast: int = FAST_SAMPLES, with_state: bool = True
+    ):
         """Raw (slow (2, Ws, C), slow_valid (2, Ws), fast (2, Wf, C), fast_valid (2, Wf)) at `anchor`."""
         n = len(self)
         if not 0 <= anchor < n or anchor + offset >= n:
@@ -349,9 +355,9 @@ class InferencePolicy:
 
         def norm(x, v):
             if self.cfg.normalize_wrench:
-                parts = [np.asarray(normalize(x[..., :6], self.stats["wrench"]))]
-                if x.shape[-1] > 6:
-                    parts.append(np.asarray(normalize(x[..., 6:], self.stats["state"])))
+                parts = [np.asarray(normalize(x[..., :WRENCH_DIM], self.stats["wrench"]))]
+                if x.shape[-1] > WRENCH_DIM:
+                    parts.append(np.asarray(normalize(x[..., WRENCH_DIM:], self.stats["state"])))
                 x = np.concatenate(parts, axis=-1)
             return np.where(v[..., None], x, 0.0).astype(np.float32)
 

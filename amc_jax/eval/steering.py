@@ -31,8 +31,13 @@ import numpy as np
 
 from amc_jax.atoms import ARMS
 from amc_jax.atoms import ATOM_NAMES
+from amc_jax.atoms import HOLD
 from amc_jax.atoms import atom_prompt
+from amc_jax.conventions import LabelKind
+from amc_jax.conventions import StateLayout
 from amc_jax.eval import metrics as M
+from amc_jax.kinematics import Robot
+from amc_jax.labels.sidecar import load_sidecar
 from amc_jax.lerobot import LeRobotDataset
 from amc_jax.lerobot import select_episodes
 
@@ -52,8 +57,8 @@ __all__ = [
     "write_outputs",
 ]
 
-KIND_SINGLE, KIND_DUAL = 1, 2
-JOINT_DIMS = np.r_[0:7, 8:15]  # [q_L, q_R] of the 16-D state (grippers at 7 and 15 excluded)
+LAYOUT = StateLayout.builtin()
+JOINT_DIMS = LAYOUT.arm_joint_dims  # [q_L, q_R] of the state (grippers excluded)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,8 +91,8 @@ class Intervention:
 def standardize_joints(states: np.ndarray) -> np.ndarray:
     """z-score of the 14 arm joints over the given states (N, >=16) -> (N, 14); constant dims stay 0."""
     s = np.asarray(states, np.float64)
-    if s.ndim != 2 or s.shape[1] < 16:
-        raise ValueError(f"states must be (N, >= 16) in the [q_L, g_L, q_R, g_R] layout, got {s.shape}")
+    if s.ndim != 2 or s.shape[1] < LAYOUT.state_dim:
+        raise ValueError(f"states must be (N, >= {LAYOUT.state_dim}) in the [q_L, g_L, q_R, g_R] layout, got {s.shape}")
     q = s[:, JOINT_DIMS]
     std = q.std(axis=0)
     return (q - q.mean(axis=0)) / np.where(std > 0, std, 1.0)
@@ -106,9 +111,9 @@ def cluster_states(states: np.ndarray, num_clusters: int, seed: int = 0) -> np.n
 
 def canonical_mode(kind: int, atoms: Sequence[int]) -> tuple[int, int] | None:
     """Mode of one arm's label: single (k, -1), dual (min, max); None for none / drop / hold."""
-    if kind == KIND_SINGLE and 0 <= atoms[0] < 12:
+    if kind == LabelKind.SINGLE and 0 <= atoms[0] < HOLD:
         return (int(atoms[0]), -1)
-    if kind == KIND_DUAL and min(atoms) >= 0:
+    if kind == LabelKind.DUAL and min(atoms) >= 0:
         a, b = sorted(int(x) for x in atoms)
         return (a, b)
     return None
@@ -178,11 +183,12 @@ def endpoint_displacements(robot, start_state: np.ndarray, chunks16: np.ndarray,
     from scipy.spatial.transform import Rotation
 
     chunks16 = np.asarray(chunks16, np.float64)
-    if chunks16.ndim != 3 or chunks16.shape[-1] != 16:
-        raise ValueError(f"chunks must be (P, H, 16) absolute joint targets, got {chunks16.shape}")
+    s = robot.spec.state_dim
+    if chunks16.ndim != 3 or chunks16.shape[-1] != s:
+        raise ValueError(f"chunks must be (P, H, {s}) absolute joint targets, got {chunks16.shape}")
     n_p, h = chunks16.shape[:2]
-    q0 = np.asarray(robot.qpos_from_state(np.asarray(start_state, np.float64)[:16]))
-    qs = np.asarray(robot.qpos_from_state(chunks16.reshape(-1, 16)))
+    q0 = np.asarray(robot.qpos_from_state(np.asarray(start_state, np.float64)[:s]))
+    qs = np.asarray(robot.qpos_from_state(chunks16.reshape(-1, s)))
     p0, r0 = robot.fk_numpy(q0)
     p, r = robot.fk_numpy(qs)  # (P*H, 2, 3), (P*H, 2, 3, 3)
     p, r = p.reshape(n_p, h, 2, 3), r.reshape(n_p, h, 2, 3, 3)
@@ -384,8 +390,6 @@ def source_arrays(dataset, labels: dict | None = None, split: str | None = "trai
     dataset: a LeRobot root (opened with `LeRobotDataset`) or an opened reader; labels: the sidecar arrays
     (default: read from `ROOT/amc_labels`).
     """
-    from amc_jax.labels.sidecar import load_sidecar
-
     ds = LeRobotDataset(dataset) if isinstance(dataset, (str, os.PathLike)) else dataset
     if labels is None:
         if not isinstance(dataset, (str, os.PathLike)):
@@ -414,7 +418,6 @@ def dataset_obs(ds, frame: int) -> dict:
 def run_on_dataset(policy, dataset, out_dir, cfg: SteeringConfig = SteeringConfig(), robot=None,
                    labels: dict | None = None) -> dict:  # fmt: skip
     """The protocol on a dataset (root or opened reader) with an InferencePolicy; writes the outputs."""
-    from amc_jax.kinematics import Robot
 
     robot = robot or Robot.builtin()
     states, kind, atoms, frames, ds = source_arrays(dataset, labels)

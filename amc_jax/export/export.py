@@ -24,7 +24,7 @@ import numpy as np
 from amc_jax.export import keymap
 from amc_jax.export.safetensors_io import NUMPY_DTYPES
 from amc_jax.export.safetensors_io import save_streaming
-from amc_jax.weights import flatten
+from amc_jax.paths import flatten
 from amc_jax.weights import to_pure_dict
 
 FORMAT = "amc_torch/1"

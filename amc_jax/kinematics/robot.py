@@ -36,6 +36,7 @@ from amc_jax.kinematics.builtin import builtin_robot_xml
 from amc_jax.kinematics.builtin import builtin_spec
 from amc_jax.kinematics.spec import RobotSpec
 from amc_jax.kinematics.spec import SpecError
+from amc_jax.kinematics.spec import load_spec_and_model
 
 __all__ = ["Robot", "load_model", "fk_bucket", "is_traced"]
 
@@ -149,8 +150,6 @@ class Robot:
     @classmethod
     def from_spec_arg(cls, arg: str, model: str | Path | None = None) -> Robot:
         """ "builtin", or a spec file (.json / .py) that names its model (or pass `model`)."""
-        from amc_jax.kinematics.spec import load_spec_and_model
-
         if arg == "builtin":
             if model is not None:
                 return cls.from_file(model, builtin_spec())

@@ -22,11 +22,13 @@ import numpy as np
 import amc_jax._env  # noqa: F401  (sets the MJX-on-CPU XLA flag before jax loads)
 from amc_jax.atoms import ARMS
 from amc_jax.atoms import ATOM_NAMES
+from amc_jax.atoms import NUM_ATOMS
+from amc_jax.config import ConfigError
+from amc_jax.config import apply_overrides
+from amc_jax.conventions import LABEL_KIND_NAMES
+from amc_jax.conventions import LabelKind
 from amc_jax.kinematics import Robot
 from amc_jax.kinematics import SpecError
-from amc_jax.labels.gate import KIND_DUAL
-from amc_jax.labels.gate import KIND_NAMES
-from amc_jax.labels.gate import KIND_SINGLE
 from amc_jax.labels.gate import LabelConfig
 from amc_jax.labels.labeler import shared_labeler
 from amc_jax.labels.sidecar import empty_fields
@@ -148,9 +150,9 @@ def counts(arrays: dict[str, np.ndarray], arms=ARMS) -> dict:
             continue
         kind = arrays["label_kind"][:, slot]
         atoms = arrays["label_atoms"][:, slot]
-        per_kind = {KIND_NAMES[k]: int((kind == k).sum()) for k in range(len(KIND_NAMES))}
-        single = np.bincount(atoms[kind == KIND_SINGLE, 0], minlength=13)
-        dual = np.bincount(atoms[kind == KIND_DUAL].reshape(-1), minlength=13)
+        per_kind = {LABEL_KIND_NAMES[k]: int((kind == k).sum()) for k in range(len(LABEL_KIND_NAMES))}
+        single = np.bincount(atoms[kind == LabelKind.SINGLE, 0], minlength=NUM_ATOMS)
+        dual = np.bincount(atoms[kind == LabelKind.DUAL].reshape(-1), minlength=NUM_ATOMS)
         res[arm] = {
             "kinds": per_kind,
             "single_atoms": {ATOM_NAMES[i]: int(single[i]) for i in range(13) if single[i]},
@@ -160,9 +162,9 @@ def counts(arrays: dict[str, np.ndarray], arms=ARMS) -> dict:
 
 
 def summary_table(stats: dict, n: int) -> str:
-    lines = ["| arm | " + " | ".join(KIND_NAMES) + " |", "|---|" + "---:|" * len(KIND_NAMES)]
+    lines = ["| arm | " + " | ".join(LABEL_KIND_NAMES) + " |", "|---|" + "---:|" * len(LABEL_KIND_NAMES)]
     for arm, s in stats.items():
-        cells = [f"{s['kinds'][k]} ({100.0 * s['kinds'][k] / max(n, 1):.1f}%)" for k in KIND_NAMES]
+        cells = [f"{s['kinds'][k]} ({100.0 * s['kinds'][k] / max(n, 1):.1f}%)" for k in LABEL_KIND_NAMES]
         lines.append(f"| {arm} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("| arm | " + " | ".join(ATOM_NAMES[:12]) + " |")
@@ -188,9 +190,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from amc_jax.config import ConfigError
-    from amc_jax.config import apply_overrides
-
     try:
         robot = Robot.from_spec_arg(args.robot, model=args.model)
         data = read_states(args.dataset, args.state_key)

@@ -16,9 +16,9 @@ concrete gate (SPEC section 2, the authors' defaults; every number lives in `Lab
            rejected (kind none) when an active block's top atom is the opposite of a chosen atom or fewer than
            min_active_frac of the blocks are active; no active block at all gives hold.
 
-Outputs per horizon: kind (WORKSPACE codes 0 none, 1 single, 2 dual, 3 drop, 4 hold), atoms (2, -1 padded),
-weights over the 13 atoms (single one-hot, dual normalized (p1, p2), drop normalized Top-5, hold one-hot,
-none zeros), the horizon displacement [dp (3), rotvec (3)], plus p and the active-block count.
+Outputs per horizon: kind (`amc_jax.conventions.LabelKind`: 0 none, 1 single, 2 dual, 3 drop, 4 hold), atoms
+(2, -1 padded), weights over the 13 atoms (single one-hot, dual normalized (p1, p2), drop normalized Top-5, hold
+one-hot, none zeros), the horizon displacement [dp (3), rotvec (3)], plus p and the active-block count.
 
 Axis legend: `...` any leading axes (batch, arm); P = H + 1 poses; NB blocks; M = 13 atoms; C = 12 components.
 """
@@ -39,15 +39,10 @@ from jaxtyping import Int
 from amc_jax.atoms import HOLD
 from amc_jax.atoms import NUM_ATOMS
 from amc_jax.atoms import OPPOSITE
+from amc_jax.conventions import LabelKind
 from amc_jax.ops import so3_log
 
 __all__ = [
-    "KIND_NONE",
-    "KIND_SINGLE",
-    "KIND_DUAL",
-    "KIND_DROP",
-    "KIND_HOLD",
-    "KIND_NAMES",
     "LabelConfig",
     "HorizonLabels",
     "block_scores",
@@ -55,9 +50,6 @@ __all__ = [
     "gate",
     "label_poses",
 ]
-
-KIND_NONE, KIND_SINGLE, KIND_DUAL, KIND_DROP, KIND_HOLD = 0, 1, 2, 3, 4
-KIND_NAMES = ("none", "single", "dual", "drop", "hold")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,21 +185,21 @@ def gate(scores: Float[Array, "... NB C"], cfg: LabelConfig = LabelConfig()):
     )
     reject_single = opposed(a1) | ~enough
     reject_dual = opposed(a1) | opposed(a2) | ~enough
-    drop_kind = KIND_NONE if cfg.inactive_rejects_drop else KIND_DROP
-    drop_kind = jnp.where(enough, KIND_DROP, drop_kind)
+    drop_kind = LabelKind.NONE if cfg.inactive_rejects_drop else LabelKind.DROP
+    drop_kind = jnp.where(enough, LabelKind.DROP, drop_kind)
 
-    single_kind = jnp.where(a1 == HOLD, KIND_HOLD, KIND_SINGLE)
+    single_kind = jnp.where(a1 == HOLD, LabelKind.HOLD, LabelKind.SINGLE)
     kind = jnp.where(
         is_single,
-        jnp.where(reject_single, KIND_NONE, single_kind),
-        jnp.where(is_dual, jnp.where(reject_dual, KIND_NONE, KIND_DUAL), drop_kind),
+        jnp.where(reject_single, LabelKind.NONE, single_kind),
+        jnp.where(is_dual, jnp.where(reject_dual, LabelKind.NONE, LabelKind.DUAL), drop_kind),
     )
-    kind = jnp.where(n_active == 0, KIND_HOLD, kind).astype(jnp.int32)
+    kind = jnp.where(n_active == 0, LabelKind.HOLD, kind).astype(jnp.int32)
 
     neg = jnp.full_like(a1, -1)
     kk = kind[..., None]
     atoms = jnp.select(
-        [kk == KIND_SINGLE, kk == KIND_DUAL, kk == KIND_HOLD],
+        [kk == LabelKind.SINGLE, kk == LabelKind.DUAL, kk == LabelKind.HOLD],
         [jnp.stack([a1, neg], -1), jnp.stack([a1, a2], -1), jnp.stack([jnp.full_like(a1, HOLD), neg], -1)],
         jnp.stack([neg, neg], -1),
     ).astype(jnp.int32)
@@ -218,7 +210,7 @@ def gate(scores: Float[Array, "... NB C"], cfg: LabelConfig = LabelConfig()):
     topk = jnp.sum(_onehot(order[..., :k], dtype=dtype) * ps[..., :k, None], axis=-2)
     w_drop = topk / jnp.maximum(jnp.sum(ps[..., :k], axis=-1), 1e-12)[..., None]
     weights = jnp.select(
-        [kk == KIND_SINGLE, kk == KIND_DUAL, kk == KIND_DROP, kk == KIND_HOLD],
+        [kk == LabelKind.SINGLE, kk == LabelKind.DUAL, kk == LabelKind.DROP, kk == LabelKind.HOLD],
         [oh1, w_dual, w_drop, jnp.broadcast_to(_onehot(HOLD, dtype=dtype), oh1.shape)],
         jnp.zeros_like(oh1),
     )

@@ -245,9 +245,3 @@ class AMC(nn.Module):
         _ = self.codebook()
         _ = self.query_tokens(query_hidden.shape[0])
         return coords, tokens
-
-
-def nearest_atom(d: Float[Array, "B 2 Z"], codebook: Float[Array, "2 M Z"]) -> Array:
-    """Index of the nearest code (max cosine) per arm, (B, 2): the latent analysis's nearest-code readout."""
-    sims = jnp.einsum("baz,amz->bam", safe_normalize(d.astype(jnp.float32)), codebook)
-    return jnp.argmax(sims, axis=-1)

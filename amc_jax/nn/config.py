@@ -14,7 +14,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-CAMERA_NAMES = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+from amc_jax.conventions import ACTION_DIM
+from amc_jax.conventions import CAMERA_SLOTS
+
 PALIGEMMA_VOCAB_SIZE = 257_152
 # Size of the committed SentencePiece model amc_jax/assets/amc_sp.model (tests check the two agree).
 SIM_VOCAB_SIZE = 512
@@ -88,11 +90,11 @@ class ModelConfig:
     llm: GemmaConfig  # expert 0 (PaliGemma)
     expert: GemmaConfig  # expert 1 (action expert)
     vocab_size: int
-    action_dim: int = 32
+    action_dim: int = ACTION_DIM
     action_horizon: int = 50
     max_token_len: int = 200
-    num_cameras: int = 3
-    camera_names: tuple[str, ...] = CAMERA_NAMES
+    num_cameras: int = len(CAMERA_SLOTS)
+    camera_names: tuple[str, ...] = CAMERA_SLOTS
     dtype: str = "bfloat16"
     param_dtype: str = "float32"
     remat_policy: RematPolicy = "nothing_saveable"

@@ -44,9 +44,14 @@ from jaxtyping import Bool
 from jaxtyping import Float
 from jaxtyping import Int
 
+from amc_jax.conventions import FAST_SAMPLES
+from amc_jax.conventions import FUTURE_SAMPLES
+from amc_jax.conventions import SAMPLES_PER_FRAME
+from amc_jax.conventions import SLOW_SAMPLES
+from amc_jax.conventions import STATE_DIM
+from amc_jax.conventions import WRENCH_DIM
 from amc_jax.ops.sphere import spherical_update
 
-RTC_OFFSETS = (0, 10, 20, 30, 40)
 _HI = jax.lax.Precision.HIGHEST
 
 
@@ -54,10 +59,10 @@ _HI = jax.lax.Precision.HIGHEST
 class ForceConfig:
     """Force route sizes (paper variant by default; `tiny()` for CPU tests)."""
 
-    channels: int = 22  # C: wrench 6 + robot state 16 per 120 Hz sample
-    group: int = 4  # samples per token (120 Hz -> 30 Hz)
-    slow_samples: int = 120  # newest pre-anchor samples -> 30 slow tokens
-    fast_samples: int = 40  # at most 40 post-anchor samples -> 10 fast tokens
+    channels: int = WRENCH_DIM + STATE_DIM  # C: wrench 6 + robot state 16 per 120 Hz sample
+    group: int = SAMPLES_PER_FRAME  # samples per token (120 Hz -> 30 Hz)
+    slow_samples: int = SLOW_SAMPLES  # newest pre-anchor samples -> 30 slow tokens
+    fast_samples: int = FAST_SAMPLES  # at most 40 post-anchor samples -> 10 fast tokens
     width: int = 512  # temporal transformer width
     depth: int = 2
     num_heads: int = 8
@@ -70,8 +75,8 @@ class ForceConfig:
     free_angle: float = math.radians(20.0)
     max_offset: int = 50  # largest RTC offset the phase embedding is meant for (= horizon)
     # B1 predictor (training only)
-    predictor_steps: int = 200  # future 120 Hz samples
-    predictor_channels: int = 6  # wrench increments
+    predictor_steps: int = FUTURE_SAMPLES  # future 120 Hz samples
+    predictor_channels: int = WRENCH_DIM  # wrench increments
     predictor_hidden: int = 512
     predictor_phase_dim: int = 64
 
@@ -122,7 +127,7 @@ def get_force_variant(name: str, **kw) -> ForceConfig:
 
 
 def fast_valid_mask(
-    rtc_offset: Int[Array, " B"], fast_samples: int = 40, samples_per_action: int = 4
+    rtc_offset: Int[Array, " B"], fast_samples: int = FAST_SAMPLES, samples_per_action: int = SAMPLES_PER_FRAME
 ) -> Bool[Array, "B W"]:
     """Which entries of the end-aligned fast window exist at RTC offset i: the last min(4 i, fast_samples)."""
     n = jnp.minimum(samples_per_action * jnp.asarray(rtc_offset, jnp.int32), fast_samples)

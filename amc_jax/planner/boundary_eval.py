@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from amc_jax.conventions import STATE_DIM
 from amc_jax.lerobot import LeRobotDataset
 from amc_jax.lerobot import select_episodes
 from amc_jax.planner.core import PLANNER_PERIOD_STEPS
@@ -40,7 +41,12 @@ from amc_jax.planner.core import Memory
 from amc_jax.planner.core import Planner
 from amc_jax.planner.core import PlannerState
 from amc_jax.planner.core import update_memory
+from amc_jax.planner.hf import TransformersPlanner
+from amc_jax.planner.scripted import ScriptedPlanner
+from amc_jax.planner.scripted import make_reader
 from amc_jax.sim import vocab
+from amc_jax.sim.env import SimEnv
+from amc_jax.sim.tasks.base import Layout
 
 MAX_QUERIES = 5
 REPLAY_STATE_TOL = 1e-3  # rad / gripper units: replayed vs recorded observation.state (float32 storage)
@@ -91,8 +97,6 @@ def evaluate_boundary(backend: Any, b: Boundary, max_queries: int = MAX_QUERIES)
     """Query the planner up to max_queries times from the boundary's state; stop at the first correct answer."""
     if max_queries < 1:
         raise ValueError(f"max_queries must be >= 1, got {max_queries}")
-    from amc_jax.planner.scripted import ScriptedPlanner
-
     obs = b.observations
     if isinstance(backend, ScriptedPlanner) and any(isinstance(o, str) for o in obs):
         raise ValueError("the scripted backend needs Evidence observations, this boundary has text only")
@@ -257,10 +261,6 @@ def boundaries_from_dataset(
     contact phases, which the state check then reports)."""
     if replay not in ("expert", "actions"):
         raise ValueError(f"replay must be 'expert' or 'actions', got {replay!r}")
-    from amc_jax.planner.scripted import make_reader
-    from amc_jax.sim.env import SimEnv
-    from amc_jax.sim.tasks.base import Layout
-
     ds = LeRobotDataset(root, image_keys=[])
     if "subtask_index" not in ds.features or not ds.subtasks:
         raise ValueError(f"{root}: the dataset has no subtask annotation (subtask_index + meta/subtasks.parquet)")
@@ -301,10 +301,10 @@ def boundaries_from_dataset(
                     )
                 evid[t] = reader.read(env)
                 if expert is None:
-                    a16 = actions[lo + t][:16]
+                    a16 = actions[lo + t][:STATE_DIM]
                 else:
                     sub, a16 = next(expert)
-                    a_err = float(np.abs(np.asarray(a16, np.float32) - actions[lo + t][:16]).max())
+                    a_err = float(np.abs(np.asarray(a16, np.float32) - actions[lo + t][:STATE_DIM]).max())
                     if sub != labels[t] or a_err > REPLAY_ACTION_TOL:
                         raise RuntimeError(
                             f"{root}: episode {ep} frame {t}: the re-run expert gives ({sub!r}, action off by "
@@ -343,15 +343,11 @@ def boundaries_from_dataset(
 
 def make_backend(name: str, family: str, args) -> Any:
     if name == "scripted":
-        from amc_jax.planner.scripted import ScriptedPlanner
-
         return ScriptedPlanner(family)
     if name == "hf":
         if not args.model:
             raise SystemExit("--backend hf needs --model PATH (a local transformers causal-LM directory)")
         if "hf" not in args._cache:
-            from amc_jax.planner.hf import TransformersPlanner
-
             args._cache["hf"] = TransformersPlanner(
                 args.model, length_normalize=args.length_normalize, temperature=args.temperature, seed=args.seed
             )

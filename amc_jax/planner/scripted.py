@@ -23,13 +23,16 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from amc_jax.conventions import StateLayout
 from amc_jax.planner.core import Evidence
 from amc_jax.planner.core import Memory
+from amc_jax.planner.core import Planner
 from amc_jax.planner.core import PlannerState
 from amc_jax.sim import scoring
 from amc_jax.sim import vocab
 
 # Event names (they appear in the prompt and in memory, so they read as plain English).
+LAYOUT = StateLayout.builtin()  # the simulator's robot: where the grippers sit in env.state16()
 DRAWER_OPENED = "drawer opened"
 PLUG_GRASPED = "plug grasped"
 PLUG_IN_HAND = "plug in the right hand"
@@ -113,7 +116,7 @@ class PlugReader:
         dyaw = (_yaw(R_plug) - float(p["socket_yaw"]) + math.pi / 2) % math.pi - math.pi / 2
         reoriented = abs(dyaw) <= math.radians(float(p["align_yaw_tol_deg"]))
         opened = scoring.drawer_opened(m, d, lay)
-        g_right = float(np.asarray(env.state16())[15])  # state layout [q_L(7), g_L, q_R(7), g_R]
+        g_right = float(LAYOUT.gripper(env.state16(), "right"))
         in_hand = g_right < self.HELD_GRIPPER_BELOW and _touching(
             env, _subtree(m, scoring.PLUG_BODY), _arm_bodies(m, "right")
         )
@@ -139,7 +142,7 @@ class VaseReader:
     def read(self, env: Any) -> Evidence:
         _check_family(env, self.family)
         m, d, lay = env.model, env.data, env.layout
-        g_left = float(np.asarray(env.state16())[7])  # state layout [q_L(7), g_L, q_R(7), g_R]
+        g_left = float(LAYOUT.gripper(env.state16(), "left"))
         held = g_left < self.HELD_GRIPPER_BELOW and _touching(
             env, _subtree(m, scoring.VASE_BODY), _arm_bodies(m, "left")
         )
@@ -265,8 +268,6 @@ class ScriptedPlanner:
 
 def scripted_planner(env: Any, **kwargs):
     """A `Planner` with the scripted backend and the family's reader for a SimEnv (task text from the env)."""
-    from amc_jax.planner.core import Planner
-
     family = env.layout.family
     return Planner(
         family, env.task.task_text(env.layout), ScriptedPlanner(family), reader=make_reader(family), **kwargs

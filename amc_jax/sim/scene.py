@@ -8,7 +8,7 @@ World layout (metres, world frame = robot base frame; the body `base` sits at th
 The arms are mounted at z = 0.78 at x = 0.12, y = -/+0.25 (right / left). The table top is at TABLE_TOP_Z = 0.76,
 spanning x in [TABLE_X0, TABLE_X1], y in [-TABLE_HALF_Y, TABLE_HALF_Y].
 
-State layout (SPEC): [q_L(7), g_L, q_R(7), g_R]; g in [0, 1], 1 = fully open.
+State layout (SPEC): [q_L(7), g_L, q_R(7), g_R]; g in [0, 1], 1 = fully open (`amc_jax.conventions.StateLayout`).
 """
 
 from __future__ import annotations
@@ -26,23 +26,27 @@ if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from amc_jax import conventions  # noqa: E402
+
 if TYPE_CHECKING:  # pragma: no cover
     from amc_jax.sim.tasks.base import Layout
     from amc_jax.sim.tasks.base import Task
 
 ROBOT_XML = Path(__file__).resolve().parents[1] / "kinematics" / "assets" / "amc_dual_arm.xml"
 
-ARMS = ("right", "left")  # WORKSPACE arm order for pairs; the state vector uses the SPEC order instead
-STATE_ARM_ORDER = ("left", "right")  # [q_L, g_L, q_R, g_R]
-NUM_ARM_JOINTS = 7
-STATE_DIM = 16
-ACTION_DIM = 32  # the pi0.5 action interface; the first 16 entries drive the robot
+# The conventions under the names the sim modules use (the built-in robot's layout).
+ARMS = conventions.ARMS  # WORKSPACE arm order for pairs; the state vector uses the SPEC order instead
+STATE_ARM_ORDER = conventions.STATE_ARM_ORDER  # [q_L, g_L, q_R, g_R]
+LAYOUT = conventions.StateLayout.builtin()
+NUM_ARM_JOINTS = LAYOUT.joints_per_arm
+STATE_DIM = LAYOUT.state_dim
+ACTION_DIM = conventions.ACTION_DIM  # the pi0.5 action interface; the first 16 entries drive the robot
 
 TIMESTEP = 1.0 / 480.0
-CONTROL_HZ = 30
-WRENCH_HZ = 120
+CONTROL_HZ = conventions.CONTROL_HZ
+WRENCH_HZ = conventions.WRENCH_HZ
 SUBSTEPS = 16  # physics steps per 30 Hz control step
-WRENCH_PER_STEP = WRENCH_HZ // CONTROL_HZ  # 4 wrench samples per control step
+WRENCH_PER_STEP = conventions.SAMPLES_PER_FRAME  # 4 wrench samples per control step
 
 TCP_OFFSET = 0.20  # m along link7's local z (SPEC section 1)
 TABLE_TOP_Z = 0.76
@@ -50,7 +54,7 @@ TABLE_X0, TABLE_X1 = 0.24, 0.98
 TABLE_HALF_Y = 0.62
 TABLE_THICKNESS = 0.04
 
-CAMERAS = {"base": "base_cam", "left_wrist": "left_wrist_cam", "right_wrist": "right_wrist_cam"}
+CAMERAS = {view: f"{view}_cam" for view in conventions.CAMERAS}  # view -> MJCF camera (WORKSPACE "built-in robot")
 
 # Home configuration per arm (rad): TCP 0.28 m above the table at x = 0.55, y = -/+0.25, fingers pointing down,
 # hand frame as the Panda's ready pose. Found with ArmIK (tests/sim/test_sim_core.py checks the pose by FK).
@@ -106,7 +110,7 @@ def scene_info(model: mujoco.MjModel, image_size=(96, 96)) -> SceneInfo:
     """Name -> index lookups for a compiled model that contains the built-in robot."""
     arms = {}
     for arm in ARMS:
-        jids = _ids(model, mujoco.mjtObj.mjOBJ_JOINT, [f"{arm}_joint{i}" for i in range(1, 8)])
+        jids = _ids(model, mujoco.mjtObj.mjOBJ_JOINT, [f"{arm}_joint{i}" for i in range(1, NUM_ARM_JOINTS + 1)])
         fids = _ids(model, mujoco.mjtObj.mjOBJ_JOINT, [f"{arm}_finger_joint{i}" for i in (1, 2)])
         (ft_site,) = _ids(model, mujoco.mjtObj.mjOBJ_SITE, [f"{arm}_ft_site"])
         force_id, torque_id = _ids(model, mujoco.mjtObj.mjOBJ_SENSOR, [f"{arm}_ft_force", f"{arm}_ft_torque"])
@@ -114,7 +118,7 @@ def scene_info(model: mujoco.MjModel, image_size=(96, 96)) -> SceneInfo:
             joint_ids=jids,
             qpos_adr=model.jnt_qposadr[jids].copy(),
             dof_adr=model.jnt_dofadr[jids].copy(),
-            act_ids=_ids(model, mujoco.mjtObj.mjOBJ_ACTUATOR, [f"{arm}_act{i}" for i in range(1, 8)]),
+            act_ids=_ids(model, mujoco.mjtObj.mjOBJ_ACTUATOR, [f"{arm}_act{i}" for i in range(1, NUM_ARM_JOINTS + 1)]),
             joint_range=model.jnt_range[jids].copy(),
             gripper_act=int(_ids(model, mujoco.mjtObj.mjOBJ_ACTUATOR, [f"{arm}_gripper"])[0]),
             finger_qpos_adr=model.jnt_qposadr[fids].copy(),
@@ -202,16 +206,13 @@ def build_scene(
 
 def home_state16() -> np.ndarray:
     """The home configuration in the 16-D state layout, grippers open."""
-    return np.concatenate([HOME_Q["left"], [1.0], HOME_Q["right"], [1.0]])
+    return LAYOUT.join({arm: (HOME_Q[arm], 1.0) for arm in ARMS})
 
 
 def split_state16(x: np.ndarray) -> dict[str, tuple[np.ndarray, float]]:
     """{arm: (q(7), g)} from a 16-D state/action in the SPEC layout [q_L, g_L, q_R, g_R]."""
-    x = np.asarray(x)
-    if x.shape[-1] < STATE_DIM:
-        raise ValueError(f"expected a state/action with at least {STATE_DIM} entries, got shape {x.shape}")
-    return {"left": (x[..., 0:7], x[..., 7]), "right": (x[..., 8:15], x[..., 15])}
+    return LAYOUT.split(x)
 
 
 def join_state16(q_left, g_left, q_right, g_right) -> np.ndarray:
-    return np.concatenate([np.asarray(q_left, float), [float(g_left)], np.asarray(q_right, float), [float(g_right)]])
+    return LAYOUT.join({"left": (q_left, g_left), "right": (q_right, g_right)})

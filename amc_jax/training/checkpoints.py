@@ -21,8 +21,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from amc_jax.paths import flatten
 from amc_jax.training.state import TrainState
-from amc_jax.training.state import flatten_params
 from amc_jax.typing import Params
 from amc_jax.typing import PyTree
 
@@ -62,8 +62,8 @@ def _metadata_tree(meta) -> PyTree:
 
 def check_compatible(stored: PyTree, target: PyTree, where: str) -> None:
     """Raise CheckpointError naming the first path whose stored shape/dtype differs from the target's."""
-    s_flat = flatten_params(_metadata_tree(stored))
-    t_flat = flatten_params(target)
+    s_flat = flatten(_metadata_tree(stored))
+    t_flat = flatten(target)
     missing = sorted(set(t_flat) - set(s_flat))
     extra = sorted(set(s_flat) - set(t_flat))
     if missing or extra:

@@ -21,6 +21,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from amc_jax.data import to_global
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import losses
 from amc_jax.training import optim
@@ -199,6 +200,4 @@ def _window_mean(window: list[dict]) -> dict:
 def _to_device(batch: dict, mesh, data_sharding) -> dict:
     if jax.process_count() == 1:
         return shd.shard_batch(batch, mesh)
-    from amc_jax.data import to_global
-
     return to_global(batch, mesh, data_sharding)

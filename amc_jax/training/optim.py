@@ -1,8 +1,8 @@
 """AdamW with per-stage warmup-cosine schedules and mask-based freezing (SPEC section 3, paper Sec. Training).
 
-Paper schedules (peak -> minimum, warmup steps): z_T / z_M 2.5e-5 -> 2.5e-6, 1000; B1 1e-4 -> 1e-5, 300;
-B2 5e-6 -> 1e-6, 200; cosine annealing over the stage's steps. AdamW constants follow openpi's pi0.5 fine-tuning
-defaults (b1 0.9, b2 0.95, eps 1e-8, weight decay 1e-10, global-norm clip 1.0).
+Paper schedules (peak -> minimum, warmup steps; the table is `amc_jax.training.stages.STAGES`): z_T / z_M 2.5e-5 ->
+2.5e-6, 1000; B1 1e-4 -> 1e-5, 300; B2 5e-6 -> 1e-6, 200; cosine annealing over the stage's steps. AdamW constants
+follow openpi's pi0.5 fine-tuning defaults (b1 0.9, b2 0.95, eps 1e-8, weight decay 1e-10, global-norm clip 1.0).
 
 Freezing (stack.md "optax: freezing"): the optimizer is an `optax.multi_transform` over the labels "trainable" /
 "frozen" with `optax.set_to_zero()` for frozen leaves, so frozen leaves carry no Adam moments and no weight decay
@@ -13,7 +13,6 @@ gradient clip sits inside the trainable branch, so the global norm is that of th
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +22,6 @@ from amc_jax.typing import Params
 from amc_jax.typing import PyTree
 
 __all__ = [
-    "PAPER_SCHEDULES",
     "OptimConfig",
     "ScheduleConfig",
     "count_state_leaves",
@@ -53,15 +51,6 @@ class ScheduleConfig:
                 f"need 0 <= warmup_steps < decay_steps, got warmup_steps={self.warmup_steps}, "
                 f"decay_steps={self.decay_steps}"
             )
-
-
-# Paper Sec. "Training and Model Size": per-stage (peak, min, warmup, steps).
-PAPER_SCHEDULES: dict[str, ScheduleConfig] = {
-    "zt": ScheduleConfig(2.5e-5, 2.5e-6, 1000, 25_000),
-    "zm": ScheduleConfig(2.5e-5, 2.5e-6, 1000, 25_000),
-    "b1": ScheduleConfig(1e-4, 1e-5, 300, 5_000),
-    "b2": ScheduleConfig(5e-6, 1e-6, 200, 5_000),
-}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,12 +104,5 @@ def count_state_leaves(opt_state: PyTree) -> int:
 
 
 def ema_update(ema: Params, new: Params, decay: float | jax.Array) -> Params:
-    """ema <- decay * ema + (1 - decay) * new, leaf-wise (float leaves only)."""
+    """ema <- decay * ema + (1 - decay) * new, leaf-wise (the train step's EMA of the parameters)."""
     return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, new)
-
-
-def learning_rate_fn(schedule: optax.Schedule | float) -> Callable[[jax.Array], jax.Array]:
-    """A callable step -> lr for logging, also for a constant learning rate."""
-    if callable(schedule):
-        return schedule
-    return lambda step: jnp.asarray(schedule, jnp.float32)

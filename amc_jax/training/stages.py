@@ -35,9 +35,10 @@ from __future__ import annotations
 import dataclasses
 import re
 
-import jax
 import numpy as np
-from flax import traverse_util
+
+from amc_jax.paths import flatten
+from amc_jax.paths import unflatten
 
 _LLM = "PaliGemma/llm/"
 # A path component ending in "_1": openpi names every expert-1 module that way (q_einsum_1, mlp_1, final_norm_1).
@@ -163,8 +164,7 @@ def route_mask(params_or_shapes, stage: str | StageConfig, route: str = "amc"):
             f"route {route!r}, stage {st.name!r}: trainable groups {empty} match no parameter of the model "
             f"(groups present: {[g for g, n in counts.items() if n]})"
         )
-    flat = traverse_util.flatten_dict(params_or_shapes)
-    return traverse_util.unflatten_dict({k: group_of("/".join(k)) in groups for k in flat})
+    return unflatten({k: group_of(k) in groups for k in _flat(params_or_shapes)})
 
 
 def group_of(path: str) -> str:
@@ -178,20 +178,18 @@ def group_of(path: str) -> str:
 def _flat(tree) -> dict[str, object]:
     if "params" in tree and len(tree) == 1:
         raise ValueError("pass the params tree itself, not {'params': ...}")
-    return {"/".join(k): v for k, v in traverse_util.flatten_dict(tree).items()}
+    return flatten(tree)
 
 
 def group_tree(tree):
     """Same structure as `tree`, each leaf replaced by its group name."""
-    flat = traverse_util.flatten_dict(tree)
-    return traverse_util.unflatten_dict({k: group_of("/".join(k)) for k in flat})
+    return unflatten({k: group_of(k) for k in _flat(tree)})
 
 
 def trainable_mask(params_or_shapes, stage: str | StageConfig):
     """Pytree of bool: True for leaves trained in `stage`, False for frozen ones (arrays or ShapeDtypeStructs)."""
     st = get_stage(stage)
-    flat = traverse_util.flatten_dict(params_or_shapes)
-    return traverse_util.unflatten_dict({k: group_of("/".join(k)) in st.trainable for k in flat})
+    return unflatten({k: group_of(k) in st.trainable for k in _flat(params_or_shapes)})
 
 
 def count_by_group(params_or_shapes) -> dict[str, int]:
@@ -219,7 +217,3 @@ def leaves_by_group(params_or_shapes) -> dict[str, list[str]]:
     for path in _flat(params_or_shapes):
         out[group_of(path)].append(path)
     return {g: sorted(v) for g, v in out.items()}
-
-
-def tree_paths(tree) -> list[str]:
-    return ["/".join(str(getattr(k, "key", k)) for k in kp) for kp, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]

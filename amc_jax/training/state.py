@@ -18,12 +18,13 @@ import numpy as np
 import optax
 from flax import struct
 
+from amc_jax.paths import flatten
+from amc_jax.paths import unflatten
 from amc_jax.training import sharding as shd
 from amc_jax.typing import Params
 from amc_jax.typing import PRNGKey
-from amc_jax.typing import PyTree
 
-__all__ = ["TrainState", "abstract_train_state", "flatten_params", "init_train_state", "unflatten_params"]
+__all__ = ["TrainState", "abstract_train_state", "init_train_state"]
 
 
 @struct.dataclass
@@ -34,30 +35,6 @@ class TrainState:
     ema_params: Params | None
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
     ema_decay: float | None = struct.field(pytree_node=False, default=None)
-
-
-def _key_str(k) -> str:
-    for attr in ("key", "name", "idx"):
-        if hasattr(k, attr):
-            return str(getattr(k, attr))
-    return str(k)
-
-
-def flatten_params(tree: PyTree) -> dict[str, object]:
-    """{"a/b/c": leaf} for a nested dict of arrays."""
-    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {"/".join(_key_str(k) for k in path): leaf for path, leaf in flat}
-
-
-def unflatten_params(flat: dict[str, object]) -> Params:
-    out: dict = {}
-    for path, leaf in flat.items():
-        node = out
-        *parents, last = path.split("/")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[last] = leaf
-    return out
 
 
 def _check_partial(shapes: dict, loaded: dict, allow_unused: bool, source: str) -> dict:
@@ -82,10 +59,10 @@ def _check_partial(shapes: dict, loaded: dict, allow_unused: bool, source: str) 
 
 def _make_init(init_params, tx, ema_decay, flat_shapes):
     def init(rng, partial):
-        flat = flatten_params(init_params(rng))
+        flat = flatten(init_params(rng))
         for path, x in partial.items():
             flat[path] = jnp.asarray(x, flat_shapes[path].dtype)
-        params = unflatten_params(flat)
+        params = unflatten(flat)
         return TrainState(
             step=jnp.zeros((), jnp.int32),
             params=params,
@@ -110,7 +87,7 @@ def abstract_train_state(
 
     The restore target when resuming from a checkpoint."""
     rng = jax.random.key(0)
-    flat_shapes = flatten_params(jax.eval_shape(init_params, rng))
+    flat_shapes = flatten(jax.eval_shape(init_params, rng))
     shape = jax.eval_shape(_make_init(init_params, tx, ema_decay, flat_shapes), rng, {})
     sharding = shd.fsdp_sharding(shape, mesh, min_fsdp_bytes)
     like = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), shape, sharding)
@@ -132,12 +109,12 @@ def init_train_state(
 ) -> tuple[TrainState, TrainState]:
     """Build the sharded TrainState; returns (state, state_sharding) (the latter a TrainState of NamedShardings)."""
     param_shapes = jax.eval_shape(init_params, rng)
-    flat_shapes = flatten_params(param_shapes)
-    partial = _check_partial(flat_shapes, flatten_params(init_from), allow_unused, init_from_name) if init_from else {}
+    flat_shapes = flatten(param_shapes)
+    partial = _check_partial(flat_shapes, flatten(init_from), allow_unused, init_from_name) if init_from else {}
     init = _make_init(init_params, tx, ema_decay, flat_shapes)
     state_shape = jax.eval_shape(init, rng, {k: flat_shapes[k] for k in partial})
     state_sharding = shd.fsdp_sharding(state_shape, mesh, min_fsdp_bytes)
-    flat_sharding = flatten_params(state_sharding.params)
+    flat_sharding = flatten(state_sharding.params)
     partial_sharding = {k: flat_sharding[k] for k in partial}
     partial = {k: jax.device_put(np.asarray(v), partial_sharding[k]) for k, v in partial.items()}
     jinit = jax.jit(

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import optax
 
 from amc_jax.training import losses
+from amc_jax.training import optim
 from amc_jax.training import sharding as shd
 from amc_jax.training.state import TrainState
 from amc_jax.typing import PRNGKey
@@ -73,7 +74,7 @@ def train_step(
 
     ema = state.ema_params
     if state.ema_decay is not None:
-        ema = jax.tree.map(lambda e, p: state.ema_decay * e + (1.0 - state.ema_decay) * p, ema, new_params)
+        ema = optim.ema_update(ema, new_params, state.ema_decay)
 
     upd_train = [u for u, m in zip(jax.tree.leaves(updates), mleaves) if m]
     metrics = dict(metrics)

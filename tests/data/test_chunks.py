@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from amc_jax.conventions import StateLayout
 from amc_jax.data import chunks
 from tests.data.conftest import MemoryDataset
 
@@ -12,18 +13,6 @@ from tests.data.conftest import MemoryDataset
 @pytest.fixture
 def ds():
     return MemoryDataset([12, 60, 7], ["train"] * 3, ["atomic"] * 3)
-
-
-def test_state_layout_dims():
-    lay = chunks.StateLayout(16)
-    np.testing.assert_array_equal(lay.joint_dims(1), np.arange(0, 7))  # left arm first in the vector
-    np.testing.assert_array_equal(lay.joint_dims(0), np.arange(8, 15))  # right arm
-    assert (lay.gripper_dim(1), lay.gripper_dim(0)) == (7, 15)
-    m = lay.delta_mask()
-    assert m.sum() == 14 and not m[7] and not m[15]
-    assert chunks.StateLayout(14).joint_dims(0).tolist() == list(range(7, 13))  # 6-DoF arms
-    with pytest.raises(ValueError, match="even"):
-        chunks.StateLayout(15)
 
 
 def test_action_chunk_padding_at_episode_end(ds):
@@ -45,7 +34,7 @@ def test_action_chunk_padding_at_episode_end(ds):
 def test_delta_actions_round_trip(ds):
     a, s = ds.column("action"), ds.column("observation.state")
     lo, hi = ds.episode_bounds(0)
-    mask = chunks.StateLayout(16).delta_mask()
+    mask = StateLayout.from_dims(16).delta_mask()
     frames = np.arange(lo, hi)
     absolute, _ = chunks.action_chunks(a, s, frames, lo, hi, 50)
     delta, _ = chunks.action_chunks(a, s, frames, lo, hi, 50, mask)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from amc_jax.data import chunks
+from amc_jax.conventions import StateLayout
 from amc_jax.data import norm
 from tests.data.conftest import MemoryDataset
 
@@ -79,7 +79,7 @@ def test_streaming_histogram_within_one_bin():
 def _brute_chunks(ds, episodes, horizon, delta):
     """Every unpadded chunk step as a row, by explicit loops."""
     s, a = ds.column("observation.state"), ds.column("action")[:, :16]
-    mask = chunks.StateLayout(16).delta_mask()
+    mask = StateLayout.from_dims(16).delta_mask()
     rows = []
     for ep in episodes:
         lo, hi = ds.episode_bounds(ep)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from amc_jax.conventions import CAMERA_SLOTS
+from amc_jax.conventions import StateLayout
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
-from amc_jax.data.source import CAMERA_SLOTS
 from amc_jax.data.source import LeRobotSource
 from tests.data.conftest import MemoryDataset
 from tests.data.conftest import random_labels
@@ -39,7 +40,7 @@ def test_sample_layout(dataset):
     assert x["actions"].shape == (50, 32) and x["action_is_pad"].shape == (50,)
     lo, hi = dataset.episode_bounds(1)
     ref, pad = chunks.action_chunks(dataset.column("action"), dataset.column("observation.state"), np.array([f]), lo,
-                                    hi, 50, chunks.StateLayout(16).delta_mask())  # fmt: skip
+                                    hi, 50, StateLayout.from_dims(16).delta_mask())  # fmt: skip
     np.testing.assert_array_equal(x["actions"], ref[0])
     np.testing.assert_array_equal(x["action_is_pad"], pad[0])
     assert x["wrench_slow"].shape == (2, 120, 22) and x["slow_valid"].shape == (2, 120)

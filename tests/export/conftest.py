@@ -15,8 +15,8 @@ def tiny_policy():
     from amc_jax.nn.config import get_variant
     from amc_jax.nn.policy import model_from_config
     from amc_jax.nn.policy import policy_param_shapes
-    from amc_jax.weights import flatten
-    from amc_jax.weights import unflatten
+    from amc_jax.paths import flatten
+    from amc_jax.paths import unflatten
 
     model = model_from_config(get_variant("tiny", dtype="float32"))
     shapes = flatten(policy_param_shapes(model))

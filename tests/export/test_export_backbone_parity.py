@@ -20,8 +20,8 @@ def test_pi05_backbone_parity(tmp_path):
     from amc_jax.nn.pi05 import Observation
     from amc_jax.nn.pi05 import Pi05
     from amc_jax.nn.pi05 import param_shapes
-    from amc_jax.weights import flatten
-    from amc_jax.weights import unflatten
+    from amc_jax.paths import flatten
+    from amc_jax.paths import unflatten
 
     model = Pi05(get_variant("tiny", dtype="float32"))
     c = model.config

@@ -47,7 +47,7 @@ def _shapes(variant: str):
     from amc_jax.nn.config import get_variant
     from amc_jax.nn.policy import model_from_config
     from amc_jax.nn.policy import policy_param_shapes
-    from amc_jax.weights import flatten
+    from amc_jax.paths import flatten
 
     model = model_from_config(get_variant(variant))
     return model, {k: tuple(v.shape) for k, v in flatten(policy_param_shapes(model)).items()}

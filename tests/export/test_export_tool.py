@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from amc_jax.paths import unflatten
+
 torch = pytest.importorskip("torch")
 
 pytestmark = [pytest.mark.torch, pytest.mark.slow]
@@ -38,8 +40,6 @@ def _check_export(out: Path, flat: dict):
 def test_plain_params_directory(tool, tiny_policy, tmp_path, capsys):
     import orbax.checkpoint as ocp
 
-    from amc_jax.weights import unflatten
-
     _, _, flat = tiny_policy
     with ocp.StandardCheckpointer() as ck:
         ck.save(tmp_path / "params", unflatten(flat))
@@ -54,8 +54,6 @@ def test_plain_params_directory(tool, tiny_policy, tmp_path, capsys):
 
 def test_training_checkpoint_layout(tool, tiny_policy, tmp_path, capsys):
     import orbax.checkpoint as ocp
-
-    from amc_jax.weights import unflatten
 
     _, _, flat = tiny_policy
     stats = {"norm_stats": {"state": {"q01": [0.0], "q99": [1.0]}}}
@@ -79,8 +77,6 @@ def test_training_checkpoint_layout(tool, tiny_policy, tmp_path, capsys):
 
 def test_wrong_variant_is_an_error(tool, tiny_policy, tmp_path):
     import orbax.checkpoint as ocp
-
-    from amc_jax.weights import unflatten
 
     _, _, flat = tiny_policy
     with ocp.StandardCheckpointer() as ck:

@@ -18,11 +18,7 @@ from scipy.spatial.transform import Rotation
 from amc_jax.atoms import ATOM_INDEX
 from amc_jax.atoms import HOLD
 from amc_jax.atoms import OPPOSITE
-from amc_jax.labels import KIND_DROP
-from amc_jax.labels import KIND_DUAL
-from amc_jax.labels import KIND_HOLD
-from amc_jax.labels import KIND_NONE
-from amc_jax.labels import KIND_SINGLE
+from amc_jax.conventions import LabelKind
 from amc_jax.labels import LabelConfig
 from amc_jax.labels import block_scores
 from amc_jax.labels import gate
@@ -76,7 +72,7 @@ def test_every_single_atom_and_sign(atom):
     k = ATOM_INDEX[atom]
     tw = twist_for(atom, 2.0)
     out, pos, rot = run([tw] * 5, seed=k)
-    assert out.kind == KIND_SINGLE
+    assert out.kind == LabelKind.SINGLE
     assert list(out.atoms) == [k, -1]
     np.testing.assert_array_equal(out.weights, np.eye(13)[k])
     # displacement: the constant twist over 50 / 30 s, signed, in the base frame
@@ -89,7 +85,7 @@ def test_compatible_dual(pair):
     a, b = pair
     tw = twist_for(a, 1.5) + twist_for(b, 1.5 - 0.02)  # a slightly stronger: p(a) = sigmoid(0.2) = 0.55
     out, *_ = run([tw] * 5)
-    assert out.kind == KIND_DUAL
+    assert out.kind == LabelKind.DUAL
     assert list(out.atoms) == [ATOM_INDEX[a], ATOM_INDEX[b]]
     pa = 1.0 / (1.0 + math.exp(-0.02 / CFG.temperature))
     np.testing.assert_allclose(out.weights[[ATOM_INDEX[a], ATOM_INDEX[b]]], [pa, 1 - pa], atol=1e-4)
@@ -99,37 +95,37 @@ def test_compatible_dual(pair):
 def test_opposite_pair_never_dual_and_opposing_block_rejects():
     fwd, back = twist_for("+x", 1.0), twist_for("-x", 1.0)
     out, *_ = run([fwd, fwd, fwd, back, back])  # p = 0.6 / 0.4 over an opposite pair: drop
-    assert out.kind == KIND_DROP and list(out.atoms) == [-1, -1]
+    assert out.kind == LabelKind.DROP and list(out.atoms) == [-1, -1]
     np.testing.assert_allclose(out.weights[[0, 1]], [0.6, 0.4], atol=1e-4)
     out, *_ = run([fwd, fwd, fwd, fwd, back])  # p(+x) = 0.8 would be single, but block 5 goes -x
-    assert out.kind == KIND_NONE and list(out.atoms) == [-1, -1] and out.weights.sum() == 0
+    assert out.kind == LabelKind.NONE and list(out.atoms) == [-1, -1] and out.weights.sum() == 0
     out, *_ = run([fwd, fwd, fwd, fwd, twist_for("+y", 1.0)])  # a non-opposite block does not reject
-    assert out.kind == KIND_SINGLE and out.atoms[0] == 0
+    assert out.kind == LabelKind.SINGLE and out.atoms[0] == 0
     # a dual whose atom is opposed by a block's top atom is rejected too
     diag = twist_for("+x", 1.0) + twist_for("+z", 1.0)
     opposing = twist_for("-z", 1.0) + twist_for("+x", 0.999)  # top -z, but only ~0.1 of evidence: p3 <= 0.12
     out, *_ = run([diag, diag, diag, diag, opposing])
-    assert out.kind == KIND_NONE and out.probs[ATOM_INDEX["-z"]] == pytest.approx(0.1, abs=1e-3)
+    assert out.kind == LabelKind.NONE and out.probs[ATOM_INDEX["-z"]] == pytest.approx(0.1, abs=1e-3)
     out, *_ = run([diag, diag, diag, diag, diag])
-    assert out.kind == KIND_DUAL
+    assert out.kind == LabelKind.DUAL
 
 
 def test_hold_and_activity_threshold_both_sides():
     out, *_ = run([np.zeros(6)] * 5)
-    assert out.kind == KIND_HOLD and list(out.atoms) == [HOLD, -1]
+    assert out.kind == LabelKind.HOLD and list(out.atoms) == [HOLD, -1]
     np.testing.assert_array_equal(out.weights, np.eye(13)[HOLD])
     assert out.n_active == 0 and np.all(np.isfinite(out.displacement))
     for atom in ("+x", "-rz"):
         above, *_ = run([twist_for(atom, 0.1515)] * 5)
         below, *_ = run([twist_for(atom, 0.1485)] * 5)
-        assert above.kind == KIND_SINGLE and above.atoms[0] == ATOM_INDEX[atom] and above.n_active == 5
-        assert below.kind == KIND_HOLD and below.n_active == 0
+        assert above.kind == LabelKind.SINGLE and above.atoms[0] == ATOM_INDEX[atom] and above.n_active == 5
+        assert below.kind == LabelKind.HOLD and below.n_active == 0
 
 
 def test_single_vs_dual_threshold_both_sides():
     # every block: +x and +y with score gap d -> p1 = sigmoid(d / T); p1 = 0.65 at d = T logit(0.65)
     d0 = CFG.temperature * math.log(0.65 / 0.35)
-    for d, kind in ((d0 + 0.004, KIND_SINGLE), (d0 - 0.004, KIND_DUAL)):
+    for d, kind in ((d0 + 0.004, LabelKind.SINGLE), (d0 - 0.004, LabelKind.DUAL)):
         out, *_ = run([twist_for("+x", 1.0) + twist_for("+y", 1.0 - d)] * 5)
         assert out.kind == kind
         assert out.probs[0] == pytest.approx(1 / (1 + math.exp(-d / CFG.temperature)), abs=1e-4)
@@ -138,7 +134,7 @@ def test_single_vs_dual_threshold_both_sides():
 def test_dual_p3_threshold_both_sides():
     # 4 blocks split +x/+y evenly (0.4 each); block 5: +z top with weight w, +x second. p3 = p(+z) = w / 5.
     even = twist_for("+x", 1.0) + twist_for("+y", 1.0)
-    for w, kind in ((0.59, KIND_DUAL), (0.61, KIND_DROP)):
+    for w, kind in ((0.59, LabelKind.DUAL), (0.61, LabelKind.DROP)):
         gap = CFG.temperature * math.log(w / (1 - w))
         last = twist_for("+z", 1.0) + twist_for("+x", 1.0 - gap)
         out, *_ = run([even, even, even, even, last])
@@ -149,17 +145,17 @@ def test_dual_p3_threshold_both_sides():
 def test_inactive_fraction_rules():
     fwd, still = twist_for("+x", 1.0), np.zeros(6)
     out, *_ = run([fwd, still, still, still, still])  # p(hold) = 0.8 >= 0.65, but 1 of 5 active: rejected
-    assert out.kind == KIND_NONE and out.n_active == 1
+    assert out.kind == LabelKind.NONE and out.n_active == 1
     out, *_ = run([fwd, fwd, still, still, still])  # hold 0.6 + x 0.4: not single, dual has hold: drop
-    assert out.kind == KIND_DROP
+    assert out.kind == LabelKind.DROP
     np.testing.assert_allclose(out.weights[[0, HOLD]], [0.4, 0.6], atol=1e-4)
     strict = LabelConfig(inactive_rejects_drop=True)
     out, *_ = run([fwd, fwd, still, still, still], cfg=strict)
-    assert out.kind == KIND_NONE
+    assert out.kind == LabelKind.NONE
     out, *_ = run([fwd, fwd, fwd, fwd, still])  # 4 active, p(+x) = 0.8: single
-    assert out.kind == KIND_SINGLE
+    assert out.kind == LabelKind.SINGLE
     out, *_ = run([fwd, fwd, fwd, fwd, still], cfg=LabelConfig(min_active_frac=0.9))  # 4 / 5 < 0.9: rejected
-    assert out.kind == KIND_NONE
+    assert out.kind == LabelKind.NONE
 
 
 def test_rotation_of_exactly_pi_and_degenerate_inputs_are_finite():
@@ -172,7 +168,7 @@ def test_rotation_of_exactly_pi_and_degenerate_inputs_are_finite():
         assert np.all(np.isfinite(leaf))
     assert abs(out.displacement[3]) == pytest.approx(math.pi, abs=1e-5)
     # pi / (1/3 s) / 0.075 is a huge score on +-rx; the other blocks are still
-    assert out.kind == KIND_NONE and out.n_active == 1
+    assert out.kind == LabelKind.NONE and out.n_active == 1
 
     # gradients of the continuous outputs stay finite at zero motion and at pi
     def f(p, r):
@@ -233,17 +229,17 @@ def test_gate_matches_numpy_reference_on_random_scores(cfg):
     assert checked > 450 and kinds == {0, 1, 2, 3, 4}, (checked, kinds)
     # invariants on every row, near-threshold ones included
     np.testing.assert_allclose(probs.sum(-1), 1.0, atol=1e-5)
-    labeled = kind != KIND_NONE
+    labeled = kind != LabelKind.NONE
     np.testing.assert_allclose(weights[labeled].sum(-1), 1.0, atol=1e-5)
     assert np.all(weights[~labeled] == 0) and np.all(atoms[~labeled] == -1)
-    for k, n_atoms in ((KIND_SINGLE, 1), (KIND_DUAL, 2)):
+    for k, n_atoms in ((LabelKind.SINGLE, 1), (LabelKind.DUAL, 2)):
         rows = np.flatnonzero(kind == k)
         assert np.all(atoms[rows, :n_atoms] >= 0) and np.all(atoms[rows, n_atoms:] == -1)
         for i in rows:
             assert set(np.flatnonzero(weights[i] > 0)) <= set(atoms[i, :n_atoms].tolist())
-    hold = kind == KIND_HOLD
+    hold = kind == LabelKind.HOLD
     assert np.all(atoms[hold] == [HOLD, -1]) and np.all(weights[hold, HOLD] == 1)
-    assert np.all((weights[kind == KIND_DROP] > 0).sum(-1) <= cfg.drop_top_k)
+    assert np.all((weights[kind == LabelKind.DROP] > 0).sum(-1) <= cfg.drop_top_k)
 
 
 def test_poses_match_numpy_reference_on_random_trajectories():
@@ -267,7 +263,7 @@ def test_poses_match_numpy_reference_on_random_trajectories():
         kinds.add(ref["kind"])
         assert out.kind[j] == ref["kind"]
         np.testing.assert_allclose(out.weights[j], ref["weights"], atol=1e-4)
-    assert {KIND_SINGLE, KIND_HOLD} <= kinds
+    assert {LabelKind.SINGLE, LabelKind.HOLD} <= kinds
 
 
 def test_opposite_table_used_by_gate_is_the_atoms_one():
@@ -279,7 +275,7 @@ def test_opposite_table_used_by_gate_is_the_atoms_one():
         s[0, a, :, a], s[0, a, :, b] = 1.0, 0.999
         s[1, a, :, a], s[1, a, :, c] = 1.0, 0.999
     kind = np.asarray(jax.jit(gate, static_argnums=1)(s, CFG)[0])
-    assert np.all(kind[0] != KIND_DUAL) and np.all(kind[1] == KIND_DUAL)
+    assert np.all(kind[0] != LabelKind.DUAL) and np.all(kind[1] == LabelKind.DUAL)
 
 
 def test_bad_shapes_raise():

@@ -14,9 +14,8 @@ from _labels_reference import ref_label
 
 from amc_jax.atoms import ATOM_INDEX
 from amc_jax.atoms import HOLD
+from amc_jax.conventions import LabelKind
 from amc_jax.kinematics import Robot
-from amc_jax.labels import KIND_HOLD
-from amc_jax.labels import KIND_SINGLE
 from amc_jax.labels import LabelConfig
 from amc_jax.labels import Labeler
 from amc_jax.labels.labeler import shared_labeler
@@ -81,21 +80,21 @@ def test_joint7_spin_is_minus_rz_and_static_arm_holds(robot, labeler):
     h[:, 8 + 6] += 0.3 * np.arange(51) / 30.0  # right arm joint 7
     out = jax.tree.map(np.asarray, labeler(h[None]))
     assert out.kind.shape == (1, 2)
-    assert out.kind[0, 0] == KIND_SINGLE and out.atoms[0, 0, 0] == ATOM_INDEX["-rz"]
-    assert out.kind[0, 1] == KIND_HOLD and out.atoms[0, 1, 0] == HOLD
+    assert out.kind[0, 0] == LabelKind.SINGLE and out.atoms[0, 0, 0] == ATOM_INDEX["-rz"]
+    assert out.kind[0, 1] == LabelKind.HOLD and out.atoms[0, 1, 0] == HOLD
     np.testing.assert_allclose(out.displacement[0, 0], [0, 0, 0, 0, 0, -0.5], atol=2e-4)
 
 
 def test_ik_translation_is_plus_x_and_matches_c_fk_reference(robot, labeler):
     h = _ik_path(robot, "right", (0.05, 0.0, 0.0))
     out = jax.tree.map(np.asarray, labeler(h[None]))
-    assert out.kind[0, 0] == KIND_SINGLE and out.atoms[0, 0, 0] == ATOM_INDEX["+x"]
-    assert out.kind[0, 1] == KIND_HOLD
+    assert out.kind[0, 0] == LabelKind.SINGLE and out.atoms[0, 0, 0] == ATOM_INDEX["+x"]
+    assert out.kind[0, 1] == LabelKind.HOLD
     np.testing.assert_allclose(out.displacement[0, 0], [0.05 * 50 / 30, 0, 0, 0, 0, 0], atol=1e-4)
     # reference: C FK poses + numpy gate
     pos, rot = robot.fk_numpy(np.asarray(robot.qpos_from_state(h), np.float64))
     ref = ref_label(pos[:, 0], rot[:, 0], CFG)
-    assert ref["kind"] == KIND_SINGLE and ref["atoms"] == [ATOM_INDEX["+x"], -1]
+    assert ref["kind"] == LabelKind.SINGLE and ref["atoms"] == [ATOM_INDEX["+x"], -1]
     np.testing.assert_allclose(out.displacement[0, 0], ref["displacement"], atol=2e-5)
 
 
@@ -132,7 +131,7 @@ def test_state_arm_joint_and_qpos_inputs_agree(robot, labeler):
     out_qpos = jax.tree.map(np.asarray, labeler(qpos[None]))
     arm_only = np.concatenate([h[:, 0:7], h[:, 8:15]], axis=-1)
     out_arm = jax.tree.map(np.asarray, labeler(arm_only[None]))
-    assert out_state.kind[0, 1] == KIND_SINGLE and out_state.atoms[0, 1, 0] == ATOM_INDEX["-z"]
+    assert out_state.kind[0, 1] == LabelKind.SINGLE and out_state.atoms[0, 1, 0] == ATOM_INDEX["-z"]
     for o in (out_qpos, out_arm):
         np.testing.assert_array_equal(o.kind, out_state.kind)
         np.testing.assert_allclose(o.displacement, out_state.displacement, atol=1e-6)
@@ -146,7 +145,7 @@ def test_no_retrace_within_a_bucket_and_clear_errors(robot, labeler):
     for b in (1, 5, 16, 9):  # all pad to the 16 bucket
         out = lab(np.broadcast_to(h, (b, 51, 16)))
         assert out.kind.shape == (b, 2)
-        assert np.all(np.asarray(out.kind) == KIND_HOLD)
+        assert np.all(np.asarray(out.kind) == LabelKind.HOLD)
     lab(np.asarray(robot.qpos_from_state(h))[None])  # qpos input: same executable
     assert lab.trace_count == before
     assert isinstance(lab, Labeler)

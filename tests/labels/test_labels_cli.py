@@ -13,10 +13,9 @@ from _labels_reference import ref_label
 from amc_jax.atoms import ARMS
 from amc_jax.atoms import ATOM_INDEX
 from amc_jax.atoms import HOLD
+from amc_jax.conventions import LabelKind
 from amc_jax.kinematics import Robot
 from amc_jax.kinematics import builtin_robot_xml
-from amc_jax.labels import KIND_HOLD
-from amc_jax.labels import KIND_SINGLE
 from amc_jax.labels import LabelConfig
 from amc_jax.labels import load_sidecar
 from amc_jax.labels import load_sidecar_meta
@@ -77,16 +76,18 @@ def test_sidecar_contents(labeled, capsys):
     np.testing.assert_array_equal(z["label_horizon"][:, 1], expect_h)
     # episode 0: right arm spins -rz with a full horizon, left holds
     full0 = np.arange(0, LENGTHS[0] - 50)
-    assert np.all(z["label_kind"][full0, 0] == KIND_SINGLE)
+    assert np.all(z["label_kind"][full0, 0] == LabelKind.SINGLE)
     assert np.all(z["label_atoms"][full0, 0, 0] == ATOM_INDEX["-rz"])
-    assert np.all(z["label_kind"][: LENGTHS[0], 1] == KIND_HOLD)
+    assert np.all(z["label_kind"][: LENGTHS[0], 1] == LabelKind.HOLD)
     assert np.all(z["label_atoms"][: LENGTHS[0], 1, 0] == HOLD)
     # episode 1 (40 frames < H): right holds, left turns +rz while enough of the horizon moves
     e1 = slice(LENGTHS[0], None)
-    assert np.all(z["label_kind"][e1, 0] == KIND_HOLD)
-    assert z["label_kind"][LENGTHS[0], 1] == KIND_SINGLE and z["label_atoms"][LENGTHS[0], 1, 0] == ATOM_INDEX["+rz"]
+    assert np.all(z["label_kind"][e1, 0] == LabelKind.HOLD)
+    assert (
+        z["label_kind"][LENGTHS[0], 1] == LabelKind.SINGLE and z["label_atoms"][LENGTHS[0], 1, 0] == ATOM_INDEX["+rz"]
+    )
     # the last frame of an episode sees no motion at all: hold
-    assert z["label_kind"][n - 1, 1] == KIND_HOLD and z["label_kind"][LENGTHS[0] - 1, 0] == KIND_HOLD
+    assert z["label_kind"][n - 1, 1] == LabelKind.HOLD and z["label_kind"][LENGTHS[0] - 1, 0] == LabelKind.HOLD
     # displacement over the valid part: 0.3 rad/s for valid/30 s
     np.testing.assert_allclose(z["displacement"][0, 0, 5], -0.5, atol=2e-4)
     np.testing.assert_allclose(z["displacement"][LENGTHS[0], 1, 5], 0.3 * 39 / 30, atol=2e-4)
@@ -129,7 +130,7 @@ def test_data_pipeline_reader_accepts_the_sidecar(dataset, labeled):
 
     src = load_labels(dataset, sum(LENGTHS))
     row = src.get(3)
-    assert row["label_kind"][0] == KIND_SINGLE and row["label_horizon"][0] == 50
+    assert row["label_kind"][0] == LabelKind.SINGLE and row["label_horizon"][0] == 50
 
 
 def _read_parquet_direct(root, state_key):

@@ -3,8 +3,8 @@
 import jax.numpy as jnp
 import numpy as np
 
-from amc_jax.weights import flatten
-from amc_jax.weights import unflatten
+from amc_jax.paths import flatten
+from amc_jax.paths import unflatten
 
 
 def random_params(shapes, seed=0):

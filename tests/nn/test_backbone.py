@@ -18,8 +18,8 @@ from amc_jax.nn import get_variant
 from amc_jax.nn import init_params
 from amc_jax.nn import param_shapes
 from amc_jax.nn.masks import make_attn_mask
-from amc_jax.weights import flatten
-from amc_jax.weights import unflatten
+from amc_jax.paths import flatten
+from amc_jax.paths import unflatten
 from tests.nn.conftest import random_params
 
 B, H, S_TXT = 2, 10, 12

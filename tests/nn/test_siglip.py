@@ -16,7 +16,7 @@ from amc_jax.nn.config import SIGLIP_VARIANTS
 from amc_jax.nn.config import GemmaConfig
 from amc_jax.nn.config import SiglipConfig
 from amc_jax.nn.siglip import SigLIP
-from amc_jax.weights import flatten
+from amc_jax.paths import flatten
 
 
 def test_siglip_matches_numpy_reference():

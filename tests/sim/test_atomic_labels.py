@@ -11,11 +11,10 @@ import json
 import pytest
 
 from amc_jax import atoms
+from amc_jax.conventions import LabelKind
 from amc_jax.lerobot import LeRobotDataset
 from amc_jax.sim.generate import generate
 from amc_jax.sim.generate import make_jobs
-
-KIND_SINGLE, KIND_DUAL, KIND_HOLD = 1, 2, 4
 
 
 @pytest.mark.slow
@@ -39,9 +38,9 @@ def test_fk_label_gate_recovers_commanded_atoms(tmp_path):
                 kind = int(out["label_kind"][t, slot])
                 got = sorted(int(k) for k in out["label_atoms"][t, slot] if k >= 0)
                 if not cmd:
-                    want_kind, want = KIND_HOLD, [atoms.HOLD]
+                    want_kind, want = LabelKind.HOLD, [atoms.HOLD]
                 else:
-                    want_kind, want = (KIND_SINGLE if len(cmd) == 1 else KIND_DUAL), sorted(cmd)
+                    want_kind, want = (LabelKind.SINGLE if len(cmd) == 1 else LabelKind.DUAL), sorted(cmd)
                 assert (kind, got) == (want_kind, want), (ep, t - a, arm, params["commands"])
                 kinds_seen.add(kind)
-    assert {KIND_SINGLE, KIND_HOLD} <= kinds_seen
+    assert {LabelKind.SINGLE, LabelKind.HOLD} <= kinds_seen

@@ -187,8 +187,8 @@ def init_params(rng):
 
 def stage_mask(params, stage: str):
     pat = re.compile(STAGE_REGEX[stage])
-    from amc_jax.training.state import flatten_params
-    from amc_jax.training.state import unflatten_params
+    from amc_jax.paths import flatten
+    from amc_jax.paths import unflatten
 
-    flat = flatten_params(params)
-    return unflatten_params({k: bool(pat.search(k)) for k in flat})
+    flat = flatten(params)
+    return unflatten({k: bool(pat.search(k)) for k in flat})

@@ -18,9 +18,9 @@ from amc_jax import train as train_lib
 from amc_jax.config import load_config
 from amc_jax.data import make_dataset
 from amc_jax.data.loader import fake_null_prompt
+from amc_jax.paths import flatten
 from amc_jax.training import losses
 from amc_jax.training import stages
-from amc_jax.training.state import flatten_params
 
 CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs"
 FAST = {"xla_backend_optimization_level": 0}
@@ -39,7 +39,7 @@ def _zm(route, **kw):
 
 
 def _top(shapes) -> set[str]:
-    return set(flatten_params(shapes))
+    return set(flatten(shapes))
 
 
 # ------------------------------------------------------------------------------------------- models and masks
@@ -55,7 +55,7 @@ def test_route_none_is_the_plain_backbone():
     assert paths == _top(param_shapes(Pi05(get_variant("tiny"))))
     groups = stages.count_by_group(shapes)
     assert {g for g, n in groups.items() if n} == {"vlm", "action_expert"}
-    mask = flatten_params(stages.route_mask(shapes, "zm", "none"))
+    mask = flatten(stages.route_mask(shapes, "zm", "none"))
     assert all(mask.values())  # zm trains vlm + action_expert: everything the plain backbone has
     assert type(model).__name__ == "PlainPolicy"
 
@@ -65,7 +65,7 @@ def test_route_forcevla_trains_its_fusion():
     groups = stages.count_by_group(shapes)
     assert {g for g, n in groups.items() if n} == {"vlm", "action_expert", "force_adapter"}
     assert not any(p.startswith("amc/") or "/amc_xattn/" in p for p in _top(shapes))
-    mask = flatten_params(stages.route_mask(shapes, "zm", "forcevla"))
+    mask = flatten(stages.route_mask(shapes, "zm", "forcevla"))
     fusion = [p for p in mask if p.startswith("force/adapter/")]
     assert fusion and all(mask[p] for p in fusion)
     assert type(model).__name__ == "ForceVLA"
@@ -74,8 +74,8 @@ def test_route_forcevla_trains_its_fusion():
 def test_route_amc_mask_unchanged():
     _, _, shapes = train_lib.build_model(_cfg("zm.py:tiny"))
     for st in stages.STAGES:
-        want = flatten_params(stages.trainable_mask(shapes, st))
-        assert flatten_params(stages.route_mask(shapes, st, "amc")) == want
+        want = flatten(stages.trainable_mask(shapes, st))
+        assert flatten(stages.route_mask(shapes, st, "amc")) == want
 
 
 def test_route_mask_refuses_empty_foreign_and_missing():
@@ -240,8 +240,8 @@ def test_forcevla_baseline_trains_fusion(tmp_path):
     from amc_jax.training.checkpoints import load_params
 
     _train(tmp_path, "baseline_forcevla.py:tiny", "save_interval=1")  # checkpoints after steps 1 and 2
-    before = flatten_params(load_params(tmp_path, step=1)[0])
-    after = flatten_params(load_params(tmp_path, step=2)[0])
+    before = flatten(load_params(tmp_path, step=1)[0])
+    after = flatten(load_params(tmp_path, step=2)[0])
     fusion = [p for p in after if p.startswith("force/adapter/")]
     assert fusion and set(after) == set(before)
     moved = [p for p in fusion if not np.array_equal(after[p], before[p])]

@@ -9,6 +9,7 @@ import jax
 import numpy as np
 import pytest
 
+from amc_jax.paths import flatten
 from amc_jax.training import checkpoints as ck
 from amc_jax.training import losses
 from amc_jax.training import optim
@@ -16,7 +17,6 @@ from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import run_stage
 from amc_jax.training.state import abstract_train_state
-from amc_jax.training.state import flatten_params
 
 from . import helpers as h
 
@@ -77,8 +77,8 @@ def test_kill_and_resume_equals_uninterrupted(uninterrupted, tmp_path):
     # The params item holds the EMA (inference / next stage's init_from), with the assets.
     loaded, assets = ck.load_params(tmp_path)
     assert assets["robot_hash"] == "abc"
-    for k, v in flatten_params(loaded).items():
-        np.testing.assert_array_equal(v, flatten_params(e_full)[k])
+    for k, v in flatten(loaded).items():
+        np.testing.assert_array_equal(v, flatten(e_full)[k])
 
 
 @pytest.mark.slow

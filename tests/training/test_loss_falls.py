@@ -130,11 +130,11 @@ def test_fixed_batch_loss_falls(chain, stage):
 
 def test_stages_chain_params(chain):
     """Each stage moved only (and some of) its own groups, so every stage started from the previous one's output."""
+    from amc_jax.paths import flatten
     from amc_jax.training.stages import get_stage
     from amc_jax.training.stages import group_of
-    from amc_jax.training.state import flatten_params
 
-    flat = {s: flatten_params(chain[s]["params"]) for s in STAGES}
+    flat = {s: flatten(chain[s]["params"]) for s in STAGES}
     for prev, cur in zip(STAGES[:-1], STAGES[1:]):
         moved = {group_of(k) for k in flat[cur] if not np.array_equal(flat[cur][k], flat[prev][k])}
         assert moved and moved <= set(get_stage(cur).trainable), (cur, sorted(moved))

@@ -10,10 +10,11 @@ import numpy as np
 import optax
 import pytest
 
+from amc_jax.paths import flatten
 from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training import sharding as shd
-from amc_jax.training.state import flatten_params
+from amc_jax.training import stages
 from amc_jax.training.state import init_train_state
 from amc_jax.training.step import StageStep
 from amc_jax.training.step import jit_train_step
@@ -45,14 +46,14 @@ def params0():
 def test_optimizer_state_only_for_trainable(stage, params0):
     mask = h.stage_mask(params0, stage)
     opt_state = optim.make_optimizer(1e-3, mask).init(params0)
-    flat_mask = flatten_params(mask)
+    flat_mask = flatten(mask)
     n_train = sum(flat_mask.values())
     assert 0 < n_train < len(flat_mask)
     # multi_transform keeps one adamw state over the trainable labels: mu / nu exist exactly for trainable leaves.
     inner = opt_state.inner_states[optim.TRAINABLE].inner_state
     adam = [s for s in jax.tree.leaves(inner, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))]
     adam = next(s for s in adam if isinstance(s, optax.ScaleByAdamState))
-    mu = flatten_params(jax.tree.map(lambda x: x, adam.mu, is_leaf=lambda x: isinstance(x, optax.MaskedNode)))
+    mu = flatten(jax.tree.map(lambda x: x, adam.mu, is_leaf=lambda x: isinstance(x, optax.MaskedNode)))
     real = {k for k, v in mu.items() if not isinstance(v, optax.MaskedNode)}
     assert real == {k for k, m in flat_mask.items() if m}
     assert jax.tree.leaves(opt_state.inner_states[optim.FROZEN]) == []
@@ -70,7 +71,7 @@ def test_frozen_leaves_bit_identical_and_trainable_move():
             state, metrics = step(state, batch, jax.random.key(7))
     after = jax.tree.map(np.asarray, state.params)
     assert after["amc_codebook"].tobytes() == before["amc_codebook"].tobytes()  # frozen after z_T
-    flat_b, flat_a, flat_m = flatten_params(before), flatten_params(after), flatten_params(mask)
+    flat_b, flat_a, flat_m = flatten(before), flatten(after), flatten(mask)
     for k, m in flat_m.items():
         if m:
             assert not np.array_equal(flat_a[k], flat_b[k]), k
@@ -93,7 +94,8 @@ def test_weight_decay_and_clip_do_not_touch_frozen_leaves():
 
 
 def test_schedule_matches_paper_shape():
-    cfg = optim.PAPER_SCHEDULES["b1"]
+    st = stages.STAGES["b1"]
+    cfg = optim.ScheduleConfig(st.lr_peak, st.lr_min, st.warmup_steps, st.steps)
     lr = optim.make_schedule(cfg)
     assert float(lr(cfg.warmup_steps)) == pytest.approx(1e-4)
     assert float(lr(cfg.decay_steps)) == pytest.approx(1e-5)
