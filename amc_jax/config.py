@@ -35,6 +35,11 @@ loader creates, so its instances cannot be unpickled in a *spawned* process (gra
 Derived values belong in properties (or, if they must be fields, `object.__setattr__(self, name, value)` inside
 `__post_init__`, the documented way to set fields of a frozen dataclass).
 
+Removing a field: list it in the class attribute `RETIRED_FIELDS = {"name": Retired(reason, same_as=value)}` (no
+annotation, so it is not a field). A saved config that still carries it loads: the value is dropped, silently when
+it equals `same_as` (it behaved as the code does now), with a warning naming the key and the reason otherwise; a
+`--set` of it is a ConfigError giving the reason (e.g. where the setting lives now).
+
 Command line: `python -m amc_jax.train --config zm.py:tiny --set optim.lr_peak=1e-4 --set mesh_shape=1,8`.
 The file is looked up in the working directory, then in each directory of $AMC_CONFIG_DIR (os.pathsep-separated),
 then in the repository's `configs/`. Values are parsed from the dataclass annotations (resolved with
@@ -64,11 +69,14 @@ import sys
 import tempfile
 import types
 import typing
+import warnings
+from collections.abc import Mapping
 from collections.abc import Sequence
 from typing import Any
 
 __all__ = [
     "ConfigError",
+    "Retired",
     "add_config_flags",
     "apply_overrides",
     "config_from_args",
@@ -92,6 +100,29 @@ _NONE = ("none", "null")
 
 class ConfigError(ValueError):
     """A config file, key or value is wrong; the message names what and, where possible, the valid choices."""
+
+
+_ANY_VALUE = object()
+
+
+@dataclasses.dataclass(frozen=True)
+class Retired:
+    """A removed config field (see the module docstring): why it went, and the stored value that needs no warning."""
+
+    reason: str
+    same_as: Any = _ANY_VALUE  # the value that behaves like today's code; left out: every stored value warns
+
+
+def _retired(cls: type) -> Mapping[str, Retired]:
+    return getattr(cls, "RETIRED_FIELDS", None) or {}
+
+
+def _drop_retired(cls: type, name: str, value: Any, key: str) -> None:
+    """Warn (unless `value` is the retired field's `same_as`) that a saved config's retired key is ignored."""
+    r = _retired(cls)[name]
+    if r.same_as is not _ANY_VALUE and json.dumps(_jsonable(value)) == json.dumps(_jsonable(r.same_as)):
+        return
+    warnings.warn(f"config key '{key}' = {value!r} is no longer a setting and is ignored: {r.reason}", stacklevel=3)
 
 
 # ----------------------------------------------------------------------------------------------- loading files
@@ -432,6 +463,8 @@ def _unknown_key(root: Any, key: str, section: str) -> ConfigError:
 def _set(root: Any, obj: Any, parts: list[str], raw: str, key: str, done: str, deferred: list | None = None) -> Any:
     name = parts[0]
     fields = {f.name: f for f in dataclasses.fields(obj)}
+    if name not in fields and name in _retired(type(obj)):
+        raise ConfigError(f"config key '{key}' was removed: {_retired(type(obj))[name].reason}")
     if name not in fields:
         raise _unknown_key(root, key, done)
     f = fields[name]
@@ -666,8 +699,9 @@ def save_config(cfg: Any, workdir: str | os.PathLike) -> pathlib.Path:
 def config_from_dict(cls: type, data: dict[str, Any], _where: str = "") -> Any:
     """Rebuild a config dataclass of type `cls` from `config_to_dict` output (the inverse of the JSON dump).
 
-    Missing keys keep their defaults; derived (init=False) fields are skipped; unknown keys raise ConfigError with
-    suggestions.
+    Missing keys keep their defaults; derived (init=False) fields are skipped; retired fields (`RETIRED_FIELDS`)
+    are dropped, with a warning unless the stored value is the retired field's `same_as`; unknown keys raise
+    ConfigError with suggestions.
     """
     if not (dataclasses.is_dataclass(cls) and isinstance(cls, type)):
         raise ConfigError(f"expected a dataclass type, got {cls!r}")
@@ -680,6 +714,9 @@ def config_from_dict(cls: type, data: dict[str, Any], _where: str = "") -> Any:
     for name, value in data.items():
         key = f"{_where}.{name}" if _where else name
         if name in derived:  # init=False: recomputed by the class, the dumped value is informational
+            continue
+        if name not in fields and name in _retired(cls):  # saved before the field was removed
+            _drop_retired(cls, name, value, key)
             continue
         if name not in fields:
             close = difflib.get_close_matches(name, list(fields), n=3)

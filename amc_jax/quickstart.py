@@ -20,7 +20,27 @@ import sys
 import time
 from pathlib import Path
 
-import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
+import amc_jax._env  # noqa: F401  (the CPU XLA flag must be set before jax is first imported, below)
+
+# isort: split
+import jax
+
+from amc_jax.config import load_config
+from amc_jax.data import NormStats
+from amc_jax.data import compute_norm_stats
+from amc_jax.data import make_dataset
+from amc_jax.data.loader import _default_tokenizer
+from amc_jax.data.norm import STATS_FILENAME
+from amc_jax.eval.policy import InferencePolicy
+from amc_jax.labels.cli import main as labels_main
+from amc_jax.lerobot import LeRobotDataset
+from amc_jax.sim.generate import quickstart_dataset
+from amc_jax.train import build_model
+from amc_jax.train import train
+from amc_jax.training import losses
+from amc_jax.training.checkpoints import load_params
+from amc_jax.training.metrics import read_jsonl
+from amc_jax.training.model_view import LinenPolicy
 
 STAGES = ("zt", "zm", "b1", "b2")
 EVAL_BATCH = 16  # examples in the fixed evaluation batch
@@ -32,7 +52,6 @@ def _dataset(data_dir: Path, regenerate: bool) -> None:
     if (data_dir / "meta" / "info.json").exists() and not regenerate:
         print(f"[quickstart] dataset exists: {data_dir}")
         return
-    from amc_jax.sim.generate import quickstart_dataset
 
     t0 = time.time()
     quickstart_dataset(data_dir, overwrite=True)
@@ -43,7 +62,6 @@ def _labels(data_dir: Path) -> None:
     if (data_dir / "amc_labels").is_dir():
         print(f"[quickstart] labels exist: {data_dir / 'amc_labels'}")
         return
-    from amc_jax.labels.cli import main as labels_main
 
     t0 = time.time()
     if labels_main(["--dataset", str(data_dir), "--no-progress"]) != 0:
@@ -52,10 +70,6 @@ def _labels(data_dir: Path) -> None:
 
 
 def _norm_stats(data_dir: Path) -> Path:
-    from amc_jax.data import compute_norm_stats
-    from amc_jax.data.norm import STATS_FILENAME
-    from amc_jax.lerobot import LeRobotDataset
-
     out = data_dir / STATS_FILENAME
     if out.exists():
         print(f"[quickstart] norm stats exist: {out}")
@@ -67,8 +81,6 @@ def _norm_stats(data_dir: Path) -> Path:
 
 
 def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | None):
-    from amc_jax.config import load_config
-
     arg = f"tiny,dataset={data_dir}" + (f",steps={steps}" if steps else "")
     overrides = ["progress=true"]
     if prev is not None:
@@ -81,11 +93,6 @@ def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | No
 
 def _start_params(cfg, prev: Path | None):
     """The params a stage starts from: the previous stage's checkpoint, else the loop's random init (same rng)."""
-    import jax
-
-    from amc_jax.train import build_model
-    from amc_jax.training.checkpoints import load_params
-
     if prev is not None:
         return load_params(prev)[0]
     _, init_params, _ = build_model(cfg)
@@ -95,14 +102,8 @@ def _start_params(cfg, prev: Path | None):
 
 def _fixed_batch_losses(cfg, params_list) -> list[float]:
     """The stage objective (z_M: its base phase) of each params tree on one fixed batch with fixed noise and time."""
-    import jax
-
-    from amc_jax.data import make_dataset
-    from amc_jax.train import build_model
-    from amc_jax.training import losses
-
     model, _, _ = build_model(cfg)
-    policy = losses.LinenPolicy(model)
+    policy = LinenPolicy(model)
     batch = next(iter(make_dataset(cfg.data, split="train", seed=EVAL_SEED, global_batch=EVAL_BATCH, train=False)))
     rng = jax.random.key(EVAL_SEED)
     fn = jax.jit(lambda p, b: losses.stage_loss(policy, p, b, rng, cfg.loss)[0], compiler_options=FAST)
@@ -111,26 +112,18 @@ def _fixed_batch_losses(cfg, params_list) -> list[float]:
 
 def _logged_losses(workdir: Path) -> tuple[float, float] | None:
     """First and last logged (single-batch) training loss of a stage, from its metrics.jsonl."""
-    from amc_jax.training.metrics import read_jsonl
-
     path = workdir / "metrics.jsonl"
     recs = [r for r in read_jsonl(path) if "loss" in r] if path.exists() else []
     return (recs[0]["loss"], recs[-1]["loss"]) if recs else None
 
 
 def _evaluate(workdir: Path, data_dir: Path) -> None:
+    # A guarded local import: the quickstart still finishes (and says so) where the steering protocol is missing.
     try:
         from amc_jax.eval.steering import run_quick
     except ImportError as e:
         print(f"[quickstart] steering evaluation skipped: amc_jax.eval.steering is not available ({e})")
         return
-    from amc_jax.config import load_config
-    from amc_jax.data import NormStats
-    from amc_jax.data.loader import _default_tokenizer
-    from amc_jax.eval.policy import InferencePolicy
-    from amc_jax.train import build_model
-    from amc_jax.training.checkpoints import load_params
-
     cfg = load_config(f"zm.py:tiny,dataset={data_dir}")
     model, _, _ = build_model(cfg)
     params, _ = load_params(workdir / "zm")
@@ -151,8 +144,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--regenerate", action="store_true", help="regenerate the dataset even if it exists")
     p.add_argument("--steps", type=int, default=None, help="updates per stage (default: the tiny configs')")
     args = p.parse_args(argv)
-
-    from amc_jax.train import train
 
     t_start = time.time()
     workdir = Path(args.workdir).absolute()

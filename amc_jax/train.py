@@ -40,6 +40,7 @@ from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import StageResult
 from amc_jax.training.loop import run_stage
+from amc_jax.training.model_view import LinenPolicy
 from amc_jax.training.stages import route_mask
 from amc_jax.training.train_config import TrainConfig
 from amc_jax.weights import restore_checkpoint
@@ -90,11 +91,12 @@ def _init_from(cfg: TrainConfig) -> dict | None:
 def build_model(cfg: TrainConfig):
     """(model, init_params(rng) -> params, param shapes) of `cfg.route` on `cfg.model_variant`.
 
-    amc: `AMCPolicy` (atomic and force routes); none: `PlainPolicy`, the plain pi0.5 backbone (no amc/, force/ or
-    amc_xattn parameters); forcevla: `ForceVLA` with a 12-channel force token (`FORCEVLA_FORCE_DIM`).
+    amc: `AMCPolicy` (atomic and force routes) with the theta_max bounds of `cfg.model`; none: `PlainPolicy`, the
+    plain pi0.5 backbone (no amc/, force/ or amc_xattn parameters); forcevla: `ForceVLA` with a 12-channel force
+    token (`FORCEVLA_FORCE_DIM`).
     """
     if cfg.route == "amc":
-        model = model_from_config(get_variant(cfg.model_variant))
+        model = model_from_config(get_variant(cfg.model_variant), options=cfg.model)
         init, shapes = (lambda rng: init_policy_params(model, rng)), policy_param_shapes(model)
     elif cfg.route in ("none", "forcevla"):
         if cfg.route == "none":
@@ -112,11 +114,11 @@ def build_model(cfg: TrainConfig):
     return model, init, shapes
 
 
-def build_policy(cfg: TrainConfig, model) -> losses.LinenPolicy:
-    """The training objectives' view of `model` (`losses.Policy`): vision-free image mode and, for ForceVLA, the
+def build_policy(cfg: TrainConfig, model) -> LinenPolicy:
+    """The training objectives' view of `model` (`model_view.Policy`): vision-free image mode and, for ForceVLA, the
     current wrench as the encode input."""
     kw = {"encode_kwargs_fn": losses.forcevla_encode_kwargs} if cfg.route == "forcevla" else {}
-    return losses.LinenPolicy(model, vision_free_images=cfg.vision_free_images, **kw)
+    return LinenPolicy(model, vision_free_images=cfg.vision_free_images, **kw)
 
 
 def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:

@@ -4,9 +4,9 @@
                                  [--variant paper|small|tiny] [--norm-stats FILE]
 
 --checkpoint is a training work directory / `checkpoints` directory / one step of it (amc_jax.training
-.checkpoints layout: params + assets; the variant and norm stats come from the assets), or a plain params directory
-saved with orbax StandardCheckpointer (then --variant is required). Prints what was written; a parameter that no
-key-map rule covers is an error naming it.
+.checkpoints layout: params + assets; the variant, the theta_max bounds (`model.*`) and the norm stats come from the
+assets), or a plain params directory saved with orbax StandardCheckpointer (then --variant is required and the
+bounds are the paper's). Prints what was written; a parameter that no key-map rule covers is an error naming it.
 """
 
 from __future__ import annotations
@@ -53,20 +53,25 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--norm-stats", type=Path, default=None, help="norm stats JSON (default: from the assets)")
     args = ap.parse_args(argv)
 
+    from amc_jax.config import config_from_dict
     from amc_jax.export import export
+    from amc_jax.nn.config import ModelOptions
     from amc_jax.nn.config import get_variant
     from amc_jax.nn.policy import model_from_config
     from amc_jax.nn.policy import policy_param_shapes
-    from amc_jax.weights import flatten
+    from amc_jax.paths import flatten
     from amc_jax.weights import tree_diff
 
     if not args.checkpoint.exists():
         raise SystemExit(f"checkpoint {args.checkpoint} does not exist")
     params, assets = restore(args.checkpoint.absolute(), args.step)
-    variant = args.variant or ((assets or {}).get("config") or {}).get("model_variant")
+    train_cfg = (assets or {}).get("config") or {}
+    variant = args.variant or train_cfg.get("model_variant")
     if variant is None:
         raise SystemExit("no model variant: the checkpoint has no assets config; pass --variant paper|small|tiny")
-    model = model_from_config(get_variant(variant))
+    # The run's theta_max bounds (TrainConfig.model) go into config.json, the value the torch port applies.
+    options = config_from_dict(ModelOptions, train_cfg.get("model") or {}, "model")
+    model = model_from_config(get_variant(variant), options=options)
     diff = tree_diff(params, policy_param_shapes(model), check_dtype=False)
     if diff:
         raise SystemExit(f"checkpoint does not match the {variant!r} AMCPolicy:\n  " + "\n  ".join(diff[:20]))

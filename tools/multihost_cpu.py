@@ -63,8 +63,8 @@ def _build(args):
     """The tiny z_M stage as `amc_jax.train` builds it: (cfg, policy, init_params, mask, tx, lr_fn)."""
     from amc_jax import config as config_lib
     from amc_jax.train import build_model
-    from amc_jax.training import losses
     from amc_jax.training import optim
+    from amc_jax.training.model_view import LinenPolicy
     from amc_jax.training.stages import trainable_mask
 
     overrides = [f"batch_size={args.batch}", f"fsdp={args.fsdp}", "progress=false", "tensorboard=false"]
@@ -73,7 +73,7 @@ def _build(args):
     mask = trainable_mask(shapes, cfg.stage)
     lr_fn = optim.make_schedule(cfg.schedule)
     tx = optim.make_optimizer(lr_fn, mask, cfg.optim)
-    return cfg, losses.LinenPolicy(model), init_params, mask, tx, lr_fn, model.config.vocab_size
+    return cfg, LinenPolicy(model), init_params, mask, tx, lr_fn, model.config.vocab_size
 
 
 def _shard_iterator(cfg, vocab_size: int, shard_index: int, shard_count: int):

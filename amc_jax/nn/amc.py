@@ -3,10 +3,11 @@
 Paper, Sec. "An Atomic Vocabulary Fixed by Forward Kinematics" (codebooks E^a on S^511) and Sec. "Full-Observation
 Motion Latent": Q1/Q3 give d^a = l2norm(Linear(Linear(h_Q1/Q3))) on S^{Z-1}, Q2/Q4 give c^a = tanh(W_c h) in R^4, four
 learned seeds per arm are projected into the tangent plane of d^a and orthonormalized into B_perp^a, r^a = 0.5 sum_k
-c_k B_k, and z_M^a = S(d^a, r^a; pi/4) (eq. spherical-update). The ordered pair [z^R, z^L] is turned into two arm
-tokens (shared arm MLP + arm-type embedding + per-token LayerNorm, as in the authors' code) that every action-expert
-block reads through the per-block cross-attention residual of eq. (latent-conditioning); that residual itself lives
-in the backbone (`amc_jax.nn.gemma`, params `PaliGemma/llm/layers/amc_xattn/...`).
+c_k B_k, and z_M^a = S(d^a, r^a; theta_max) (eq. spherical-update; paper pi/4, `AMCConfig.theta_max`). The ordered
+pair [z^R, z^L] is turned into two arm tokens (shared arm MLP + arm-type embedding + per-token LayerNorm, as in the
+authors' code) that every action-expert block reads through the per-block cross-attention residual of eq.
+(latent-conditioning); that residual itself lives in the backbone (`amc_jax.nn.gemma`, params
+`PaliGemma/llm/layers/amc_xattn/...`).
 
 Decisions the paper leaves open (documented here, tested in tests/nn/test_amc.py):
   * Query mask: the four query tokens are appended after the prefix; they read every valid prefix token, the prefix
@@ -37,6 +38,7 @@ from jaxtyping import Bool
 from jaxtyping import Float
 
 from amc_jax import atoms
+from amc_jax.conventions import THETA_MAX_DEG
 from amc_jax.ops.sphere import safe_normalize
 from amc_jax.ops.sphere import spherical_update
 from amc_jax.ops.sphere import tangent_basis
@@ -58,9 +60,8 @@ class AMCConfig:
     latent_dim: int = 512  # Z: codebook rows, d, z_M, arm tokens
     detail_dim: int = 4  # K: tangent coefficients c and learned seeds per arm
     detail_scale: float = 0.5  # r = detail_scale * sum_k c_k B_k
-    theta_max: float = math.pi / 4  # hard cap of z_M = S(d, r; theta_max)
-    free_angle: float = math.radians(20.0)  # free cone of the visual hinge (losses use it)
-    tau: float = 0.10  # temperature of the cosine similarities to codes (two-way loss)
+    # Hard cap of z_M = S(d, r; theta_max), radians; a run sets it through TrainConfig.model (nn.config.ModelOptions).
+    theta_max: float = math.radians(THETA_MAX_DEG)
     direction_hidden: int = 1024  # Linear(D -> 1024) -> Linear(1024 -> Z) per arm
     arm_mlp_hidden: int = 1024  # shared arm MLP Z -> 1024 -> Z
     query_mask: QueryMaskMode = "causal"
@@ -73,8 +74,6 @@ class AMCConfig:
             raise ValueError(f"AMCConfig: latent_dim {self.latent_dim} must exceed detail_dim {self.detail_dim}")
         if not 0.0 < self.theta_max <= math.pi:
             raise ValueError(f"AMCConfig.theta_max must be in (0, pi], got {self.theta_max}")
-        if self.tau <= 0:
-            raise ValueError(f"AMCConfig.tau must be > 0, got {self.tau}")
         if self.query_mask not in ("causal", "bidirectional"):
             raise ValueError(f"AMCConfig.query_mask must be 'causal' or 'bidirectional', got {self.query_mask!r}")
 

@@ -7,15 +7,22 @@ Three variants:
   tiny   CPU unit tests: compiles in seconds.
 
 All experts share depth, num_heads, num_kv_heads and head_dim (the attention is joint over the experts' tokens).
+
+`ModelOptions` is what a training config sets on top of the variant (`TrainConfig.model`): the theta_max bounds of
+the two bounded spherical updates. They reach `AMCConfig.theta_max` / `ForceConfig.theta_max` through
+`amc_jax.nn.policy.model_from_config(..., options=...)`, and from there the op, the training hinge (which reads the
+model's value) and the export's config.json.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 from amc_jax.conventions import ACTION_DIM
 from amc_jax.conventions import CAMERA_SLOTS
+from amc_jax.conventions import THETA_MAX_DEG
 
 PALIGEMMA_VOCAB_SIZE = 257_152
 # Size of the committed SentencePiece model amc_jax/assets/amc_sp.model (tests check the two agree).
@@ -133,6 +140,34 @@ class ModelConfig:
 
     def replace(self, **kw) -> ModelConfig:
         return dataclasses.replace(self, **kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelOptions:
+    """Per-run model settings on top of the variant (`TrainConfig.model`, `--set model.theta_max_deg=30`).
+
+    theta_max_deg: hard cap of z_M = S(d_M, r_M; theta_max) (paper 45 deg); also the cap of the z_M free-cone hinge.
+    force_theta_max_deg: hard cap of z_exec = S(z_M, z_F; theta_max) (paper 45 deg); also the cap of the B2 hinge.
+    """
+
+    theta_max_deg: float = THETA_MAX_DEG
+    force_theta_max_deg: float = THETA_MAX_DEG
+
+    def __post_init__(self):
+        for name in ("theta_max_deg", "force_theta_max_deg"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and 0.0 < v <= 180.0):
+                raise ValueError(f"ModelOptions.{name} must be in (0, 180] degrees, got {v!r}")
+
+    @property
+    def theta_max(self) -> float:
+        """theta_max of the visual update in radians."""
+        return math.radians(self.theta_max_deg)
+
+    @property
+    def force_theta_max(self) -> float:
+        """theta_max of the force update in radians."""
+        return math.radians(self.force_theta_max_deg)
 
 
 def get_variant(name: str, **overrides) -> ModelConfig:

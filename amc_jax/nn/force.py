@@ -3,7 +3,7 @@
 Paper, Sec. "Force-Responsive Latent Modulation", eq. (force):
     q^{a,(i)}      = LN(W_q z_M^a + phi_i)
     z_F^{a,(i)}    = W_o swish(W_h CA_2(q^{a,(i)}, [F_slow^a; F_fast^{a,(i)}]))     (W_o zero-initialized)
-    z_exec^{a,(i)} = S(z_M^a, z_F^{a,(i)}; pi/4)
+    z_exec^{a,(i)} = S(z_M^a, z_F^{a,(i)}; theta_max)    (paper pi/4; `ForceConfig.theta_max`)
 Per arm, non-overlapping groups of 4 consecutive 120 Hz force-state samples (wrench 6 + state 16 = C channels) are
 projected into tokens (120 Hz -> 30 Hz), passed through a shared two-layer temporal transformer and an arm-specific
 projection. The newest 120 samples before the anchor give 30 slow tokens; at RTC offset i, at most 40 post-anchor
@@ -49,6 +49,7 @@ from amc_jax.conventions import FUTURE_SAMPLES
 from amc_jax.conventions import SAMPLES_PER_FRAME
 from amc_jax.conventions import SLOW_SAMPLES
 from amc_jax.conventions import STATE_DIM
+from amc_jax.conventions import THETA_MAX_DEG
 from amc_jax.conventions import WRENCH_DIM
 from amc_jax.ops.sphere import spherical_update
 
@@ -71,8 +72,8 @@ class ForceConfig:
     latent_dim: int = 512  # Z (must equal AMCConfig.latent_dim)
     adapter_heads: int = 2  # CA_2
     adapter_hidden: int = 2048  # W_h width
-    theta_max: float = math.pi / 4  # hard cap of z_exec = S(z_M, z_F; theta_max)
-    free_angle: float = math.radians(20.0)
+    # Hard cap of z_exec = S(z_M, z_F; theta_max), radians; set through TrainConfig.model (nn.config.ModelOptions).
+    theta_max: float = math.radians(THETA_MAX_DEG)
     max_offset: int = 50  # largest RTC offset the phase embedding is meant for (= horizon)
     # B1 predictor (training only)
     predictor_steps: int = FUTURE_SAMPLES  # future 120 Hz samples

@@ -1,9 +1,10 @@
 """AMCPolicy: the pi0.5 backbone with the atomic route (`amc`) and the force route (`force`).
 
 Paper Fig. overview (b)-(d): one expert-0 pass over [prefix; Q1..Q4] gives the plain prefix KV cache (the action
-expert never sees the query tokens) and the query hidden states; the heads give z_M = S(d, r; pi/4) per arm; the
-force route may revise it to z_exec = S(z_M, z_F; pi/4); the ordered pair conditions every action-expert block
-through the per-block cross-attention residual (eq. latent-conditioning), multiplied by an RTC update mask.
+expert never sees the query tokens) and the query hidden states; the heads give z_M = S(d, r; theta_max) per arm; the
+force route may revise it to z_exec = S(z_M, z_F; theta_max) (paper pi/4 both; a run sets them through
+`amc_jax.nn.config.ModelOptions`); the ordered pair conditions every action-expert block through the per-block
+cross-attention residual (eq. latent-conditioning), multiplied by an RTC update mask.
 
 Parameter tree: {PaliGemma, action_in_proj, action_out_proj, time_mlp_in, time_mlp_out, amc, force}, with the
 cross-attention residual at PaliGemma/llm/layers/amc_xattn/... (scanned with the expert layers).
@@ -41,11 +42,14 @@ from amc_jax.nn.amc import AMC
 from amc_jax.nn.amc import NUM_QUERIES
 from amc_jax.nn.amc import AMCConfig
 from amc_jax.nn.amc import Coords
+from amc_jax.nn.amc import get_amc_variant
 from amc_jax.nn.amc import query_attention_mask
 from amc_jax.nn.config import ModelConfig
+from amc_jax.nn.config import ModelOptions
 from amc_jax.nn.force import ForceConfig
 from amc_jax.nn.force import ForceRoute
 from amc_jax.nn.force import fast_valid_mask
+from amc_jax.nn.force import get_force_variant
 from amc_jax.nn.masks import suffix_attn_mask
 from amc_jax.nn.pi05 import ImageMode
 from amc_jax.nn.pi05 import Observation
@@ -130,6 +134,16 @@ class AMCPolicy(Pi05):
         self.amc = AMC(a, c.llm.width, dtype=c.dtype)
         self.force = ForceRoute(f)
 
+    @property
+    def theta_max(self) -> float:
+        """Bound of z_M = S(d, r; theta_max) in radians (`AMCConfig.theta_max`); also the z_M hinge's cap."""
+        return self.amc_config.theta_max
+
+    @property
+    def force_theta_max(self) -> float:
+        """Bound of z_exec = S(z_M, z_F; theta_max) in radians (`ForceConfig.theta_max`); also the B2 hinge's cap."""
+        return self.force_config.theta_max
+
     # ------------------------------------------------------------------ the expert-0 pass
     def encode(self, obs: Observation, *, images: ImageMode = "full") -> Prefix:
         """ONE expert-0 pass over [prefix; Q1..Q4] under `query_attention_mask`; KV cache sliced to the prefix.
@@ -164,7 +178,7 @@ class AMCPolicy(Pi05):
         fast_valid: Bool[Array, "B 2 Wf"],
         rtc_offset: Int[Array, " B"],
     ) -> tuple[Float[Array, "B 2 Z"], Float[Array, "B 2 Z"]]:
-        """(z_F, z_exec), z_exec = S(z_M, z_F; pi/4) from the nominal z_M (there is no input for a previous z_exec)."""
+        """(z_F, z_exec), z_exec = S(z_M, z_F; theta_max) from the nominal z_M (no input for a previous z_exec)."""
         return self.force.correct(z_m, wrench_slow, wrench_fast, fast_valid, rtc_offset)
 
     def force_predict(self, wrench_slow: Float[Array, "B 2 Ws C"]) -> Float[Array, "B 2 Hf 6"]:
@@ -336,18 +350,24 @@ class AMCPolicy(Pi05):
 
 
 def model_from_config(
-    model_config: ModelConfig, amc_config: AMCConfig | None = None, force_config: ForceConfig | None = None
+    model_config: ModelConfig,
+    amc_config: AMCConfig | None = None,
+    force_config: ForceConfig | None = None,
+    *,
+    options: ModelOptions | None = None,
 ) -> AMCPolicy:
     """AMCPolicy with amc_xattn switched on and the latent width checked across the three configs.
 
-    Missing AMC / force configs are taken from the same named variant as the model (paper, small, tiny).
+    Missing AMC / force configs are taken from the same named variant as the model (paper, small, tiny). `options`
+    (a run's `TrainConfig.model`) sets the theta_max of both spherical updates; it replaces the given or variant
+    configs' `theta_max`, so the one value in the train config is the one the model applies.
     """
-    from amc_jax.nn.amc import get_amc_variant
-    from amc_jax.nn.force import get_force_variant
-
     variant = model_config.variant if model_config.variant in ("paper", "small", "tiny") else "paper"
     amc_config = amc_config or get_amc_variant(variant, latent_dim=model_config.amc_latent_dim)
     force_config = force_config or get_force_variant(variant, latent_dim=model_config.amc_latent_dim)
+    if options is not None:
+        amc_config = amc_config.replace(theta_max=options.theta_max)
+        force_config = force_config.replace(theta_max=options.force_theta_max)
     if not (amc_config.latent_dim == force_config.latent_dim == model_config.amc_latent_dim):
         raise ValueError(
             f"latent widths disagree: AMCConfig {amc_config.latent_dim}, ForceConfig {force_config.latent_dim}, "

@@ -2,7 +2,8 @@
 
 Paper, Sec. "Full-Observation Motion Latent": eq. (spherical-update) S(b, r; theta_max), the tangent basis
 B_perp built from four learned seeds, and the 20 deg free-cone hinge with a 45 deg cap (also used by the force
-update, eq. (force)).
+update, eq. (force)). The paper's values are `amc_jax.conventions.THETA_MAX_DEG` / `FREE_ANGLE_DEG`; a run's
+theta_max (`TrainConfig.model`) reaches these ops as their argument, through the model's AMC / force configs.
 
 Numerics: every op computes in float32 (or float64 when given float64) and returns the promoted input dtype, so
 bfloat16 activations never see a bf16 norm or a bf16 tanh. Norms that can be zero are taken with the double-`where`
@@ -20,10 +21,13 @@ import jax.numpy as jnp
 from jaxtyping import Array
 from jaxtyping import Float
 
+from amc_jax.conventions import FREE_ANGLE_DEG
+from amc_jax.conventions import THETA_MAX_DEG
+
 __all__ = ["free_cone_hinge", "geodesic_angle", "safe_norm", "safe_normalize", "spherical_update", "tangent_basis"]
 
-FREE_ANGLE = math.radians(20.0)  # paper: 20 deg penalty-free cone
-CAP_ANGLE = math.radians(45.0)  # paper: 45 deg hard cap (theta_max of z_M = S(d_M, r_M; pi/4))
+FREE_ANGLE = math.radians(FREE_ANGLE_DEG)  # paper: 20 deg penalty-free cone
+CAP_ANGLE = math.radians(THETA_MAX_DEG)  # paper: 45 deg hard cap (theta_max of z_M = S(d_M, r_M; pi/4))
 
 
 def _compute_dtype(*xs) -> jnp.dtype:

@@ -27,6 +27,7 @@ from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training import sharding as shd
 from amc_jax.training.metrics import MetricsLogger
+from amc_jax.training.model_view import Policy
 from amc_jax.training.state import TrainState
 from amc_jax.training.state import abstract_train_state
 from amc_jax.training.state import init_train_state
@@ -88,7 +89,7 @@ def phase_at(step: int, loop: LoopConfig) -> losses.Phase:
 def run_stage(
     loop: LoopConfig,
     *,
-    policy: losses.Policy,
+    policy: Policy,
     init_params: Callable[[PRNGKey], Params],
     mask: PyTree,
     loss_cfg: losses.LossConfig,

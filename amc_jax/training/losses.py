@@ -2,8 +2,8 @@
 
   z_T   eq. (zt):  L_FM^DCT + 0.10 sum_a L_2way^a (eq. twoway) + 0.10 sum_a L_Top2^a (eq. top2-cosine), images dropped
   z_M   flow loss + 0.05 cos(d_M, sg d_T) + 0.015 Top-5 weighted cosine (drop rows) + 0.005 free-cone hinge on
-        angle(z_M, d_M); final continuation adds 0.10 L_cf (eq. counterfactual); final stabilization conditions
-        on sg(teacher) directions with predicted tangent detail
+        angle(z_M, d_M); final continuation adds 0.10 L_cf (eq. counterfactual, `counterfactual_loss`); final
+        stabilization conditions on sg(teacher) directions with predicted tangent detail
   B1    smooth L1 of the force predictor's future 120 Hz wrench increments (Sec. Force-Responsive Latent Modulation)
   B2    flow loss on the unexecuted suffix at one RTC offset per example, conditioned on z_exec (eq. force),
         + 0.005 free-cone hinge on angle(z_exec, z_M)
@@ -11,12 +11,13 @@
 Baselines (`TrainConfig.route` "none" / "forcevla"): `flow_loss`, the plain flow-matching objective of the stage
 (z_T: the DCT target on `flow_mask`, vision withheld; z_M: the actions, full observation) with no latent (z = None).
 
-Flow convention (SPEC section 1, openpi): t=1 noise, t=0 data, x_t = t noise + (1 - t) a, target u = noise - a,
-t ~ Beta(1.5, 1) * 0.999 + 0.001.
+Flow matching is `amc_jax.ops.flow` (SPEC section 1, openpi): t=1 noise, t=0 data, x_t = t noise + (1 - t) a
+(`interpolate`), target u = noise - a (`velocity_target`), t ~ Beta(1.5, 1) * 0.999 + 0.001 (`sample_time`). The loss
+terms of the paper are the ops of `amc_jax.ops.losses` and `amc_jax.ops.sphere`.
 
-The network is reached only through the `Policy` protocol below (encode / coordinates / velocity / force_correct /
-force_predict / codebook), so these objectives are independent of how the backbone is built; `LinenPolicy` adapts an
-`amc_jax.nn.policy.AMCPolicy` linen module to it.
+The network is reached only through `amc_jax.training.model_view.Policy`. The free-cone hinges take their cap from
+the policy (`policy.theta_max` for z_M, `policy.force_theta_max` for B2): the bound the model's own spherical update
+applies, set once per run in `TrainConfig.model` (there is no separate loss knob for it).
 
 Averaging: every term is a mean over the elements (or rows) it is defined on, with an empty set contributing 0;
 per-arm terms are summed over the two arms as in eq. (zt).
@@ -29,10 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
-from typing import Any
-from typing import NamedTuple
-from typing import Protocol
 
 import jax
 import jax.numpy as jnp
@@ -41,46 +38,56 @@ from jaxtyping import Bool
 from jaxtyping import Float
 from jaxtyping import Int
 
-from amc_jax.ops import losses as ops_losses
+from amc_jax.config import Retired
+from amc_jax.conventions import ATOMIC_LABEL_KINDS
+from amc_jax.conventions import FREE_ANGLE_DEG
+from amc_jax.conventions import SAMPLES_PER_FRAME
+from amc_jax.conventions import STATE_DIM
+from amc_jax.conventions import WRENCH_DIM
+from amc_jax.conventions import LabelKind
+from amc_jax.conventions import StateLayout
+from amc_jax.nn.forcevla import current_wrench
+from amc_jax.ops.flow import interpolate
+from amc_jax.ops.flow import sample_time
+from amc_jax.ops.flow import velocity_target
+from amc_jax.ops.losses import cf_hinge
+from amc_jax.ops.losses import mixture_target
+from amc_jax.ops.losses import two_way_loss
+from amc_jax.ops.losses import weighted_cosine_loss
 from amc_jax.ops.sphere import free_cone_hinge
 from amc_jax.ops.sphere import safe_normalize
+from amc_jax.training.model_view import Policy
 from amc_jax.typing import Params
 from amc_jax.typing import PRNGKey
 
 __all__ = [
-    "LABEL_DROP",
-    "LABEL_DUAL",
-    "LABEL_HOLD",
-    "LABEL_NONE",
-    "LABEL_SINGLE",
     "STAGES",
-    "LinenPolicy",
     "LossConfig",
     "Phase",
-    "Policy",
+    "b1_future_target",
     "b1_loss",
     "b2_loss",
-    "cf_hinge",
-    "flow_inputs",
+    "counterfactual_loss",
     "flow_loss",
+    "forcevla_encode_kwargs",
     "masked_mean",
-    "mixture_direction",
-    "sample_time",
     "smooth_l1",
     "stage_loss",
-    "two_way_loss",
-    "weighted_cosine_loss",
     "zm_loss",
     "zt_loss",
 ]
 
 STAGES = ("zt", "zm", "b1", "b2")
-LABEL_NONE, LABEL_SINGLE, LABEL_DUAL, LABEL_DROP, LABEL_HOLD = 0, 1, 2, 3, 4
 
 
 @dataclasses.dataclass(frozen=True)
 class LossConfig:
-    """Loss weights and constants; defaults are the paper's (SPEC section 3) or, where it is silent, the authors'."""
+    """Loss weights and constants; defaults are the paper's (SPEC section 3) or, where it is silent, the authors'.
+
+    The hinges' caps are the model's bounds (`TrainConfig.model.theta_max_deg`, `...force_theta_max_deg`), read from
+    the policy; the flow time distribution is `ops.flow.sample_time`'s; the arm joint channels of L_cf come from
+    `StateLayout.from_dims(state_dim)`.
+    """
 
     stage: str = "zm"
     tau: float = 0.10  # codebook temperature, eq. (twoway)
@@ -89,21 +96,33 @@ class LossConfig:
     w_teacher: float = 0.05  # z_M: cosine alignment of d_M to sg(d_T) (authors' code)
     w_top5: float = 0.015  # z_M: Top-5 weighted cosine on drop rows (authors' code)
     w_cone: float = 0.005  # free-cone hinge weight (z_M visual update and B2 force update)
-    free_angle_deg: float = 20.0
-    cap_angle_deg: float = 45.0
+    free_angle_deg: float = FREE_ANGLE_DEG
     w_cf: float = 0.10  # final continuation, eq. (counterfactual)
     cf_margin: float = 2e-3
     # Label kinds that carry an atomic (strict) target: single, dual and hold (a single "hold" atom).
-    atomic_kinds: tuple[int, ...] = (LABEL_SINGLE, LABEL_DUAL, LABEL_HOLD)
+    atomic_kinds: tuple[int, ...] = ATOMIC_LABEL_KINDS
     zt_condition: str = "d"  # z_T conditions the expert on the unit directions d_T ("d") or on S(d_T, r) ("z")
-    # Joint channels of each arm in the action vector, [right, left] (SPEC state layout [q_L, g_L, q_R, g_R]).
-    arm_channels: tuple[tuple[int, int], tuple[int, int]] = ((8, 15), (0, 7))
-    time_beta: tuple[float, float] = (1.5, 1.0)
+    state_dim: int = STATE_DIM  # robot state width: where each arm's joints sit in the action vector (L_cf)
     b1_beta: float = 1.0  # smooth-L1 transition point
-    b1_channels: int = 6  # wrench channels [fx fy fz tx ty tz] predicted by B1
-    samples_per_frame: int = 4  # 120 Hz wrench samples per 30 Hz action step
+    b1_channels: int = WRENCH_DIM  # wrench channels [fx fy fz tx ty tz] predicted by B1
     w_b2_nf_hinge: float = 0.0  # authors' B2 option: relu(l(force) - sg l(no force) + margin), weight 1 there
     b2_nf_margin: float = 1e-3
+
+    # Fields of configs saved before: they still load (amc_jax.config.Retired), `--set` of them is an error.
+    RETIRED_FIELDS = {
+        "cap_angle_deg": Retired(
+            "the hinge's cap is the model's bound: set model.theta_max_deg (z_M) / model.force_theta_max_deg (B2)",
+            same_as=45.0,
+        ),
+        "arm_channels": Retired(
+            "the arm joint channels come from amc_jax.conventions.StateLayout (set loss.state_dim)",
+            same_as=StateLayout.builtin().arm_channels,
+        ),
+        "samples_per_frame": Retired(
+            "120 Hz samples per 30 Hz step is amc_jax.conventions.SAMPLES_PER_FRAME", same_as=SAMPLES_PER_FRAME
+        ),
+        "time_beta": Retired("flow time is amc_jax.ops.flow.sample_time's Beta(1.5, 1) (SPEC section 1)", (1.5, 1.0)),
+    }
 
     def __post_init__(self):
         if self.stage not in STAGES:
@@ -112,14 +131,15 @@ class LossConfig:
             raise ValueError(f"zt_condition must be 'd' or 'z', got {self.zt_condition!r}")
         if self.tau <= 0:
             raise ValueError(f"tau must be > 0, got {self.tau}")
+        StateLayout.from_dims(self.state_dim)  # validates
 
     @property
     def free_angle(self) -> float:
         return math.radians(self.free_angle_deg)
 
     @property
-    def cap_angle(self) -> float:
-        return math.radians(self.cap_angle_deg)
+    def layout(self) -> StateLayout:
+        return StateLayout.from_dims(self.state_dim)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,91 +150,10 @@ class Phase:
     stabilize: bool = False
 
 
-class Policy(Protocol):
-    """What the objectives need from the network (all functions of explicit params; batch is a training batch)."""
-
-    def encode(self, params: Params, batch: dict, *, vision: bool) -> Any: ...
-    def codebook(self, params: Params) -> Float[Array, "2 M Z"]: ...
-    def coordinates(self, params: Params, prefix: Any, d_override: Array | None = None) -> Any: ...
-    def velocity(self, params: Params, prefix: Any, x_t, time, z, update_mask=None) -> Float[Array, "B H A"]: ...
-    def force_correct(self, params: Params, z_m, wrench_slow, wrench_fast, fast_valid, rtc_offset) -> tuple: ...
-    def force_predict(self, params: Params, wrench_slow) -> Float[Array, "B 2 W C"]: ...
-
-
-def _observation_from_batch(batch: dict):
-    from amc_jax.nn.pi05 import Observation
-
-    return Observation.from_batch(batch)
-
-
-@dataclasses.dataclass(frozen=True)
-class LinenPolicy:
-    """Adapts a linen module with the `amc_jax.nn.policy.AMCPolicy` methods to `Policy`.
-
-    `observation_fn` turns a training batch into the module's observation (default `Observation.from_batch`);
-    vision is withheld by `encode(obs, images=vision_free_images)` ("drop": image tokens absent, as the authors'
-    code; "mask": LA4VLA-style masked slots; camera slots the batch lacks are filled by
-    `amc_jax.nn.policy.masked_image_observation`). `codebook_path` is the "/"-joined path of the (2, M, Z)
-    dictionaries. `encode_kwargs_fn(batch)` gives extra keyword arguments of the module's encode (ForceVLA: the
-    current wrench, `forcevla_encode_kwargs`).
-    """
-
-    module: Any
-    observation_fn: Callable[[dict], Any] = _observation_from_batch
-    codebook_path: str = "amc/codebook"
-    vision_free_images: str = "drop"
-    encode_kwargs_fn: Callable[[dict], dict] | None = None
-
-    def __post_init__(self):
-        if self.vision_free_images not in ("drop", "mask"):
-            raise ValueError(f"vision_free_images must be 'drop' or 'mask', got {self.vision_free_images!r}")
-
-    def _apply(self, params, *args, method, **kw):
-        return self.module.apply({"params": params}, *args, method=method, **kw)
-
-    def encode(self, params, batch, *, vision):
-        obs = self.observation_fn(batch)
-        images = "full" if vision else self.vision_free_images
-        if images == "mask" and hasattr(obs, "image_masks"):
-            from amc_jax.nn.policy import masked_image_observation
-
-            obs = masked_image_observation(obs, self.module.config)
-        kw = self.encode_kwargs_fn(batch) if self.encode_kwargs_fn is not None else {}
-        return self._apply(params, obs, images=images, method="encode", **kw)
-
-    def codebook(self, params):
-        node = params
-        for key in self.codebook_path.split("/"):
-            if not isinstance(node, dict) or key not in node:
-                raise KeyError(f"codebook parameter {self.codebook_path!r} not found (missing {key!r})")
-            node = node[key]
-        return node
-
-    def coordinates(self, params, prefix, d_override=None):
-        return self._apply(params, prefix, d_override=d_override, method="coordinates")
-
-    def velocity(self, params, prefix, x_t, time, z, update_mask=None):
-        return self._apply(params, prefix, x_t, time, z, update_mask, method="velocity")
-
-    def force_correct(self, params, z_m, wrench_slow, wrench_fast, fast_valid, rtc_offset):
-        return self._apply(params, z_m, wrench_slow, wrench_fast, fast_valid, rtc_offset, method="force_correct")
-
-    def force_predict(self, params, wrench_slow):
-        return self._apply(params, wrench_slow, method="force_predict")
-
-
 def forcevla_encode_kwargs(batch: dict) -> dict:
     """ForceVLA's encode input from a training batch: the current wrench (newest slow-window sample, both arms)."""
-    from amc_jax.nn.forcevla import current_wrench
-
     _check_batch(batch, ("wrench_slow",), "forcevla")
     return {"wrench": current_wrench(batch["wrench_slow"])}
-
-
-class FlowInputs(NamedTuple):
-    x_t: Float[Array, "B H A"]
-    time: Float[Array, "B H"]  # per-token flow time
-    target: Float[Array, "B H A"]  # u = noise - a
 
 
 # ---------------------------------------------------------------------------------------------- loss terms
@@ -232,19 +171,9 @@ def _cosines(d: Float[Array, "... Z"], codebook: Float[Array, "... M Z"]) -> Flo
     return jnp.einsum("...z,...mz->...m", d, e)
 
 
-# The paper's loss terms are the pure ops (amc_jax.ops.losses), re-exported here so stage code and tests name
-# one implementation; mixture_direction is eq. (top2-cosine)'s normalized code mixture u_P.
-two_way_loss = ops_losses.two_way_loss
-weighted_cosine_loss = ops_losses.weighted_cosine_loss
-mixture_direction = ops_losses.mixture_target
-
-
 def cosine_distance(a: Float[Array, "... Z"], b: Float[Array, "... Z"]) -> Float[Array, "..."]:
     """1 - cos(a, b)."""
     return 1.0 - jnp.sum(safe_normalize(a.astype(jnp.float32)) * safe_normalize(b.astype(jnp.float32)), axis=-1)
-
-
-cf_hinge = ops_losses.cf_hinge
 
 
 def smooth_l1(x: Float[Array, "..."], beta: float = 1.0) -> Float[Array, "..."]:
@@ -253,23 +182,14 @@ def smooth_l1(x: Float[Array, "..."], beta: float = 1.0) -> Float[Array, "..."]:
     return jnp.where(ax < beta, 0.5 * x * x / beta, ax - 0.5 * beta)
 
 
-def sample_time(rng: PRNGKey, batch_size: int, alpha: float = 1.5, beta: float = 1.0) -> Float[Array, " B"]:
-    """Flow time t ~ Beta(alpha, beta) * 0.999 + 0.001 (SPEC section 1)."""
-    return jax.random.beta(rng, alpha, beta, (batch_size,), jnp.float32) * 0.999 + 0.001
-
-
-def flow_inputs(actions: Float[Array, "B H A"], noise: Float[Array, "B H A"], time: Float[Array, "B H"]) -> FlowInputs:
-    """x_t = t noise + (1 - t) a and u = noise - a with per-token time (t = 0 tokens are the clean actions)."""
-    t = time[..., None]
-    return FlowInputs(t * noise + (1.0 - t) * actions, time, noise - actions)
-
-
 def _arm_channel_mask(cfg: LossConfig, dim: int) -> Float[Array, "2 A"]:
+    """[right, left] 0/1 masks of each arm's joint channels in the action vector (`StateLayout`)."""
+    layout = cfg.layout
+    if layout.state_dim > dim:
+        raise ValueError(f"loss.state_dim {layout.state_dim} exceeds the action dim {dim}")
     m = jnp.zeros((2, dim), jnp.float32)
-    for arm, (lo, hi) in enumerate(cfg.arm_channels):
-        if not 0 <= lo < hi <= dim:
-            raise ValueError(f"arm_channels {cfg.arm_channels} out of range for action dim {dim}")
-        m = m.at[arm, lo:hi].set(1.0)
+    for arm in (0, 1):
+        m = m.at[arm, layout.joint_slice(arm)].set(1.0)
     return m
 
 
@@ -293,11 +213,15 @@ def _flow_mask(batch: dict) -> Float[Array, "B H A"]:
     return fmask
 
 
-def _noise_and_time(rng, actions, cfg):
+def _noise_and_time(rng: PRNGKey, actions: Float[Array, "B H A"]) -> tuple[Float[Array, "B H A"], Float[Array, " B"]]:
+    """Flow noise and one flow time per example (`ops.flow.sample_time`)."""
     k_noise, k_time = jax.random.split(rng)
     noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
-    t = sample_time(k_time, actions.shape[0], *cfg.time_beta)
-    return noise, t
+    return noise, sample_time(k_time, actions.shape[:1])
+
+
+def _sq_err(v: Float[Array, "B H A"], target: Float[Array, "B H A"]) -> Float[Array, "B H A"]:
+    return jnp.square(v.astype(jnp.float32) - target)
 
 
 # ---------------------------------------------------------------------------------------------- stage objectives
@@ -315,14 +239,14 @@ def zt_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: Loss
     actions = batch["actions"].astype(jnp.float32)
     fmask = _flow_mask(batch)
     target_actions = jnp.where(fmask > 0, batch["dct_target"].astype(jnp.float32), actions)
-    noise, t = _noise_and_time(rng, actions, cfg)
-    fi = flow_inputs(target_actions, noise, jnp.broadcast_to(t[:, None], actions.shape[:2]))
+    noise, t = _noise_and_time(rng, actions)
+    time = jnp.broadcast_to(t[:, None], actions.shape[:2])
 
     prefix = policy.encode(params, batch, vision=False)
     coords = policy.coordinates(params, prefix)
     z = coords.d if cfg.zt_condition == "d" else coords.z_M
-    v = policy.velocity(params, prefix, fi.x_t, fi.time, z)
-    l_fm = masked_mean(jnp.square(v.astype(jnp.float32) - fi.target), fmask)
+    v = policy.velocity(params, prefix, interpolate(noise, target_actions, time), time, z)
+    l_fm = masked_mean(_sq_err(v, velocity_target(noise, target_actions)), fmask)
 
     codebook = policy.codebook(params)
     weights = batch["label_weights"].astype(jnp.float32)
@@ -338,25 +262,64 @@ def _per_arm_flow(err: Float[Array, "B H A"], fmask, arm_mask: Float[Array, "B A
     return jnp.sum(err * m, axis=(1, 2)) / jnp.maximum(jnp.sum(m, axis=(1, 2)), 1.0)
 
 
+def counterfactual_loss(
+    policy: Policy,
+    params: Params,
+    prefix,
+    x_t: Float[Array, "B H A"],
+    time: Float[Array, "B H"],
+    target: Float[Array, "B H A"],
+    err: Float[Array, "B H A"],
+    fmask: Float[Array, "B H A"],
+    base_d: Float[Array, "B 2 Z"],
+    codebook: Float[Array, "2 M Z"],
+    weights: Float[Array, "B 2 M"],
+    atomic: Bool[Array, "B 2"],
+    rng: PRNGKey,
+    cfg: LossConfig,
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    """L_cf of the z_M final continuation, eq. (counterfactual), and the mean flow-loss gap (wrong - correct).
+
+    A second velocity pass with the same prefix, x_t and time replaces one supervised arm's direction in `base_d`
+    (chosen at random among the row's atomic arms) by its hardest negative atom (highest cosine to `base_d` outside
+    the positives); the hinge compares that arm's flow loss under the wrong direction with `err`, its flow loss
+    under the conditioning direction. Rows without an atomic arm contribute 0.
+    """
+    score = jnp.where(atomic, jax.random.uniform(rng, atomic.shape), -1.0)
+    arm = jnp.argmax(score, axis=-1)  # (B,)
+    has = jnp.any(atomic, axis=-1).astype(jnp.float32)
+    arm_onehot = jax.nn.one_hot(arm, 2, dtype=jnp.float32)  # (B, 2)
+    sims = _cosines(jax.lax.stop_gradient(base_d), codebook[None])  # (B, 2, M)
+    sims = jnp.where(weights > 0, -jnp.inf, sims)
+    neg = jnp.argmax(sims, axis=-1)  # (B, 2): hardest non-positive atom per arm
+    e_neg = safe_normalize(codebook)[jnp.arange(2)[None, :], neg]  # (B, 2, Z)
+    d_cf = jnp.where(arm_onehot[..., None] > 0, e_neg, base_d)
+    z_cf = policy.coordinates(params, prefix, d_override=d_cf).z_M
+    err_cf = _sq_err(policy.velocity(params, prefix, x_t, time, z_cf), target)
+    arm_mask = arm_onehot @ _arm_channel_mask(cfg, x_t.shape[-1])  # (B, A)
+    l_corr = _per_arm_flow(err, fmask, arm_mask)
+    l_wrong = _per_arm_flow(err_cf, fmask, arm_mask)
+    return masked_mean(cf_hinge(l_corr, l_wrong, cfg.cf_margin), has), masked_mean(l_wrong - l_corr, has)
+
+
 def zm_loss(
     policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: LossConfig, phase: Phase = Phase()
 ) -> tuple[Array, dict]:
     """z_M full observation (paper Sec. Full-Observation Motion Latent).
 
     teacher d_T = sg(vision-free direction of the same model on the same prompt/state); atomic rows align d_M to it,
-    drop rows to their frozen Top-5 mixture u_P; the free-cone hinge bounds angle(z_M, d_M). With
-    `phase.stabilize` the expert is conditioned on S(teacher, r_M) (teacher d_T on atomic rows, u_P on drop rows,
-    d_M elsewhere) with the tangent detail still predicted. With `phase.counterfactual` a second velocity pass, same
-    prefix, noise and time, replaces one supervised arm's direction (chosen at random among the row's atomic arms)
-    by its hardest negative atom (highest cosine to d_M outside the positives), and adds L_cf on that arm's flow
-    losses.
+    drop rows to their frozen Top-5 mixture u_P; the free-cone hinge bounds angle(z_M, d_M) (cap: the model's
+    theta_max). With `phase.stabilize` the expert is conditioned on S(teacher, r_M) (teacher d_T on atomic rows, u_P
+    on drop rows, d_M elsewhere) with the tangent detail still predicted. With `phase.counterfactual`,
+    `counterfactual_loss` adds L_cf.
     """
     _check_batch(batch, ("actions", "flow_mask", "label_kind", "label_weights"), "zm")
     actions = batch["actions"].astype(jnp.float32)
     fmask = _flow_mask(batch)
     k_flow, k_arm = jax.random.split(rng)
-    noise, t = _noise_and_time(k_flow, actions, cfg)
-    fi = flow_inputs(actions, noise, jnp.broadcast_to(t[:, None], actions.shape[:2]))
+    noise, t = _noise_and_time(k_flow, actions)
+    time = jnp.broadcast_to(t[:, None], actions.shape[:2])
+    x_t, target = interpolate(noise, actions, time), velocity_target(noise, actions)
 
     prefix = policy.encode(params, batch, vision=True)
     coords = policy.coordinates(params, prefix)
@@ -367,45 +330,31 @@ def zm_loss(
     weights = batch["label_weights"].astype(jnp.float32)
     kind = batch["label_kind"]
     atomic = jnp.isin(kind, jnp.asarray(cfg.atomic_kinds))
-    drop = kind == LABEL_DROP
+    drop = kind == LabelKind.DROP
 
     l_teacher = _row_mean_sum_arms(cosine_distance(d_m, d_t), atomic)
     l_top5 = _row_mean_sum_arms(weighted_cosine_loss(d_m, codebook[None], weights), drop)
     all_rows = jnp.ones(kind.shape, bool)
-    l_cone = _row_mean_sum_arms(free_cone_hinge(coords.z_M, d_m, cfg.free_angle, cfg.cap_angle), all_rows)
+    l_cone = _row_mean_sum_arms(free_cone_hinge(coords.z_M, d_m, cfg.free_angle, policy.theta_max), all_rows)
 
     base_d = d_m
     if phase.stabilize:
-        u_p = jax.lax.stop_gradient(mixture_direction(codebook[None], weights))
+        u_p = jax.lax.stop_gradient(mixture_target(codebook[None], weights))
         base_d = jnp.where(atomic[..., None], d_t, jnp.where(drop[..., None], u_p, d_m))
         z = policy.coordinates(params, prefix, d_override=base_d).z_M
     else:
         z = coords.z_M
-    v = policy.velocity(params, prefix, fi.x_t, fi.time, z)
-    err = jnp.square(v.astype(jnp.float32) - fi.target)
+    err = _sq_err(policy.velocity(params, prefix, x_t, time, z), target)
     l_flow = masked_mean(err, fmask)
     loss = l_flow + cfg.w_teacher * l_teacher + cfg.w_top5 * l_top5 + cfg.w_cone * l_cone
     metrics = {"flow": l_flow, "teacher_cos": l_teacher, "top5": l_top5, "cone": l_cone}
 
     if phase.counterfactual:
-        score = jnp.where(atomic, jax.random.uniform(k_arm, atomic.shape), -1.0)
-        arm = jnp.argmax(score, axis=-1)  # (B,)
-        has = jnp.any(atomic, axis=-1)
-        arm_onehot = jax.nn.one_hot(arm, 2, dtype=jnp.float32)  # (B, 2)
-        sims = _cosines(jax.lax.stop_gradient(base_d), codebook[None])  # (B, 2, M)
-        sims = jnp.where(weights > 0, -jnp.inf, sims)
-        neg = jnp.argmax(sims, axis=-1)  # (B, 2): hardest non-positive atom per arm
-        e_neg = safe_normalize(codebook)[jnp.arange(2)[None, :], neg]  # (B, 2, Z)
-        d_cf = jnp.where(arm_onehot[..., None] > 0, e_neg, base_d)
-        z_cf = policy.coordinates(params, prefix, d_override=d_cf).z_M
-        v_cf = policy.velocity(params, prefix, fi.x_t, fi.time, z_cf)
-        err_cf = jnp.square(v_cf.astype(jnp.float32) - fi.target)
-        arm_mask = arm_onehot @ _arm_channel_mask(cfg, actions.shape[-1])  # (B, A)
-        l_corr = _per_arm_flow(err, fmask, arm_mask)
-        l_wrong = _per_arm_flow(err_cf, fmask, arm_mask)
-        l_cf = masked_mean(cf_hinge(l_corr, l_wrong, cfg.cf_margin), has.astype(jnp.float32))
+        l_cf, gap = counterfactual_loss(
+            policy, params, prefix, x_t, time, target, err, fmask, base_d, codebook, weights, atomic, k_arm, cfg
+        )
         loss = loss + cfg.w_cf * l_cf
-        metrics.update(cf=l_cf, cf_gap=masked_mean(l_wrong - l_corr, has.astype(jnp.float32)))
+        metrics.update(cf=l_cf, cf_gap=gap)
     metrics["loss"] = loss
     return loss, metrics
 
@@ -430,7 +379,7 @@ def b1_future_target(
         _check_batch(batch, ("wrench_slow", "wrench_fast", "fast_valid", "rtc_offset"), "b1")
         future, valid = batch["wrench_fast"], batch["fast_valid"]
         w = future.shape[2]
-        index = cfg.samples_per_frame * batch["rtc_offset"][:, None] - w + jnp.arange(w)[None]
+        index = SAMPLES_PER_FRAME * batch["rtc_offset"][:, None] - w + jnp.arange(w)[None]
     valid = valid.astype(jnp.float32) * (index >= 0)[:, None, :]
     return future[..., :c].astype(jnp.float32) - current, valid, index
 
@@ -455,35 +404,35 @@ def b1_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: Loss
 
 
 def b2_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: LossConfig) -> tuple[Array, dict]:
-    """B2: training-time RTC flow loss at one offset per example, conditioned on z_exec = S(z_M, z_F; pi/4).
+    """B2: training-time RTC flow loss at one offset per example, conditioned on z_exec = S(z_M, z_F; theta_max).
 
     Tokens h < rtc_offset are the executed prefix: time 0, clean actions, zero loss, update_mask False; the suffix
-    carries the sampled t and is uniformly supervised on `flow_mask`.
+    carries the sampled t and is uniformly supervised on `flow_mask`. The hinge on angle(z_exec, z_M) is capped at
+    the model's force bound (`policy.force_theta_max`).
     """
     _check_batch(batch, ("actions", "flow_mask", "rtc_offset", "wrench_slow", "wrench_fast", "fast_valid"), "b2")
     actions = batch["actions"].astype(jnp.float32)
     fmask = _flow_mask(batch)
-    noise, t = _noise_and_time(rng, actions, cfg)
+    noise, t = _noise_and_time(rng, actions)
     horizon = actions.shape[1]
     suffix = jnp.arange(horizon)[None, :] >= batch["rtc_offset"][:, None]  # (B, H)
-    fi = flow_inputs(actions, noise, jnp.where(suffix, t[:, None], 0.0))
+    time = jnp.where(suffix, t[:, None], 0.0)  # the executed prefix is clean data (t = 0)
+    x_t, target = interpolate(noise, actions, time), velocity_target(noise, actions)
 
     prefix = policy.encode(params, batch, vision=True)
     z_m = policy.coordinates(params, prefix).z_M
     _, z_exec = policy.force_correct(
         params, z_m, batch["wrench_slow"], batch["wrench_fast"], batch["fast_valid"], batch["rtc_offset"]
     )
-    v = policy.velocity(params, prefix, fi.x_t, fi.time, z_exec, suffix)
     loss_mask = fmask * suffix[..., None].astype(jnp.float32)
-    err = jnp.square(v.astype(jnp.float32) - fi.target)
-    l_flow = masked_mean(err, loss_mask)
+    l_flow = masked_mean(_sq_err(policy.velocity(params, prefix, x_t, time, z_exec, suffix), target), loss_mask)
     all_rows = jnp.ones(z_m.shape[:2], bool)
-    l_cone = _row_mean_sum_arms(free_cone_hinge(z_exec, z_m, cfg.free_angle, cfg.cap_angle), all_rows)
+    l_cone = _row_mean_sum_arms(free_cone_hinge(z_exec, z_m, cfg.free_angle, policy.force_theta_max), all_rows)
     loss = l_flow + cfg.w_cone * l_cone
     metrics = {"flow_suffix": l_flow, "force_cone": l_cone}
     if cfg.w_b2_nf_hinge > 0:
-        v_nf = policy.velocity(params, prefix, fi.x_t, fi.time, z_m, suffix)
-        l_nf = jax.lax.stop_gradient(masked_mean(jnp.square(v_nf.astype(jnp.float32) - fi.target), loss_mask))
+        v_nf = policy.velocity(params, prefix, x_t, time, z_m, suffix)
+        l_nf = jax.lax.stop_gradient(masked_mean(_sq_err(v_nf, target), loss_mask))
         l_h = jax.nn.relu(l_flow - l_nf + cfg.b2_nf_margin)
         loss = loss + cfg.w_b2_nf_hinge * l_h
         metrics["nf_hinge"] = l_h
@@ -506,11 +455,11 @@ def flow_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: Lo
     actions = batch["actions"].astype(jnp.float32)
     fmask = _flow_mask(batch)
     target_actions = jnp.where(fmask > 0, batch["dct_target"].astype(jnp.float32), actions) if zt else actions
-    noise, t = _noise_and_time(rng, actions, cfg)
-    fi = flow_inputs(target_actions, noise, jnp.broadcast_to(t[:, None], actions.shape[:2]))
+    noise, t = _noise_and_time(rng, actions)
+    time = jnp.broadcast_to(t[:, None], actions.shape[:2])
     prefix = policy.encode(params, batch, vision=not zt)
-    v = policy.velocity(params, prefix, fi.x_t, fi.time, None)
-    loss = masked_mean(jnp.square(v.astype(jnp.float32) - fi.target), fmask)
+    v = policy.velocity(params, prefix, interpolate(noise, target_actions, time), time, None)
+    loss = masked_mean(_sq_err(v, velocity_target(noise, target_actions)), fmask)
     return loss, {"loss": loss, "flow": loss}
 
 

@@ -21,6 +21,7 @@ import optax
 from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training import sharding as shd
+from amc_jax.training.model_view import Policy
 from amc_jax.training.state import TrainState
 from amc_jax.typing import PRNGKey
 from amc_jax.typing import PyTree
@@ -48,7 +49,7 @@ def _split(params, mask):
 
 
 def train_step(
-    state: TrainState, batch: dict, rng: PRNGKey, *, model: losses.Policy, stage_cfg: StageStep
+    state: TrainState, batch: dict, rng: PRNGKey, *, model: Policy, stage_cfg: StageStep
 ) -> tuple[TrainState, dict]:
     """One optimizer update of the stage objective (pure; jit it with `jit_train_step`)."""
     rng = jax.random.fold_in(rng, state.step)
@@ -90,7 +91,7 @@ def train_step(
 
 
 def jit_train_step(
-    model: losses.Policy,
+    model: Policy,
     stage_cfg: StageStep,
     mesh: jax.sharding.Mesh,
     state_sharding: TrainState,

@@ -9,6 +9,11 @@ plain pi0.5 backbone, no amc/ force/ amc_xattn parameters, plain flow loss) or "
 force token from the current wrench); `vision_free_images` is how the vision-free stages withhold the images
 ("drop" the tokens, or "mask" them: slots kept, padding mask 0, LA4VLA); `guidance` is the RSS guidance scale the
 evaluation samples with (None: the plain sampler).
+
+`model` (`amc_jax.nn.config.ModelOptions`) holds the per-run model settings on top of `model_variant`: the theta_max
+bounds of the two spherical updates (`--set model.theta_max_deg=30 --set model.force_theta_max_deg=30`). The
+checkpoint's config asset records them; the model built from the config applies them, the stage objectives' hinges
+read them from the model, and the export writes them into its config.json.
 """
 
 from __future__ import annotations
@@ -17,15 +22,16 @@ import dataclasses
 import math
 
 from amc_jax.data import DataConfig
+from amc_jax.nn.config import ModelOptions
 from amc_jax.training import losses
 from amc_jax.training import optim
+from amc_jax.training.model_view import VISION_FREE_IMAGES
 from amc_jax.training.stages import check_route
 from amc_jax.training.stages import get_stage
 
 __all__ = ["TrainConfig"]
 
 MODEL_VARIANTS = ("paper", "small", "tiny")
-VISION_FREE_IMAGES = ("drop", "mask")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +39,7 @@ class TrainConfig:
     name: str = "zm"
     stage: str = "zm"  # zt | zm | b1 | b2
     model_variant: str = "paper"  # amc_jax.nn.config.get_variant name
+    model: ModelOptions = ModelOptions()  # theta_max bounds of the spherical updates (degrees)
     data: DataConfig = DataConfig(fake=True)
     batch_size: int = 256
     num_steps: int = 25_000

@@ -21,7 +21,7 @@ import numpy as np
 
 from amc_jax.ops.sphere import safe_normalize
 from amc_jax.ops.sphere import spherical_update
-from amc_jax.training import losses
+from amc_jax.training.model_view import LinenPolicy
 
 Z, D, M, A, V, S = 8, 32, 13, 32, 40, 6
 H = 10
@@ -46,6 +46,10 @@ class Coords(NamedTuple):
 
 
 class TinyPolicy(nn.Module):
+    # The bounds of its two spherical updates (read by the objectives' hinges, as AMCPolicy's).
+    theta_max = math.pi / 4
+    force_theta_max = math.pi / 4
+
     def setup(self):
         self.vlm_embed = nn.Embed(V, D)
         self.vlm_state = nn.Dense(D)
@@ -81,7 +85,7 @@ class TinyPolicy(nn.Module):
         base = d if d_override is None else d_override
         basis = jnp.broadcast_to(self.amc_seeds, (b, 2, 4, Z))
         r = 0.5 * jnp.einsum("bak,bakz->baz", c, basis)
-        return Coords(d, c, basis, r, spherical_update(base, r, math.pi / 4))
+        return Coords(d, c, basis, r, spherical_update(base, r, self.theta_max))
 
     def velocity(self, prefix, x_t, time, z, update_mask=None):
         b = x_t.shape[0]
@@ -98,7 +102,7 @@ class TinyPolicy(nn.Module):
         mem = self._force_memory(wrench_slow) + self._force_memory(wrench_fast * fast_valid[..., None])
         phase = (rtc_offset[:, None, None] / 40.0).astype(jnp.float32)
         z_f = self.force_adapter(jnp.concatenate([mem.reshape(b, -1), phase[:, 0]], -1)).reshape(b, 2, Z)
-        return z_f, spherical_update(z_m, z_f, math.pi / 4)
+        return z_f, spherical_update(z_m, z_f, self.force_theta_max)
 
     def force_predict(self, wrench_slow):
         b = wrench_slow.shape[0]
@@ -114,8 +118,8 @@ class TinyPolicy(nn.Module):
         return self.velocity(prefix, batch["actions"], jnp.zeros(batch["actions"].shape[:2]), z_e)
 
 
-def make_policy() -> losses.LinenPolicy:
-    return losses.LinenPolicy(TinyPolicy(), observation_fn=lambda b: b, codebook_path="amc_codebook")
+def make_policy() -> LinenPolicy:
+    return LinenPolicy(TinyPolicy(), observation_fn=lambda b: b, codebook_path="amc_codebook")
 
 
 def make_batch(seed: int, b: int = 8) -> dict[str, np.ndarray]:

@@ -18,9 +18,12 @@ from amc_jax import train as train_lib
 from amc_jax.config import load_config
 from amc_jax.data import make_dataset
 from amc_jax.data.loader import fake_null_prompt
+from amc_jax.nn.pi05 import Observation
+from amc_jax.ops.flow import sample_time
 from amc_jax.paths import flatten
 from amc_jax.training import losses
 from amc_jax.training import stages
+from amc_jax.training.model_view import LinenPolicy
 
 CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs"
 FAST = {"xla_backend_optimization_level": 0}
@@ -146,9 +149,9 @@ def test_flow_loss_matches_uncached_reference(plain):
     k_noise, k_time = jax.random.split(rng)
     a = np.asarray(batch["actions"], np.float64)
     noise = np.asarray(jax.random.normal(k_noise, a.shape, jnp.float32), np.float64)
-    t = np.asarray(jax.random.beta(k_time, 1.5, 1.0, (a.shape[0],), jnp.float32) * 0.999 + 0.001, np.float64)
+    t = np.asarray(sample_time(k_time, (a.shape[0],)), np.float64)
     x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * a
-    obs = losses._observation_from_batch(batch)
+    obs = Observation.from_batch(batch)
     fwd = jax.jit(lambda p, o, x, tt: model.apply({"params": p}, o, x, tt, method="forward_full"),
                   compiler_options=FAST)  # fmt: skip
     v = fwd(params, obs, jnp.asarray(x_t, jnp.float32), jnp.asarray(t, jnp.float32))
@@ -278,4 +281,4 @@ def test_plain_policy_and_current_wrench_refuse_bad_input():
     with pytest.raises(ValueError, match=r"\(B, 2, W, C >= 6\)"):
         current_wrench(jnp.zeros((2, 3, 5, 6)))
     with pytest.raises(ValueError, match="vision_free_images"):
-        losses.LinenPolicy(model, vision_free_images="blur")
+        LinenPolicy(model, vision_free_images="blur")

@@ -30,9 +30,9 @@ import pytest
 from amc_jax.config import load_config
 from amc_jax.data import make_dataset
 from amc_jax.train import build_model
-from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training import sharding as shd
+from amc_jax.training.model_view import LinenPolicy
 from amc_jax.training.stages import trainable_mask
 from amc_jax.training.state import init_train_state
 from amc_jax.training.step import StageStep
@@ -85,7 +85,7 @@ def _run_stage(stage: str, data_dir, init_from, mesh) -> dict:
         init_params, tx, jax.random.key(cfg.seed), mesh, init_from=init_from, compiler_options=FAST
     )
     step_fn = jit_train_step(
-        losses.LinenPolicy(model), StageStep(cfg.loss, mask, lr_fn), mesh, sharding, compiler_options=FAST
+        LinenPolicy(model), StageStep(cfg.loss, mask, lr_fn), mesh, sharding, compiler_options=FAST
     )
     fixed_it = iter(make_dataset(cfg.data, split="train", seed=7, global_batch=BATCH, train=False))
     fixed = [shd.shard_batch(next(fixed_it), mesh) for _ in range(EVAL_BATCHES)]

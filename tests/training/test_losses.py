@@ -14,6 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from amc_jax.ops.losses import cf_hinge
+from amc_jax.ops.losses import two_way_loss
+from amc_jax.ops.losses import weighted_cosine_loss
 from amc_jax.ops.sphere import safe_normalize
 from amc_jax.ops.sphere import spherical_update
 from amc_jax.training import losses
@@ -61,6 +64,9 @@ def np_hinge(z, d, free=FREE, cap=CAP):
 class Probe:
     """Policy whose outputs are parameters: prefix is the vision flag; z enters v linearly via params['w']."""
 
+    theta_max = math.pi / 4  # the bounds of its updates (the hinges' caps)
+    force_theta_max = math.pi / 4
+
     def __init__(self):
         self.calls = []
 
@@ -73,14 +79,14 @@ class Probe:
     def coordinates(self, params, prefix, d_override=None):
         d = safe_normalize(params["d_full"] if prefix == "full" else params["d_free"])
         base = d if d_override is None else d_override
-        return SimpleNamespace(d=d, z_M=spherical_update(base, params["r"], math.pi / 4))
+        return SimpleNamespace(d=d, z_M=spherical_update(base, params["r"], self.theta_max))
 
     def velocity(self, params, prefix, x_t, time, z, update_mask=None):
         self.calls.append({"x_t": np.asarray(x_t, np.float64), "time": np.asarray(time, np.float64), "z": z})
         return params["v"] + jnp.einsum("brz,rzhc->bhc", z, params["w"])
 
     def force_correct(self, params, z_m, ws, wf, fv, off):
-        return params["zf"], spherical_update(z_m, params["zf"], math.pi / 4)
+        return params["zf"], spherical_update(z_m, params["zf"], self.force_theta_max)
 
     def force_predict(self, params, wrench_slow):
         return params["pred"]
@@ -148,11 +154,11 @@ def test_two_way_and_weighted_cosine_terms():
         pos[rs.choice(M, npos, replace=False)] = True
         w = np.where(pos, rs.random(M), 0.0)
         w /= w.sum()
-        got = losses.two_way_loss(jnp.asarray(d), jnp.asarray(e), jnp.asarray(pos), 0.1)
+        got = two_way_loss(jnp.asarray(d), jnp.asarray(e), jnp.asarray(pos), 0.1)
         np.testing.assert_allclose(float(got), np_two_way(d, e, pos, 0.1), rtol=1e-5)
-        got = losses.weighted_cosine_loss(jnp.asarray(d), jnp.asarray(e), jnp.asarray(w))
+        got = weighted_cosine_loss(jnp.asarray(d), jnp.asarray(e), jnp.asarray(w))
         np.testing.assert_allclose(float(got), np_weighted_cos(d, e, w), rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(losses.cf_hinge(jnp.array([0.1, 0.2]), jnp.array([0.3, 0.1]), 2e-3), [0.0, 0.102])
+    np.testing.assert_allclose(cf_hinge(jnp.array([0.1, 0.2]), jnp.array([0.3, 0.1]), 2e-3), [0.0, 0.102])
     x = np.array([-3.0, -0.5, 0.0, 0.2, 2.0])
     np.testing.assert_allclose(losses.smooth_l1(jnp.asarray(x), 1.0), [2.5, 0.125, 0.0, 0.02, 1.5], rtol=1e-6)
 
@@ -306,6 +312,26 @@ def test_b2_loss_by_hand():
     l_cone = np_hinge(z_exec, z_m).mean(0).sum()
     np.testing.assert_allclose(float(m["flow_suffix"]), l_flow, rtol=2e-4)
     np.testing.assert_allclose(float(loss), l_flow + 0.005 * l_cone, rtol=2e-4)
+
+
+def test_hinge_caps_are_the_policys_bounds():
+    """The z_M and B2 hinges are capped at the policy's own theta_max / force_theta_max (no separate loss knob)."""
+
+    class Bounded(Probe):
+        theta_max = math.radians(30)
+        force_theta_max = math.radians(25)
+
+    params, batch = make_case(5)
+    _, m = losses.zm_loss(Bounded(), to_jax(params), to_jax(batch), jax.random.key(0), losses.LossConfig(stage="zm"))
+    d_m = np_normalize(params["d_full"])
+    z_m = np_spherical_update(d_m, params["r"], math.radians(30))
+    want = np_hinge(z_m, d_m, cap=math.radians(30)).mean(0).sum()
+    assert want > 0 and not np.isclose(want, np_hinge(z_m, d_m).mean(0).sum())  # the cap matters
+    np.testing.assert_allclose(float(m["cone"]), want, rtol=2e-4)
+    _, m = losses.b2_loss(Bounded(), to_jax(params), to_jax(batch), jax.random.key(0), losses.LossConfig(stage="b2"))
+    z_exec = np_spherical_update(z_m, params["zf"], math.radians(25))
+    np.testing.assert_allclose(float(m["force_cone"]), np_hinge(z_exec, z_m, cap=math.radians(25)).mean(0).sum(),
+                               rtol=2e-4, atol=1e-8)  # fmt: skip
 
 
 def test_missing_batch_field_is_named():
