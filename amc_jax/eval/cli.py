@@ -26,21 +26,22 @@ from amc_jax.config import load_config
 from amc_jax.data import NormStats
 from amc_jax.data import make_dataset
 from amc_jax.data.loader import _default_tokenizer
+from amc_jax.eval import closed_loop
+from amc_jax.eval import steering
 from amc_jax.eval.closed_loop import ClosedLoopConfig
-from amc_jax.eval.closed_loop import run_closed_loop
-from amc_jax.eval.closed_loop import task_state_oracle
 from amc_jax.eval.force_ablation import ablation_examples
 from amc_jax.eval.force_ablation import run_force_ablation
 from amc_jax.eval.latent import run_latent
 from amc_jax.eval.policy import InferenceConfig
 from amc_jax.eval.policy import InferencePolicy
 from amc_jax.eval.steering import SteeringConfig
-from amc_jax.eval.steering import run_on_dataset
 from amc_jax.kinematics import Robot
 from amc_jax.train import build_model
-from amc_jax.training.checkpoints import load_params
+from amc_jax.training import checkpoints
 from amc_jax.training.train_config import TrainConfig
 
+# The protocols and the checkpoint loader are called through their modules (`steering.run_on_dataset`,
+# `checkpoints.load_params`), the names tests replace.
 __all__ = ["EvalConfig", "PROTOCOLS", "load_policy", "main"]
 
 PROTOCOLS = ("steering", "latent", "force", "closed_loop")
@@ -80,7 +81,7 @@ def load_policy(checkpoint: str, dataset: str, ecfg: EvalConfig, *, config_spec:
                 use_force: bool = True):  # fmt: skip
     """(InferencePolicy, TrainConfig) from a checkpoint directory (params + assets) and the dataset."""
 
-    params, assets = load_params(checkpoint)
+    params, assets = checkpoints.load_params(checkpoint)
     cfg = _train_config(assets, config_spec, dataset)
     guidance = ecfg.guidance if ecfg.guidance is not None else cfg.guidance
     if guidance is not None and cfg.route != "none":
@@ -124,7 +125,7 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
     if protocol in AMC_ONLY:
         policy.require_amc(f"protocol {protocol!r}")
     if protocol == "steering":
-        res = run_on_dataset(policy, dataset, out_dir, ecfg.steering)
+        res = steering.run_on_dataset(policy, dataset, out_dir, ecfg.steering)
         md = out_dir / "steering.md"
     elif protocol == "latent":
         res = _latent(policy, cfg, ecfg, out_dir)
@@ -138,8 +139,10 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
     else:
         if ecfg.closed_loop_oracle not in ("task_state", "expert"):
             raise ValueError(f"closed_loop_oracle must be task_state|expert, got {ecfg.closed_loop_oracle!r}")
-        src = task_state_oracle() if ecfg.closed_loop_oracle == "task_state" else None  # None: expert schedule
-        res = run_closed_loop(policy, out_dir, ecfg.closed_loop, subtask_source=src)
+        src = (
+            closed_loop.task_state_oracle() if ecfg.closed_loop_oracle == "task_state" else None
+        )  # None: expert schedule
+        res = closed_loop.run_closed_loop(policy, out_dir, ecfg.closed_loop, subtask_source=src)
         md = out_dir / "closed_loop.md"
     (out_dir / "eval_config.json").write_text(
         json.dumps(
