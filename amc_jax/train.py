@@ -16,20 +16,27 @@ import logging
 import sys
 from pathlib import Path
 
+import amc_jax._env  # noqa: F401  (the CPU XLA flag must be set before jax is first imported, below)
+
+# isort: split
 import jax
 
-import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
 from amc_jax import config as config_lib
+from amc_jax.data import NormStats
+from amc_jax.data import make_dataset
 from amc_jax.nn.routes import build_model
 from amc_jax.nn.routes import get_route
+from amc_jax.paths import flatten
+from amc_jax.paths import unflatten
 from amc_jax.training import checkpoints as ckpt_lib
-from amc_jax.training import losses
 from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import StageResult
 from amc_jax.training.loop import run_stage
+from amc_jax.training.model_view import LinenPolicy
 from amc_jax.training.stages import route_mask
 from amc_jax.training.train_config import TrainConfig
+from amc_jax.weights import restore_checkpoint
 
 __all__ = ["build_policy", "initialize_distributed", "main", "train"]
 
@@ -46,8 +53,6 @@ def _robot_hash(path: str | None) -> str:
 
 
 def _data_iterator(cfg: TrainConfig, vocab_size: int):
-    from amc_jax.data import make_dataset
-
     ds = make_dataset(cfg.data, split="train", seed=cfg.seed, global_batch=cfg.batch_size)
     if cfg.data.fake:
         # Fake batches draw token ids from the full PaliGemma vocabulary; the tiny / small models embed a smaller
@@ -59,35 +64,27 @@ def _data_iterator(cfg: TrainConfig, vocab_size: int):
 def _norm_stats_json(cfg: TrainConfig) -> dict | None:
     if cfg.data.fake:
         return None
-    from amc_jax.data import NormStats
-
     return NormStats.load(cfg.data.norm_stats_path).to_json()
 
 
 def _init_from(cfg: TrainConfig) -> dict | None:
-    from amc_jax.training.state import flatten_params
-
     flat: dict = {}
     if cfg.openpi_params:
-        from amc_jax.weights import restore_checkpoint
-
         flat.update(restore_checkpoint(cfg.openpi_params))
     if cfg.init_from:
         params, _ = ckpt_lib.load_params(cfg.init_from)
-        flat.update(flatten_params(params))
+        flat.update(flatten(params))
     if not flat:
         return None
-    from amc_jax.training.state import unflatten_params
-
-    return unflatten_params(flat)
+    return unflatten(flat)
 
 
-def build_policy(cfg: TrainConfig, model) -> losses.LinenPolicy:
-    """The training objectives' view of `model` (`losses.Policy`): vision-free image mode and the route's extra
+def build_policy(cfg: TrainConfig, model) -> LinenPolicy:
+    """The training objectives' view of `model` (`model_view.Policy`): vision-free image mode and the route's extra
     encode inputs (ForceVLA: the current wrench)."""
     route = get_route(cfg.route)
     route.check_model(model)
-    return losses.LinenPolicy(model, vision_free_images=cfg.vision_free_images, encode_kwargs_fn=route.encode_kwargs)
+    return LinenPolicy(model, vision_free_images=cfg.vision_free_images, encode_kwargs_fn=route.encode_kwargs)
 
 
 def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:

@@ -63,8 +63,8 @@ def _build(args):
     """The tiny z_M stage as `amc_jax.train` builds it: (cfg, policy, init_params, mask, tx, lr_fn)."""
     from amc_jax import config as config_lib
     from amc_jax.nn.routes import build_model
-    from amc_jax.training import losses
     from amc_jax.training import optim
+    from amc_jax.training.model_view import LinenPolicy
     from amc_jax.training.stages import trainable_mask
 
     overrides = [f"batch_size={args.batch}", f"fsdp={args.fsdp}", "progress=false", "tensorboard=false"]
@@ -73,7 +73,7 @@ def _build(args):
     mask = trainable_mask(shapes, cfg.stage)
     lr_fn = optim.make_schedule(cfg.schedule)
     tx = optim.make_optimizer(lr_fn, mask, cfg.optim)
-    return cfg, losses.LinenPolicy(model), init_params, mask, tx, lr_fn, model.config.vocab_size
+    return cfg, LinenPolicy(model), init_params, mask, tx, lr_fn, model.config.vocab_size
 
 
 def _shard_iterator(cfg, vocab_size: int, shard_index: int, shard_count: int):
@@ -192,9 +192,9 @@ def _checkpoint_roundtrip(args, mesh, state, sharding, data_iter, workdir: Path)
     import jax
     import numpy as np
 
+    from amc_jax.paths import flatten
     from amc_jax.training.checkpoints import Checkpointer
     from amc_jax.training.state import abstract_train_state
-    from amc_jax.training.state import flatten_params
 
     cfg, _, init_params, _, tx, _, vocab = args.built
     ckdir = workdir / "checkpoints"
@@ -210,7 +210,7 @@ def _checkpoint_roundtrip(args, mesh, state, sharding, data_iter, workdir: Path)
     ck2.close()
     resumed_frames = [int(v) for v in next(fresh_iter)["frame_index"]]
 
-    a, b = flatten_params(state.params), flatten_params(restored.params)
+    a, b = flatten(state.params), flatten(restored.params)
     mismatched, wrong_sharding = [], []
     for k in a:
         if b[k].sharding != a[k].sharding:

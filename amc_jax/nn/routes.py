@@ -33,6 +33,7 @@ from jaxtyping import Array
 from jaxtyping import Float
 from jaxtyping import Int
 
+from amc_jax.nn.config import ModelOptions
 from amc_jax.nn.config import get_variant
 from amc_jax.nn.forcevla import ForceVLA
 from amc_jax.nn.forcevla import current_wrench
@@ -120,7 +121,8 @@ def _forcevla_encode_kwargs(batch: dict) -> dict:
 class Route:
     """One route: its network, the parameter groups and stages it trains, and its encode / sample functions.
 
-    build(variant, **overrides) -> model; init(model, rng) -> params; shapes(model) -> ShapeDtypeStruct tree.
+    build(variant, options=None, **overrides) -> model (options: `ModelOptions`, the AMC theta_max bounds);
+    init(model, rng) -> params; shapes(model) -> ShapeDtypeStruct tree.
     encode(model, params, obs, images, wrench=None) -> (prefix, z_M or None): one VLM pass (the wrench is read by
     routes with `force_token` only). sample: `routes.sample` (the same for every route). encode_kwargs(batch):
     the module encode's extra training inputs (ForceVLA: the current wrench), None when there are none.
@@ -159,15 +161,18 @@ class Route:
             )
 
 
-def _build_amc(variant: str, **overrides) -> AMCPolicy:
-    return model_from_config(get_variant(variant, **overrides))
+def _build_amc(variant: str, options: ModelOptions | None = None, **overrides) -> AMCPolicy:
+    return model_from_config(get_variant(variant, **overrides), options=options)
 
 
-def _build_plain(variant: str, **overrides) -> PlainPolicy:
+# The baselines have no spherical update: the theta_max bounds of `options` do not apply to them.
+def _build_plain(variant: str, options: ModelOptions | None = None, **overrides) -> PlainPolicy:
+    del options
     return PlainPolicy(get_variant(variant, amc_xattn=False, **overrides))
 
 
-def _build_forcevla(variant: str, **overrides) -> ForceVLA:
+def _build_forcevla(variant: str, options: ModelOptions | None = None, **overrides) -> ForceVLA:
+    del options
     return forcevla_from_variant(variant, force_dim=FORCEVLA_FORCE_DIM, **overrides)
 
 
@@ -239,10 +244,11 @@ def build_model(cfg) -> BuiltModel:
     """(model, init(rng) -> params, param shapes) of `cfg.route` on `cfg.model_variant`, checked against the data.
 
     `cfg` is an `amc_jax.training.train_config.TrainConfig` (read by attribute: nn sits below training): its route,
-    model_variant and data.{image_size, vision, max_token_len}.
+    model_variant, model (the theta_max bounds, `ModelOptions`; AMC only) and data.{image_size, vision,
+    max_token_len}.
     """
     route = get_route(cfg.route)
-    model = route.build(cfg.model_variant)
+    model = route.build(cfg.model_variant, options=getattr(cfg, "model", None))
     mc = model.config
     data = cfg.data
     if data.vision and tuple(data.image_size) != (mc.image_size, mc.image_size):

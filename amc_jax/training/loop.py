@@ -21,11 +21,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from amc_jax.data import to_global
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training import sharding as shd
 from amc_jax.training.metrics import MetricsLogger
+from amc_jax.training.model_view import Policy
 from amc_jax.training.state import TrainState
 from amc_jax.training.state import abstract_train_state
 from amc_jax.training.state import init_train_state
@@ -87,7 +89,7 @@ def phase_at(step: int, loop: LoopConfig) -> losses.Phase:
 def run_stage(
     loop: LoopConfig,
     *,
-    policy: losses.Policy,
+    policy: Policy,
     init_params: Callable[[PRNGKey], Params],
     mask: PyTree,
     loss_cfg: losses.LossConfig,
@@ -199,6 +201,4 @@ def _window_mean(window: list[dict]) -> dict:
 def _to_device(batch: dict, mesh, data_sharding) -> dict:
     if jax.process_count() == 1:
         return shd.shard_batch(batch, mesh)
-    from amc_jax.data import to_global
-
     return to_global(batch, mesh, data_sharding)

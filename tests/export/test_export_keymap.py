@@ -47,7 +47,7 @@ def _shapes(variant: str):
     from amc_jax.nn.config import get_variant
     from amc_jax.nn.policy import model_from_config
     from amc_jax.nn.policy import policy_param_shapes
-    from amc_jax.weights import flatten
+    from amc_jax.paths import flatten
 
     model = model_from_config(get_variant(variant))
     return model, {k: tuple(v.shape) for k, v in flatten(policy_param_shapes(model)).items()}
@@ -55,8 +55,9 @@ def _shapes(variant: str):
 
 @pytest.mark.parametrize("variant", ["paper", "small"])
 def test_variant_fully_covered(variant):
-    """Every paper- (and small-) variant leaf (eval_shape, nothing allocated) maps, and the torch module built on the meta device
-    has exactly the mapped keys with the mapped shapes: no leaf unmapped, no torch parameter left uninitialized."""
+    """Every paper- (and small-) variant leaf (eval_shape, nothing allocated) maps, and the torch module built on the
+    meta device has exactly the mapped keys with the mapped shapes: no leaf unmapped, no torch parameter left
+    uninitialized."""
     import amc_torch
     from amc_jax.export import config_dict
 

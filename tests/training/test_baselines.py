@@ -20,9 +20,12 @@ from amc_jax.config import load_config
 from amc_jax.data import make_dataset
 from amc_jax.data.loader import fake_null_prompt
 from amc_jax.nn import routes
+from amc_jax.nn.pi05 import Observation
+from amc_jax.ops.flow import sample_time
+from amc_jax.paths import flatten
 from amc_jax.training import losses
 from amc_jax.training import stages
-from amc_jax.training.state import flatten_params
+from amc_jax.training.model_view import LinenPolicy
 
 CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs"
 FAST = {"xla_backend_optimization_level": 0}
@@ -41,7 +44,7 @@ def _zm(route, **kw):
 
 
 def _top(shapes) -> set[str]:
-    return set(flatten_params(shapes))
+    return set(flatten(shapes))
 
 
 # ------------------------------------------------------------------------------------------- models and masks
@@ -57,7 +60,7 @@ def test_route_plain_is_the_plain_backbone():
     assert paths == _top(param_shapes(Pi05(get_variant("tiny"))))
     groups = stages.count_by_group(shapes)
     assert {g for g, n in groups.items() if n} == {"vlm", "action_expert"}
-    mask = flatten_params(stages.route_mask(shapes, "zm", "plain"))
+    mask = flatten(stages.route_mask(shapes, "zm", "plain"))
     assert all(mask.values())  # zm trains vlm + action_expert: everything the plain backbone has
     assert type(model).__name__ == "PlainPolicy"
 
@@ -67,7 +70,7 @@ def test_route_forcevla_trains_its_fusion():
     groups = stages.count_by_group(shapes)
     assert {g for g, n in groups.items() if n} == {"vlm", "action_expert", "force_adapter"}
     assert not any(p.startswith("amc/") or "/amc_xattn/" in p for p in _top(shapes))
-    mask = flatten_params(stages.route_mask(shapes, "zm", "forcevla"))
+    mask = flatten(stages.route_mask(shapes, "zm", "forcevla"))
     fusion = [p for p in mask if p.startswith("force/adapter/")]
     assert fusion and all(mask[p] for p in fusion)
     assert type(model).__name__ == "ForceVLA"
@@ -76,8 +79,8 @@ def test_route_forcevla_trains_its_fusion():
 def test_route_amc_mask_unchanged():
     _, _, shapes = routes.build_model(_cfg("zm.py:tiny"))
     for st in stages.STAGES:
-        want = flatten_params(stages.trainable_mask(shapes, st))
-        assert flatten_params(stages.route_mask(shapes, st, "amc")) == want
+        want = flatten(stages.trainable_mask(shapes, st))
+        assert flatten(stages.route_mask(shapes, st, "amc")) == want
 
 
 def test_route_mask_refuses_empty_foreign_and_missing():
@@ -186,9 +189,9 @@ def test_flow_loss_matches_uncached_reference(plain):
     k_noise, k_time = jax.random.split(rng)
     a = np.asarray(batch["actions"], np.float64)
     noise = np.asarray(jax.random.normal(k_noise, a.shape, jnp.float32), np.float64)
-    t = np.asarray(jax.random.beta(k_time, 1.5, 1.0, (a.shape[0],), jnp.float32) * 0.999 + 0.001, np.float64)
+    t = np.asarray(sample_time(k_time, (a.shape[0],)), np.float64)
     x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * a
-    obs = losses._observation_from_batch(batch)
+    obs = Observation.from_batch(batch)
     fwd = jax.jit(lambda p, o, x, tt: model.apply({"params": p}, o, x, tt, method="forward_full"),
                   compiler_options=FAST)  # fmt: skip
     v = fwd(params, obs, jnp.asarray(x_t, jnp.float32), jnp.asarray(t, jnp.float32))
@@ -281,8 +284,8 @@ def test_forcevla_baseline_trains_fusion(tmp_path):
     from amc_jax.training.checkpoints import load_params
 
     _train(tmp_path, "baseline_forcevla.py:tiny", "save_interval=1")  # checkpoints after steps 1 and 2
-    before = flatten_params(load_params(tmp_path, step=1)[0])
-    after = flatten_params(load_params(tmp_path, step=2)[0])
+    before = flatten(load_params(tmp_path, step=1)[0])
+    after = flatten(load_params(tmp_path, step=2)[0])
     fusion = [p for p in after if p.startswith("force/adapter/")]
     assert fusion and set(after) == set(before)
     moved = [p for p in fusion if not np.array_equal(after[p], before[p])]
@@ -319,4 +322,4 @@ def test_plain_policy_and_current_wrench_refuse_bad_input():
     with pytest.raises(ValueError, match=r"\(B, 2, W, C >= 6\)"):
         current_wrench(jnp.zeros((2, 3, 5, 6)))
     with pytest.raises(ValueError, match="vision_free_images"):
-        losses.LinenPolicy(model, vision_free_images="blur")
+        LinenPolicy(model, vision_free_images="blur")

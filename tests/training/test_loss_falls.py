@@ -30,9 +30,9 @@ import pytest
 from amc_jax.config import load_config
 from amc_jax.data import make_dataset
 from amc_jax.nn.routes import build_model
-from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training import sharding as shd
+from amc_jax.training.model_view import LinenPolicy
 from amc_jax.training.stages import trainable_mask
 from amc_jax.training.state import init_train_state
 from amc_jax.training.step import StageStep
@@ -85,7 +85,7 @@ def _run_stage(stage: str, data_dir, init_from, mesh) -> dict:
         init_params, tx, jax.random.key(cfg.seed), mesh, init_from=init_from, compiler_options=FAST
     )
     step_fn = jit_train_step(
-        losses.LinenPolicy(model), StageStep(cfg.loss, mask, lr_fn), mesh, sharding, compiler_options=FAST
+        LinenPolicy(model), StageStep(cfg.loss, mask, lr_fn), mesh, sharding, compiler_options=FAST
     )
     fixed_it = iter(make_dataset(cfg.data, split="train", seed=7, global_batch=BATCH, train=False))
     fixed = [shd.shard_batch(next(fixed_it), mesh) for _ in range(EVAL_BATCHES)]
@@ -130,11 +130,11 @@ def test_fixed_batch_loss_falls(chain, stage):
 
 def test_stages_chain_params(chain):
     """Each stage moved only (and some of) its own groups, so every stage started from the previous one's output."""
+    from amc_jax.paths import flatten
     from amc_jax.training.stages import get_stage
     from amc_jax.training.stages import group_of
-    from amc_jax.training.state import flatten_params
 
-    flat = {s: flatten_params(chain[s]["params"]) for s in STAGES}
+    flat = {s: flatten(chain[s]["params"]) for s in STAGES}
     for prev, cur in zip(STAGES[:-1], STAGES[1:]):
         moved = {group_of(k) for k in flat[cur] if not np.array_equal(flat[cur][k], flat[prev][k])}
         assert moved and moved <= set(get_stage(cur).trainable), (cur, sorted(moved))
