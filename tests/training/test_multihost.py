@@ -19,7 +19,9 @@ import pytest
 TOOL = Path(__file__).resolve().parents[2] / "tools" / "multihost_cpu.py"
 N = 2
 STEPS = 2
-PHASE_TIMEOUT = 240  # per phase (workers, then reference)
+# per phase (workers, then reference). CI runs this beside another xdist worker on 2 cores: the two processes then
+# compile at a third of their idle speed (the module took 233 s beside one other pytest run; a 240 s limit timed out in CI on d178adc).
+PHASE_TIMEOUT = 600
 
 
 @pytest.fixture(scope="module")
