@@ -45,7 +45,11 @@ def make_config(stage: str, arg: str | None) -> TrainConfig:
         max_token_len=max_len,
         # z_T: vision withheld (image tokens dropped); B1 reads only the wrench, so its loader decodes no frames.
         vision=stage not in ("zt", "b1"),
-        flow_mask="labeled_arms" if stage == "zt" else "action_dims",
+        # z_T: eq. (zt) supervises the labeled arms' joints only, padded steps masked out. Every later stage trains
+        # the velocity of all 32 channels and all 50 steps, padding included (openpi): the sampler integrates them
+        # all, and an untrained channel drifts off the noise path and drags the real ones with it (issue 16).
+        flow_mask="labeled_arms" if stage == "zt" else "all",
+        mask_padded_steps=stage == "zt",
         # B1 regresses the predictor's future wrench increments: the loader must yield that many samples.
         future_samples=get_force_variant(a.variant).predictor_steps if stage == "b1" else 0,
     )

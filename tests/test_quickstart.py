@@ -21,6 +21,9 @@ def test_stage_configs_chain(tmp_path):
         assert cfg.init_from == (None if prev is None else str(prev))
         assert cfg.data.vision == (stage not in ("zt", "b1"))  # B1 trains on the wrench alone
         assert cfg.xla_opt_level == 0
+        # z_T supervises the labeled arms; every later stage trains all channels and steps, padding included
+        assert cfg.data.flow_mask == ("labeled_arms" if stage == "zt" else "all")
+        assert cfg.data.mask_padded_steps == (stage == "zt")
         prev = tmp_path / stage
     zm = quickstart._stage_config("zm", data, None, None)
     assert zm.cf_from_frac == zm.stabilize_from_frac == 0.8

@@ -286,11 +286,13 @@ def _check_batch(batch: dict, keys: tuple[str, ...], stage: str) -> None:
 
 
 def _flow_mask(batch: dict) -> Float[Array, "B H A"]:
-    """The batch's flow mask, with action steps padded past the episode end (`action_is_pad`) removed."""
-    fmask = batch["flow_mask"].astype(jnp.float32)
-    if "action_is_pad" in batch:
-        fmask = fmask * (~batch["action_is_pad"].astype(bool))[..., None]
-    return fmask
+    """The batch's flow mask, as the data pipeline wrote it (`DataConfig.flow_mask`, `mask_padded_steps`).
+
+    Steps padded past the episode end are not removed here: the sampler integrates every step and channel of x_t,
+    and one whose velocity was never trained leaves the noise path and corrupts the rest of the chunk through the
+    shared input projection and attention (openpi trains all 32 dims and all H steps; issue 16).
+    """
+    return batch["flow_mask"].astype(jnp.float32)
 
 
 def _noise_and_time(rng, actions, cfg):

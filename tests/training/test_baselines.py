@@ -152,7 +152,7 @@ def test_flow_loss_matches_uncached_reference(plain):
     fwd = jax.jit(lambda p, o, x, tt: model.apply({"params": p}, o, x, tt, method="forward_full"),
                   compiler_options=FAST)  # fmt: skip
     v = fwd(params, obs, jnp.asarray(x_t, jnp.float32), jnp.asarray(t, jnp.float32))
-    m = fm * ~np.asarray(batch["action_is_pad"])[..., None]
+    m = fm  # padded steps carry loss unless the pipeline's flow_mask removed them (issue 16)
     want = np.sum(m * (np.asarray(v, np.float64) - (noise - a)) ** 2) / m.sum()
     np.testing.assert_allclose(float(loss), want, rtol=2e-4)
     assert float(metrics["flow"]) == float(loss)

@@ -315,3 +315,24 @@ def test_missing_batch_field_is_named():
         losses.zt_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(0), losses.LossConfig(stage="zt"))
     with pytest.raises(ValueError, match="unknown stage"):
         losses.LossConfig(stage="zq")
+
+
+@pytest.mark.parametrize("stage", ["zm", "b2"])
+def test_padded_steps_keep_their_flow_loss(stage):
+    """The loss trusts the pipeline's flow_mask: steps padded past the episode end are trained (issue 16)."""
+    params, batch = make_case(3)
+    batch["flow_mask"] = np.ones((B, H, A))
+    cfg = losses.LossConfig(stage=stage)
+    fn = losses.zm_loss if stage == "zm" else losses.b2_loss
+    plain = float(fn(Probe(), to_jax(params), to_jax(batch), jax.random.key(4), cfg)[0])
+    padded = dict(batch, action_is_pad=np.arange(H)[None].repeat(B, 0) >= H - 2)
+    probe = Probe()
+    loss = float(fn(probe, to_jax(params), to_jax(padded), jax.random.key(4), cfg)[0])
+    assert loss == plain
+    # the full-mask flow term is the plain mean over every step and channel (zm: no latent term moves it)
+    if stage == "zm":
+        clean = batch["actions"]
+        noise = recorded_noise(probe.calls[0], clean)
+        v = np.asarray(params["v"]) + np.einsum("brz,rzhc->bhc", np.asarray(probe.calls[0]["z"]), params["w"])
+        m = fn(Probe(), to_jax(params), to_jax(padded), jax.random.key(4), cfg)[1]
+        np.testing.assert_allclose(float(m["flow"]), np.mean((v - (noise - clean)) ** 2), rtol=2e-4)
