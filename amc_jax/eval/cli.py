@@ -1,5 +1,5 @@
-"""`python -m amc_jax.eval --protocol steering|latent|force|closed_loop --checkpoint DIR --dataset DIR --out DIR
-[--config zm.py:tiny] [--set key=value ...]`.
+"""`python -m amc_jax.eval --protocol steering|latent|force|closed_loop|imitation --checkpoint DIR --dataset DIR
+--out DIR [--config zm.py:tiny] [--set key=value ...]`.
 
 The checkpoint's assets give the training config (model variant, data conventions) and the norm stats; `--config`
 replaces the stored config (checkpoints written without assets). `--set` overrides fields of `EvalConfig`
@@ -21,11 +21,12 @@ import sys
 from pathlib import Path
 
 from amc_jax.eval.closed_loop import ClosedLoopConfig
+from amc_jax.eval.imitation import ImitationConfig
 from amc_jax.eval.steering import SteeringConfig
 
 __all__ = ["EvalConfig", "PROTOCOLS", "load_policy", "main"]
 
-PROTOCOLS = ("steering", "latent", "force", "closed_loop")
+PROTOCOLS = ("steering", "latent", "force", "closed_loop", "imitation")
 AMC_ONLY = ("latent", "force")  # protocols that read z_M or the AMC force correction
 
 
@@ -33,6 +34,7 @@ AMC_ONLY = ("latent", "force")  # protocols that read z_M or the AMC force corre
 class EvalConfig:
     steering: SteeringConfig = SteeringConfig()
     closed_loop: ClosedLoopConfig = ClosedLoopConfig()
+    imitation: ImitationConfig = ImitationConfig()
     num_steps: int = 10  # Euler steps
     closed_loop_force: bool = True  # the force route in closed loop (False: AMC without force)
     closed_loop_oracle: str = "task_state"  # "task_state" (scripted planner on the live state) | "expert" (schedule)
@@ -114,7 +116,8 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
         raise ValueError(f"unknown protocol {protocol!r}; choose from {PROTOCOLS}")
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    use_force = {"steering": False, "latent": False, "force": True, "closed_loop": ecfg.closed_loop_force}[protocol]
+    use_force = {"steering": False, "latent": False, "force": True, "closed_loop": ecfg.closed_loop_force,
+                 "imitation": False}[protocol]  # fmt: skip
     policy, cfg = load_policy(checkpoint, dataset, ecfg, config_spec=config_spec, use_force=use_force)
     if protocol in AMC_ONLY:
         policy.require_amc(f"protocol {protocol!r}")
@@ -136,6 +139,13 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
                                   families=ecfg.force_families or None)  # fmt: skip
         res = run_force_ablation(policy, Robot.builtin(), pairs, out_dir, seed=ecfg.seed)
         md = out_dir / "force_ablation.md"
+    elif protocol == "imitation":
+        from amc_jax.data.loader import make_source
+        from amc_jax.eval import imitation
+
+        source = make_source(cfg.data, split=ecfg.split)
+        res = imitation.run_on_source(policy, source, cfg=ecfg.imitation)
+        md = imitation.write_outputs(res, out_dir, ecfg.imitation)
     else:
         from amc_jax.eval.closed_loop import run_closed_loop
         from amc_jax.eval.closed_loop import task_state_oracle

@@ -36,7 +36,8 @@ def test_dispatch_force_flags(monkeypatch, tmp_path):
         raise Stop
 
     monkeypatch.setattr(cli, "load_policy", fake_load)
-    for proto, want in (("steering", False), ("latent", False), ("force", True), ("closed_loop", True)):
+    for proto, want in (("steering", False), ("latent", False), ("force", True), ("closed_loop", True),
+                        ("imitation", False)):  # fmt: skip
         with pytest.raises(Stop):
             cli.run(proto, "ckpt", "data", str(tmp_path), cli.EvalConfig())
         assert seen["use_force"] is want, proto
@@ -92,3 +93,30 @@ def test_guidance_override_needs_route_none(monkeypatch):
     monkeypatch.setattr(cli, "_train_config", lambda assets, spec, dataset: cfg)
     with pytest.raises(ValueError, match="guidance"):
         cli.load_policy("ckpt", "data", dataclasses.replace(cli.EvalConfig(), guidance=1.5))
+
+
+def test_imitation_dispatch(monkeypatch, tmp_path):
+    """--protocol imitation samples the training frames of the checkpoint's data config and writes imitation.md."""
+    import types
+
+    import numpy as np
+
+    from amc_jax.data import loader
+    from amc_jax.eval import imitation
+
+    data = types.SimpleNamespace(name="data-config")
+    monkeypatch.setattr(cli, "load_policy", lambda *a, **k: ("policy", types.SimpleNamespace(data=data)))
+    monkeypatch.setattr(loader, "make_source", lambda cfg, split: ("source", cfg, split))
+    rec = {"frames": np.array([3]), "step_pred_mm": np.array([[2.0, 0.0]]), "step_demo_mm": np.array([[1.0, 0.0]]),
+           "rms_mm": np.array([[4.0, 1.0]]), "demo_path_mm": np.array([[50.0, 0.0]]), "noise_corr": 0.05}  # fmt: skip
+
+    def fake_run(policy, source, robot=None, cfg=None):
+        assert policy == "policy" and source == ("source", data, "train") and cfg.frames_per_episode == 2
+        return {"records": rec, "summary": imitation.summarize(rec)}
+
+    monkeypatch.setattr(imitation, "run_on_source", fake_run)
+    ecfg = apply_overrides(cli.EvalConfig(), ["imitation.frames_per_episode=2"])
+    res = cli.run("imitation", "ckpt", "data", str(tmp_path), ecfg)
+    assert res["summary"]["tcp_rms_mm"] == pytest.approx(np.sqrt(8.5))
+    assert "corr(chunk, noise) 0.05" in (tmp_path / "imitation.md").read_text()
+    assert (tmp_path / "imitation.json").exists()
