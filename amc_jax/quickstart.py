@@ -30,7 +30,9 @@ from amc_jax.data import NormStats
 from amc_jax.data import compute_norm_stats
 from amc_jax.data import make_dataset
 from amc_jax.data.loader import _default_tokenizer
+from amc_jax.data.loader import make_source
 from amc_jax.data.norm import STATS_FILENAME
+from amc_jax.eval import imitation
 from amc_jax.eval.policy import InferencePolicy
 from amc_jax.labels.cli import main as labels_main
 from amc_jax.lerobot import LeRobotDataset
@@ -117,6 +119,21 @@ def _logged_losses(workdir: Path) -> tuple[float, float] | None:
     return (recs[0]["loss"], recs[-1]["loss"]) if recs else None
 
 
+def _inference_policy(cfg, params) -> InferencePolicy:
+    """The InferencePolicy of a stage config and its params (fast-compiling on CPU)."""
+    model, _, _ = build_model(cfg)
+    tokenizer = _default_tokenizer(cfg.data)()
+    return InferencePolicy(model, params, NormStats.load(cfg.data.norm_stats_path), tokenizer, compiler_options=FAST)
+
+
+def _imitation(cfg, params) -> dict:
+    """The imitation check (`amc_jax.eval.imitation`) of a z_M policy on training frames; prints one line."""
+    t0 = time.time()
+    res = imitation.run_on_source(_inference_policy(cfg, params), make_source(cfg.data, split="train"))
+    print(f"[quickstart] {imitation.format_summary(res['summary'], 'zm imitation')} ({time.time() - t0:.0f} s)")
+    return res["summary"]
+
+
 def _evaluate(workdir: Path, data_dir: Path) -> None:
     # A guarded local import: the quickstart still finishes (and says so) where the steering protocol is missing.
     try:
@@ -125,16 +142,8 @@ def _evaluate(workdir: Path, data_dir: Path) -> None:
         print(f"[quickstart] steering evaluation skipped: amc_jax.eval.steering is not available ({e})")
         return
     cfg = load_config(f"zm.py:tiny,dataset={data_dir}")
-    model, _, _ = build_model(cfg)
     params, _ = load_params(workdir / "zm")
-    policy = InferencePolicy(
-        model,
-        params,
-        NormStats.load(cfg.data.norm_stats_path),
-        _default_tokenizer(cfg.data)(),
-        compiler_options={"xla_backend_optimization_level": 0},
-    )
-    run_quick(policy, str(data_dir), str(workdir / "eval"))
+    run_quick(_inference_policy(cfg, params), str(data_dir), str(workdir / "eval"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
             f"[quickstart] {stage}: {res.step} updates in {t2 - t1:.0f} s; fixed-batch loss {before:.4f} -> "
             f"{after:.4f} ({100 * (after / before - 1):+.0f}%, evaluated in {dt - (t2 - t1):.0f} s)"
         )
+        if stage == "zm" and args.eval:
+            _imitation(cfg, res.state.params)
     print("\n[quickstart] done in %.0f s. Outputs:" % (time.time() - t_start))
     for stage, (res, dt, before, after) in results.items():
         plot = res.workdir / "loss_curves.png"

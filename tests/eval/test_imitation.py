@@ -98,3 +98,49 @@ def test_config_errors():
         imitation.ImitationConfig(frames_per_episode=0)
     with pytest.raises(ValueError, match="max_episodes"):
         imitation.ImitationConfig(max_episodes=0)
+
+
+# ------------------------------------------------------------------------------------------- the slow check
+ZM_STEPS = 600  # z_M updates of batch 8 on the two episodes
+MAX_TCP_RMS_MM = 10.0
+MAX_NOISE_CORR = 0.1
+
+
+@pytest.mark.slow
+def test_policy_imitates_its_training_episodes(tmp_path):
+    from amc_jax.config import load_config
+    from amc_jax.data import NormStats
+    from amc_jax.data import compute_norm_stats
+    from amc_jax.data.loader import _default_tokenizer
+    from amc_jax.data.loader import make_source
+    from amc_jax.data.norm import STATS_FILENAME
+    from amc_jax.eval.policy import InferencePolicy
+    from amc_jax.kinematics import Robot
+    from amc_jax.lerobot import LeRobotDataset
+    from amc_jax.nn.routes import build_model
+    from amc_jax.sim.generate import generate
+    from amc_jax.sim.generate import make_jobs
+    from amc_jax.train import train
+
+    data = tmp_path / "data"
+    jobs = make_jobs(["atomic"], {"atomic": 2}, {}, seed=0, image_size=(32, 32), render=True)
+    generate(data, jobs, workers=1, image_mode="png", progress_bar=False)
+    compute_norm_stats(LeRobotDataset(str(data)), splits=("train",), progress=False).save(data / STATS_FILENAME)
+
+    over = ["progress=false", "tensorboard=false", "async_save=false", "cf_from_frac=null",
+            "stabilize_from_frac=null", f"save_interval={ZM_STEPS}", "log_interval=50"]  # fmt: skip
+    cfg = load_config(f"zm.py:tiny,dataset={data},steps={ZM_STEPS}", over)
+    res = train(cfg, tmp_path / "zm")
+    model, _, _ = build_model(cfg)
+    policy = InferencePolicy(model, res.state.params, NormStats.load(cfg.data.norm_stats_path),
+                             _default_tokenizer(cfg.data)(), compiler_options=FAST)  # fmt: skip
+    source = make_source(cfg.data, split="train")
+    out = imitation.run_on_source(policy, source, Robot.builtin(), imitation.ImitationConfig(frames_per_episode=4))
+    imitation.write_outputs(out, tmp_path / "eval")
+    s = out["summary"]
+    print(imitation.format_summary(s))
+    assert s["frames"] == 8 and s["moving_arms"] >= 4
+    assert s["tcp_rms_mm"] < MAX_TCP_RMS_MM, imitation.format_summary(s)
+    assert s["noise_corr"] < MAX_NOISE_CORR, imitation.format_summary(s)
+    # the chunks are about as smooth as the demonstrations
+    assert s["tcp_step_pred_mm"] < 2.0 * s["tcp_step_demo_mm"], imitation.format_summary(s)
