@@ -16,12 +16,16 @@ its own objective through the stage's trainable groups: it fails if the update w
 groups the loss depends on, or if the loss read tensors the trained parameters do not reach (a batch key, a stopped
 gradient). The formulas themselves are checked against references in test_losses.py.
 
+Each stage's jitted step compiles once over its updates and fixed-batch probes (`chex.assert_max_traces` around
+`step.train_step`): the step count, the lr position, new loader batches and fresh state copies never retrace it.
+
 z_M runs its base objective only: its final continuation / stabilization phases would each add a compile, and their
 terms are checked in test_step.py and test_losses.py.
 """
 
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,6 +37,7 @@ from amc_jax.nn.routes import build_model
 from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training import sharding as shd
+from amc_jax.training import step as step_mod
 from amc_jax.training.stages import trainable_mask
 from amc_jax.training.state import init_train_state
 from amc_jax.training.step import StageStep
@@ -67,6 +72,9 @@ def sim_data(tmp_path_factory):
     assert labels_main(["--dataset", str(out), "--no-progress"]) == 0
     compute_norm_stats(LeRobotDataset(str(out)), splits=("train",), progress=False).save(out / STATS_FILENAME)
     return out
+
+
+_TRAIN_STEP = step_mod.train_step
 
 
 def _fresh_copy(tree, sharding):
@@ -111,8 +119,10 @@ def _run_stage(stage: str, data_dir, init_from, mesh) -> dict:
 def chain(sim_data):
     mesh = shd.make_mesh(1, devices=jax.devices()[:1])
     out, prev = {}, None
-    with jax.set_mesh(mesh):
+    with jax.set_mesh(mesh), pytest.MonkeyPatch.context() as mp:
         for stage in STAGES:
+            chex.clear_trace_counter()  # a second trace of this stage's step raises AssertionError
+            mp.setattr(step_mod, "train_step", chex.assert_max_traces(_TRAIN_STEP, n=1))
             out[stage] = _run_stage(stage, sim_data, prev, mesh)
             prev = out[stage]["params"]
     for s, r in out.items():
