@@ -10,8 +10,13 @@ Axis legend:
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import jax
+import jaxtyping
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Bool
 from jaxtyping import Float
 from jaxtyping import Int
@@ -21,4 +26,20 @@ PRNGKey = PRNGKeyArray
 Params = dict  # nested dict of arrays ("pure dict" layout, openpi-compatible)
 PyTree = object
 
-__all__ = ["Array", "Bool", "Float", "Int", "PRNGKey", "Params", "PyTree", "jax"]
+__all__ = ["Array", "ArrayLike", "Bool", "Float", "Int", "PRNGKey", "Params", "PyTree", "jax", "unchecked"]
+
+
+@contextlib.contextmanager
+def unchecked() -> Iterator[None]:
+    """Runtime shape / type checks off inside the block.
+
+    The test suite checks every annotation at run time (jaxtyping's import hook with beartype, pyproject.toml); a
+    test of a function's own bad-input error (its ValueError and message, what a caller sees without the hook)
+    calls it inside this block, so the annotation does not answer first.
+    """
+    before = jaxtyping.config.jaxtyping_disable
+    jaxtyping.config.update("jaxtyping_disable", True)
+    try:
+        yield
+    finally:
+        jaxtyping.config.update("jaxtyping_disable", before)
