@@ -49,6 +49,7 @@ ALIASES = {
 
 
 @runtime_checkable
+@runtime_checkable  # checkable as an annotation by the test suite's runtime checks
 class LabelSource(Protocol):
     """Random access to per-frame labels by global frame index."""
 

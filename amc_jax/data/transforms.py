@@ -30,6 +30,7 @@ import dataclasses
 from collections.abc import Callable
 from collections.abc import Sequence
 from typing import Protocol
+from typing import runtime_checkable
 
 import numpy as np
 
@@ -61,6 +62,7 @@ FLOW_MASK_MODES = ("labeled_arms", "action_dims", "all")
 NULL_PROMPT = ""  # RSS's null prompt: no task text (the pi0.5 prompt still carries the discretized state)
 
 
+@runtime_checkable  # checkable as an annotation by the test suite's runtime checks
 class Tokenizer(Protocol):
     """What `Tokenize` needs: pi0.5 prompt tokens with the discretized state (amc_jax.tokenizer)."""
 

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Float
 
 from amc_jax.kinematics.builtin import builtin_robot_xml
@@ -269,7 +270,7 @@ class Robot:
     def arm_joint_slices(self) -> dict[str, slice]:
         return self.spec.arm_joint_slices()
 
-    def qpos_from_state(self, state: Float[Array, "... S"], qpos0=None) -> Float[Array, "... Q"]:
+    def qpos_from_state(self, state: Float[ArrayLike, "... S"], qpos0=None) -> Float[Array, "... Q"]:
         """Model qpos from a state vector [q_L, g_L, q_R, g_R]; other joints keep `qpos0` (default model qpos0).
 
         Each gripper joint gets closed + g * (open - closed)."""
@@ -287,7 +288,7 @@ class Robot:
                 )
         return qpos
 
-    def qpos_from_arm_joints(self, q: Float[Array, "... J"], qpos0=None) -> Float[Array, "... Q"]:
+    def qpos_from_arm_joints(self, q: Float[ArrayLike, "... J"], qpos0=None) -> Float[Array, "... Q"]:
         """Model qpos from arm joints only, in state order without grippers ([q_L, q_R])."""
         q = jnp.asarray(q)
         self._check_last(q, self.spec.arm_joints_dim, "arm-joint vector")
@@ -300,7 +301,7 @@ class Robot:
             i += n
         return qpos
 
-    def state_from_qpos(self, qpos: Float[Array, "... Q"]) -> Float[Array, "... S"]:
+    def state_from_qpos(self, qpos: Float[ArrayLike, "... Q"]) -> Float[Array, "... S"]:
         """Inverse of `qpos_from_state` (g read from the first gripper joint)."""
         qpos = jnp.asarray(qpos)
         self._check_last(qpos, self.nq, "qpos")
@@ -312,7 +313,7 @@ class Robot:
                 parts.append((qpos[..., self._grip_qadr[name][:1]] - lo) / (hi - lo))
         return jnp.concatenate(parts, axis=-1)
 
-    def qpos_from_any(self, x: Float[Array, "... D"]) -> Float[Array, "... Q"]:
+    def qpos_from_any(self, x: Float[ArrayLike, "... D"]) -> Float[Array, "... Q"]:
         """qpos from a state vector (S), an arm-joint vector (J) or a full qpos (Q), chosen by the last dim."""
         x = jnp.asarray(x)
         d = x.shape[-1] if x.ndim else None
@@ -347,7 +348,7 @@ class Robot:
                 self._mjx_data = mjx.make_data(self._mjx_model, impl="jax")
         return self._mjx_model
 
-    def _fk_rows(self, qpos: Float[Array, "N Q"]) -> tuple[Float[Array, "N A 3"], Float[Array, "N A 3 3"]]:
+    def _fk_rows(self, qpos: Float[ArrayLike, "N Q"]) -> tuple[Float[Array, "N A 3"], Float[Array, "N A 3 3"]]:
         self.trace_count += 1
         mjx = _import_mjx()
         mx = self.mjx_model
@@ -373,7 +374,7 @@ class Robot:
             self._fk_flat_jit = jax.jit(self._fk_rows)
         return self._fk_flat_jit
 
-    def fk(self, qpos: Float[Array, "... Q"]) -> tuple[Float[Array, "... A 3"], Float[Array, "... A 3 3"]]:
+    def fk(self, qpos: Float[ArrayLike, "... Q"]) -> tuple[Float[Array, "... A 3"], Float[Array, "... A 3 3"]]:
         """TCP position and rotation per arm in the base frame, arms [right, left]; any leading axes.
 
         Accepts full qpos (Q), a state vector (S) or an arm-joint vector (J), chosen by the last dim."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import runpy
+from collections.abc import Sequence
 from pathlib import Path
 
 from amc_jax.atoms import ARMS
@@ -39,12 +40,13 @@ class ArmSpec:
     gripper_actuator: the actuator commanding the gripper, if any (used by simulation, not by FK).
     """
 
+    # Sequences are accepted (a JSON spec gives lists) and stored as tuples by __post_init__, which checks lengths.
     name: str
-    joints: tuple[str, ...]
+    joints: Sequence[str]
     tcp_body: str
-    tcp_offset: tuple[float, float, float] = DEFAULT_TCP_OFFSET
-    gripper_joints: tuple[str, ...] = ()
-    gripper_range: tuple[float, float] | None = None
+    tcp_offset: Sequence[float] = DEFAULT_TCP_OFFSET
+    gripper_joints: Sequence[str] = ()
+    gripper_range: Sequence[float] | None = None
     gripper_actuator: str | None = None
 
     def __post_init__(self):
@@ -86,7 +88,7 @@ class RobotSpec:
     model whose chain is shorter.
     """
 
-    arms: tuple[ArmSpec, ...]
+    arms: Sequence[ArmSpec]  # stored as a tuple in [right, left] order
     base_body: str = "base"
     expected_dof: int | None = None
 

@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Bool
 from jaxtyping import Float
 from jaxtyping import Int
@@ -123,13 +124,13 @@ def _check_poses(pos, rot, cfg: LabelConfig) -> None:
         )
 
 
-def _rel_rotvec(r_end: Float[Array, "... 3 3"], r_start: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
+def _rel_rotvec(r_end: Float[ArrayLike, "... 3 3"], r_start: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 3"]:
     # spatial (base-frame) increment: log(R_end R_start^T)
     return so3_log(r_end @ jnp.swapaxes(r_start, -1, -2))
 
 
 def block_scores(
-    pos: Float[Array, "... P 3"], rot: Float[Array, "... P 3 3"], cfg: LabelConfig = LabelConfig()
+    pos: Float[ArrayLike, "... P 3"], rot: Float[ArrayLike, "... P 3 3"], cfg: LabelConfig = LabelConfig()
 ) -> Float[Array, "... NB C"]:
     """Signed component scores per block: [v / trans_scale, w / rot_scale] as (+x, -x, ..., +rz, -rz)."""
     _check_poses(pos, rot, cfg)
@@ -142,7 +143,7 @@ def block_scores(
     return jnp.stack([comp, -comp], axis=-1).reshape(comp.shape[:-1] + (12,))
 
 
-def displacement(pos: Float[Array, "... P 3"], rot: Float[Array, "... P 3 3"]) -> Float[Array, "... 6"]:
+def displacement(pos: Float[ArrayLike, "... P 3"], rot: Float[ArrayLike, "... P 3 3"]) -> Float[Array, "... 6"]:
     """Horizon displacement [p_H - p_0, log(R_H R_0^T)] in the base frame."""
     return jnp.concatenate([pos[..., -1, :] - pos[..., 0, :], _rel_rotvec(rot[..., -1, :, :], rot[..., 0, :, :])], -1)
 
@@ -151,7 +152,7 @@ def _onehot(i, n=NUM_ATOMS, dtype=jnp.float32):
     return jax.nn.one_hot(i, n, dtype=dtype)
 
 
-def gate(scores: Float[Array, "... NB C"], cfg: LabelConfig = LabelConfig()):
+def gate(scores: Float[ArrayLike, "... NB C"], cfg: LabelConfig = LabelConfig()):
     """The SPEC section 2 gate on block scores; returns (kind, atoms, weights, probs, n_active). Branch-free."""
     scores = jnp.asarray(scores)
     if scores.shape[-2:] != (cfg.n_blocks, 12):
@@ -226,7 +227,7 @@ def gate(scores: Float[Array, "... NB C"], cfg: LabelConfig = LabelConfig()):
 
 
 def label_poses(
-    pos: Float[Array, "... P 3"], rot: Float[Array, "... P 3 3"], cfg: LabelConfig = LabelConfig()
+    pos: Float[ArrayLike, "... P 3"], rot: Float[ArrayLike, "... P 3 3"], cfg: LabelConfig = LabelConfig()
 ) -> HorizonLabels:
     """Labels of horizons given directly as TCP poses in the base frame (H + 1 poses each)."""
     pos, rot = jnp.asarray(pos), jnp.asarray(rot)

@@ -18,6 +18,7 @@ import functools
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Float
 
 from amc_jax.kinematics import Robot
@@ -39,17 +40,17 @@ class Labeler:
         self.trace_count = 0
         self._jit = jax.jit(self._rows)
 
-    def poses(self, x: Float[Array, "... P D"]) -> tuple[Float[Array, "... A P 3"], Float[Array, "... A P 3 3"]]:
+    def poses(self, x: Float[ArrayLike, "... P D"]) -> tuple[Float[Array, "... A P 3"], Float[Array, "... A P 3 3"]]:
         """Base-frame TCP poses per arm along each horizon."""
         pos, rot = self.robot.fk(x)  # (..., P, A, 3), (..., P, A, 3, 3)
         return jnp.moveaxis(pos, -2, -3), jnp.moveaxis(rot, -3, -4)
 
-    def _rows(self, x: Float[Array, "N P D"]) -> HorizonLabels:
+    def _rows(self, x: Float[ArrayLike, "N P D"]) -> HorizonLabels:
         self.trace_count += 1
         pos, rot = self.poses(x)
         return label_poses(pos, rot, self.cfg)
 
-    def __call__(self, x: Float[Array, "... P D"]) -> HorizonLabels:
+    def __call__(self, x: Float[ArrayLike, "... P D"]) -> HorizonLabels:
         x = jnp.asarray(x)
         p = self.cfg.horizon + 1
         if x.ndim < 2 or x.shape[-2] != p:

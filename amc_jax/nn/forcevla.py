@@ -38,6 +38,8 @@ from jaxtyping import Array
 from jaxtyping import Bool
 from jaxtyping import Float
 
+from amc_jax.nn.config import ModelConfig  # also resolves the inherited `config` field at run time
+from amc_jax.nn.config import get_variant
 from amc_jax.nn.pi05 import ImageMode
 from amc_jax.nn.pi05 import Observation
 from amc_jax.nn.pi05 import Pi05
@@ -242,9 +244,7 @@ class _ForceContainer(nn.Module):
 def forcevla_from_variant(variant: str = "tiny", *, force_dim: int = 12, **overrides) -> ForceVLA:
     """ForceVLA on a backbone variant: `paper` uses the class defaults (8 heads, fusion MLP and expert width 8192: our
     choice, the original's LIMoE sizes are not pinned in our notes); `small` / `tiny` use 4 / 2 heads and 2 D_0."""
-    from amc_jax.nn.config import get_variant
-
-    cfg = get_variant(variant, **overrides)
+    cfg: ModelConfig = get_variant(variant, **overrides)
     d = cfg.llm.width
     if variant == "paper":
         return ForceVLA(cfg, force_dim=force_dim)

@@ -17,8 +17,9 @@ import functools
 
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Float
+from jaxtyping import Real
 
 __all__ = ["dct_basis", "dct_coeffs", "dct_lowpass"]
 
@@ -55,7 +56,7 @@ def _is_numpy(y) -> bool:
     return isinstance(y, np.ndarray | np.generic | list | tuple | float | int)
 
 
-def dct_coeffs(y: Float[Array, "..."], k: int, axis: int = -1) -> Float[Array, "..."]:
+def dct_coeffs(y: Real[ArrayLike, "..."], k: int, axis: int = -1) -> Float[ArrayLike, "..."]:
     """The K lowest orthonormal DCT-II coefficients of `y` along `axis` (that axis becomes length k)."""
     xp = np if _is_numpy(y) else jnp
     y = xp.asarray(y)
@@ -65,7 +66,7 @@ def dct_coeffs(y: Float[Array, "..."], k: int, axis: int = -1) -> Float[Array, "
     return xp.moveaxis(out, -1, axis).astype(_out_dtype(y.dtype))
 
 
-def dct_lowpass(y: Float[Array, "..."], k: int, axis: int = -1) -> Float[Array, "..."]:
+def dct_lowpass(y: Real[ArrayLike, "..."], k: int, axis: int = -1) -> Float[ArrayLike, "..."]:
     """Low-pass reconstruction D_{0:K-1}^T D_{0:K-1} y along `axis` (same shape as `y`).
 
     An orthogonal projection: idempotent, and exact on signals spanned by the first k DCT modes.

@@ -61,7 +61,9 @@ def _expand_time(t, x):
 
 
 def interpolate(
-    noise: Float[Array, "B H A"], actions: Float[Array, "B H A"], t: Float[Array, " B"] | Float[Array, "B H"]
+    noise: Float[ArrayLike, "B H A"],
+    actions: Float[ArrayLike, "B H A"],
+    t: Float[ArrayLike, " B"] | Float[ArrayLike, "B H"],
 ) -> Float[Array, "B H A"]:
     """x_t = t * noise + (1 - t) * actions; t per sample (B,) or per token (B, H) (RTC prefixes carry t = 0)."""
     if noise.shape != actions.shape:
@@ -70,7 +72,7 @@ def interpolate(
     return te * noise + (1 - te) * actions
 
 
-def velocity_target(noise: Float[Array, "B H A"], actions: Float[Array, "B H A"]) -> Float[Array, "B H A"]:
+def velocity_target(noise: Float[ArrayLike, "B H A"], actions: Float[ArrayLike, "B H A"]) -> Float[Array, "B H A"]:
     """u = d x_t / d t = noise - actions."""
     if noise.shape != actions.shape:
         raise ValueError(f"noise {noise.shape} and actions {actions.shape} must have the same shape")
@@ -78,7 +80,9 @@ def velocity_target(noise: Float[Array, "B H A"], actions: Float[Array, "B H A"]
 
 
 def masked_flow_loss(
-    v: Float[Array, "B ..."], u: Float[Array, "B ..."], mask: Float[Array, "#B ..."] | None = None
+    v: Float[ArrayLike, "B ..."],
+    u: Float[ArrayLike, "B ..."],
+    mask: Bool[ArrayLike, "#B ..."] | Float[ArrayLike, "#B ..."] | None = None,
 ) -> Float[Array, " B"]:
     """Per-sample masked mean squared error, shape (B,).
 
@@ -103,7 +107,7 @@ def masked_flow_loss(
 
 
 def euler_step(
-    x: Float[Array, "B H A"], v: Float[Array, "B H A"], dt: float | Float[Array, ""]
+    x: Float[ArrayLike, "B H A"], v: Float[ArrayLike, "B H A"], dt: float | Float[Array, ""]
 ) -> Float[Array, "B H A"]:
     """One Euler step toward the data end: x_{t - dt} = x_t - dt * v (dt > 0)."""
     return x - dt * v

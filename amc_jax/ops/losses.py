@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Bool
 from jaxtyping import Float
 
@@ -24,7 +25,9 @@ __all__ = ["cf_hinge", "masked_logsumexp", "mixture_target", "two_way_loss", "we
 TAU = 0.10  # paper: tau_a = 0.10
 
 
-def masked_logsumexp(x: Float[Array, "... M"], mask: Bool[Array, "... M"], axis: int = -1) -> Float[Array, "..."]:
+def masked_logsumexp(
+    x: Float[ArrayLike, "... M"], mask: Bool[ArrayLike, "... M"], axis: int = -1
+) -> Float[Array, "..."]:
     """log sum_{mask} exp(x) along `axis`; -inf for an empty mask, with zero (not NaN) gradients in that case."""
     mask = jnp.broadcast_to(jnp.asarray(mask, bool), x.shape)
     any_ = jnp.any(mask, axis=axis, keepdims=True)
@@ -45,9 +48,9 @@ def _codebook_cosines(d, codebook):
 
 
 def two_way_loss(
-    d: Float[Array, "... Z"],
-    codebook: Float[Array, "*#batch M Z"],
-    positive_mask: Bool[Array, "... M"],
+    d: Float[ArrayLike, "... Z"],
+    codebook: Float[ArrayLike, "*#batch M Z"],
+    positive_mask: Bool[ArrayLike, "... M"],
     tau: float = TAU,
 ) -> Float[Array, "..."]:
     """Multi-positive Two-Way loss, eq. (twoway), per sample.
@@ -74,7 +77,9 @@ def two_way_loss(
     return jnp.where(valid, jnp.logaddexp(arg, 0.0), 0.0)
 
 
-def mixture_target(codebook: Float[Array, "*#batch M Z"], weights: Float[Array, "... M"]) -> Float[Array, "... Z"]:
+def mixture_target(
+    codebook: Float[ArrayLike, "*#batch M Z"], weights: Float[ArrayLike, "... M"]
+) -> Float[Array, "... Z"]:
     """u_P = Norm(sum_p w_p e_p), eq. (top2-cosine), with the atoms e_p normalized first.
 
     Weights are expected non-negative (FK mixture weights; their scale is irrelevant). All-zero weights give u = 0.
@@ -88,7 +93,7 @@ def mixture_target(codebook: Float[Array, "*#batch M Z"], weights: Float[Array, 
 
 
 def weighted_cosine_loss(
-    d: Float[Array, "... Z"], codebook: Float[Array, "*#batch M Z"], weights: Float[Array, "... M"]
+    d: Float[ArrayLike, "... Z"], codebook: Float[ArrayLike, "*#batch M Z"], weights: Float[ArrayLike, "... M"]
 ) -> Float[Array, "..."]:
     """L = 1 - d^T u_P with u_P = mixture_target(codebook, weights), eq. (top2-cosine); Top-2 and Top-5 targets.
 
@@ -102,7 +107,7 @@ def weighted_cosine_loss(
 
 
 def cf_hinge(
-    loss_correct: Float[Array, "..."], loss_wrong: Float[Array, "..."], margin: float = 2e-3
+    loss_correct: Float[ArrayLike, "..."], loss_wrong: Float[ArrayLike, "..."], margin: float = 2e-3
 ) -> Float[Array, "..."]:
     """Counterfactual hinge [m + l_corr - l_wrong]_+, eq. (counterfactual), m = 2e-3.
 

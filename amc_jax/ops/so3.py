@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Float
 
 __all__ = ["hat", "vee", "so3_exp", "so3_log", "matrix_to_quat", "quat_to_rotvec"]
@@ -22,7 +23,7 @@ __all__ = ["hat", "vee", "so3_exp", "so3_log", "matrix_to_quat", "quat_to_rotvec
 _SMALL_SQ = 1e-4
 
 
-def hat(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def hat(w: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """Skew-symmetric matrix [w]_x with [w]_x v = w x v."""
     w = jnp.asarray(w)
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
@@ -35,7 +36,7 @@ def hat(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     return jnp.stack(rows, axis=-2)
 
 
-def vee(m: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
+def vee(m: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 3"]:
     """Inverse of `hat` on the skew-symmetric part of `m`."""
     m = jnp.asarray(m)
     return 0.5 * jnp.stack(
@@ -43,7 +44,7 @@ def vee(m: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
     )
 
 
-def so3_exp(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
+def so3_exp(w: Float[ArrayLike, "... 3"]) -> Float[Array, "... 3 3"]:
     """Rodrigues' formula R = I + A [w]_x + B [w]_x^2, A = sin(t)/t, B = (1 - cos t)/t^2, t = |w|.
 
     Stable at w = 0 (R = I, finite gradient): the coefficients switch to their Taylor series for t^2 < 1e-4 and the
@@ -64,7 +65,7 @@ def so3_exp(w: Float[Array, "... 3"]) -> Float[Array, "... 3 3"]:
     return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
 
 
-def matrix_to_quat(r: Float[Array, "... 3 3"]) -> Float[Array, "... 4"]:
+def matrix_to_quat(r: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 4"]:
     """Unit quaternion (x, y, z, w) with w >= 0 from a rotation matrix (Shepperd's method, branch-free).
 
     All four candidate quaternions are formed, each from its own pivot (trace, R00, R11, R22); the one with the
@@ -102,7 +103,7 @@ def matrix_to_quat(r: Float[Array, "... 3 3"]) -> Float[Array, "... 4"]:
     return jnp.where(q[..., 3:4] < 0, -q, q)
 
 
-def quat_to_rotvec(q: Float[Array, "... 4"]) -> Float[Array, "... 3"]:
+def quat_to_rotvec(q: Float[ArrayLike, "... 4"]) -> Float[Array, "... 3"]:
     """Rotation vector from a unit quaternion (x, y, z, w); angle = 2 atan2(|v|, |w|) in [0, pi].
 
     The factor 2 atan2(n, w) / n tends to 2 / w as n -> 0; its Taylor series is used there so the identity
@@ -121,7 +122,7 @@ def quat_to_rotvec(q: Float[Array, "... 4"]) -> Float[Array, "... 3"]:
     return v * factor[..., None]
 
 
-def so3_log(r: Float[Array, "... 3 3"]) -> Float[Array, "... 3"]:
+def so3_log(r: Float[ArrayLike, "... 3 3"]) -> Float[Array, "... 3"]:
     """Rotation vector (axis * angle, angle in [0, pi]) of a rotation matrix; inverse of `so3_exp`.
 
     Matches `scipy.spatial.transform.Rotation.from_matrix(r).as_rotvec()`, including angles within 1e-6 of pi

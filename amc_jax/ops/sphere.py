@@ -18,6 +18,7 @@ import math
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Float
 
 __all__ = ["free_cone_hinge", "geodesic_angle", "safe_norm", "safe_normalize", "spherical_update", "tangent_basis"]
@@ -26,27 +27,27 @@ FREE_ANGLE = math.radians(20.0)  # paper: 20 deg penalty-free cone
 CAP_ANGLE = math.radians(45.0)  # paper: 45 deg hard cap (theta_max of z_M = S(d_M, r_M; pi/4))
 
 
-def _compute_dtype(*xs) -> jnp.dtype:
+def _compute_dtype(*xs) -> type:  # the scalar type jnp.float32 or jnp.float64
     dt = jnp.result_type(*xs)
     if not jnp.issubdtype(dt, jnp.floating):
         raise TypeError(f"expected floating inputs, got dtype {dt}")
     return jnp.float64 if dt == jnp.float64 else jnp.float32
 
 
-def safe_norm(x: Float[Array, "... Z"], axis: int = -1, keepdims: bool = False) -> Float[Array, "..."]:
+def safe_norm(x: Float[ArrayLike, "... Z"], axis: int = -1, keepdims: bool = False) -> Float[Array, "..."]:
     """Euclidean norm with gradient 0 (instead of NaN) at x = 0."""
     sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
     pos = sq > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-def safe_normalize(x: Float[Array, "... Z"], axis: int = -1, eps: float = 1e-12) -> Float[Array, "... Z"]:
+def safe_normalize(x: Float[ArrayLike, "... Z"], axis: int = -1, eps: float = 1e-12) -> Float[Array, "... Z"]:
     """x / |x| along `axis`; the zero vector maps to zero with a finite gradient."""
     n = safe_norm(x, axis=axis, keepdims=True)
     return x / jnp.maximum(n, eps)
 
 
-def geodesic_angle(a: Float[Array, "... Z"], b: Float[Array, "... Z"]) -> Float[Array, "..."]:
+def geodesic_angle(a: Float[ArrayLike, "... Z"], b: Float[ArrayLike, "... Z"]) -> Float[Array, "..."]:
     """Geodesic angle in [0, pi] between the directions of `a` and `b` (inputs are normalized first).
 
     Uses angle = 2 atan2(|a - b|, |a + b|) on unit vectors (Kahan), which is accurate near 0 and near pi where
@@ -60,7 +61,7 @@ def geodesic_angle(a: Float[Array, "... Z"], b: Float[Array, "... Z"]) -> Float[
 
 
 def spherical_update(
-    b: Float[Array, "... Z"], r: Float[Array, "... Z"], theta_max: float | Float[Array, "..."]
+    b: Float[ArrayLike, "... Z"], r: Float[ArrayLike, "... Z"], theta_max: float | Float[ArrayLike, "..."]
 ) -> Float[Array, "... Z"]:
     """Bounded spherical update S(b, r; theta_max), eq. (spherical-update).
 
@@ -99,7 +100,7 @@ def spherical_update(
 
 
 def tangent_basis(
-    d: Float[Array, "... Z"], seeds: Float[Array, "*#batch K Z"], degenerate_tol: float = 1e-3
+    d: Float[ArrayLike, "... Z"], seeds: Float[ArrayLike, "*#batch K Z"], degenerate_tol: float = 1e-3
 ) -> Float[Array, "... K Z"]:
     """Orthonormal basis of K directions in the tangent plane of d built from K seeds (paper Sec. z_M, B_perp).
 
@@ -159,8 +160,8 @@ def tangent_basis(
 
 
 def free_cone_hinge(
-    z: Float[Array, "... Z"],
-    b: Float[Array, "... Z"],
+    z: Float[ArrayLike, "... Z"],
+    b: Float[ArrayLike, "... Z"],
     free_angle: float = FREE_ANGLE,
     cap: float = CAP_ANGLE,
 ) -> Float[Array, "..."]:

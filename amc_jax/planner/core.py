@@ -82,6 +82,7 @@ class Evidence:
 
 
 @runtime_checkable
+@runtime_checkable  # checkable as an annotation by the test suite's runtime checks
 class TaskStateReader(Protocol):
     """Reads the task state of a scene (e.g. a `SimEnv`) into `Evidence`, through the env's public API only."""
 
@@ -276,6 +277,7 @@ def constrain_scores(scores: Any, vocabulary: Sequence[str]) -> tuple[str | None
 
 
 @runtime_checkable
+@runtime_checkable  # checkable as an annotation by the test suite's runtime checks
 class PlannerBackend(Protocol):
     """propose(prompt, vocabulary, state, evidence) -> str | scores (len(vocabulary),) | Proposal.
 

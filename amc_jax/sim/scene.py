@@ -17,7 +17,6 @@ import dataclasses
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 # Headless Linux: offscreen EGL (stack.md). MuJoCo fixes its GL backend when first imported, so set it first.
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
@@ -26,9 +25,8 @@ if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
-if TYPE_CHECKING:  # pragma: no cover
-    from amc_jax.sim.tasks.base import Layout
-    from amc_jax.sim.tasks.base import Task
+from amc_jax.sim.tasks.base import Layout  # noqa: E402
+from amc_jax.sim.tasks.base import Task  # noqa: E402
 
 ROBOT_XML = Path(__file__).resolve().parents[1] / "kinematics" / "assets" / "amc_dual_arm.xml"
 

@@ -33,6 +33,7 @@ from collections.abc import Callable
 from typing import Any
 from typing import NamedTuple
 from typing import Protocol
+from typing import runtime_checkable
 
 import jax
 import jax.numpy as jnp
@@ -131,6 +132,7 @@ class Phase:
     stabilize: bool = False
 
 
+@runtime_checkable  # the test suite's runtime checks test `policy: Policy` (method presence only)
 class Policy(Protocol):
     """What the objectives need from the network (all functions of explicit params; batch is a training batch)."""
 

@@ -30,7 +30,7 @@ __all__ = ["TrainState", "abstract_train_state", "flatten_params", "init_train_s
 class TrainState:
     step: jax.Array
     params: Params
-    opt_state: optax.OptState
+    opt_state: PyTree  # optax state (optax.OptState is an alias jaxtyping cannot resolve at run time)
     ema_params: Params | None
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
     ema_decay: float | None = struct.field(pytree_node=False, default=None)

@@ -16,6 +16,7 @@ from amc_jax.ops import masked_flow_loss
 from amc_jax.ops import rtc_clamp_mask
 from amc_jax.ops import sample_time
 from amc_jax.ops import velocity_target
+from amc_jax.typing import unchecked
 
 B, H, A = 3, 5, 4
 
@@ -99,9 +100,9 @@ class FlowTest(chex.TestCase):
 
     def test_bad_shapes(self):
         x = jnp.zeros((B, H, A))
-        with pytest.raises(ValueError, match="flow time"):
+        with unchecked(), pytest.raises(ValueError, match="flow time"):  # the annotations would answer first
             interpolate(x, x, jnp.zeros((B + 1,)))
-        with pytest.raises(ValueError, match="same shape"):
+        with unchecked(), pytest.raises(ValueError, match="same shape"):
             interpolate(x, jnp.zeros((B, H, A + 1)), jnp.zeros(B))
         with pytest.raises(ValueError, match="does not broadcast"):
             masked_flow_loss(x, x, jnp.zeros((B, H, A + 1)))

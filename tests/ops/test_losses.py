@@ -18,6 +18,7 @@ from amc_jax.ops import masked_logsumexp
 from amc_jax.ops import mixture_target
 from amc_jax.ops import two_way_loss
 from amc_jax.ops import weighted_cosine_loss
+from amc_jax.typing import unchecked
 
 M, Z = 13, 32
 HYP = settings(max_examples=15, deadline=None)
@@ -146,7 +147,7 @@ class TwoWayTest(chex.TestCase):
     def test_bad_inputs(self):
         with pytest.raises(ValueError, match="tau"):
             two_way_loss(jnp.ones((1, 4)), jnp.ones((3, 4)), jnp.ones((1, 3), bool), tau=0.0)
-        with pytest.raises(ValueError, match="codebook"):
+        with unchecked(), pytest.raises(ValueError, match="codebook"):  # the annotations would answer first
             two_way_loss(jnp.ones((1, 4)), jnp.ones((3, 5)), jnp.ones((1, 3), bool))
 
     def test_masked_logsumexp(self):
@@ -197,7 +198,7 @@ class WeightedCosineTest(chex.TestCase):
         g = jax.jit(jax.grad(lambda d, e: weighted_cosine_loss(d, e, w).sum(), argnums=(0, 1)))(d, e)
         assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
         assert np.all(np.asarray(g[0][0]) == 0.0)
-        with pytest.raises(ValueError, match="atoms"):
+        with unchecked(), pytest.raises(ValueError, match="atoms"):
             mixture_target(e, jnp.ones((2, M - 1)))
 
 

@@ -11,6 +11,7 @@ from amc_jax.ops import hat
 from amc_jax.ops import so3_exp
 from amc_jax.ops import so3_log
 from amc_jax.ops import vee
+from amc_jax.typing import unchecked
 
 N = 200
 
@@ -92,9 +93,9 @@ class So3Test(chex.TestCase):
         w = jnp.asarray(Rotation.random(6, random_state=3).as_rotvec().reshape(2, 3, 3), jnp.float32)
         chex.assert_shape(so3_exp(w), (2, 3, 3, 3))
         chex.assert_shape(so3_log(so3_exp(w)), (2, 3, 3))
-        with pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):
+        with unchecked(), pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):  # the annotations would answer first
             so3_exp(jnp.zeros((4, 2)))
-        with pytest.raises(ValueError, match=r"\(\.\.\., 3, 3\)"):
+        with unchecked(), pytest.raises(ValueError, match=r"\(\.\.\., 3, 3\)"):
             so3_log(jnp.zeros((4, 3)))
 
     def test_hat_vee(self):

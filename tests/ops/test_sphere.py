@@ -16,6 +16,7 @@ from amc_jax.ops import free_cone_hinge
 from amc_jax.ops import geodesic_angle
 from amc_jax.ops import spherical_update
 from amc_jax.ops import tangent_basis
+from amc_jax.typing import unchecked
 
 Z = 16
 HYP = settings(max_examples=15, deadline=None)
@@ -135,7 +136,7 @@ class SphericalUpdateTest(chex.TestCase):
     def test_bad_theta_max(self):
         with pytest.raises(ValueError, match="theta_max"):
             spherical_update(jnp.ones(4), jnp.ones(4), 0.0)
-        with pytest.raises(TypeError, match="floating"):
+        with unchecked(), pytest.raises(TypeError, match="floating"):  # the annotations would answer first
             spherical_update(jnp.ones(4, jnp.int32), jnp.ones(4, jnp.int32), 0.5)
 
 
@@ -206,7 +207,7 @@ class TangentBasisTest(chex.TestCase):
     def test_bad_shapes(self):
         with pytest.raises(ValueError, match="at most 3 directions"):
             tangent_basis(jnp.ones(4), jnp.ones((4, 4)))
-        with pytest.raises(ValueError, match="seeds must be"):
+        with unchecked(), pytest.raises(ValueError, match="seeds must be"):
             tangent_basis(jnp.ones(8), jnp.ones((4, 6)))
 
 

@@ -15,7 +15,6 @@ import json
 import os
 import sys
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
 from typing import Any
 
 # Headless Linux: offscreen EGL (stack.md). MuJoCo fixes its GL backend when first imported, so set it first.
@@ -26,9 +25,6 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from amc_jax.sim import vocab
-
-if TYPE_CHECKING:  # pragma: no cover
-    from amc_jax.sim.env import SimEnv
 
 SPLITS = ("train", "ood")
 
@@ -91,11 +87,12 @@ class Task(abc.ABC):
         return robot_q
 
     @abc.abstractmethod
-    def expert(self, env: SimEnv, layout: Layout, rng: np.random.Generator) -> Iterator[tuple[str, np.ndarray]]:
-        """Yield (subtask_text, action16) once per 30 Hz step; reads live state from env between yields."""
+    def expert(self, env, layout: Layout, rng: np.random.Generator) -> Iterator[tuple[str, np.ndarray]]:
+        """Yield (subtask_text, action16) once per 30 Hz step; reads live state from env (a `SimEnv`, which imports
+        this module, hence no annotation) between yields."""
 
     @abc.abstractmethod
-    def progress(self, env: SimEnv, layout: Layout) -> float:
+    def progress(self, env, layout: Layout) -> float:
         """Points earned so far (0 .. max_points), from the physics state only."""
 
     def classify_split(self, layout: Layout) -> str | None:
@@ -112,5 +109,5 @@ class Task(abc.ABC):
     def task_text(self, layout: Layout) -> str:
         return vocab.TASK_TEXT[self.family]
 
-    def success(self, env: SimEnv, layout: Layout) -> bool:
+    def success(self, env, layout: Layout) -> bool:
         return self.progress(env, layout) >= self.max_points - 1e-9
