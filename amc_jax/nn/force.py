@@ -40,9 +40,11 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Bool
 from jaxtyping import Float
 from jaxtyping import Int
+from jaxtyping import Real
 
 from amc_jax.ops.sphere import spherical_update
 
@@ -129,8 +131,10 @@ def fast_valid_mask(
     return jnp.arange(fast_samples)[None, :] >= (fast_samples - n)[:, None]
 
 
-def phase_embedding(offset: Int[Array, " B"], dim: int, max_offset: int = 50) -> Float[Array, "B Z"]:
-    """phi_i: sinusoidal embedding of the RTC offset i (in actions), periods from 1 to 4 * max_offset, sin first."""
+def phase_embedding(offset: Real[ArrayLike, " B"], dim: int, max_offset: int = 50) -> Float[Array, "B Z"]:
+    """phi_i: sinusoidal embedding of the RTC offset i (in actions), periods from 1 to 4 * max_offset, sin first.
+
+    Real-valued offsets are fine: the force predictor embeds its future steps k as floats."""
     fraction = jnp.linspace(0.0, 1.0, dim // 2, dtype=jnp.float32)
     period = 1.0 * (4.0 * max_offset) ** fraction
     angle = jnp.asarray(offset, jnp.float32)[..., None] * (2 * jnp.pi / period)

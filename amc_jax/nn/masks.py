@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Bool
 from jaxtyping import Int
 
 
-def make_attn_mask(input_mask: Bool[Array, "B S"], ar_mask: Bool[Array, "*B S"]) -> Bool[Array, "B S S"]:
+def make_attn_mask(input_mask: Bool[ArrayLike, "B S"], ar_mask: Bool[ArrayLike, "*B S"]) -> Bool[Array, "B S S"]:
     """(B, S_q, S_kv) boolean mask: query i attends key j iff cumsum(ar)[j] <= cumsum(ar)[i], both valid."""
     input_mask = jnp.asarray(input_mask, bool)
     ar_mask = jnp.broadcast_to(jnp.asarray(ar_mask, bool), input_mask.shape)
@@ -26,7 +27,9 @@ def make_attn_mask(input_mask: Bool[Array, "B S"], ar_mask: Bool[Array, "*B S"])
     return attn & valid
 
 
-def positions_from_mask(input_mask: Bool[Array, "B S"], offset: Int[Array, " B"] | int = 0) -> Int[Array, "B S"]:
+def positions_from_mask(
+    input_mask: Bool[ArrayLike, "B S"], offset: Int[ArrayLike, " B"] | int = 0
+) -> Int[Array, "B S"]:
     """RoPE positions: cumsum(input_mask) - 1 (+ offset), so padding does not advance the position."""
     pos = jnp.cumsum(jnp.asarray(input_mask, jnp.int32), axis=-1) - 1
     if isinstance(offset, int):
@@ -35,7 +38,7 @@ def positions_from_mask(input_mask: Bool[Array, "B S"], offset: Int[Array, " B"]
 
 
 def suffix_attn_mask(
-    prefix_mask: Bool[Array, "B S"], suffix_mask: Bool[Array, "B T"], suffix_ar_mask: Bool[Array, "*B T"]
+    prefix_mask: Bool[ArrayLike, "B S"], suffix_mask: Bool[ArrayLike, "B T"], suffix_ar_mask: Bool[ArrayLike, "*B T"]
 ) -> Bool[Array, "B T S+T"]:
     """Mask of suffix queries over [cached prefix | suffix] keys, as in a KV-cached denoise step.
 

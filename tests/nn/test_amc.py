@@ -12,6 +12,7 @@ from amc_jax.nn import amc as amc_mod
 from amc_jax.nn.amc import AMC
 from amc_jax.nn.amc import AMCConfig
 from amc_jax.nn.amc import query_attention_mask
+from amc_jax.typing import unchecked
 
 D = 24
 CFG = AMCConfig.tiny()
@@ -63,7 +64,7 @@ def test_query_mask_matches_brute_force(mode):
 
 
 def test_query_mask_bad_mode():
-    with pytest.raises(ValueError, match="causal"):
+    with unchecked(), pytest.raises(ValueError, match="causal"):  # the Literal annotation would answer first
         query_attention_mask(jnp.ones((1, 3), bool), "full")
 
 
@@ -135,7 +136,7 @@ def test_d_override_is_used_and_normalized(model_and_params):
     target = 3.0 * jnp.stack([cb[0, 4], cb[1, 12]])[None].repeat(2, 0)  # +z right, hold left, unnormalized
     co = _coords(m, params, h, target)
     np.testing.assert_allclose(co.d, target / 3.0, atol=1e-6)
-    with pytest.raises(ValueError, match="d_override"):
+    with unchecked(), pytest.raises(ValueError, match="d_override"):
         m.apply(params, h, target[:, :1], method=AMC.coordinates)
 
 
@@ -179,7 +180,7 @@ def test_arm_tokens(model_and_params):
     same = jnp.repeat(z[:, :1], 2, axis=1)
     t2 = m.apply(params, same, method=AMC.arm_tokens)
     assert not np.allclose(t2[:, 0], t2[:, 1])
-    with pytest.raises(ValueError, match="right, left"):
+    with unchecked(), pytest.raises(ValueError, match="right, left"):
         m.apply(params, z[:, :1], method=AMC.arm_tokens)
 
 
@@ -188,7 +189,7 @@ def test_config_validation():
         AMCConfig(num_atoms=12)
     with pytest.raises(ValueError, match="theta_max"):
         AMCConfig(theta_max=4.0)
-    with pytest.raises(ValueError, match="query_mask"):
+    with unchecked(), pytest.raises(ValueError, match="query_mask"):
         AMCConfig(query_mask="full")
     with pytest.raises(KeyError, match="known"):
         amc_mod.get_amc_variant("huge")
@@ -197,5 +198,5 @@ def test_config_validation():
 
 def test_query_hidden_shape_checked(model_and_params):
     m, params = model_and_params
-    with pytest.raises(ValueError, match="query_hidden"):
+    with unchecked(), pytest.raises(ValueError, match="query_hidden"):
         m.apply(params, jnp.zeros((2, 3, D)), method=AMC.coordinates)

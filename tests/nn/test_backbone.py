@@ -18,6 +18,7 @@ from amc_jax.nn import get_variant
 from amc_jax.nn import init_params
 from amc_jax.nn import param_shapes
 from amc_jax.nn.masks import make_attn_mask
+from amc_jax.typing import unchecked
 from amc_jax.weights import flatten
 from amc_jax.weights import unflatten
 from tests.nn.conftest import random_params
@@ -365,7 +366,7 @@ def test_image_modes(setup):
     _, m, _ = prefix("full")
     # camera order base, left, right; the right wrist of example 1 is missing
     assert bool(m[1, : 2 * cfg.tokens_per_image].all()) and not bool(m[1, 2 * cfg.tokens_per_image : p].any())
-    with pytest.raises(ValueError, match="images must be"):
+    with unchecked(), pytest.raises(ValueError, match="images must be"):
         model.apply({"params": params}, obs, method=Pi05.embed_prefix, images="blur")
 
 

@@ -16,6 +16,7 @@ from amc_jax.nn.config import SIGLIP_VARIANTS
 from amc_jax.nn.config import GemmaConfig
 from amc_jax.nn.config import SiglipConfig
 from amc_jax.nn.siglip import SigLIP
+from amc_jax.typing import unchecked
 from amc_jax.weights import flatten
 
 
@@ -57,7 +58,7 @@ def test_config_validation():
         get_variant("tiny").replace(expert=GemmaConfig(32, 2, 64, 2, 1, 8))
     with pytest.raises(ValueError, match="not divisible"):
         SiglipConfig(width=30, depth=1, mlp_dim=8, num_heads=4, patch_size=8, image_size=32)
-    with pytest.raises(ValueError, match="remat_policy"):
+    with unchecked(), pytest.raises(ValueError, match="remat_policy"):
         get_variant("tiny", remat_policy="everything")
     with pytest.raises(KeyError, match="unknown model variant"):
         get_variant("huge")
