@@ -12,6 +12,7 @@ import pytest
 from amc_jax.nn import force as F
 from amc_jax.nn.force import ForceConfig
 from amc_jax.nn.force import ForceRoute
+from amc_jax.typing import unchecked
 
 CFG = ForceConfig.tiny()
 B = 5
@@ -219,9 +220,9 @@ def test_input_validation(route):
     z_m, slow, fast, valid, off = _inputs(jax.random.key(0))
     with pytest.raises(ValueError, match="wrench_slow"):
         m.apply(params, z_m, slow[:, :, :100], fast, valid, off, method=ForceRoute.correct)
-    with pytest.raises(ValueError, match="wrench_fast"):
+    with unchecked(), pytest.raises(ValueError, match="wrench_fast"):
         m.apply(params, z_m, slow, fast[..., :5], valid, off, method=ForceRoute.correct)
-    with pytest.raises(ValueError, match="fast_valid"):
+    with unchecked(), pytest.raises(ValueError, match="fast_valid"):
         m.apply(params, z_m, slow, fast, valid[:, :, :8], off, method=ForceRoute.correct)
     with pytest.raises(ValueError, match="multiple of group"):
         ForceConfig(slow_samples=118)
