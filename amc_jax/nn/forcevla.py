@@ -35,6 +35,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Bool
 from jaxtyping import Float
 
@@ -50,7 +51,7 @@ from amc_jax.ops.flow import velocity_target
 __all__ = ["ForceFusion", "ForceVLA", "ForceVLAPrefix", "TopOneMoE", "current_wrench", "top1_route"]
 
 
-def current_wrench(wrench_slow: Float[Array, "B 2 W C"]) -> Float[Array, "B 12"]:
+def current_wrench(wrench_slow: Float[ArrayLike, "B 2 W C"]) -> Float[Array, "B 12"]:
     """The force token's input: the newest 120 Hz sample of the slow window, wrench channels [fx fy fz tx ty tz] of
     both arms flattened [right, left] (the training batch and `InferencePolicy.force_inputs` layout, normalized)."""
     w = jnp.asarray(wrench_slow)

@@ -203,8 +203,9 @@ def home_state16() -> np.ndarray:
     return np.concatenate([HOME_Q["left"], [1.0], HOME_Q["right"], [1.0]])
 
 
-def split_state16(x: np.ndarray) -> dict[str, tuple[np.ndarray, float]]:
-    """{arm: (q(7), g)} from a 16-D state/action in the SPEC layout [q_L, g_L, q_R, g_R]."""
+def split_state16(x: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray | float]]:
+    """{arm: (q(..., 7), g(...))} from 16-D states/actions in the SPEC layout [q_L, g_L, q_R, g_R] (g is a numpy
+    float for one state, an array for a batch)."""
     x = np.asarray(x)
     if x.shape[-1] < STATE_DIM:
         raise ValueError(f"expected a state/action with at least {STATE_DIM} entries, got shape {x.shape}")

@@ -28,7 +28,9 @@ __all__ = ["TrainState", "abstract_train_state", "flatten_params", "init_train_s
 
 @struct.dataclass
 class TrainState:
-    step: jax.Array
+    # Pytree nodes: a TrainState-shaped tree also carries ShapeDtypeStructs, shardings or numpy leaves (abstract state,
+    # state sharding, device_get), so their annotations name the node, not the leaf type.
+    step: PyTree  # int32 scalar in a live state
     params: Params
     opt_state: PyTree  # optax state (optax.OptState is an alias jaxtyping cannot resolve at run time)
     ema_params: Params | None

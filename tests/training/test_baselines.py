@@ -23,6 +23,7 @@ from amc_jax.nn import routes
 from amc_jax.training import losses
 from amc_jax.training import stages
 from amc_jax.training.state import flatten_params
+from amc_jax.typing import unchecked
 
 CONFIGS = pathlib.Path(__file__).resolve().parents[2] / "configs"
 FAST = {"xla_backend_optimization_level": 0}
@@ -316,7 +317,7 @@ def test_plain_policy_and_current_wrench_refuse_bad_input():
                     method="velocity")  # fmt: skip
     with pytest.raises(ValueError, match="amc_xattn=False"):
         PlainPolicy(get_variant("tiny", amc_xattn=True)).apply({"params": {}}, pre, method="encode")
-    with pytest.raises(ValueError, match=r"\(B, 2, W, C >= 6\)"):
+    with unchecked(), pytest.raises(ValueError, match=r"\(B, 2, W, C >= 6\)"):
         current_wrench(jnp.zeros((2, 3, 5, 6)))
     with pytest.raises(ValueError, match="vision_free_images"):
         losses.LinenPolicy(model, vision_free_images="blur")
