@@ -32,6 +32,7 @@ from collections.abc import Iterable
 from collections.abc import Sequence
 
 import numpy as np
+from jaxtyping import ArrayLike
 from jaxtyping import Float
 
 from amc_jax.data import chunks
@@ -154,7 +155,7 @@ def _split(x, stats: KeyStats):
     return d
 
 
-def normalize(x: Float[np.ndarray, "... A"], stats: KeyStats) -> Float[np.ndarray, "... A"]:
+def normalize(x: Float[ArrayLike, "... A"], stats: KeyStats) -> Float[ArrayLike, "... A"]:
     """Quantile-normalize the first `stats.dim` dims of x (no clipping); the remaining dims are returned unchanged.
 
     Works on numpy and jax arrays (float32 out for numpy).
@@ -170,7 +171,7 @@ def normalize(x: Float[np.ndarray, "... A"], stats: KeyStats) -> Float[np.ndarra
     return xp.concatenate([head, x[..., d:].astype(np.float32)], axis=-1)
 
 
-def unnormalize(y: Float[np.ndarray, "... A"], stats: KeyStats) -> Float[np.ndarray, "... A"]:
+def unnormalize(y: Float[ArrayLike, "... A"], stats: KeyStats) -> Float[ArrayLike, "... A"]:
     """Inverse of `normalize` (exact up to float rounding); dims >= stats.dim unchanged."""
     xp = _xp(y)
     y = xp.asarray(y)

@@ -90,7 +90,7 @@ class SelectRtcOffset:
     fast_samples: int = 40
     channels: int = 22
 
-    def __call__(self, sample: dict, rng: np.random.Generator) -> dict:
+    def __call__(self, sample: dict, rng: np.random.Generator | None) -> dict:  # rng unused for a fixed offset
         out = dict(sample)
         if self.offset is not None and self.offset not in self.offsets:
             raise ValueError(f"fixed RTC offset {self.offset} not among the source's offsets {self.offsets}")

@@ -9,6 +9,7 @@ import pytest
 from scipy import ndimage
 
 from amc_jax.data import image
+from amc_jax.typing import unchecked
 
 
 def _img(h=20, w=28, seed=0):
@@ -65,7 +66,7 @@ def test_resize_with_pad_keeps_aspect_and_zero_pads():
     assert np.all(out[:8] == 0) and np.all(out[24:] == 0)
     assert np.all(out[9:23, 1:31] == 200)
     np.testing.assert_array_equal(image.resize_with_pad(img, (10, 20)), img)
-    with pytest.raises(ValueError, match=r"\(h, w, 3\)"):
+    with unchecked(), pytest.raises(ValueError, match=r"\(h, w, 3\)"):
         image.resize_with_pad(np.zeros((4, 4)), (8, 8))
 
 
