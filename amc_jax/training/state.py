@@ -28,12 +28,13 @@ __all__ = ["TrainState", "abstract_train_state", "flatten_params", "init_train_s
 
 @struct.dataclass
 class TrainState:
-    # Pytree nodes: a TrainState-shaped tree also carries ShapeDtypeStructs, shardings or numpy leaves (abstract state,
-    # state sharding, device_get), so their annotations name the node, not the leaf type.
-    step: PyTree  # int32 scalar in a live state
-    params: Params
+    # Pytree nodes: a TrainState-shaped tree also carries ShapeDtypeStructs, shardings, numpy leaves or jax's
+    # UnspecifiedValue in place of None (abstract state, state sharding, device_get, jit's sharding prefix trees), so
+    # their annotations name the node (PyTree), and the comment says what a live state holds.
+    step: PyTree  # int32 scalar
+    params: PyTree  # Params
     opt_state: PyTree  # optax state (optax.OptState is an alias jaxtyping cannot resolve at run time)
-    ema_params: Params | None
+    ema_params: PyTree  # Params, or None without EMA
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
     ema_decay: float | None = struct.field(pytree_node=False, default=None)
 
