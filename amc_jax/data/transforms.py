@@ -30,6 +30,7 @@ import dataclasses
 from collections.abc import Callable
 from collections.abc import Sequence
 from typing import Protocol
+from typing import runtime_checkable
 
 import numpy as np
 
@@ -68,6 +69,7 @@ FLOW_MASK_MODES = ("labeled_arms", "action_dims", "all")
 NULL_PROMPT = ""  # RSS's null prompt: no task text (the pi0.5 prompt still carries the discretized state)
 
 
+@runtime_checkable  # checkable as an annotation by the test suite's runtime checks
 class Tokenizer(Protocol):
     """What `Tokenize` needs: pi0.5 prompt tokens with the discretized state (amc_jax.tokenizer)."""
 
@@ -95,7 +97,7 @@ class SelectRtcOffset:
     fast_samples: int = FAST_SAMPLES
     channels: int = 22
 
-    def __call__(self, sample: dict, rng: np.random.Generator) -> dict:
+    def __call__(self, sample: dict, rng: np.random.Generator | None) -> dict:  # rng unused for a fixed offset
         out = dict(sample)
         if self.offset is not None and self.offset not in self.offsets:
             raise ValueError(f"fixed RTC offset {self.offset} not among the source's offsets {self.offsets}")

@@ -35,9 +35,11 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Bool
 from jaxtyping import Float
 
+from amc_jax.nn.config import ModelConfig  # also resolves the inherited `config` field at run time
 from amc_jax.nn.config import get_variant
 from amc_jax.nn.pi05 import ImageMode
 from amc_jax.nn.pi05 import Observation
@@ -49,7 +51,7 @@ from amc_jax.ops.flow import velocity_target
 __all__ = ["ForceFusion", "ForceVLA", "ForceVLAPrefix", "TopOneMoE", "current_wrench", "top1_route"]
 
 
-def current_wrench(wrench_slow: Float[Array, "B 2 W C"]) -> Float[Array, "B 12"]:
+def current_wrench(wrench_slow: Float[ArrayLike, "B 2 W C"]) -> Float[Array, "B 12"]:
     """The force token's input: the newest 120 Hz sample of the slow window, wrench channels [fx fy fz tx ty tz] of
     both arms flattened [right, left] (the training batch and `InferencePolicy.force_inputs` layout, normalized)."""
     w = jnp.asarray(wrench_slow)
@@ -243,7 +245,7 @@ class _ForceContainer(nn.Module):
 def forcevla_from_variant(variant: str = "tiny", *, force_dim: int = 12, **overrides) -> ForceVLA:
     """ForceVLA on a backbone variant: `paper` uses the class defaults (8 heads, fusion MLP and expert width 8192: our
     choice, the original's LIMoE sizes are not pinned in our notes); `small` / `tiny` use 4 / 2 heads and 2 D_0."""
-    cfg = get_variant(variant, **overrides)
+    cfg: ModelConfig = get_variant(variant, **overrides)
     d = cfg.llm.width
     if variant == "paper":
         return ForceVLA(cfg, force_dim=force_dim)

@@ -17,7 +17,6 @@ import dataclasses
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 # Headless Linux: offscreen EGL (stack.md). MuJoCo fixes its GL backend when first imported, so set it first.
 if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
@@ -27,10 +26,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from amc_jax import conventions  # noqa: E402
-
-if TYPE_CHECKING:  # pragma: no cover
-    from amc_jax.sim.tasks.base import Layout
-    from amc_jax.sim.tasks.base import Task
+from amc_jax.sim.tasks.base import Layout  # noqa: E402
+from amc_jax.sim.tasks.base import Task  # noqa: E402
 
 ROBOT_XML = Path(__file__).resolve().parents[1] / "kinematics" / "assets" / "amc_dual_arm.xml"
 
@@ -209,9 +206,10 @@ def home_state16() -> np.ndarray:
     return LAYOUT.join({arm: (HOME_Q[arm], 1.0) for arm in ARMS})
 
 
-def split_state16(x: np.ndarray) -> dict[str, tuple[np.ndarray, float]]:
-    """{arm: (q(7), g)} from a 16-D state/action in the SPEC layout [q_L, g_L, q_R, g_R]."""
-    return LAYOUT.split(x)
+def split_state16(x: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray | float]]:
+    """{arm: (q(..., 7), g(...))} from 16-D states/actions in the SPEC layout [q_L, g_L, q_R, g_R] (g is a numpy
+    float for one state, an array for a batch)."""
+    return LAYOUT.split(np.asarray(x))
 
 
 def join_state16(q_left, g_left, q_right, g_right) -> np.ndarray:

@@ -19,6 +19,7 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 from typing import Protocol
+from typing import runtime_checkable
 
 from jaxtyping import Array
 from jaxtyping import Float
@@ -32,6 +33,7 @@ __all__ = ["VISION_FREE_IMAGES", "LinenPolicy", "Policy"]
 VISION_FREE_IMAGES = ("drop", "mask")
 
 
+@runtime_checkable  # the test suite's runtime checks test `policy: Policy` (method presence only)
 class Policy(Protocol):
     """What the objectives need from the network (all functions of explicit params; batch is a training batch).
 

@@ -23,16 +23,20 @@ from amc_jax.paths import unflatten
 from amc_jax.training import sharding as shd
 from amc_jax.typing import Params
 from amc_jax.typing import PRNGKey
+from amc_jax.typing import PyTree
 
 __all__ = ["TrainState", "abstract_train_state", "init_train_state"]
 
 
 @struct.dataclass
 class TrainState:
-    step: jax.Array
-    params: Params
-    opt_state: optax.OptState
-    ema_params: Params | None
+    # Pytree nodes: a TrainState-shaped tree also carries ShapeDtypeStructs, shardings, numpy leaves or jax's
+    # UnspecifiedValue in place of None (abstract state, state sharding, device_get, jit's sharding prefix trees), so
+    # their annotations name the node (PyTree), and the comment says what a live state holds.
+    step: PyTree  # int32 scalar
+    params: PyTree  # Params
+    opt_state: PyTree  # optax state (optax.OptState is an alias jaxtyping cannot resolve at run time)
+    ema_params: PyTree  # Params, or None without EMA
     tx: optax.GradientTransformation = struct.field(pytree_node=False)
     ema_decay: float | None = struct.field(pytree_node=False, default=None)
 
