@@ -120,6 +120,9 @@ class ArmIK:
         q = np.asarray(q, dtype=np.float64)
         if q.shape != (len(ids.qpos_adr),):
             raise ValueError(f"{arm} arm joint vector must have shape ({len(ids.qpos_adr)},), got {q.shape}")
+        # Everything else at qpos0: mj_jac works relative to the root subtree's centre of mass, which includes the
+        # other arm, so its joints would leak into the last bits of a Jacobian (and of every IK solution after it).
+        self.data.qpos[:] = self.model.qpos0
         self.data.qpos[ids.qpos_adr] = q
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_comPos(self.model, self.data)

@@ -108,6 +108,21 @@ def test_ik_reaches_reachable_targets_within_limits(robot):
     assert ok >= n - 1
 
 
+def test_ik_does_not_depend_on_the_other_arm():
+    """Bit-identical Jacobians and IK solutions whatever the other arm's joints were left at (mj_jac works relative
+    to the root subtree's centre of mass, which includes the other arm): layout sampling reuses one ArmIK."""
+    model, info = sc.build_scene(None, None)
+    ik = ArmIK(model, info)
+    rng = np.random.default_rng(0)
+    target = ik.fk("right", _random_q(rng, info.arms["right"], scale=0.3))
+    outs = []
+    for other in (sc.HOME_Q["left"], _random_q(rng, info.arms["left"], scale=0.6)):
+        ik.fk("left", other)
+        outs.append((ik.jacobian("right", sc.HOME_Q["right"]), ik.solve("right", *target, sc.HOME_Q["right"])))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+
+
 def test_ik_unreachable_target_stays_in_limits(robot):
     _, info, ik = robot
     ids = info.arms["left"]
