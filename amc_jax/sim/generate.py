@@ -62,13 +62,13 @@ def _worker_init() -> None:
 def run_job(job: Job):
     """Record one episode (retrying failed expert runs); returns (episode or None, [summary per attempt])."""
     from amc_jax.sim.recorder import record_episode
+    from amc_jax.sim.tasks import make_task
 
+    task = make_task(job.family).for_episode(job.index)  # atomic: the episode's cell of the balanced schedule
     summaries = []
     for attempt in range(job.max_attempts):
         t0, c0 = time.perf_counter(), time.process_time()
-        ep, summary = record_episode(
-            job.family, job.seed(attempt), job.split, image_size=job.image_size, render=job.render
-        )
+        ep, summary = record_episode(task, job.seed(attempt), job.split, image_size=job.image_size, render=job.render)
         summary.update(
             {
                 "index": job.index,

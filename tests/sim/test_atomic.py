@@ -15,6 +15,7 @@ from amc_jax.sim.env import SimEnv
 from amc_jax.sim.env import seed_streams
 from amc_jax.sim.tasks import make_task
 from amc_jax.sim.tasks.atomic import AtomicTask
+from amc_jax.sim.tasks.atomic import episode_mode
 from amc_jax.sim.tasks.atomic import episode_prompt
 
 GATE_LIN, GATE_ANG = 0.02, 0.075  # SPEC section 2 normalizers (m/s, rad/s)
@@ -87,19 +88,23 @@ def test_hold_episode_holds():
     assert env.normalized_progress() == pytest.approx(1.0)
 
 
-def test_layout_distribution_prompts_and_pairs():
-    task = make_task("atomic")
+@pytest.mark.parametrize("mixed_pairs", [True, False])
+def test_layout_distribution_prompts_and_pairs(mixed_pairs):
+    task = make_task("atomic") if mixed_pairs else AtomicTask(mixed_pairs=False)
+    assert task.mixed_pairs == mixed_pairs  # the default covers every compatible pair (SPEC section 2)
     modes = set()
     for seed in range(40):
         lay = task.sample_layout(np.random.default_rng(seed), "train")
         p = lay.params
         modes.add(p["mode"])
+        assert p["mode"] == episode_mode(p["commands"])
         for ks in p["commands"].values():
             assert len(ks) in (1, 2)
             if len(ks) == 2:
                 assert atoms.compatible(*ks)
-                # same kind by default: both translations or both rotations (balanced under the SPEC gate)
-                assert atoms.SIGNED_COMPONENTS[ks[0]][0] == atoms.SIGNED_COMPONENTS[ks[1]][0]
+                if not mixed_pairs:
+                    # the option: both translations or both rotations (balanced under the SPEC gate at any speed)
+                    assert atoms.SIGNED_COMPONENTS[ks[0]][0] == atoms.SIGNED_COMPONENTS[ks[1]][0]
         assert p["prompt"] == episode_prompt(p["commands"])
         if p["mode"] == "single":
             ((arm, (k,)),) = p["commands"].items()
@@ -144,3 +149,90 @@ def test_mixed_pairs_option():
                 assert atoms.compatible(*ks)
                 mixed += atoms.SIGNED_COMPONENTS[ks[0]][0] != atoms.SIGNED_COMPONENTS[ks[1]][0]
     assert mixed > 0
+
+
+def _start_tcp(task, lay):
+    from amc_jax.sim.tasks.atomic import _robot_ik
+
+    ik = _robot_ik()
+    return {arm: ik.fk(arm, np.asarray(lay.params["start_q"][arm])) for arm in sc.ARMS}
+
+
+def test_start_poses_spread_over_the_workspace():
+    """Scheduled episodes start anywhere in the workspace box (not near home): per arm the start TCPs span most
+    of each axis, many lie far from the home TCP, and the wrist is tilted and yawed."""
+    from amc_jax.sim.tasks import atomic as at
+
+    task = AtomicTask()
+    starts = {arm: [] for arm in sc.ARMS}
+    tilts = []
+    for i in range(24):
+        lay = task.for_episode(i).sample_layout(np.random.default_rng(100 + i), "train")
+        assert lay.params["episode_index"] == i
+        for arm, (p, R) in _start_tcp(task, lay).items():
+            starts[arm].append(p)
+            tilts.append(at.tilt(R))
+            assert at._inside(arm, p)
+    box = np.array([np.subtract(*at.WORKSPACE_X[::-1]), 0.6, np.subtract(*at.WORKSPACE_Z[::-1])])
+    for arm, ps in starts.items():
+        ps = np.array(ps)
+        assert np.all(np.ptp(ps, axis=0) > 0.5 * box), (arm, np.ptp(ps, axis=0))
+        far = np.linalg.norm(ps - sc.HOME_TCP[arm], axis=1) > 0.15
+        assert far.mean() > 0.5, (arm, far.mean())
+    assert max(tilts) <= at.TILT_TRAIN[1] + 0.02 and np.mean(tilts) > 0.05
+
+
+def test_schedule_commands_and_scene_per_episode():
+    from amc_jax.sim.tasks import atomic_schedule
+
+    task = AtomicTask()
+    for i in (0, 1, 5):
+        lay = task.for_episode(i).sample_layout(np.random.default_rng(i), "train")
+        p = lay.params
+        assert p["commands"] == atomic_schedule.episode_commands(i)
+        assert p["prompt"] == episode_prompt(p["commands"])
+        fam = atomic_schedule.episode_scene(i)
+        assert (p["scene"] or {}).get("family") == fam
+        if fam is not None:
+            assert (
+                p["scene"]["split"] == "train"
+                and make_task(fam).classify_split(
+                    type(lay)(p["scene"]["family"], p["scene"]["split"], p["scene"]["seed"], p["scene"]["params"])
+                )
+                == "train"
+            )
+    with pytest.raises(ValueError, match="episode_index"):
+        AtomicTask(episode_index=-1)
+
+
+def test_scene_episode_runs_clear_of_the_task_objects():
+    """An atomic episode among the fruit objects: the objects are in the scene, an arm starts hovering over one,
+    and the whole expert run touches no object (no contact with a robot geom; every object stays where it was)."""
+    task = AtomicTask().for_episode(1)  # schedule: fruit scene
+    env = SimEnv.make(task, 7, render=False)
+    m, d = env.model, env.data
+    scene = env.layout.params["scene"]
+    assert scene["family"] == "fruit"
+    robot_model, _ = sc.build_scene(None, None)
+    assert m.nbody > robot_model.nbody  # the fruit and boxes were added
+    robot_root = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{arm}_link0") for arm in sc.ARMS}
+
+    def is_robot(body):
+        while body > 0:
+            if body in robot_root:
+                return True
+            body = int(m.body_parentid[body])
+        return False
+
+    free = [j for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE]
+    assert free
+    q_free0 = np.concatenate([d.qpos[m.jnt_qposadr[j] : m.jnt_qposadr[j] + 3] for j in free])
+    for _, a in env.task.expert(env, env.layout, env.rng_expert):
+        env.step_action(a, render=False)
+        for c in d.contact[: d.ncon]:
+            b1, b2 = int(m.geom_bodyid[c.geom1]), int(m.geom_bodyid[c.geom2])
+            assert not (is_robot(b1) or is_robot(b2)), (m.body(b1).name, m.body(b2).name)
+    q_free1 = np.concatenate([d.qpos[m.jnt_qposadr[j] : m.jnt_qposadr[j] + 3] for j in free])
+    np.testing.assert_allclose(q_free1, q_free0, atol=2e-3)
+    assert env.normalized_progress() > 0.97
+    env.close()

@@ -1,7 +1,9 @@
 """End to end: atomic episodes -> LeRobot dataset -> the project's FK label gate (SPEC section 2, amc_jax.labels).
 
 Every horizon that lies fully inside the commanded motion must carry exactly the commanded label: a single atom
-(kind single), a compatible pair (kind dual, both atoms), and hold for an arm without a command.
+(kind single), a compatible pair (kind dual, both atoms), and hold for an arm without a command. And the FK labels
+of the quickstart's 24 atomic episodes (the generator's balanced schedule) cover every atom of both arms, as a
+single and inside a dual: the label judges the data, not the commanded atom.
 """
 
 from __future__ import annotations
@@ -12,23 +14,35 @@ import pytest
 
 from amc_jax import atoms
 from amc_jax.lerobot import LeRobotDataset
+from amc_jax.sim.generate import QUICKSTART
 from amc_jax.sim.generate import generate
 from amc_jax.sim.generate import make_jobs
 
 KIND_SINGLE, KIND_DUAL, KIND_HOLD = 1, 2, 4
 
 
-@pytest.mark.slow
-def test_fk_label_gate_recovers_commanded_atoms(tmp_path):
+QUICKSTART_ATOMIC = 24  # amc_jax.sim.generate.QUICKSTART["atomic"]
+
+
+@pytest.fixture(scope="module")
+def labeled(tmp_path_factory):
+    """(dataset root, FK label arrays, LabelConfig) of the quickstart's atomic train episodes, without images."""
     labels_cli = pytest.importorskip("amc_jax.labels.cli")
     from amc_jax.kinematics import Robot
     from amc_jax.labels.gate import LabelConfig
 
-    jobs = make_jobs(["atomic"], {"atomic": 8}, {}, seed=1, image_size=(24, 24), render=False)
-    generate(tmp_path / "ds", jobs, progress_bar=False)
+    root = tmp_path_factory.mktemp("atomic") / "ds"
+    jobs = make_jobs(["atomic"], {"atomic": QUICKSTART_ATOMIC}, {}, seed=1, image_size=(24, 24), render=False)
+    generate(root, jobs, workers=2, progress_bar=False)
     cfg = LabelConfig()
-    out = labels_cli.label_dataset(labels_cli.read_states(tmp_path / "ds"), Robot.builtin(), cfg, progress=False)
-    ds = LeRobotDataset(tmp_path / "ds")
+    out = labels_cli.label_dataset(labels_cli.read_states(root), Robot.builtin(), cfg, progress=False)
+    return root, out, cfg
+
+
+@pytest.mark.slow
+def test_fk_label_gate_recovers_commanded_atoms(labeled):
+    root, out, cfg = labeled
+    ds = LeRobotDataset(root)
     kinds_seen = set()
     for ep in range(ds.num_episodes):
         a, _ = ds.episode_bounds(ep)
@@ -45,3 +59,23 @@ def test_fk_label_gate_recovers_commanded_atoms(tmp_path):
                 assert (kind, got) == (want_kind, want), (ep, t - a, arm, params["commands"])
                 kinds_seen.add(kind)
     assert {KIND_SINGLE, KIND_HOLD} <= kinds_seen
+
+
+@pytest.mark.slow
+def test_fk_labels_cover_every_atom_of_both_arms(labeled):
+    from amc_jax.labels.cli import counts
+
+    root, out, _ = labeled
+    assert QUICKSTART_ATOMIC == QUICKSTART["atomic"]
+    stats = counts(out)
+    for arm in atoms.ARMS:
+        single, dual = stats[arm]["single_atoms"], stats[arm]["dual_atoms"]
+        for name in atoms.ATOM_NAMES[: atoms.HOLD]:
+            assert single.get(name, 0) > 0, (arm, name, single)
+            assert dual.get(name, 0) > 0, (arm, name, dual)
+        # balanced: one single episode per atom and arm, so no atom has more than twice another's frames
+        assert max(single.values()) <= 2 * min(single.values()), (arm, single)
+        assert stats[arm]["kinds"]["hold"] > 0
+    ds = LeRobotDataset(root)
+    scenes = {json.loads(ds.episode_meta(e)["layout"])["params"]["scene"] is not None for e in range(ds.num_episodes)}
+    assert scenes == {True, False}  # episodes with and without task objects

@@ -1,19 +1,34 @@
 """Atomic-motion episodes for the vision-free grounding stage (paper Sec. "Vision-Free Atomic Grounding").
 
-Each episode starts from a random pose near home; one arm or both move their TCP along a signed base-frame axis or
-rotate about it (spatial rotation about the TCP point), or execute a compatible pair of such atoms at once
-(`amc_jax.atoms.compatible`); an arm without a command holds; some episodes hold both arms. The prompt is the
-templated atomic prompt (`amc_jax.atoms.atom_prompt`), recorded as the subtask text of the single segment.
+Each episode moves one arm's TCP or both along a signed base-frame axis or rotates it about one (spatial rotation
+about the TCP point), or runs a compatible pair of such atoms at once (`amc_jax.atoms.compatible`: any two distinct
+motion atoms that are not opposite); an arm without a command holds; some episodes hold both arms. The prompt is
+the templated atomic prompt (`amc_jax.atoms.atom_prompt`), recorded as the subtask text of the single segment.
 
-Speeds sit well above the FK label gate (SPEC section 2: 0.02 m/s, 0.075 rad/s): 0.06-0.10 m/s and 0.3-0.5 rad/s,
-for 55-75 steps (1.8-2.5 s), so every 50-step horizon inside the motion is labeled with the commanded atom(s); the
-two atoms of a pair score equally under the gate (a same-kind pair splits the speed; a translation+rotation pair
-moves at 0.08-0.10 m/s and 3.75x that in rad/s), so it is labeled dual.
-Layouts are planned with IK at sampling time and resampled when the path would leave the workspace or the joint
-limits, so the commanded motion is reachable.
+What runs where:
+  commands  the generator numbers its episodes and `AtomicTask.for_episode(i)` takes episode i's cell from the
+            balanced schedule (`atomic_schedule`: every atom of both arms and every compatible dual in equal
+            counts); a task without an episode number (closed-loop evaluation, `SimEnv.make("atomic", seed)`)
+            draws a random mode (MODES / MODE_P) instead;
+  start     each arm's start TCP is drawn uniformly over the reachable workspace box (shrunk by the commanded
+            displacement, so the whole path stays inside) with a random yaw and wrist tilt, and solved by IK;
+  scene     half the episodes start among the objects of a task family (fruit, plug or vase, a layout of that
+            family's own sampler, same split), an arm hovering above one of the objects where one lies on its side,
+            so an atomic prompt meets scenes that suggest other motions. Paths (both arms together) are checked
+            kinematically against the other arm, the table and the objects with a 1 cm margin
+            (`amc_jax.sim.clearance`).
 
-Splits: the start pose perturbs each arm's home joints by u ~ U(-0.15, 0.15) rad (train); OOD layouts swing joint 1
-further, |u_1| in [0.22, 0.32] rad, a region the train split never draws.
+Speeds sit above the FK label gate (SPEC section 2: 0.02 m/s, 0.075 rad/s): singles and same-kind pairs
+0.06-0.10 m/s and 0.3-0.5 rad/s (a same-kind pair splits the speed over its two axes), for 55-75 steps
+(1.8-2.5 s), so every 50-step horizon inside the motion is labeled with the commanded atom(s). A translation +
+rotation pair moves at lin / GATE_LIN == ang / GATE_ANG so that both atoms score equally, at 0.046-0.052 m/s
+(2.3-2.6x the gate): the gate's top-2 softmax (temperature 0.10) turns an absolute score gap d into p1 = 1 /
+(1 + e^{-d / 0.1}), so a few percent of tracking difference between translation and rotation is a gap of 0.1 (a
+single label) at 4x the gate but below the 0.06 that keeps p1 under 0.65 at 2.3x. Layouts are planned with IK at
+sampling time and resampled when a path would leave the workspace, the joint limits or the clearance.
+
+Splits: the start wrist tilt (angle between the TCP z axis and straight down) is at most TILT_TRAIN for both arms
+in the train split; an OOD layout tilts one arm by TILT_OOD, a region the train split never draws.
 """
 
 from __future__ import annotations
@@ -21,25 +36,26 @@ from __future__ import annotations
 import functools
 from collections.abc import Iterator
 
+import mujoco
 import numpy as np
 
 from amc_jax import atoms
 from amc_jax.sim import scene as sc
+from amc_jax.sim.clearance import Clearance
 from amc_jax.sim.control import ArmIK
 from amc_jax.sim.control import rotation_exp
 from amc_jax.sim.control import rotation_log
+from amc_jax.sim.tasks import atomic_schedule as schedule
+from amc_jax.sim.tasks import make_task
 from amc_jax.sim.tasks.base import Layout
 from amc_jax.sim.tasks.base import Task
 
-TRAIN_JOINT_NOISE = 0.15
-OOD_J1 = (0.22, 0.32)
-OOD_J1_THRESHOLD = 0.185  # between the train bound and the OOD lower bound
 LIN_SPEED = (0.06, 0.10)  # m/s
 ANG_SPEED = (0.3, 0.5)  # rad/s
 # SPEC section 2 gate normalizers. A dual label needs both atoms to score about equally in every block (softmax at
 # temperature 0.10 over top-2 scores), so a translation+rotation pair moves at lin / GATE_LIN == ang / GATE_ANG.
 GATE_LIN, GATE_ANG = 0.02, 0.075
-MIXED_LIN_SPEED = (0.08, 0.10)  # -> rotation 0.30-0.375 rad/s
+MIXED_LIN_SPEED = (0.046, 0.052)  # -> rotation 0.17-0.195 rad/s
 STEPS = (55, 75)
 RAMP_STEPS = 4  # velocity ramps up linearly over the first steps (keeps the position servos from overshooting)
 HOLD_STEPS = 60
@@ -48,20 +64,36 @@ TAIL_STEPS = 5  # the expert holds the final target this long so the servos catc
 WORKSPACE_X = (0.32, 0.78)
 WORKSPACE_Z = (sc.TABLE_TOP_Z + 0.08, sc.TABLE_TOP_Z + 0.55)
 WORKSPACE_Y = {"right": (-0.62, -0.02), "left": (0.02, 0.62)}
+# Start orientation: HOME_R turned by a yaw about z, then tilted about a random horizontal axis.
+START_YAW = 0.7  # rad, |yaw| bound
+TILT_TRAIN = (0.0, 0.30)  # rad
+TILT_OOD = (0.45, 0.60)  # rad, one arm of an OOD layout
+TILT_SPLIT = 0.375  # classify_split threshold, between the two regions
+HOVER = (0.06, 0.18)  # m above an object geom's bounding sphere: a scene start hovers over an object
+SCENE_FAMILIES = ("fruit", "plug", "vase")
+SCENE_P = 0.5  # random layouts: probability of starting among a task family's objects
+ANCHOR_TRIES = 0.5  # fraction of the tries that start scene arms above an object (the rest anywhere)
+CLEARANCE_STRIDE = 5  # path steps between clearance checks
 SUCCESS_FRACTION = 0.95  # of the commanded displacement (the position servos lag the last target slightly)
 MAX_IK_POS_ERR = 2e-3
 MAX_IK_ROT_ERR = 2e-2
+START_IK_POS_ERR, START_IK_ROT_ERR = 1e-3, 1e-2
+JOINT_MARGIN = 0.05  # rad kept from every joint limit at the start
 
-# Episode kinds and their probabilities: which arms move and whether an arm runs a compatible pair.
+# Episode kinds of random layouts and their probabilities: which arms move and whether an arm runs a pair.
 MODES = ("single", "single_pair", "both", "both_pair", "hold")
 MODE_P = (0.35, 0.15, 0.25, 0.15, 0.10)
 
 
 @functools.lru_cache(maxsize=1)
-def _robot_ik() -> ArmIK:
-    """IK on the robot-only scene (layout sampling needs FK before any SimEnv exists)."""
+def _robot_scene() -> tuple[ArmIK, Clearance]:
+    """IK and clearance on the robot-only scene (layout sampling needs FK before any SimEnv exists)."""
     model, info = sc.build_scene(None, None)
-    return ArmIK(model, info)
+    return ArmIK(model, info), Clearance(model, info)
+
+
+def _robot_ik() -> ArmIK:
+    return _robot_scene()[0]
 
 
 def arm_prompt(arm: str, arm_atoms: list[int]) -> str:
@@ -75,6 +107,15 @@ def episode_prompt(commands: dict[str, list[int]]) -> str:
     if not parts:
         return atoms.atom_prompt({arm: atoms.HOLD for arm in atoms.ARMS})
     return " and ".join(parts)
+
+
+def episode_mode(commands: dict[str, list[int]]) -> str:
+    """The MODES name of a command set: how many arms move and whether one of them runs a pair."""
+    moving = [ks for ks in commands.values() if ks]
+    if not moving:
+        return "hold"
+    pair = any(len(ks) == 2 for ks in moving)
+    return ("both" if len(moving) == 2 else "single") + ("_pair" if pair else "")
 
 
 def command_velocity(arm_atoms: list[int], lin_speed: float, ang_speed: float) -> tuple[np.ndarray, np.ndarray]:
@@ -93,7 +134,7 @@ def command_velocity(arm_atoms: list[int], lin_speed: float, ang_speed: float) -
 
 def _mixed_pair(arm_atoms: list[int]) -> bool:
     """A pair of one translation and one rotation atom."""
-    return len(arm_atoms) == 2 and len({atoms.SIGNED_COMPONENTS[k][0] for k in arm_atoms}) == 2
+    return schedule.is_mixed(arm_atoms)
 
 
 def _elapsed(t: int) -> float:
@@ -104,8 +145,19 @@ def _elapsed(t: int) -> float:
     return (0.5 * RAMP_STEPS + (t - RAMP_STEPS)) * dt
 
 
-def plan_arm(ik: ArmIK, arm: str, q0: np.ndarray, v: np.ndarray, w: np.ndarray, steps: int) -> tuple[np.ndarray, bool]:
-    """Joint targets (steps, 7) moving the TCP at (v, w) from q0; ok = reachable within tolerance and workspace."""
+def _inside(arm: str, p: np.ndarray) -> bool:
+    return (
+        WORKSPACE_X[0] <= p[0] <= WORKSPACE_X[1]
+        and WORKSPACE_Y[arm][0] <= p[1] <= WORKSPACE_Y[arm][1]
+        and WORKSPACE_Z[0] <= p[2] <= WORKSPACE_Z[1]
+    )
+
+
+def plan_arm(
+    ik: ArmIK, arm: str, q0: np.ndarray, v: np.ndarray, w: np.ndarray, steps: int, *, stop_on_failure: bool = False
+) -> tuple[np.ndarray, bool]:
+    """Joint targets (steps, 7) moving the TCP at (v, w) from q0; ok = reachable within tolerance and workspace.
+    stop_on_failure: return (the path so far, False) at the first step that fails (layout sampling)."""
     p0, R0 = ik.fk(arm, q0)
     q = np.asarray(q0, dtype=np.float64)
     out = np.empty((steps, len(q)))
@@ -116,15 +168,56 @@ def plan_arm(ik: ArmIK, arm: str, q0: np.ndarray, v: np.ndarray, w: np.ndarray, 
         R = rotation_exp(w * s) @ R0
         q = ik.solve(arm, p, R, q, max_iters=30)
         perr, rerr = ik.last_error
-        inside = (
-            WORKSPACE_X[0] <= p[0] <= WORKSPACE_X[1]
-            and WORKSPACE_Y[arm][0] <= p[1] <= WORKSPACE_Y[arm][1]
-            and WORKSPACE_Z[0] <= p[2] <= WORKSPACE_Z[1]
-        )
-        if perr > MAX_IK_POS_ERR or rerr > MAX_IK_ROT_ERR or not inside:
-            ok = False
         out[t - 1] = q
+        if perr > MAX_IK_POS_ERR or rerr > MAX_IK_ROT_ERR or not _inside(arm, p):
+            ok = False
+            if stop_on_failure:
+                return out[:t], False
     return out, ok
+
+
+def tilt(R: np.ndarray) -> float:
+    """Angle (rad) between the TCP z axis (link7's z, the approach direction) and straight down."""
+    return float(np.arccos(np.clip(-R[2, 2], -1.0, 1.0)))
+
+
+def start_rotation(rng: np.random.Generator, tilt_range: tuple[float, float]) -> np.ndarray:
+    """HOME_R turned by yaw ~ U(-START_YAW, START_YAW) about z, then tilted by U(tilt_range) about a random
+    horizontal axis (so `tilt` of the result is exactly the drawn tilt)."""
+    yaw = rng.uniform(-START_YAW, START_YAW)
+    th, phi = rng.uniform(*tilt_range), rng.uniform(0.0, 2.0 * np.pi)
+    axis = np.array([np.cos(phi), np.sin(phi), 0.0])
+    return rotation_exp(th * axis) @ rotation_exp(np.array([0.0, 0.0, yaw])) @ sc.HOME_R
+
+
+def _start_box(arm: str, disp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """TCP start box whose translation by disp stays inside the workspace (lo > hi on some axis: impossible)."""
+    lo = np.array([WORKSPACE_X[0], WORKSPACE_Y[arm][0], WORKSPACE_Z[0]])
+    hi = np.array([WORKSPACE_X[1], WORKSPACE_Y[arm][1], WORKSPACE_Z[1]])
+    return lo - np.minimum(disp, 0.0), hi - np.maximum(disp, 0.0)
+
+
+def scene_anchors(model: mujoco.MjModel) -> np.ndarray:
+    """(n, 3) points above the task objects of a compiled scene: each colliding object geom's centre, raised to the
+    top of its bounding sphere (geoms of the robot, the table and the floor excluded)."""
+    robot_and_world = {"world", "table", "base"}
+    roots = {mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in robot_and_world}
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    out = []
+    for g in range(model.ngeom):
+        if model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0:
+            continue
+        b = int(model.geom_bodyid[g])
+        top = b
+        while model.body_parentid[top] > 0:
+            top = int(model.body_parentid[top])
+        if b == 0 or top in roots:
+            continue
+        p = data.geom_xpos[g].copy()
+        p[2] += model.geom_rbound[g]
+        out.append(p)
+    return np.asarray(out, dtype=np.float64).reshape(-1, 3)
 
 
 class AtomicTask(Task):
@@ -132,46 +225,69 @@ class AtomicTask(Task):
     max_points = 1.0
     max_steps = max(STEPS[1] + TAIL_STEPS, HOLD_STEPS) + 30
 
-    def __init__(self, *, max_tries: int = 50, mixed_pairs: bool = False):
+    def __init__(self, *, max_tries: int = 100, mixed_pairs: bool = True, episode_index: int | None = None):
         self.max_tries = max_tries
-        # Translation+rotation pairs are compatible, but the SPEC dual gate needs both scores within a few percent
-        # in every block, and the translation tracks its target a few percent behind the rotation, so such
-        # episodes come out labeled single for part of the motion; off by default.
+        # Translation+rotation pairs are compatible (SPEC section 2); False restricts pairs to two translations or
+        # two rotations, which the dual gate labels at any speed (the option the earlier generator defaulted to).
         self.mixed_pairs = mixed_pairs
+        if episode_index is not None and episode_index < 0:
+            raise ValueError(f"episode_index must be >= 0, got {episode_index}")
+        self.episode_index = episode_index
+
+    def for_episode(self, index: int) -> AtomicTask:
+        """The task generating the index-th atomic episode of a dataset: its commands and scene come from the
+        balanced schedule (`atomic_schedule`), its start poses from the seed."""
+        return AtomicTask(max_tries=self.max_tries, mixed_pairs=self.mixed_pairs, episode_index=int(index))
 
     # -------------------------------------------------------------- layout
     def sample_layout(self, rng: np.random.Generator, split: str) -> Layout:
         seed = int(rng.integers(0, 2**31 - 1))
-        ik = _robot_ik()
-        for _ in range(self.max_tries):
-            start = {}
-            for arm in sc.ARMS:
-                dq = rng.uniform(-TRAIN_JOINT_NOISE, TRAIN_JOINT_NOISE, size=sc.NUM_ARM_JOINTS)
-                if split == "ood":
-                    dq[0] = rng.choice([-1.0, 1.0]) * rng.uniform(*OOD_J1)
-                ids = ik.info.arms[arm]
-                q = np.clip(sc.HOME_Q[arm] + dq, ids.joint_range[:, 0] + 0.05, ids.joint_range[:, 1] - 0.05)
-                start[arm] = q
-            mode = str(rng.choice(MODES, p=MODE_P))
-            commands = self._sample_commands(rng, mode)
+        ik, clear = _robot_scene()
+        scene = self._sample_scene(rng, split)
+        anchors = np.zeros((0, 3))
+        if scene is not None:
+            task = _family_task(scene["family"])
+            model, info = sc.build_scene(task, _scene_layout(scene))
+            clear = Clearance(model, info)
+            anchors = scene_anchors(model)
+        ood_arm = str(rng.choice(sc.ARMS)) if split == "ood" else None
+        for attempt in range(self.max_tries):
+            if self.episode_index is None:
+                mode = str(rng.choice(MODES, p=MODE_P))
+                commands = self._sample_commands(rng, mode)
+            else:
+                commands = schedule.episode_commands(self.episode_index, mixed_pairs=self.mixed_pairs)
+                mode = episode_mode(commands)
             steps = HOLD_STEPS if mode == "hold" else int(rng.integers(STEPS[0], STEPS[1] + 1))
             lin = float(rng.uniform(*LIN_SPEED))
             ang = float(rng.uniform(*ANG_SPEED))
             if any(_mixed_pair(ks) for ks in commands.values()):
                 lin = float(rng.uniform(*MIXED_LIN_SPEED))
                 ang = lin * GATE_ANG / GATE_LIN
-            ok = True
-            for arm, ks in commands.items():
-                v, w = command_velocity(ks, lin, ang)
-                _, ok_arm = plan_arm(ik, arm, start[arm], v, w, steps)
-                ok &= ok_arm
+            grip = {arm: float(rng.choice([1.0, 1.0, 0.5, 0.0])) for arm in sc.ARMS}
+            use_anchor = attempt < ANCHOR_TRIES * self.max_tries
+            vel = {arm: command_velocity(commands.get(arm, []), lin, ang) for arm in sc.ARMS}
+            start = {
+                arm: self._sample_start(rng, ik, arm, vel[arm][0] * _elapsed(steps),
+                                        TILT_OOD if arm == ood_arm else TILT_TRAIN, anchors if use_anchor else None)
+                for arm in sc.ARMS
+            }  # fmt: skip
+            ok = all(q is not None for q in start.values())  # cheap IK first, the path plans only when both exist
+            paths = {}
+            for arm in sc.ARMS:
                 if not ok:
                     break
+                if commands.get(arm):
+                    paths[arm], ok = plan_arm(ik, arm, start[arm], *vel[arm], steps, stop_on_failure=True)
+                else:
+                    paths[arm] = np.repeat(start[arm][None], steps, axis=0)
+            if ok:
+                clear.set_pose(start, grip)
+                ok = clear.path_clear(paths, grip, stride=CLEARANCE_STRIDE)
             if ok:
                 break
         else:
             raise RuntimeError(f"AtomicTask: no reachable atomic command in {self.max_tries} tries")
-        grip = {arm: float(rng.choice([1.0, 1.0, 0.5, 0.0])) for arm in sc.ARMS}
         params = {
             "mode": mode,
             "commands": {arm: [int(k) for k in ks] for arm, ks in commands.items()},
@@ -181,8 +297,44 @@ class AtomicTask(Task):
             "lin_speed": lin,
             "ang_speed": ang,
             "prompt": episode_prompt(commands),
+            "scene": scene,
+            "episode_index": self.episode_index,
         }
         return Layout(family=self.family, split=split, seed=seed, params=params)
+
+    def _sample_scene(self, rng: np.random.Generator, split: str) -> dict | None:
+        """The task-family layout this episode starts among (JSON dict of a `Layout`), or None."""
+        if self.episode_index is not None:
+            fam = schedule.episode_scene(self.episode_index)
+        else:
+            fam = str(rng.choice(SCENE_FAMILIES)) if rng.random() < SCENE_P else None
+        if fam is None:
+            return None
+        lay = _family_task(fam).sample_layout(rng, split)
+        return {"family": lay.family, "split": lay.split, "seed": lay.seed, "params": lay.params}
+
+    @staticmethod
+    def _sample_start(rng, ik: ArmIK, arm: str, disp: np.ndarray, tilt_range, anchors) -> np.ndarray | None:
+        """Joints (7,) of a start pose whose TCP path (translation disp) stays in the workspace, or None."""
+        lo, hi = _start_box(arm, disp)
+        if np.any(lo > hi):
+            return None
+        p = rng.uniform(lo, hi)
+        if anchors is not None and len(anchors):
+            near = [a for a in anchors if WORKSPACE_Y[arm][0] <= a[1] <= WORKSPACE_Y[arm][1]]
+            if near:
+                a = near[int(rng.integers(len(near)))]
+                p = np.array([a[0], a[1], a[2] + rng.uniform(*HOVER)])
+                if np.any(p < lo) or np.any(p > hi):
+                    return None
+        R = start_rotation(rng, tilt_range)
+        ids = ik.info.arms[arm]
+        q = ik.solve(arm, p, R, sc.HOME_Q[arm], max_iters=200)
+        perr, rerr = ik.last_error
+        inner = (q > ids.joint_range[:, 0] + JOINT_MARGIN) & (q < ids.joint_range[:, 1] - JOINT_MARGIN)
+        if perr > START_IK_POS_ERR or rerr > START_IK_ROT_ERR or not inner.all():
+            return None
+        return q
 
     def _sample_commands(self, rng: np.random.Generator, mode: str) -> dict[str, list[int]]:
         def one():
@@ -211,8 +363,14 @@ class AtomicTask(Task):
         raise ValueError(f"unknown atomic mode {mode!r}")
 
     def classify_split(self, layout: Layout) -> str:
-        dq1 = [abs(layout.params["start_q"][arm][0] - sc.HOME_Q[arm][0]) for arm in sc.ARMS]
-        return "ood" if max(dq1) > OOD_J1_THRESHOLD else "train"
+        ik = _robot_ik()
+        tilts = [tilt(ik.fk(arm, np.asarray(layout.params["start_q"][arm]))[1]) for arm in sc.ARMS]
+        return "ood" if max(tilts) > TILT_SPLIT else "train"
+
+    def add_objects(self, spec: mujoco.MjSpec, layout: Layout) -> None:
+        scene = layout.params.get("scene")
+        if scene:
+            _family_task(scene["family"]).add_objects(spec, _scene_layout(scene))
 
     def initial_qpos(self, robot_q: np.ndarray, layout: Layout) -> np.ndarray:
         sq, g = layout.params["start_q"], layout.params["gripper"]
@@ -277,3 +435,15 @@ class AtomicTask(Task):
                 achieved = sign * (dp if kind == 0 else dr)[axis]
                 fracs.append(float(np.clip(achieved / mag, 0.0, 1.0)))
         return float(np.mean(fracs))
+
+
+@functools.cache
+def _family_task(name: str) -> Task:
+    if name not in SCENE_FAMILIES:
+        raise ValueError(f"atomic scene family must be one of {SCENE_FAMILIES}, got {name!r}")
+    return make_task(name)
+
+
+def _scene_layout(scene: dict) -> Layout:
+    """The task-family layout stored in an atomic layout's params["scene"]."""
+    return Layout(family=scene["family"], split=scene["split"], seed=int(scene["seed"]), params=scene["params"])

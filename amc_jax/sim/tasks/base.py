@@ -109,5 +109,12 @@ class Task(abc.ABC):
     def task_text(self, layout: Layout) -> str:
         return vocab.TASK_TEXT[self.family]
 
+    def for_episode(self, index: int) -> Task:
+        """The task that generates the index-th episode of this family in a dataset (the generator numbers them);
+        default: this task. A family whose episodes follow a schedule (atomic: balanced atom coverage) returns a
+        task bound to that episode's entry."""
+        del index
+        return self
+
     def success(self, env, layout: Layout) -> bool:
         return self.progress(env, layout) >= self.max_points - 1e-9
