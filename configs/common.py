@@ -1,7 +1,10 @@
 """Shared builder of the four stage configs (zt.py, zm.py, b1.py, b2.py): paper scale by default, `tiny` / `small`.
 
 Config argument (after the colon): `variant` (paper | small | tiny), `dataset=PATH` (a LeRobot v3.0 root; without
-it the data is `fake`), `steps=N`, `batch=N`, `recipe=force` (z_M: 20k steps before B1/B2). Examples:
+it the data is `fake`), `steps=N`, `batch=N`, `recipe=force` (z_M: 20k steps before B1/B2), `zt_prompt=label |
+subtask` (z_T: "label", the default, is the paper's feed: the atomic prompt built from each row's FK label on rows
+with an atomic arm label, `data.prompt_source="label"`, `data.row_label_kinds=(1, 2, 4)`; "subtask" is the earlier
+behaviour kept for comparison: the native subtask text on every row). Examples:
 
     python -m amc_jax.train --config configs/zm.py:tiny,dataset=runs/quickstart/data --workdir runs/zm
     python -m amc_jax.train --config zt.py --set data.dataset=/data/cr1 --set data.fake=false --workdir runs/zt
@@ -13,6 +16,9 @@ import dataclasses
 
 from amc_jax.config import parse_arg
 from amc_jax.data import DataConfig
+from amc_jax.data.labels import KIND_DUAL
+from amc_jax.data.labels import KIND_HOLD
+from amc_jax.data.labels import KIND_SINGLE
 from amc_jax.nn.force import get_force_variant
 from amc_jax.training.losses import LossConfig
 from amc_jax.training.stages import ZM_STEPS_FORCE_RECIPE
@@ -30,6 +36,9 @@ _SMALL = {
     "small": {"zt": (32, 3000, 1e-4, 100, 50, 500), "zm": (32, 3000, 1e-4, 100, 50, 500),
               "b1": (32, 1000, 3e-4, 50, 50, 500), "b2": (32, 1000, 5e-5, 50, 50, 500)},
 }  # fmt: skip
+# z_T prompt feeds: (DataConfig.prompt_source, DataConfig.row_label_kinds). "label": the paper's (and the authors'
+# loader's) atomic prompt of each row's FK label, only on rows where an arm has an atomic label (single, dual, hold).
+ZT_PROMPTS = {"label": ("label", (KIND_SINGLE, KIND_DUAL, KIND_HOLD)), "subtask": ("subtask", None)}
 
 
 def forward_arg(a, keys=("variant", "dataset", "steps", "batch")) -> str:
@@ -43,9 +52,12 @@ def forward_arg(a, keys=("variant", "dataset", "steps", "batch")) -> str:
 
 
 def make_config(stage: str, arg: str | None) -> TrainConfig:
-    a = parse_arg(arg, variant="paper", dataset="", steps=0, batch=0, recipe="")
+    a = parse_arg(arg, variant="paper", dataset="", steps=0, batch=0, recipe="", zt_prompt="label")
     if a.variant not in _INPUTS:
         raise ValueError(f"unknown variant {a.variant!r}; expected one of {sorted(_INPUTS)}")
+    if a.zt_prompt not in ZT_PROMPTS:
+        raise ValueError(f"zt_prompt must be one of {sorted(ZT_PROMPTS)}, got {a.zt_prompt!r}")
+    prompt_source, row_kinds = ZT_PROMPTS[a.zt_prompt] if stage == "zt" else ("subtask", None)
     st = get_stage(stage)
     image_size, max_len = _INPUTS[a.variant]
     data = DataConfig(
@@ -56,6 +68,8 @@ def make_config(stage: str, arg: str | None) -> TrainConfig:
         # z_T: vision withheld (image tokens dropped); B1 reads only the wrench, so its loader decodes no frames.
         vision=stage not in ("zt", "b1"),
         flow_mask="labeled_arms" if stage == "zt" else "action_dims",
+        prompt_source=prompt_source,
+        row_label_kinds=row_kinds,
         # B1 regresses the predictor's future wrench increments: the loader must yield that many samples.
         future_samples=get_force_variant(a.variant).predictor_steps if stage == "b1" else 0,
     )

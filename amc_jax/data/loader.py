@@ -53,6 +53,9 @@ class DataConfig:
     labels: str | None = "auto"  # label sidecar dir; "auto": DATASET/amc_labels if present; None: no labels
     tokenizer: str | None = None  # SentencePiece model path (PaligemmaTokenizer); None: the simulation vocabulary
     prompt_source: str = "subtask"  # "subtask" | "task" | "label" (atomic prompt from the FK label)
+    # keep only anchor frames where some arm's FK label kind is in this set (z_T: (1, 2, 4) single / dual / hold);
+    # None keeps every frame
+    row_label_kinds: tuple[int, ...] | None = None
     action_mode: str = "delta"  # "absolute" | "delta" (arm joints relative to the anchor state, grippers absolute)
     action_horizon: int = 50
     action_dim: int = 32
@@ -85,7 +88,7 @@ class DataConfig:
 
     def __post_init__(self):
         # configs loaded from JSON / --set give lists: store tuples so the config stays hashable and comparable
-        for name in ("image_size", "rtc_offsets", "dct_label_kinds", "families", "splits"):
+        for name in ("image_size", "rtc_offsets", "dct_label_kinds", "families", "splits", "row_label_kinds"):
             v = getattr(self, name)
             if v is not None and not isinstance(v, str):
                 object.__setattr__(self, name, tuple(v))
@@ -98,6 +101,13 @@ class DataConfig:
         chunks.check_action_mode(self.action_mode)
         if self.prompt_source not in source_lib.PROMPT_SOURCES:
             raise ValueError(f"DataConfig.prompt_source must be one of {source_lib.PROMPT_SOURCES}")
+        if self.row_label_kinds is not None and (
+            not self.row_label_kinds or any(not 0 <= int(k) < labels_lib.NUM_KINDS for k in self.row_label_kinds)
+        ):
+            raise ValueError(
+                f"DataConfig.row_label_kinds must be None or a non-empty tuple of label kinds in "
+                f"[0, {labels_lib.NUM_KINDS}) (0 none, 1 single, 2 dual, 3 drop, 4 hold), got {self.row_label_kinds}"
+            )
         if self.flow_mask not in tf.FLOW_MASK_MODES:
             raise ValueError(f"DataConfig.flow_mask must be one of {tf.FLOW_MASK_MODES}, got {self.flow_mask!r}")
         if not self.fake and not self.dataset:
@@ -150,9 +160,18 @@ def make_source(cfg: DataConfig, *, split="train", dataset=None) -> source_lib.L
         side = os.path.join(root, "amc_labels") if cfg.labels == "auto" else root
         if cfg.labels != "auto" or (root is not None and os.path.isdir(side)):
             labels = labels_lib.load_labels(side, int(ds.num_frames))
-    if labels is None and cfg.flow_mask == "labeled_arms":
+    needs = [
+        name
+        for name, on in (
+            ("flow_mask='labeled_arms' (z_T)", cfg.flow_mask == "labeled_arms"),
+            (f"row_label_kinds={cfg.row_label_kinds}", cfg.row_label_kinds is not None),
+            ("prompt_source='label'", cfg.prompt_source == "label"),
+        )
+        if on
+    ]
+    if labels is None and needs:
         raise ValueError(
-            "DataConfig.flow_mask='labeled_arms' (z_T) needs FK labels, but none were found "
+            f"DataConfig.{', '.join(needs)} needs FK labels, but none were found "
             f"(labels={cfg.labels!r}); write the sidecar with `python -m amc_jax.labels` or set DataConfig.labels"
         )
     src = source_lib.LeRobotSource(
@@ -172,6 +191,7 @@ def make_source(cfg: DataConfig, *, split="train", dataset=None) -> source_lib.L
         future_samples=cfg.future_samples,
         state_key=cfg.state_key,
         action_key=cfg.action_key,
+        row_label_kinds=cfg.row_label_kinds,
     )
     if src.wrench_channels != cfg.wrench_channels:
         raise ValueError(

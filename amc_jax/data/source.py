@@ -9,7 +9,8 @@
                                               their templated atomic prompt as the subtask text and use it in
                                               both modes (family "atomic" in the episode meta); "label": the
                                               templated atomic prompt of the frame's FK label (`label_prompt`),
-                                              else the subtask text
+                                              else the subtask text (z_T: with `row_label_kinds`, every kept row
+                                              has a label prompt)
   actions        f32 (H, A)                   chunk from the anchor, absolute or arm-joint deltas to state[anchor]
   action_is_pad  bool (H,)                    steps past the episode end (they repeat the last action)
   label_kind, label_weights, label_atoms, displacement, label_horizon   (see `amc_jax.data.labels`)
@@ -17,6 +18,9 @@
   wrench_fast_all f32 (O, 2, 40, C), fast_valid_all bool (O, 2, 40)  one window per RTC offset in rtc_offsets
   wrench_future  f32 (2, F, C), future_valid bool (2, F)            only with future_samples = F > 0 (B1 targets)
   frame_index, episode_index  i32 ()
+
+`row_label_kinds` keeps only the anchor frames where at least one arm's FK label kind is in the set (z_T trains on
+rows with an atomic arm label: single, dual or hold, paper Sec. "Vision-Free Atomic Grounding"); None keeps all.
 
 The RTC offset is chosen per example later (a seeded grain random_map in `transforms.SelectRtcOffset`), so this
 source stays a pure function of the index. Window definitions: `amc_jax.data.chunks`.
@@ -92,6 +96,7 @@ class LeRobotSource:
         future_samples: int = 0,
         state_key: str = "observation.state",
         action_key: str = "action",
+        row_label_kinds: Sequence[int] | None = None,
     ):
         chunks.check_action_mode(action_mode)
         if prompt_source not in PROMPT_SOURCES:
@@ -176,11 +181,41 @@ class LeRobotSource:
         self._eps = np.concatenate(eps).astype(np.int64)
         self._starts = np.concatenate(starts).astype(np.int64)
         self._stops = np.concatenate(stops).astype(np.int64)
+        self.row_label_kinds = None if row_label_kinds is None else tuple(int(k) for k in row_label_kinds)
+        if self.row_label_kinds is not None:
+            self._keep_labeled_rows(labels, splits, families)
         self._task_text = {ep: self._episode_task(ep) for ep in self.episodes}
         self._atomic = {ep for ep in self.episodes if dataset.episode_meta(ep).get("family") == "atomic"}
         self._subtasks = self._subtask_table()
 
     # ---------------------------------------------------------------- construction helpers
+    def _keep_labeled_rows(self, labels, splits, families) -> None:
+        """Drop the anchor frames where no arm's label kind is in `row_label_kinds`."""
+        bad = [k for k in self.row_label_kinds if not 0 <= k < labels_lib.NUM_KINDS]
+        if bad or not self.row_label_kinds:
+            raise ValueError(
+                f"row_label_kinds must be a non-empty set of label kinds in [0, {labels_lib.NUM_KINDS}), "
+                f"got {self.row_label_kinds}"
+            )
+        if labels is None:
+            raise ValueError(
+                f"row_label_kinds={self.row_label_kinds} keeps rows by their FK label, but no labels were given "
+                "(write the sidecar with `python -m amc_jax.labels`)"
+            )
+        column = getattr(self.labels, "column", None)
+        if column is not None:
+            kinds = np.asarray(column("label_kind"))[self._frames]
+        else:
+            kinds = np.stack([np.asarray(self.labels.get(int(f))["label_kind"]) for f in self._frames])
+        keep = np.isin(kinds, self.row_label_kinds).any(axis=-1)
+        if not keep.any():
+            raise ValueError(
+                f"no frame of the episodes with split in {splits} and family in {families} has an arm label kind in "
+                f"{self.row_label_kinds} (kinds: 0 none, 1 single, 2 dual, 3 drop, 4 hold)"
+            )
+        for name in ("_frames", "_eps", "_starts", "_stops"):
+            setattr(self, name, getattr(self, name)[keep])
+
     @staticmethod
     def _load_column(dataset, features: Mapping, key: str, ndim: int, hint: str = "") -> np.ndarray:
         if key not in features:
@@ -217,7 +252,7 @@ class LeRobotSource:
     def __repr__(self) -> str:
         return (
             f"LeRobotSource({len(self)} frames, {len(self.episodes)} episodes, action_mode={self.action_mode!r}, "
-            f"prompt_source={self.prompt_source!r}, images={self.with_images})"
+            f"prompt_source={self.prompt_source!r}, images={self.with_images}, row_label_kinds={self.row_label_kinds})"
         )
 
     @property
@@ -297,14 +332,15 @@ class LeRobotSource:
 def label_prompt(label: dict) -> str:
     """Templated atomic prompt from one frame's FK label, in the simulation's wording (amc_jax.atoms.atom_prompt).
 
-    Arms with a single or dual label are named (right first; a dual arm names both atoms); arms that hold are named
-    only when no arm moves; "" when no arm carries a usable label (none / drop).
+    Arms with a single or dual label are named (right first; a dual arm names both atoms in atom order, as the
+    simulation's atomic episodes and the steering protocol word a pair, whatever their FK probability order); arms
+    that hold are named only when no arm moves; "" when no arm carries a usable label (none / drop).
     """
     kind, atom_idx = np.asarray(label["label_kind"]), np.asarray(label["label_atoms"])
     parts = []
     for arm, name in enumerate(ARMS):
         if int(kind[arm]) in (labels_lib.KIND_SINGLE, labels_lib.KIND_DUAL):
-            parts += [atom_prompt({name: int(k)}) for k in atom_idx[arm] if k >= 0]
+            parts += [atom_prompt({name: int(k)}) for k in sorted(int(k) for k in atom_idx[arm] if k >= 0)]
     if not parts:
         parts = [atom_prompt({name: HOLD}) for arm, name in enumerate(ARMS) if int(kind[arm]) == labels_lib.KIND_HOLD]
     return " and ".join(parts)

@@ -182,7 +182,7 @@ def test_label_prompts(dataset):
     up, left = ATOM_INDEX["+z"], ATOM_INDEX["+y"]
     assert label_prompt(lab([1, 0], [[up, -1], [-1, -1]])) == "move the right arm up"
     assert label_prompt(lab([2, 1], [[up, left], [ATOM_INDEX["-x"], -1]])) == (
-        "move the right arm up and move the right arm left and move the left arm backward"
+        "move the right arm left and move the right arm up and move the left arm backward"  # a dual in atom order
     )
     assert label_prompt(lab([4, 1], [[12, -1], [up, -1]])) == "move the left arm up"  # a holding arm stays unnamed
     assert label_prompt(lab([4, 4], [[12, -1], [12, -1]])) == "hold the right arm still and hold the left arm still"
