@@ -109,6 +109,26 @@ def _fixed_batch_losses(cfg, params_list) -> list[float]:
     return [float(fn(p, batch)) for p in params_list]
 
 
+def _codebook_line(init_params, params) -> str | None:
+    """Separation of each arm's codebook after the stage beside the one at z_T's random init, and the codes' largest
+    cosine to their initial values (a codebook at cosine ~1 with its draw was not learned)."""
+    from amc_jax.atoms import ARMS
+    from amc_jax.eval.metrics import codebook_change
+    from amc_jax.training.codebook_record import codebook_of
+
+    a, b = codebook_of(init_params), codebook_of(params)
+    if a is None or b is None:
+        return None
+    parts = []
+    for k, arm in enumerate(ARMS):
+        ch = codebook_change(a[k], b[k])
+        parts.append(
+            f"{arm} {ch['separation_init_deg']:.1f} -> {ch['separation_deg']:.1f} deg "
+            f"(code cos to init max {ch['cos_to_init_max']:.3f}, mean {ch['cos_to_init_mean']:.3f})"
+        )
+    return "codebook separation at init -> now: " + "; ".join(parts)
+
+
 def _logged_losses(workdir: Path) -> tuple[float, float] | None:
     """First and last logged (single-batch) training loss of a stage, from its metrics.jsonl."""
     from amc_jax.training.metrics import read_jsonl
@@ -163,10 +183,12 @@ def main(argv: list[str] | None = None) -> int:
     _norm_stats(data_dir)
     prev = None
     results = {}
+    first_init = None  # z_T's random init: what the codebook is compared against after each stage
     for stage in STAGES:
         t0 = time.time()
         cfg = _stage_config(stage, data_dir, prev, args.steps)
         start = _start_params(cfg, prev)
+        first_init = start if first_init is None else first_init
         t1 = time.time()
         res = train(cfg, workdir / stage)
         t2 = time.time()
@@ -178,6 +200,9 @@ def main(argv: list[str] | None = None) -> int:
             f"[quickstart] {stage}: {res.step} updates in {t2 - t1:.0f} s; fixed-batch loss {before:.4f} -> "
             f"{after:.4f} ({100 * (after / before - 1):+.0f}%, evaluated in {dt - (t2 - t1):.0f} s)"
         )
+        line = _codebook_line(first_init, res.state.params) if stage in ("zt", "zm") else None
+        if line:
+            print(f"[quickstart] {stage}: {line}")
     print("\n[quickstart] done in %.0f s. Outputs:" % (time.time() - t_start))
     for stage, (res, dt, before, after) in results.items():
         plot = res.workdir / "loss_curves.png"

@@ -23,6 +23,7 @@ from amc_jax import config as config_lib
 from amc_jax.nn.routes import build_model
 from amc_jax.nn.routes import get_route
 from amc_jax.training import checkpoints as ckpt_lib
+from amc_jax.training import codebook_record
 from amc_jax.training import losses
 from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
@@ -64,22 +65,24 @@ def _norm_stats_json(cfg: TrainConfig) -> dict | None:
     return NormStats.load(cfg.data.norm_stats_path).to_json()
 
 
-def _init_from(cfg: TrainConfig) -> dict | None:
+def _init_from(cfg: TrainConfig) -> tuple[dict | None, dict | None]:
+    """(params to start from or None, the assets of the `init_from` checkpoint or None)."""
     from amc_jax.training.state import flatten_params
 
     flat: dict = {}
+    prev_assets = None
     if cfg.openpi_params:
         from amc_jax.weights import restore_checkpoint
 
         flat.update(restore_checkpoint(cfg.openpi_params))
     if cfg.init_from:
-        params, _ = ckpt_lib.load_params(cfg.init_from)
+        params, prev_assets = ckpt_lib.load_params(cfg.init_from)
         flat.update(flatten_params(params))
     if not flat:
-        return None
+        return None, prev_assets
     from amc_jax.training.state import unflatten_params
 
-    return unflatten_params(flat)
+    return unflatten_params(flat), prev_assets
 
 
 def build_policy(cfg: TrainConfig, model) -> losses.LinenPolicy:
@@ -122,6 +125,8 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
         "norm_stats": _norm_stats_json(cfg),
         "robot_model_sha256": _robot_hash(cfg.robot_xml),
     }
+    init_from, prev_assets = (None, None) if has_ckpt else _init_from(cfg)
+    assets = codebook_record.carry(assets, prev_assets)  # the first stage's random codebook travels on
     return run_stage(
         loop,
         policy=build_policy(cfg, model),
@@ -133,7 +138,7 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
         data_iter=_data_iterator(cfg, model.config.vocab_size),
         workdir=workdir,
         mesh=mesh,
-        init_from=None if has_ckpt else _init_from(cfg),
+        init_from=init_from,
         assets=assets,
         progress=cfg.progress,
         tensorboard=cfg.tensorboard,

@@ -28,7 +28,10 @@ def test_cli_two_steps_then_resume_to_four(tmp_path):
     assert train.main([*common, "--set", "num_steps=4", "--set", "save_interval=2"]) == 0
     steps = ck.Checkpointer(wd / "checkpoints").all_steps()
     assert steps == [2, 4]
-    p4, _ = ck.load_params(wd)
+    p4, assets4 = ck.load_params(wd)
+    # the fresh start recorded the drawn codebook (B1 never trains it); the resumed run carried the record on
+    np.testing.assert_array_equal(np.asarray(assets["codebook_init"], np.float32), p2["amc"]["codebook"])
+    assert assets4["codebook_init"] == assets["codebook_init"]
     f2, f4 = flatten_params(p2), flatten_params(p4)
     moved = {k for k in f4 if not np.array_equal(f4[k], f2[k])}
     assert moved and all(k.startswith(("force/encoder", "force/predictor")) for k in moved)  # only B1's groups

@@ -94,9 +94,11 @@ def load_policy(checkpoint: str, dataset: str, ecfg: EvalConfig, *, config_spec:
     return pol, cfg
 
 
-def _latent(policy, cfg, ecfg: EvalConfig, out: Path) -> dict:
+def _latent(policy, cfg, ecfg: EvalConfig, out: Path, checkpoint: str) -> dict:
     from amc_jax.data import make_dataset
     from amc_jax.eval.latent import run_latent
+    from amc_jax.training.checkpoints import load_assets
+    from amc_jax.training.codebook_record import initial_codebook
 
     def batches():
         return make_dataset(cfg.data, split=ecfg.split, global_batch=ecfg.latent_batch, train=False, num_epochs=1,
@@ -108,7 +110,9 @@ def _latent(policy, cfg, ecfg: EvalConfig, out: Path) -> dict:
         if len(rms) >= ecfg.rms_batches:
             break
         rms.append(b)
-    return run_latent(policy, batches(), out, max_samples=ecfg.latent_samples, rms_batches=rms, seed=ecfg.seed)
+    init = initial_codebook(load_assets(checkpoint))
+    return run_latent(policy, batches(), out, max_samples=ecfg.latent_samples, rms_batches=rms, seed=ecfg.seed,
+                      init_codebook=init)  # fmt: skip
 
 
 def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig, config_spec: str | None = None):
@@ -127,7 +131,7 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
         res = run_on_dataset(policy, dataset, out_dir, ecfg.steering)
         md = out_dir / "steering.md"
     elif protocol == "latent":
-        res = _latent(policy, cfg, ecfg, out_dir)
+        res = _latent(policy, cfg, ecfg, out_dir, checkpoint)
         md = out_dir / "latent.md"
     elif protocol == "force":
         from amc_jax.eval.force_ablation import ablation_examples

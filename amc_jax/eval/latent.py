@@ -5,7 +5,10 @@ Per arm, on labeled evaluation examples (training-batch layout, FK labels):
           the target code;
   dual    top-2 accuracy (the two nearest codes are the two labeled atoms) and the mean angle to the normalized
           weighted Top-2 target normalize(w1 e_k1 + w2 e_k2);
-  codebook the mean pairwise angle between the arm's 13 codes;
+  codebook the mean pairwise angle between the arm's 13 codes, beside the same at initialization and each code's
+          cosine to its initial value when the checkpoint records the initial codebook
+          (`amc_jax.training.codebook_record`): random rows are ~90 deg apart, so a separation near 90 deg with
+          cosines ~1 to init reports the random draw, not a learned codebook;
   t-SNE   of d_M per arm (sklearn), colored by target atom, dual samples two-tone.
 Mechanism check: with the observation, the prefix cache, the noisy action and the flow time fixed, the final
 action-expert hidden state with z_M is compared with z removed (no cross-attention condition) and with z_M shuffled
@@ -71,8 +74,10 @@ def codebooks(params) -> np.ndarray:
     return raw / np.linalg.norm(raw, axis=-1, keepdims=True)
 
 
-def latent_report(d: np.ndarray, kind: np.ndarray, weights: np.ndarray, codebook: np.ndarray) -> dict:
-    """The per-arm numbers of the paper's latent analysis (see module docstring); NaN where a subset is empty."""
+def latent_report(d: np.ndarray, kind: np.ndarray, weights: np.ndarray, codebook: np.ndarray,
+                  init_codebook: np.ndarray | None = None) -> dict:  # fmt: skip
+    """The per-arm numbers of the paper's latent analysis (see module docstring); NaN where a subset is empty.
+    With `init_codebook` (2, M, Z), also the separation at init and the codes' cosines to their initial values."""
     rows = {}
     for a, arm in enumerate(ARMS):
         cb = codebook[a]
@@ -80,6 +85,11 @@ def latent_report(d: np.ndarray, kind: np.ndarray, weights: np.ndarray, codebook
         dual = kind[:, a] == KIND_DUAL
         r = {"n_single": int(single.sum()), "n_dual": int(dual.sum()),
              "codebook_separation_deg": M.codebook_separation_deg(cb)}  # fmt: skip
+        if init_codebook is not None:
+            ch = M.codebook_change(init_codebook[a], cb)
+            r.update({"codebook_separation_init_deg": ch["separation_init_deg"],
+                      "codebook_cos_to_init_max": ch["cos_to_init_max"],
+                      "codebook_cos_to_init_mean": ch["cos_to_init_mean"]})  # fmt: skip
         if single.any():
             tgt = np.argmax(weights[single, a], axis=-1)
             r["nearest_code_acc"] = M.nearest_code_accuracy(d[single, a], cb, tgt)
@@ -159,13 +169,17 @@ def markdown(report: dict, rms: dict | None) -> str:
     f = lambda v: "-" if v is None or (isinstance(v, float) and np.isnan(v)) else f"{v:.2f}"  # noqa: E731
     pct = lambda v: None if v is None else 100.0 * v  # noqa: E731
     head = ("| Arm | n single | nearest-code acc (%) | angle to code (deg) | n dual | top-2 acc (%) | "
-            "angle to Top-2 target (deg) | codebook separation (deg) |")  # fmt: skip
-    lines = ["### Latent analysis", "", head, "|---|---:|---:|---:|---:|---:|---:|---:|"]
+            "angle to Top-2 target (deg) | codebook separation (deg) | separation at init (deg) | "
+            "code cos to init (max / mean) |")  # fmt: skip
+    lines = ["### Latent analysis", "", head, "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for arm, r in report.items():
+        cos = r.get("codebook_cos_to_init_max")
+        cos_txt = "-" if cos is None else f"{cos:.4f} / {r['codebook_cos_to_init_mean']:.4f}"
         lines.append(f"| {arm} | {r['n_single']} | {f(pct(r.get('nearest_code_acc')))} | "
                      f"{f(r.get('single_angle_deg'))} | {r['n_dual']} | {f(pct(r.get('top2_acc')))} | "
                      f"{f(r.get('dual_angle_deg'))} | "
-                     f"{f(r['codebook_separation_deg'])} |")  # fmt: skip
+                     f"{f(r['codebook_separation_deg'])} | {f(r.get('codebook_separation_init_deg'))} | "
+                     f"{cos_txt} |")  # fmt: skip
     if rms:
         lines += ["", "| z_M | hidden-state RMS change (%) |", "|---|---:|",
                   f"| removed | {f(rms['removed_pct'])} |", f"| shuffled | {f(rms['shuffled_pct'])} |"]  # fmt: skip
@@ -173,15 +187,17 @@ def markdown(report: dict, rms: dict | None) -> str:
 
 
 def run_latent(policy, batches: Iterable[dict], out_dir: str | os.PathLike, *, max_samples: int | None = None,
-               rms_batches: Iterable[dict] = (), seed: int = 0) -> dict:  # fmt: skip
-    """The whole analysis; writes latent.md, latent.json and the t-SNE PNGs into out_dir."""
+               rms_batches: Iterable[dict] = (), seed: int = 0,
+               init_codebook: np.ndarray | None = None) -> dict:  # fmt: skip
+    """The whole analysis; writes latent.md, latent.json and the t-SNE PNGs into out_dir. `init_codebook`: the
+    checkpoint's recorded initial codebook (2, M, Z), reported beside the learned one."""
     if hasattr(policy, "require_amc"):  # baselines have no z_M to analyse
         policy.require_amc("the latent analysis")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     data = collect(policy, batches, max_samples)
     cb = codebooks(policy.params)
-    report = latent_report(data["d"], data["label_kind"], data["label_weights"], cb)
+    report = latent_report(data["d"], data["label_kind"], data["label_weights"], cb, init_codebook)
     rms_list = [hidden_rms_change(policy, b, jax.random.fold_in(jax.random.key(seed), i))
                 for i, b in enumerate(rms_batches)]  # fmt: skip
     rms = {k: float(np.mean([r[k] for r in rms_list])) for k in ("removed_pct", "shuffled_pct")} if rms_list else None

@@ -38,6 +38,7 @@ __all__ = [
     "absolute_success",
     "angles_deg",
     "check_atoms",
+    "codebook_change",
     "codebook_separation_deg",
     "nearest_code_accuracy",
     "pair_separation",
@@ -217,6 +218,21 @@ def codebook_separation_deg(codebook: Float[np.ndarray, "M Z"]) -> float:
         raise ValueError("codebook separation needs at least two codes")
     iu = np.triu_indices(m, 1)
     return float(np.mean(np.degrees(np.arccos(np.clip((c @ c.T)[iu], -1.0, 1.0)))))
+
+
+def codebook_change(init: Float[np.ndarray, "M Z"], learned: Float[np.ndarray, "M Z"]) -> dict[str, float]:
+    """How far training moved one arm's codebook: mean pairwise separation before and after (deg) and each code's
+    cosine to its own initial value (max, mean, over the codes). A code at cosine ~1 was not learned."""
+    a, b = _unit(init), _unit(learned)
+    if a.shape != b.shape or a.ndim != 2:
+        raise ValueError(f"codebook_change needs two (M, Z) codebooks of one shape, got {a.shape} and {b.shape}")
+    cos = np.sum(a * b, axis=-1)
+    return {
+        "separation_init_deg": codebook_separation_deg(a),
+        "separation_deg": codebook_separation_deg(b),
+        "cos_to_init_max": float(np.max(cos)),
+        "cos_to_init_mean": float(np.mean(cos)),
+    }
 
 
 # ------------------------------------------------------------------------------------------- force ablation

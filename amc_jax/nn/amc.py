@@ -16,7 +16,10 @@ Decisions the paper leaves open (documented here, tested in tests/nn/test_amc.py
     the arms stay isolated in the parameters as well as in the attention.
   * The direction head is two Linear layers with no nonlinearity between them (paper and authors' code), computed
     in float32 like every head here (a handful of tokens; bf16 norms on the sphere are not worth the saving).
-  * Codebook init: i.i.d. Gaussian rows, normalized on use (nearly orthogonal in 512-D); no opposite-pair prior.
+  * Codebook and query-token init: i.i.d. Gaussian at std 0.02 (the authors' scale; SPEC section 3), codebook rows
+    normalized on use (nearly orthogonal in 512-D); no opposite-pair prior. Adam moves a parameter by about the
+    learning rate per update whatever its scale, so at std 1.0 a z_T run ends with every code at cosine ~1 to its
+    draw (the codebook is not learned); at 0.02 the same updates carry the codes far from it.
 
 Axis legend: B batch, S prefix tokens, T query tokens (4), D LLM width, Z latent width (512), M atoms (13),
 K detail dimensions / tangent seeds (4), 2 arms [right, left].
@@ -64,7 +67,8 @@ class AMCConfig:
     direction_hidden: int = 1024  # Linear(D -> 1024) -> Linear(1024 -> Z) per arm
     arm_mlp_hidden: int = 1024  # shared arm MLP Z -> 1024 -> Z
     query_mask: QueryMaskMode = "causal"
-    codebook_init_std: float = 1.0
+    codebook_init_std: float = 0.02
+    query_init_std: float = 0.02
 
     def __post_init__(self):
         if self.num_atoms != atoms.NUM_ATOMS:
@@ -73,6 +77,11 @@ class AMCConfig:
             raise ValueError(f"AMCConfig: latent_dim {self.latent_dim} must exceed detail_dim {self.detail_dim}")
         if not 0.0 < self.theta_max <= math.pi:
             raise ValueError(f"AMCConfig.theta_max must be in (0, pi], got {self.theta_max}")
+        if self.codebook_init_std <= 0 or self.query_init_std <= 0:
+            raise ValueError(
+                f"AMCConfig: init stds must be > 0, got codebook {self.codebook_init_std}, "
+                f"queries {self.query_init_std}"
+            )
         if self.tau <= 0:
             raise ValueError(f"AMCConfig.tau must be > 0, got {self.tau}")
         if self.query_mask not in ("causal", "bidirectional"):
@@ -178,8 +187,9 @@ class AMC(nn.Module):
         cfg = self.config
         z, k = cfg.latent_dim, cfg.detail_dim
         self.codebook_raw = self.param("codebook", _normal_init(cfg.codebook_init_std), (2, cfg.num_atoms, z))
-        # Query tokens start at the scale of text embeddings (embed * sqrt(D) has unit-order entries).
-        self.queries = self.param("queries", _normal_init(1.0), (NUM_QUERIES, self.llm_width))
+        # Small query tokens (the authors' 0.02): every block RMS-normalizes its input, so their scale does not
+        # change what they read at init, and the optimizer can move them (module docstring, "init").
+        self.queries = self.param("queries", _normal_init(cfg.query_init_std), (NUM_QUERIES, self.llm_width))
         self.dir_fc1 = ArmDense(cfg.direction_hidden)
         self.dir_fc2 = ArmDense(z)
         self.detail = ArmDense(k)

@@ -216,3 +216,24 @@ def load_params(path: str | os.PathLike, step: int | None = None) -> tuple[Param
     finally:
         mngr.close()
     return out["params"], out.get("assets") if "assets" in args else None
+
+
+def load_assets(path: str | os.PathLike, step: int | None = None) -> dict | None:
+    """Only the assets of a checkpoint (None when it has none); `path` as for `load_params`."""
+    path = Path(path).absolute()
+    if (path / "checkpoints").is_dir():
+        path = path / "checkpoints"
+    if (path / "params").is_dir():
+        step, path = int(path.name), path.parent
+    if not path.is_dir():
+        raise CheckpointError(f"checkpoint directory {path} does not exist")
+    mngr = ocp.CheckpointManager(path, item_handlers=_item_handlers(ocp.PyTreeCheckpointHandler()))
+    try:
+        step = mngr.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no committed checkpoint in {path}")
+        if not (path / str(step) / "assets").is_dir():
+            return None
+        return mngr.restore(step, args=ocp.args.Composite(assets=ocp.args.JsonRestore()))["assets"]
+    finally:
+        mngr.close()

@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from amc_jax.training import checkpoints as ckpt_lib
+from amc_jax.training import codebook_record
 from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training import sharding as shd
@@ -125,7 +126,9 @@ def run_stage(
         like, sharding = abstract_train_state(
             init_params, tx, mesh, ema_decay=loop.ema_decay, min_fsdp_bytes=loop.min_fsdp_bytes
         )
-        state, _ = ckpt.restore(like, sharding, step=resumed_from, data_iterator=data_iter if resumable_data else None)
+        restore_iter = data_iter if resumable_data else None
+        state, saved = ckpt.restore(like, sharding, step=resumed_from, data_iterator=restore_iter)
+        assets = codebook_record.carry(assets, saved)
         log.info("resumed %s from step %d", workdir, resumed_from)
     else:
         state, sharding = init_train_state(
@@ -138,6 +141,7 @@ def run_stage(
             min_fsdp_bytes=loop.min_fsdp_bytes,
             compiler_options=loop.compiler_options,
         )
+        assets = codebook_record.record(assets, state.params, init_from)  # what "learned" is measured against
     start = int(jax.device_get(state.step))
     if start >= loop.num_steps:
         ckpt.close()
