@@ -73,8 +73,9 @@ def test_fk_labels_cover_every_atom_of_both_arms(labeled):
         for name in atoms.ATOM_NAMES[: atoms.HOLD]:
             assert single.get(name, 0) > 0, (arm, name, single)
             assert dual.get(name, 0) > 0, (arm, name, dual)
-        # balanced: one single episode per atom and arm, so no atom has more than twice another's frames
-        assert max(single.values()) <= 2 * min(single.values()), (arm, single)
+        # balanced: one single episode per atom and arm; its labeled frames grow with the drawn duration (55-75
+        # steps: about 10-30 full horizons inside the motion), so no atom has more than 3x another's frames
+        assert max(single.values()) <= 3 * min(single.values()), (arm, single)
         assert stats[arm]["kinds"]["hold"] > 0
     ds = LeRobotDataset(root)
     scenes = {json.loads(ds.episode_meta(e)["layout"])["params"]["scene"] is not None for e in range(ds.num_episodes)}
