@@ -55,7 +55,7 @@ class DataConfig:
     prompt_source: str = "subtask"  # "subtask" | "task" | "label" (atomic prompt from the FK label)
     # keep only anchor frames where some arm's FK label kind is in this set (z_T: (1, 2, 4) single / dual / hold);
     # None keeps every frame
-    row_label_kinds: tuple[int, ...] | None = None
+    row_label_kinds: Sequence[int] | None = None
     action_mode: str = "delta"  # "absolute" | "delta" (arm joints relative to the anchor state, grippers absolute)
     action_horizon: int = 50
     action_dim: int = 32

@@ -19,9 +19,9 @@ ATOMIC_KINDS = (1, 2, 4)
 @pytest.fixture(scope="module")
 def sim_root(tmp_path_factory):
     from amc_jax.labels.cli import main as labels_main
+    from amc_jax.lerobot import LeRobotDataset
     from amc_jax.sim.generate import generate
     from amc_jax.sim.generate import make_jobs
-    from amc_jax.sim.lerobot import LeRobotDataset
 
     root = tmp_path_factory.mktemp("zt_feed") / "ds"
     jobs = make_jobs(["atomic", "fruit"], {"atomic": 2, "fruit": 1}, {}, seed=0, image_size=(24, 24), render=False)
@@ -46,7 +46,7 @@ def _rows(cfg):
 @pytest.mark.slow
 def test_zt_batches_hold_only_atomic_rows_with_their_label_prompt(sim_root):
     from amc_jax.config import load_config
-    from amc_jax.sim.lerobot import LeRobotDataset
+    from amc_jax.lerobot import LeRobotDataset
 
     cfg = load_config(f"configs/zt.py:tiny,dataset={sim_root}")
     assert cfg.data.prompt_source == "label" and cfg.data.row_label_kinds == ATOMIC_KINDS and not cfg.data.vision

@@ -23,8 +23,8 @@ STEPS = 120  # the quickstart's z_T
 def _dataset(root):
     """A LeRobot folder of random-walk states whose FK-style labels cycle through every atom of both arms (single
     one-hot labels, so z_T's label prompts name every atom), with its label sidecar and norm stats."""
+    from amc_jax import lerobot
     from amc_jax.data import compute_norm_stats
-    from amc_jax.sim import lerobot
 
     rng = np.random.default_rng(0)
     eps = []
@@ -131,6 +131,7 @@ def test_record_and_carry_rules():
 
 def test_codebook_change_against_brute_force():
     from amc_jax.eval.metrics import codebook_change
+    from amc_jax.typing import unchecked
 
     rng = np.random.default_rng(1)
     a = rng.normal(size=(13, 8))
@@ -142,5 +143,5 @@ def test_codebook_change_against_brute_force():
                              for i in range(13) for j in range(i + 1, 13)])  # fmt: skip
     assert out["cos_to_init_max"] == pytest.approx(max(cos)) and out["cos_to_init_mean"] == pytest.approx(np.mean(cos))
     assert out["separation_init_deg"] == pytest.approx(sep(ua)) and out["separation_deg"] == pytest.approx(sep(ub))
-    with pytest.raises(ValueError, match="one shape"):
+    with unchecked(), pytest.raises(ValueError, match="one shape"):  # the function's own error, not the hook's
         codebook_change(a, b[:5])

@@ -146,7 +146,7 @@ def _elapsed(t: int) -> float:
 
 
 def _inside(arm: str, p: np.ndarray) -> bool:
-    return (
+    return bool(
         WORKSPACE_X[0] <= p[0] <= WORKSPACE_X[1]
         and WORKSPACE_Y[arm][0] <= p[1] <= WORKSPACE_Y[arm][1]
         and WORKSPACE_Z[0] <= p[2] <= WORKSPACE_Z[1]
