@@ -29,6 +29,7 @@ from amc_jax.nn.routes import get_route
 from amc_jax.paths import flatten
 from amc_jax.paths import unflatten
 from amc_jax.training import checkpoints as ckpt_lib
+from amc_jax.training import codebook_record
 from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import StageResult
@@ -67,16 +68,18 @@ def _norm_stats_json(cfg: TrainConfig) -> dict | None:
     return NormStats.load(cfg.data.norm_stats_path).to_json()
 
 
-def _init_from(cfg: TrainConfig) -> dict | None:
+def _init_from(cfg: TrainConfig) -> tuple[dict | None, dict | None]:
+    """(params to start from or None, the assets of the `init_from` checkpoint or None)."""
     flat: dict = {}
+    prev_assets = None
     if cfg.openpi_params:
         flat.update(restore_checkpoint(cfg.openpi_params))
     if cfg.init_from:
-        params, _ = ckpt_lib.load_params(cfg.init_from)
+        params, prev_assets = ckpt_lib.load_params(cfg.init_from)
         flat.update(flatten(params))
     if not flat:
-        return None
-    return unflatten(flat)
+        return None, prev_assets
+    return unflatten(flat), prev_assets
 
 
 def build_policy(cfg: TrainConfig, model) -> LinenPolicy:
@@ -119,6 +122,8 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
         "norm_stats": _norm_stats_json(cfg),
         "robot_model_sha256": _robot_hash(cfg.robot_xml),
     }
+    init_from, prev_assets = (None, None) if has_ckpt else _init_from(cfg)
+    assets = codebook_record.carry(assets, prev_assets)  # the first stage's random codebook travels on
     return run_stage(
         loop,
         policy=build_policy(cfg, model),
@@ -130,7 +135,7 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
         data_iter=_data_iterator(cfg, model.config.vocab_size),
         workdir=workdir,
         mesh=mesh,
-        init_from=None if has_ckpt else _init_from(cfg),
+        init_from=init_from,
         assets=assets,
         progress=cfg.progress,
         tensorboard=cfg.tensorboard,

@@ -43,6 +43,8 @@ from amc_jax.kinematics import Robot
 from amc_jax.nn.routes import build_model
 from amc_jax.nn.routes import get_route
 from amc_jax.training import checkpoints
+from amc_jax.training.checkpoints import load_assets
+from amc_jax.training.codebook_record import initial_codebook
 from amc_jax.training.train_config import TrainConfig
 
 # The protocols and the checkpoint loader are called through their modules (`steering.run_on_dataset`,
@@ -107,7 +109,7 @@ def load_policy(checkpoint: str, dataset: str, ecfg: EvalConfig, *, config_spec:
     return pol, cfg
 
 
-def _latent(policy, cfg, ecfg: EvalConfig, out: Path) -> dict:
+def _latent(policy, cfg, ecfg: EvalConfig, out: Path, checkpoint: str) -> dict:
     def batches():
         return make_dataset(cfg.data, split=ecfg.split, global_batch=ecfg.latent_batch, train=False, num_epochs=1,
                             drop_remainder=False, norm_stats=policy.stats, tokenizer=policy.tokenizer, rtc_offset=0,
@@ -118,7 +120,9 @@ def _latent(policy, cfg, ecfg: EvalConfig, out: Path) -> dict:
         if len(rms) >= ecfg.rms_batches:
             break
         rms.append(b)
-    return run_latent(policy, batches(), out, max_samples=ecfg.latent_samples, rms_batches=rms, seed=ecfg.seed)
+    init = initial_codebook(load_assets(checkpoint))
+    return run_latent(policy, batches(), out, max_samples=ecfg.latent_samples, rms_batches=rms, seed=ecfg.seed,
+                      init_codebook=init)  # fmt: skip
 
 
 def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig, config_spec: str | None = None):
@@ -136,7 +140,7 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
         res = steering.run_on_dataset(policy, dataset, out_dir, ecfg.steering)
         md = out_dir / "steering.md"
     elif protocol == "latent":
-        res = _latent(policy, cfg, ecfg, out_dir)
+        res = _latent(policy, cfg, ecfg, out_dir, checkpoint)
         md = out_dir / "latent.md"
     elif protocol == "force":
         pairs = ablation_examples(cfg.data, policy.stats, policy.tokenizer, split=ecfg.split,
