@@ -5,14 +5,21 @@ Tasks: fruit familiar (train-split layouts at held-out seeds), fruit OOD (ood sp
   horizon start   prompt = subtask_source(env, obs, t); `RTCRunner.start` (VLM once) on the current observation;
   RTC updates     execute 10 actions, `RTCRunner.update(10)` with the newest wrench, ... up to offset 40, then the
                   last 10 actions; then a new horizon,
-until the task succeeds or `max_steps` is reached. The score is the final normalized progress (task points / max
-points, physics-only scoring in `amc_jax.sim`); the table reports its mean per task in %.
+until the task succeeds or `max_steps` is reached. Scoring is physics-only (`amc_jax.sim.scoring`), on every control
+step: a trial earns s of S points (paper: progress 100 s / S); Plug and Vase by milestones (a stage counts once it was
+reached during the trial, even if lost later: the paper's "earns s_i of S"), fruit by its final state (a fruit
+knocked back out of its box is not sorted). Both scores are kept per trial (`progress_milestone`,
+`progress_final`); `progress` is the task's primary one (`PRIMARY`).
+
+Table per task (`summarize`, from the per-trial records alone): trials, mean primary progress with a 95% Student-t
+interval, the other score's mean, and the full-success rate with its 95% Wilson interval. Comparisons of two policies
+on the same layouts (same seeds) are in `amc_jax.eval.report`.
 
 Subtask sources: `expert_oracle` (the scripted expert's subtask schedule of the same layout, indexed by control
 step), `task_state_oracle` (the scripted planner reading the live task state at 1 Hz), or any callable
 (env, obs, t) -> subtask, e.g. `amc_jax.planner.planner_subtask_source(planner)`.
 
-Outputs: closed_loop.md, closed_loop.json (per-trial progress), closed_loop.png (per-task bars).
+Outputs: closed_loop.md, closed_loop.json (table), records.jsonl.gz (one record per trial), closed_loop.png.
 """
 
 from __future__ import annotations
@@ -26,10 +33,15 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from amc_jax.eval import records as rec_lib
+from amc_jax.eval import stats
+from amc_jax.eval.budget import describe
 from amc_jax.eval.policy import RTCRunner
 from amc_jax.eval.policy import WrenchHistory
+from amc_jax.sim.scoring import MilestoneTracker
 
-__all__ = ["TASKS", "ClosedLoopConfig", "expert_oracle", "run_closed_loop", "run_episode", "task_state_oracle"]
+__all__ = ["PRIMARY", "TASKS", "ClosedLoopConfig", "expert_oracle", "run_closed_loop", "run_episode", "summarize",
+           "task_state_oracle"]  # fmt: skip
 
 # table column -> (family, split)
 TASKS = {
@@ -38,6 +50,10 @@ TASKS = {
     "plug": ("plug", "train"),
     "vase": ("vase", "train"),
 }
+
+# the score a task's table reports first: milestones where stages can be lost (paper "earns s_i of S"), the final
+# state for sorting (a fruit knocked back out was not sorted)
+PRIMARY = {"fruit": "final", "fruit_ood": "final", "plug": "milestone", "vase": "milestone"}
 
 SubtaskSource = Callable[[object, dict, int], str]
 
@@ -98,11 +114,17 @@ def task_state_oracle(*, period_steps: int = 30) -> SubtaskSource:
     return source
 
 
-def run_episode(runner: RTCRunner, env, subtask_source: SubtaskSource, rng, max_steps: int | None = None) -> dict:
-    """One closed-loop trial from env's current reset state; returns progress, steps, success, the prompts used."""
+def run_episode(runner: RTCRunner, env, subtask_source: SubtaskSource, rng, max_steps: int | None = None,
+                primary: str = "final") -> dict:  # fmt: skip
+    """One closed-loop trial from env's current reset state: final and milestone points (scored after every control
+    step), steps, success, the prompts used; `progress` is the `primary` score ("final" | "milestone")."""
+    if primary not in ("final", "milestone"):
+        raise ValueError(f"primary score must be 'final' or 'milestone', got {primary!r}")
     h = runner.policy.horizon
     offsets = runner.offsets
     limit = env.task.max_steps if max_steps is None else min(int(max_steps), env.task.max_steps)
+    tracker = MilestoneTracker(env.task.family)
+    tracker.update(env.model, env.data, env.layout)
     obs = env.observe()
     hist = WrenchHistory()
     hist.append(obs)
@@ -118,6 +140,7 @@ def run_episode(runner: RTCRunner, env, subtask_source: SubtaskSource, rng, max_
                 chunk = runner.update(offsets[j], hist)
             for a in chunk[bounds[j] : bounds[j + 1]]:
                 obs = env.step_action(a, render=False)
+                tracker.update(env.model, env.data, env.layout)
                 hist.append(obs)
                 done = env.task.success(env, env.layout) or env.steps >= limit
                 if done:
@@ -126,8 +149,14 @@ def run_episode(runner: RTCRunner, env, subtask_source: SubtaskSource, rng, max_
                 break
         if not done:
             obs = env.observe()  # images for the next horizon's VLM pass
-    return {"progress": env.normalized_progress(), "steps": int(env.steps),
-            "success": bool(env.task.success(env, env.layout)), "prompts": prompts}  # fmt: skip
+    s_max = float(env.task.max_points)
+    final = env.normalized_progress()
+    out = {"points_final": tracker.final, "points_milestone": tracker.points, "max_points": s_max,
+           "milestones": tracker.components, "progress_final": final,
+           "progress_milestone": tracker.points / s_max, "steps": int(env.steps),
+           "success": bool(env.task.success(env, env.layout)), "prompts": prompts}  # fmt: skip
+    out["progress"] = out[f"progress_{primary}"]
+    return out
 
 
 def run_closed_loop(
@@ -137,35 +166,84 @@ def run_closed_loop(
     subtask_source: SubtaskSource | None = None,
     *,
     subtask_factory: Callable[[str, int, str], SubtaskSource] = expert_oracle,
+    meta: dict | None = None,
 ) -> dict:
     """All tasks x trials. subtask_source: one callable (env, obs, t) -> subtask shared by every trial (e.g. a
     planner source, which resets itself per episode); None: a fresh `subtask_factory(family, seed, split)` per trial
-    (default: the expert oracle of that layout)."""
+    (default: the expert oracle of that layout). meta: the policy's description for the records header (checkpoint,
+    route, training budget; `amc_jax.eval.cli` fills it)."""
     from amc_jax.sim.env import SimEnv
 
     runner = RTCRunner(policy)
-    results: dict[str, list[dict]] = {}
+    trials: list[dict] = []
     for task in cfg.tasks:
         family, split = TASKS[task]
-        results[task] = []
         for trial in range(cfg.trials):
             seed = cfg.seed_base + trial
             src = subtask_source if subtask_source is not None else subtask_factory(family, seed, split)
             rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.noise_seed), cfg.tasks.index(task)), trial)
             with SimEnv.make(family, seed, split, image_size=cfg.image_size) as env:
-                r = run_episode(runner, env, src, rng, cfg.max_steps)
-            r.update(seed=seed, split=split)
-            results[task].append(r)
-    table = {t: 100.0 * float(np.mean([r["progress"] for r in rs])) for t, rs in results.items()}
+                r = run_episode(runner, env, src, rng, cfg.max_steps, primary=PRIMARY[task])
+            trials.append({"task": task, "trial": trial, "family": family, "seed": seed, "split": split,
+                           "primary": PRIMARY[task], **r})  # fmt: skip
+    header = {"config": dataclasses.asdict(cfg), "policy": dict(meta or {})}
+    return write_outputs(header, trials, out_dir)
+
+
+def summarize(trials: list[dict]) -> list[dict]:
+    """Per task (in first-seen order): n trials, the primary score's mean progress (%) with its 95% t interval, both
+    scores' means, and the full-success rate (%) with its 95% Wilson interval."""
+    rows = []
+    for task in dict.fromkeys(r["task"] for r in trials):
+        rs = [r for r in trials if r["task"] == task]
+        prim = rs[0]["primary"]
+        if any(r["primary"] != prim for r in rs):
+            raise ValueError(f"task {task!r} mixes primary scores {sorted({r['primary'] for r in rs})}")
+        p = np.array([r[f"progress_{prim}"] for r in rs], np.float64)
+        k = sum(bool(r["success"]) for r in rs)
+        lo, hi = stats.t_interval(p)
+        wl, wh = stats.wilson_interval(k, len(rs))
+        rows.append({"task": task, "n": len(rs), "primary": prim, "progress": 100.0 * float(p.mean()),
+                     "progress_ci": [100.0 * max(lo, 0.0), 100.0 * min(hi, 1.0)] if len(rs) > 1 else None,
+                     "progress_final": 100.0 * float(np.mean([r["progress_final"] for r in rs])),
+                     "progress_milestone": 100.0 * float(np.mean([r["progress_milestone"] for r in rs])),
+                     "success": 100.0 * k / len(rs), "success_ci": [100.0 * wl, 100.0 * wh]})  # fmt: skip
+    return rows
+
+
+def _ci(c) -> str:
+    return "-" if c is None else f"[{c[0]:.1f}, {c[1]:.1f}]"
+
+
+def markdown(rows: list[dict], policy: dict | None = None) -> str:
+    lines = ["### Closed-loop mean normalized task progress (%)", "",
+             "| Task | trials | scored by | progress | 95% CI | final-state | milestones | success | 95% CI |",
+             "|---|---:|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+    for r in rows:
+        lines.append(f"| {r['task']} | {r['n']} | {r['primary']} | {r['progress']:.1f} | {_ci(r['progress_ci'])} | "
+                     f"{r['progress_final']:.1f} | {r['progress_milestone']:.1f} | {r['success']:.1f} | "
+                     f"{_ci(r['success_ci'])} |")  # fmt: skip
+    lines += ["", "progress: the task's primary score (milestones for Plug / Vase, final state for fruit); 95% CI: "
+              "Student t over trials (progress), Wilson (success)."]  # fmt: skip
+    if policy:
+        lines.append(f"Training budget (updates / samples): {describe(policy.get('budget'))}.")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(header: dict, trials: list[dict], out_dir: str | os.PathLike) -> dict:
+    """records.jsonl.gz, then closed_loop.md / .json / .png rebuilt from those records alone."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    lines = ["### Closed-loop mean normalized task progress (%)", "", "| Task | trials | progress |", "|---|---:|---:|"]
-    lines += [f"| {t} | {len(results[t])} | {v:.1f} |" for t, v in table.items()]
-    (out / "closed_loop.md").write_text("\n".join(lines) + "\n")
-    (out / "closed_loop.json").write_text(json.dumps({"config": dataclasses.asdict(cfg), "table": table,
-                                                      "trials": results}, indent=1))  # fmt: skip
+    rec_lib.write_records(out, "closed_loop", header, trials)
+    header, trials = rec_lib.read_records(out, "closed_loop")
+    rows = summarize(trials)
+    table = {r["task"]: r["progress"] for r in rows}
+    (out / "closed_loop.md").write_text(markdown(rows, header.get("policy")))
+    (out / "closed_loop.json").write_text(json.dumps({"config": header["config"], "policy": header.get("policy"),
+                                                      "table": table, "summary": rows}, indent=1))  # fmt: skip
     _plot(table, out / "closed_loop.png")
-    return {"table": table, "trials": results}
+    by_task = {t: [r for r in trials if r["task"] == t] for t in table}
+    return {"table": table, "summary": rows, "trials": by_task}
 
 
 def _plot(table: dict, path) -> None:

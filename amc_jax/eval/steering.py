@@ -12,8 +12,12 @@
 4. Endpoint: FK of the horizon-50 predicted joints relative to the horizon-start TCP pose, as [dp, rotvec]
    (`amc_jax.eval.metrics`); metrics Absolute, Vs. Empty, Pair separation (reversal-supported subset).
 
-Outputs (`write_outputs`): steering.md (the table), steering.json (config, counts, per-intervention records),
-steering_paths.png (TCP paths and rotation trajectories per prompt from a common start).
+5. Each intervention also scores the Empty endpoint against its requested atoms (the prompt-ignoring reference) and
+   records its state's episode family, so the tables split atomic-episode from task-episode states.
+
+Outputs (`write_outputs`): records.jsonl.gz (one record per intervention; `amc_jax.eval.records`), steering.md and
+steering.json rebuilt from the records alone (`amc_jax.eval.steering_table`: slices, Wilson intervals, pairs counted
+once), steering_paths.png (TCP paths and rotation trajectories per prompt from a common start).
 
 Axis legend: N source frames, K clusters, P prompts of one state, H horizon, arm axis 2 = [right, left].
 """
@@ -33,7 +37,10 @@ from amc_jax.atoms import ARMS
 from amc_jax.atoms import ATOM_NAMES
 from amc_jax.atoms import atom_prompt
 from amc_jax.eval import metrics as M
+from amc_jax.eval import records as rec_lib
+from amc_jax.eval import steering_table as ST
 from amc_jax.lerobot import LeRobotDataset
+from amc_jax.lerobot import episode_family
 from amc_jax.lerobot import select_episodes
 
 __all__ = [
@@ -238,9 +245,16 @@ def run_steering(
     cfg: SteeringConfig = SteeringConfig(),
     *,
     noise_shape: tuple[int, int] = (50, 32),
+    frame_meta: Sequence[dict] | None = None,
 ) -> dict:
-    """The whole protocol on source arrays; returns {"table", "counts", "records", "paths"} (see write_outputs)."""
+    """The whole protocol on source arrays; returns {"table", "slices", "counts", "records", "paths"}.
+
+    frame_meta: per source index {"dataset_frame", "episode", "family"}, copied into each record; the record's slice
+    is "atomic" for atomic-episode states and "task" otherwise (None: every state in slice "task", family unknown).
+    """
     states = np.asarray(states, np.float32)
+    if frame_meta is not None and len(frame_meta) != len(states):
+        raise ValueError(f"frame_meta has {len(frame_meta)} entries for {len(states)} states")
     clusters = cluster_states(states, cfg.num_clusters, cfg.seed)
     supported = supported_modes(clusters, label_kind, label_atoms, cfg.min_support)
     chosen = select_states(clusters, cfg.states_per_cluster, cfg.seed)
@@ -252,6 +266,7 @@ def run_steering(
     by_frame: dict[int, list[Intervention]] = {f: [] for f in frames}
     for it in items:
         by_frame[it.frame].append(it)
+    thr = {"trans_threshold": cfg.trans_threshold, "rot_threshold": cfg.rot_threshold}
     records, paths = [], []
     for f in frames:
         # the prompts of one state: Empty, then every supported mode of its cluster (reversals are among them: a
@@ -264,26 +279,25 @@ def run_steering(
         path_all = endpoint_displacements(robot, states[f], chunks16, path=True)  # (P, H, 2, 6)
         disp = path_all[:, -1]  # (P, 2, 6)
         at = {k: i for i, k in enumerate(keys)}
+        meta = dict(frame_meta[f]) if frame_meta is not None else {"family": None}
         for it in by_frame[f]:
             i = at[(it.arm, it.atoms)]
-            rec = {"frame": f, "cluster": it.cluster, "arm": ARMS[it.arm], "atoms": list(it.atoms),
+            rec = {"frame": f, **meta, "slice": "atomic" if meta.get("family") == "atomic" else "task",
+                   "cluster": it.cluster, "arm": ARMS[it.arm], "atoms": list(it.atoms),
                    "mode": "+".join(ATOM_NAMES[k] for k in it.atoms if k >= 0), "dual": it.dual,
                    "support": it.support, "reversal_supported": it.reversal_supported,
                    "prompt": prompts[i], "disp": disp[i, it.arm].tolist(),
                    "disp_empty": disp[0, it.arm].tolist()}  # fmt: skip
             a = np.array(it.atoms)
-            rec["absolute"] = bool(M.absolute_success(disp[i, it.arm], a, trans_threshold=cfg.trans_threshold,
-                                                      rot_threshold=cfg.rot_threshold))  # fmt: skip
-            rec["vs_empty"] = bool(M.vs_empty_success(disp[i, it.arm], disp[0, it.arm], a,
-                                                      trans_threshold=cfg.trans_threshold,
-                                                      rot_threshold=cfg.rot_threshold))  # fmt: skip
+            rec["absolute"] = bool(M.absolute_success(disp[i, it.arm], a, **thr))
+            rec["vs_empty"] = bool(M.vs_empty_success(disp[i, it.arm], disp[0, it.arm], a, **thr))
+            # the prompt-ignoring reference: the Empty endpoint scored against the requested atoms
+            rec["absolute_empty"] = bool(M.absolute_success(disp[0, it.arm], a, **thr))
             if it.reversal_supported:
                 j = at[(it.arm, _reverse(it.atoms))]
                 rec["disp_reversed"] = disp[j, it.arm].tolist()
                 rec["pair_separation"] = bool(M.pair_separation(disp[i, it.arm], disp[j, it.arm], a,
-                                                                np.array(_reverse(it.atoms)),
-                                                                trans_threshold=cfg.trans_threshold,
-                                                                rot_threshold=cfg.rot_threshold))  # fmt: skip
+                                                                np.array(_reverse(it.atoms)), **thr))  # fmt: skip
             records.append(rec)
             plotted = {(e["frame"], e["arm"], frozenset(e["modes"])) for e in paths}
             pair = (f, it.arm, frozenset((it.atoms, _reverse(it.atoms))))
@@ -297,32 +311,23 @@ def run_steering(
               "pairs_dual": sum(1 for k in supported if k[2][1] >= 0), "states": len(frames),
               "states_right": len({r["frame"] for r in records if r["arm"] == "right"}),
               "states_left": len({r["frame"] for r in records if r["arm"] == "left"}),
+              "states_atomic": len({r["frame"] for r in records if r["slice"] == "atomic"}),
+              "states_task": len({r["frame"] for r in records if r["slice"] == "task"}),
               "interventions": len(records)}  # fmt: skip
-    return {"table": summarize(records), "counts": counts, "records": records, "paths": paths}
+    return {"table": summarize(records), "slices": ST.slice_rows(records), "counts": counts, "records": records,
+            "paths": paths}  # fmt: skip
 
 
 def summarize(records: Sequence[dict]) -> list[dict]:
-    """Per atom type: n, Absolute %, Vs. Empty %, Pair sep. % (over the reversal-supported subset) and its n.
+    """Per atom type over all states: n interventions, Absolute / Vs. Empty / Empty-endpoint Absolute (%, with 95%
+    Wilson intervals), and Pair sep. (%) over the independent reversal pairs (n_pair; n_pair_ends counts both ends).
 
-    A percentage over an empty subset is None (printed "-")."""
-    rows = []
-    for name, dual in (("Single", False), ("Dual", True)):
-        rs = [r for r in records if bool(r["dual"]) == dual]
-        ps = [r for r in rs if r.get("reversal_supported")]
-        pct = lambda xs, k: 100.0 * float(np.mean([x[k] for x in xs])) if xs else None  # noqa: E731
-        rows.append({"type": name, "n": len(rs), "absolute": pct(rs, "absolute"), "vs_empty": pct(rs, "vs_empty"),
-                     "pair_sep": pct(ps, "pair_separation"), "n_pair": len(ps)})  # fmt: skip
-    return rows
+    A percentage over an empty subset is None (printed "-"); see `amc_jax.eval.steering_table`."""
+    return ST.type_rows(records)
 
 
 def markdown_table(rows: Sequence[dict], title: str = "Matched horizon-50 atomic steering (%)") -> str:
-    lines = [f"### {title}", "", "| Atom type | n | Absolute | Vs. Empty | Pair sep. | n (pair) |",
-             "|---|---:|---:|---:|---:|---:|"]  # fmt: skip
-    f = lambda v: "-" if v is None else f"{v:.1f}"  # noqa: E731
-    for r in rows:
-        lines.append(f"| {r['type']} | {r['n']} | {f(r['absolute'])} | {f(r['vs_empty'])} | {f(r['pair_sep'])} | "
-                     f"{r['n_pair']} |")  # fmt: skip
-    return "\n".join(lines) + "\n"
+    return ST.markdown_rows(rows, title)
 
 
 def plot_paths(paths: Sequence[dict], out_png: str | os.PathLike) -> None:
@@ -361,17 +366,22 @@ def plot_paths(paths: Sequence[dict], out_png: str | os.PathLike) -> None:
     plt.close(fig)
 
 
-def write_outputs(result: dict, out_dir: str | os.PathLike, cfg: SteeringConfig | None = None) -> Path:
-    """steering.md, steering.json, steering_paths.png into out_dir; returns the markdown path."""
+def write_outputs(result: dict, out_dir: str | os.PathLike, cfg: SteeringConfig | None = None,
+                  meta: dict | None = None) -> Path:  # fmt: skip
+    """records.jsonl.gz (one record per intervention), then steering.md / steering.json rebuilt from the records
+    alone, and steering_paths.png; returns the markdown path. meta: the policy (checkpoint, route, budget)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    md = markdown_table(result["table"])
-    c = result["counts"]
-    md += (f"\n{c['pairs']} cluster-mode pairs ({c['pairs_single']} single, {c['pairs_dual']} dual) over "
-           f"{c['states']} states; {c['interventions']} interventions.\n")  # fmt: skip
-    (out / "steering.md").write_text(md)
-    payload = {"config": dataclasses.asdict(cfg) if cfg else None, "table": result["table"], "counts": c,
-               "records": result["records"]}  # fmt: skip
+    header = {
+        "config": dataclasses.asdict(cfg) if cfg else None,
+        "counts": result["counts"],
+        "policy": dict(meta or {}),
+    }
+    rec_lib.write_records(out, "steering", header, result["records"])
+    header, records = rec_lib.read_records(out, "steering")
+    (out / "steering.md").write_text(ST.markdown_run(header, records))
+    payload = {"config": header["config"], "policy": header["policy"], "counts": header["counts"],
+               "table": ST.type_rows(records), "slices": ST.slice_rows(records)}  # fmt: skip
     (out / "steering.json").write_text(json.dumps(payload, indent=1))
     plot_paths(result["paths"], out / "steering_paths.png")
     return out / "steering.md"
@@ -411,9 +421,18 @@ def dataset_obs(ds, frame: int) -> dict:
     return {"state": state, "images": images}
 
 
+def frame_meta(ds, frames: np.ndarray) -> list[dict]:
+    """Per dataset frame: {"dataset_frame", "episode", "family"} (the episode's meta family: atomic or a task)."""
+    bounds = np.array([ds.episode_bounds(e) for e in range(int(ds.num_episodes))], np.int64).reshape(-1, 2)
+    eps = np.searchsorted(bounds[:, 1], np.asarray(frames, np.int64), side="right")
+    fams = {int(e): episode_family(ds.episode_meta(int(e)), int(e)) for e in np.unique(eps)}
+    return [{"dataset_frame": int(f), "episode": int(e), "family": fams[int(e)]} for f, e in zip(frames, eps)]
+
+
 def run_on_dataset(policy, dataset, out_dir, cfg: SteeringConfig = SteeringConfig(), robot=None,
-                   labels: dict | None = None) -> dict:  # fmt: skip
-    """The protocol on a dataset (root or opened reader) with an InferencePolicy; writes the outputs."""
+                   labels: dict | None = None, meta: dict | None = None) -> dict:  # fmt: skip
+    """The protocol on a dataset (root or opened reader) with an InferencePolicy; writes the outputs (meta: the
+    policy's description for the records header)."""
     from amc_jax.kinematics import Robot
 
     robot = robot or Robot.builtin()
@@ -427,8 +446,9 @@ def run_on_dataset(policy, dataset, out_dir, cfg: SteeringConfig = SteeringConfi
         robot,
         cfg,
         noise_shape=(policy.horizon, policy.action_dim),
+        frame_meta=frame_meta(ds, frames),
     )
-    write_outputs(result, out_dir, cfg)
+    write_outputs(result, out_dir, cfg, meta)
     return result
 
 

@@ -1,12 +1,18 @@
 """Generate scripted-expert demonstrations of the built-in simulation as a LeRobot v3.0 dataset.
 
     python -m amc_jax.sim.generate --task fruit|plug|vase|atomic|all --episodes N --out DIR --workers K
-        [--image-size 96] [--split train|ood|both] [--seed S] [--preview]
+        [--image-size 96] [--split train|ood|both] [--heldout-episodes N] [--seed S] [--preview]
 
 Each episode is recorded by one worker process (its own MuJoCo model and renderer) and written by the parent in
 job order, so the dataset is the same for any --workers. Episode seeds derive from (--seed, family, split, index,
 attempt); an expert run that does not reach full progress is retried with the next attempt seed (up to
---max-attempts) unless --keep-failures. Train episodes are written before OOD ones (info.json splits are ranges).
+--max-attempts) unless --keep-failures. Train episodes are written before OOD ones, held-out ones last (info.json
+splits are ranges).
+
+Held-out split (`--heldout-episodes N`, per family; atomic 4x with --task all): episodes of the TRAINING layout
+distribution under their own seeds, written with split "heldout". Training, norm stats and the steering source all
+read split "train" only, so these episodes are never seen in training: the latent analysis and the force ablation
+evaluate on them (`amc_jax.eval`).
 
 `quickstart_dataset(out_dir)` writes the default small dataset the tiny configs train on (the same as
 `--task all --episodes 6 --split both --workers 2`).
@@ -35,6 +41,10 @@ from amc_jax.sim import vocab  # noqa: E402
 QUICKSTART = {"atomic": 24, "task": 6, "atomic_ood": 6, "task_ood": 1}
 
 
+SPLITS = ("train", "ood", "heldout")  # dataset splits, in the order they are written
+LAYOUT_SPLIT = {"train": "train", "ood": "ood", "heldout": "train"}  # the layout distribution each is drawn from
+
+
 @dataclasses.dataclass(frozen=True)
 class Job:
     family: str
@@ -48,7 +58,7 @@ class Job:
 
     def seed(self, attempt: int) -> int:
         fam = vocab.FAMILIES.index(self.family)
-        spl = ("train", "ood").index(self.split)
+        spl = SPLITS.index(self.split)  # train 0, ood 1 (the seeds of datasets written before), heldout 2
         ss = np.random.SeedSequence([int(self.base_seed), fam, spl, int(self.index), int(attempt)])
         return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
 
@@ -67,8 +77,9 @@ def run_job(job: Job):
     for attempt in range(job.max_attempts):
         t0, c0 = time.perf_counter(), time.process_time()
         ep, summary = record_episode(
-            job.family, job.seed(attempt), job.split, image_size=job.image_size, render=job.render
-        )
+            job.family, job.seed(attempt), LAYOUT_SPLIT[job.split], image_size=job.image_size, render=job.render,
+            dataset_split=job.split,
+        )  # fmt: skip
         summary.update(
             {
                 "index": job.index,
@@ -85,10 +96,10 @@ def run_job(job: Job):
 
 def make_jobs(
     families, episodes: dict[str, int], ood_episodes: dict[str, int], *, seed: int, image_size, render: bool,
-    max_attempts: int = 3, keep_failures: bool = False,
+    max_attempts: int = 3, keep_failures: bool = False, heldout_episodes: dict[str, int] | None = None,
 ) -> list[Job]:  # fmt: skip
     jobs = []
-    for split, counts in (("train", episodes), ("ood", ood_episodes)):
+    for split, counts in (("train", episodes), ("ood", ood_episodes), ("heldout", heldout_episodes or {})):
         for fam in families:
             for i in range(int(counts.get(fam, 0))):
                 jobs.append(Job(fam, split, i, seed, tuple(image_size), render, max_attempts, keep_failures))
@@ -227,6 +238,9 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--image-size", type=_image_size, default=(96, 96), help="N or HxW (default 96)")
     p.add_argument("--split", choices=["train", "ood", "both"], default="train")
+    p.add_argument("--heldout-episodes", type=int, default=0,
+                   help="held-out episodes per family (training layouts, own seeds, split 'heldout'; atomic 4x with "
+                   "--task all): evaluation data that training never reads")  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-mode", choices=["video", "png"], default="video")
     p.add_argument("--video-codec", choices=["libsvtav1", "libx264"], default="libsvtav1")
@@ -237,8 +251,8 @@ def main(argv=None) -> int:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
-    if args.episodes < 0 or args.workers < 1:
-        p.error("--episodes must be >= 0 and --workers >= 1")
+    if args.episodes < 0 or args.workers < 1 or args.heldout_episodes < 0:
+        p.error("--episodes and --heldout-episodes must be >= 0 and --workers >= 1")
 
     from amc_jax.sim.tasks import available_families
 
@@ -258,9 +272,10 @@ def main(argv=None) -> int:
         n_ood = {}
     elif args.split == "ood":
         n_train, n_ood = {}, (n_ood if args.ood_episodes is not None else dict(n_train))
+    n_heldout = {f: args.heldout_episodes * (4 if args.task == "all" and f == "atomic" else 1) for f in fams}
     jobs = make_jobs(
         fams, n_train, n_ood, seed=args.seed, image_size=args.image_size, render=not args.no_images,
-        max_attempts=args.max_attempts, keep_failures=args.keep_failures,
+        max_attempts=args.max_attempts, keep_failures=args.keep_failures, heldout_episodes=n_heldout,
     )  # fmt: skip
     report = generate(
         args.out, jobs, workers=args.workers, image_mode=args.image_mode, video_codec=args.video_codec,

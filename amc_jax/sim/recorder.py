@@ -44,11 +44,15 @@ def record_episode(
     *,
     image_size: tuple[int, int] = (96, 96),
     render: bool = True,
+    dataset_split: str | None = None,
 ) -> tuple[EpisodeData, dict]:
     """Run task's scripted expert for (seed, split) and return (episode, summary).
 
-    summary: family, seed, split, frames, progress (normalized), success, layout (JSON).
+    split: the layout distribution (train / ood); dataset_split: the split the episode is written under (default
+    `split`; "heldout" for training-distribution episodes that training never reads).
+    summary: family, seed, split (the dataset split), frames, progress (normalized), success, layout (JSON).
     """
+    dataset_split = split if dataset_split is None else str(dataset_split)
     with SimEnv.make(task, seed, split, image_size, render=render) as env:
         obs = env.observe()
         states, actions, wrenches, subtasks = [], [], [], []
@@ -82,7 +86,7 @@ def record_episode(
         summary = {
             "family": env.task.family,
             "seed": int(seed),
-            "split": split,
+            "split": dataset_split,
             "frames": len(states),
             "progress": float(progress),
             "success": bool(progress >= 1.0 - 1e-6 or env.task.success(env, env.layout)),
@@ -90,6 +94,6 @@ def record_episode(
         }
         meta = {k: summary[k] for k in ("family", "seed", "progress", "success", "layout")}
         episode = EpisodeData(
-            frames=frames, task=env.task.task_text(env.layout), subtasks=subtasks, split=split, meta=meta
+            frames=frames, task=env.task.task_text(env.layout), subtasks=subtasks, split=dataset_split, meta=meta
         )
     return episode, summary

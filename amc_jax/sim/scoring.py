@@ -244,3 +244,67 @@ def vase_points(model, data, layout) -> float:
 
 
 POINTS = {"fruit": fruit_points, "plug": plug_points, "vase": vase_points}
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Milestones. The paper's "trial i earns s_i of S" counts a scored stage once it is reached during the trial, even
+# if it is lost later (a plug aligned and then dropped keeps the alignment point). Each family's points split into
+# components whose sum is the family's points now; the trial's milestone points are the sum of each component's
+# running maximum over the trial (`MilestoneTracker`). Plug: one component, the deepest stage (a later stage
+# implies the earlier ones). Vase: half-turns (0-2), half 0 clean, half 1 clean, returned. Fruit: one per fruit.
+
+
+def plug_components(model, data, layout) -> np.ndarray:
+    return np.array([plug_points(model, data, layout)])
+
+
+def vase_components(model, data, layout) -> np.ndarray:
+    return np.array([
+        float(vase_half_turns(model, data, layout)),
+        float(vase_half_clean(model, data, layout, 0)),
+        float(vase_half_clean(model, data, layout, 1)),
+        float(vase_returned(model, data, layout)),
+    ])  # fmt: skip
+
+
+def fruit_components(model, data, layout) -> np.ndarray:
+    return np.array([float(fruit_in_box(model, data, layout, f["name"])) for f in layout.params["fruits"]])
+
+
+COMPONENTS = {"fruit": fruit_components, "plug": plug_components, "vase": vase_components}
+
+
+class MilestoneTracker:
+    """Running maximum of a family's point components over a trial: `update` after every control step; `points` is
+    what the trial earned by milestones, `final` the points of the last state seen (the final-state score)."""
+
+    def __init__(self, family: str):
+        if family not in COMPONENTS:
+            raise ValueError(f"no milestone scoring for family {family!r}; scored families: {sorted(COMPONENTS)}")
+        self.family = family
+        self.best: np.ndarray | None = None
+        self.last: np.ndarray | None = None
+
+    def update(self, model, data, layout) -> None:
+        c = COMPONENTS[self.family](model, data, layout)
+        self.last = c
+        self.best = c if self.best is None else np.maximum(self.best, c)
+
+    def _need(self) -> None:
+        if self.best is None:
+            raise RuntimeError("MilestoneTracker.update was never called: no state has been scored")
+
+    @property
+    def points(self) -> float:
+        self._need()
+        return float(self.best.sum())
+
+    @property
+    def final(self) -> float:
+        self._need()
+        return float(self.last.sum())
+
+    @property
+    def components(self) -> list[float]:
+        self._need()
+        return [float(v) for v in self.best]

@@ -26,7 +26,7 @@ from amc_jax.training.state import flatten_params
 from amc_jax.typing import Params
 from amc_jax.typing import PyTree
 
-__all__ = ["CheckpointError", "Checkpointer", "load_params"]
+__all__ = ["CheckpointError", "Checkpointer", "load_assets", "load_params"]
 
 ITEMS = ("params", "train_state", "data", "assets")
 
@@ -185,12 +185,8 @@ class Checkpointer:
         return state, (out["assets"] if "assets" in present else None)
 
 
-def load_params(path: str | os.PathLike, step: int | None = None) -> tuple[Params, dict | None]:
-    """The `params` item (as numpy) and the assets of a checkpoint, for the next stage's `init_from`.
-
-    `path` is a checkpoint directory (`.../checkpoints`), one step of it (`.../checkpoints/<step>`) or a stage work
-    directory containing `checkpoints/`.
-    """
+def _resolve(path: str | os.PathLike, step: int | None) -> tuple[Path, int | None]:
+    """(the `checkpoints` directory, the step named by the path or `step`) of a work dir / checkpoints dir / step."""
     path = Path(path).absolute()
     if (path / "checkpoints").is_dir():
         path = path / "checkpoints"
@@ -198,6 +194,16 @@ def load_params(path: str | os.PathLike, step: int | None = None) -> tuple[Param
         step, path = int(path.name), path.parent
     if not path.is_dir():
         raise CheckpointError(f"checkpoint directory {path} does not exist")
+    return path, step
+
+
+def load_params(path: str | os.PathLike, step: int | None = None) -> tuple[Params, dict | None]:
+    """The `params` item (as numpy) and the assets of a checkpoint, for the next stage's `init_from`.
+
+    `path` is a checkpoint directory (`.../checkpoints`), one step of it (`.../checkpoints/<step>`) or a stage work
+    directory containing `checkpoints/`.
+    """
+    path, step = _resolve(path, step)
     handlers = _item_handlers(ocp.PyTreeCheckpointHandler())
     mngr = ocp.CheckpointManager(path, item_handlers=handlers)
     step = mngr.latest_step() if step is None else step
@@ -216,3 +222,24 @@ def load_params(path: str | os.PathLike, step: int | None = None) -> tuple[Param
     finally:
         mngr.close()
     return out["params"], out.get("assets") if "assets" in args else None
+
+
+def load_assets(path: str | os.PathLike, step: int | None = None) -> tuple[int, dict | None]:
+    """(step, assets or None) of a checkpoint without reading its arrays (`path` as in `load_params`): what an
+    evaluation needs to name the run it scores (config, training budget) cheaply."""
+    path, step = _resolve(path, step)
+    mngr = ocp.CheckpointManager(path, item_handlers={"assets": ocp.JsonCheckpointHandler()})
+    try:
+        step = mngr.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no committed checkpoint in {path}")
+        if not (path / str(step) / "assets").is_dir():
+            return int(step), None
+        out = mngr.restore(step, args=ocp.args.Composite(assets=ocp.args.JsonRestore()))
+    except CheckpointError:
+        raise
+    except Exception as e:  # noqa: BLE001 - re-raised with the path
+        raise CheckpointError(f"cannot read the assets of {path / str(step)}: {type(e).__name__}: {e}") from e
+    finally:
+        mngr.close()
+    return int(step), out["assets"]

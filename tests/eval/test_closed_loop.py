@@ -52,3 +52,94 @@ def test_oracles_name_vocabulary_subtasks():
     exp = cl.expert_oracle("plug", 3, "train")
     assert exp(None, None, 0) == vocab.PLUG_SUBTASKS[0] and exp(None, None, 10**6) == exp.schedule[-1]
     assert set(exp.schedule) <= set(vocab.PLUG_SUBTASKS)
+
+
+def _set_joint(env, name, value):
+    import mujoco
+
+    j = mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+    env.data.qpos[env.model.jnt_qposadr[j]] = value
+    env.data.qvel[env.model.jnt_dofadr[j]] = 0.0
+    mujoco.mj_forward(env.model, env.data)
+
+
+def test_milestone_tracker_keeps_a_lost_stage():
+    """Scripted physics states: the drawer opened then closed again earns the point by milestones, not finally;
+    the vase turned half a turn and back keeps its half-turn point; the component sums are the family's points."""
+    from amc_jax.sim import scoring
+    from amc_jax.sim.env import SimEnv
+
+    with SimEnv.make("plug", 3, "train", render=False) as env:
+        tr = scoring.MilestoneTracker("plug")
+        tr.update(env.model, env.data, env.layout)
+        assert tr.points == tr.final == 0.0
+        _set_joint(env, scoring.PLUG_DRAWER_JOINT, env.layout.params["drawer_open_threshold"] + 0.02)
+        tr.update(env.model, env.data, env.layout)
+        assert tr.points == tr.final == scoring.plug_points(env.model, env.data, env.layout) == 1.0
+        _set_joint(env, scoring.PLUG_DRAWER_JOINT, 0.0)
+        tr.update(env.model, env.data, env.layout)
+        assert (tr.points, tr.final) == (1.0, 0.0)
+    with SimEnv.make("vase", 3, "train", render=False) as env:
+        tr = scoring.MilestoneTracker("vase")
+        for theta in (0.0, np.pi, 0.2):
+            _set_joint(env, scoring.VASE_HINGE, theta)
+            tr.update(env.model, env.data, env.layout)
+            assert tr.final == scoring.vase_points(env.model, env.data, env.layout)
+        assert tr.components[0] == 1.0 and tr.points == 1.0 and tr.final == 0.0
+    with pytest.raises(ValueError, match="no milestone scoring"):
+        scoring.MilestoneTracker("atomic")
+    with pytest.raises(RuntimeError, match="never called"):
+        _ = scoring.MilestoneTracker("plug").points
+
+
+class _HoldRunner:
+    """A stand-in RTC runner that holds the current joints (no model): the trial's physics is then scripted."""
+
+    offsets = (0, 10, 20, 30, 40)
+
+    def __init__(self, env):
+        self.env = env
+        self.policy = type("P", (), {"horizon": 50, "noise": staticmethod(lambda rng, b: None)})()
+
+    def start(self, obs, prompt, hist, noise=None):
+        return np.repeat(self.env.state16()[None], 50, 0)
+
+    def update(self, offset, hist):
+        return np.repeat(self.env.state16()[None], 50, 0)
+
+
+def test_run_episode_scores_milestones_reached_then_lost(monkeypatch):
+    """A scripted trajectory (drawer forced open from step 10 to 30, closed after): the trial earns 1 of 4 Plug points
+    by milestones (progress 0.25, the primary Plug score) and 0 by its final state."""
+    import jax
+
+    from amc_jax.sim import scoring
+    from amc_jax.sim.env import SimEnv
+
+    with SimEnv.make("plug", 3, "train", render=False) as env:
+        orig = env.step_action
+        opened = env.layout.params["drawer_open_threshold"] + 0.02
+
+        def scripted(a, render=None):
+            obs = orig(a, render=render)
+            if 10 <= env.steps <= 30:
+                _set_joint(env, scoring.PLUG_DRAWER_JOINT, opened)
+            elif env.steps > 30:
+                _set_joint(env, scoring.PLUG_DRAWER_JOINT, 0.0)
+            return obs
+
+        monkeypatch.setattr(env, "step_action", scripted)
+        r = cl.run_episode(_HoldRunner(env), env, lambda e, o, t: "open the drawer", jax.random.key(0), 60,
+                           primary=cl.PRIMARY["plug"])  # fmt: skip
+    assert r["steps"] == 60 and not r["success"]
+    assert (r["points_milestone"], r["points_final"], r["max_points"]) == (1.0, 0.0, 4.0)
+    assert r["progress_milestone"] == 0.25 and r["progress_final"] == 0.0 and r["progress"] == 0.25
+    rows = cl.summarize([{"task": "plug", "primary": "milestone", **r}, {"task": "plug", "primary": "milestone",
+                         **dict(r, progress_milestone=0.75, success=True)}])  # fmt: skip
+    assert rows[0]["progress"] == 50.0 and rows[0]["progress_final"] == 0.0 and rows[0]["success"] == 50.0
+    from scipy import stats as sps
+
+    ref = sps.ttest_1samp([0.25, 0.75], 0.0).confidence_interval(0.95)
+    assert rows[0]["progress_ci"] == [pytest.approx(0.0), pytest.approx(100 * min(ref.high, 1.0))]
+    assert rows[0]["success_ci"] == [pytest.approx(100 * v) for v in sps.binomtest(1, 2).proportion_ci(
+        method="wilson")]  # fmt: skip

@@ -194,11 +194,21 @@ def test_protocol_deterministic_and_noise_fixed(tiny, robot, tmp_path):
     assert c["pairs"] == 4 and c["pairs_single"] == 3 and c["pairs_dual"] == 1
     by_type = {r["type"]: r for r in res1["table"]}
     assert by_type["Single"]["n"] == 2 * 3 and by_type["Dual"]["n"] == 2
-    assert by_type["Single"]["n_pair"] == 4 and by_type["Dual"]["n_pair"] == 0  # +z/-z reversible, others not
+    # +z/-z reversible, others not: 4 reversal-supported interventions are 2 independent pairs (2 states)
+    assert by_type["Single"]["n_pair_ends"] == 4 and by_type["Dual"]["n_pair_ends"] == 0
+    assert by_type["Single"]["n_pair"] == 2 and by_type["Dual"]["n_pair"] == 0
     md = st.write_outputs(res1, tmp_path, cfg)
     assert "| Single | 6 |" in md.read_text()
     assert (tmp_path / "steering_paths.png").stat().st_size > 1000
     assert (tmp_path / "steering.json").exists()
+    # the written tables are functions of the written records alone
+    from amc_jax.eval import records
+    from amc_jax.eval import steering_table as ST
+
+    head, recs = records.read_records(tmp_path, "steering")
+    assert recs == res1["records"] and head["counts"] == c
+    assert md.read_text() == ST.markdown_run(head, recs)
+    assert all(r["slice"] == "task" and "absolute_empty" in r for r in recs)  # no frame meta: slice "task"
 
 
 def test_source_arrays_and_obs_from_a_dataset():

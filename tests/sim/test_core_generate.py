@@ -165,3 +165,37 @@ def test_quickstart_is_the_documented_cli_command(monkeypatch):
     for fam in set(available_families()) - {"atomic"}:
         assert counts[(fam, "train")] == 6 and counts[(fam, "ood")] == 1
     assert all(job.image_size == (96, 96) for job in quick)
+
+
+def test_heldout_split_is_training_layouts_that_training_never_reads(tmp_path, capsys):
+    """--heldout-episodes: written last under split "heldout", drawn from the train layout distribution with their
+    own seeds (no train episode repeated), and invisible to the training source, the norm stats and steering."""
+    from amc_jax.data import loader
+    from amc_jax.data.loader import DataConfig
+    from amc_jax.lerobot import select_episodes
+
+    out = tmp_path / "held"
+    assert main(["--task", "atomic", "--episodes", "2", "--heldout-episodes", "2", "--out", str(out),
+                 "--no-images", "--quiet", "--seed", "3"]) == 0  # fmt: skip
+    assert "wrote 4 episodes" in capsys.readouterr().out
+    ds = LeRobotDataset(out)
+    assert ds.info["splits"] == {"train": "0:2", "heldout": "2:4"}
+    metas = [ds.episode_meta(e) for e in range(4)]
+    layouts = [json.loads(m["layout"]) for m in metas]
+    assert [m["split"] for m in metas] == ["train", "train", "heldout", "heldout"]
+    assert all(lay["split"] == "train" for lay in layouts)  # the training layout distribution
+    assert len({m["seed"] for m in metas}) == 4
+    assert select_episodes(ds, splits=("heldout",)) == [2, 3]
+    # the training source reads train episodes only
+    cfg = DataConfig(dataset=str(out), labels=None, vision=False, read_threads=1)
+    src = loader.make_source(cfg, split="train")
+    assert src.episodes == [0, 1] and len(src) == sum(ds.episode_bounds(e)[1] - ds.episode_bounds(e)[0]
+                                                       for e in (0, 1))  # fmt: skip
+    assert loader.make_source(cfg, split="heldout").episodes == [2, 3]
+    # the same train episodes as a dataset generated without a held-out split (seeds unchanged)
+    plain = tmp_path / "plain"
+    main(["--task", "atomic", "--episodes", "2", "--out", str(plain), "--no-images", "--quiet", "--seed", "3"])
+    p = LeRobotDataset(plain)
+    a, b = ds.episode_bounds(1)[1], p.num_frames
+    assert a == b
+    np.testing.assert_array_equal(ds.column("observation.state")[:a], p.column("observation.state"))
