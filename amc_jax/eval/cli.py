@@ -20,6 +20,8 @@ import json
 import sys
 from pathlib import Path
 
+from amc_jax.eval.budget import BudgetError
+from amc_jax.eval.budget import checkpoint_budget
 from amc_jax.eval.closed_loop import ClosedLoopConfig
 from amc_jax.eval.steering import SteeringConfig
 
@@ -36,12 +38,13 @@ class EvalConfig:
     num_steps: int = 10  # Euler steps
     closed_loop_force: bool = True  # the force route in closed loop (False: AMC without force)
     closed_loop_oracle: str = "task_state"  # "task_state" (scripted planner on the live state) | "expert" (schedule)
-    latent_samples: int = 1800
+    latent_per_kind: int = 900  # per arm: up to this many single and as many dual samples (the paper's sets)
     latent_batch: int = 16
-    rms_batches: int = 2  # batches of the z_M removal / shuffle check
+    mechanism_per_domain: int = 32  # z_M removal / shuffle samples per task domain (paper: 32)
+    mechanism_domains: tuple[str, ...] = ("fruit", "plug", "vase")
     force_examples: int = 50
     force_families: tuple[str, ...] = ("plug", "vase")
-    split: str = "train"
+    split: str = "heldout"  # latent and force: episodes training never read (amc_jax.sim.generate --heldout-episodes)
     seed: int = 0
     xla_opt_level: int | None = None  # e.g. 0 for fast CPU compiles of tiny models
     guidance: float | None = None  # RSS gamma; None: the checkpoint config's TrainConfig.guidance
@@ -91,21 +94,15 @@ def load_policy(checkpoint: str, dataset: str, ecfg: EvalConfig, *, config_spec:
     return pol, cfg
 
 
-def _latent(policy, cfg, ecfg: EvalConfig, out: Path) -> dict:
-    from amc_jax.data import make_dataset
-    from amc_jax.eval.latent import run_latent
-
-    def batches():
-        return make_dataset(cfg.data, split=ecfg.split, global_batch=ecfg.latent_batch, train=False, num_epochs=1,
-                            drop_remainder=False, norm_stats=policy.stats, tokenizer=policy.tokenizer, rtc_offset=0,
-                            seed=ecfg.seed)  # fmt: skip
-
-    rms = []
-    for b in batches():
-        if len(rms) >= ecfg.rms_batches:
-            break
-        rms.append(b)
-    return run_latent(policy, batches(), out, max_samples=ecfg.latent_samples, rms_batches=rms, seed=ecfg.seed)
+def policy_meta(checkpoint: str, cfg, use_force: bool) -> dict:
+    """What a records header says about the evaluated policy: checkpoint, config name / stage / route, whether the
+    force route is on, and the training budget along its init_from chain (`amc_jax.eval.budget`)."""
+    try:
+        budget = checkpoint_budget(checkpoint)
+    except BudgetError as e:
+        budget = {"updates": None, "samples": None, "error": str(e)}
+    return {"checkpoint": str(checkpoint), "name": getattr(cfg, "name", None), "stage": getattr(cfg, "stage", None),
+            "route": getattr(cfg, "route", None), "use_force": bool(use_force), "budget": budget}  # fmt: skip
 
 
 def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig, config_spec: str | None = None):
@@ -118,23 +115,26 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
     policy, cfg = load_policy(checkpoint, dataset, ecfg, config_spec=config_spec, use_force=use_force)
     if protocol in AMC_ONLY:
         policy.require_amc(f"protocol {protocol!r}")
+    meta = policy_meta(checkpoint, cfg, use_force)
     if protocol == "steering":
         from amc_jax.eval.steering import run_on_dataset
 
-        res = run_on_dataset(policy, dataset, out_dir, ecfg.steering)
+        res = run_on_dataset(policy, dataset, out_dir, ecfg.steering, meta=meta)
         md = out_dir / "steering.md"
     elif protocol == "latent":
-        res = _latent(policy, cfg, ecfg, out_dir)
+        from amc_jax.eval import latent
+
+        res = latent.run_on_dataset(policy, cfg.data, out_dir, split=ecfg.split, per_kind=ecfg.latent_per_kind,
+                                    per_domain=ecfg.mechanism_per_domain, domains=tuple(ecfg.mechanism_domains),
+                                    batch_size=ecfg.latent_batch, seed=ecfg.seed, meta=meta)  # fmt: skip
         md = out_dir / "latent.md"
     elif protocol == "force":
-        from amc_jax.eval.force_ablation import ablation_examples
-        from amc_jax.eval.force_ablation import run_force_ablation
+        from amc_jax.eval import force_ablation
         from amc_jax.kinematics import Robot
 
-        pairs = ablation_examples(cfg.data, policy.stats, policy.tokenizer, split=ecfg.split,
-                                  num_examples=ecfg.force_examples, seed=ecfg.seed,
-                                  families=ecfg.force_families or None)  # fmt: skip
-        res = run_force_ablation(policy, Robot.builtin(), pairs, out_dir, seed=ecfg.seed)
+        res = force_ablation.run_on_dataset(policy, Robot.builtin(), cfg.data, out_dir, split=ecfg.split,
+                                            num_examples=ecfg.force_examples, seed=ecfg.seed, meta=meta,
+                                            families=tuple(ecfg.force_families))  # fmt: skip
         md = out_dir / "force_ablation.md"
     else:
         from amc_jax.eval.closed_loop import run_closed_loop
@@ -143,7 +143,7 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
         if ecfg.closed_loop_oracle not in ("task_state", "expert"):
             raise ValueError(f"closed_loop_oracle must be task_state|expert, got {ecfg.closed_loop_oracle!r}")
         src = task_state_oracle() if ecfg.closed_loop_oracle == "task_state" else None  # None: expert schedule
-        res = run_closed_loop(policy, out_dir, ecfg.closed_loop, subtask_source=src)
+        res = run_closed_loop(policy, out_dir, ecfg.closed_loop, subtask_source=src, meta=meta)
         md = out_dir / "closed_loop.md"
     (out_dir / "eval_config.json").write_text(
         json.dumps(

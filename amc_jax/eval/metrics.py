@@ -44,9 +44,11 @@ __all__ = [
     "relative_disp",
     "reversed_mode",
     "signed_components",
+    "suffix_mse",
     "suffix_weighted_rmse",
     "top2_accuracy",
     "vs_empty_success",
+    "weighted_rmse",
 ]
 
 TRANS_THRESHOLD_M = 0.010
@@ -220,14 +222,8 @@ def codebook_separation_deg(codebook: Float[np.ndarray, "M Z"]) -> float:
 
 
 # ------------------------------------------------------------------------------------------- force ablation
-def suffix_weighted_rmse(
-    errors: Float[np.ndarray, "N ..."], offsets: Int[np.ndarray, " N"], horizon: int = 50
-) -> float:
-    """RMSE over the regenerated suffixes, each example weighted by its suffix length H - i (paper Table force).
-
-    errors[n] are the per-step errors of example n over its suffix steps h >= offsets[n] (earlier steps ignored),
-    shaped (N, H, ...); the weighted mean of the per-example mean squared error is taken, then the square root.
-    """
+def suffix_mse(errors: Float[np.ndarray, "N ..."], offsets: Int[np.ndarray, " N"], horizon: int = 50) -> np.ndarray:
+    """Per example (N,): the mean squared error over its regenerated suffix h >= offsets[n] (dims averaged)."""
     e = np.asarray(errors, np.float64)
     o = np.asarray(offsets)
     if e.ndim < 2 or e.shape[1] != horizon or o.shape != (e.shape[0],):
@@ -236,6 +232,21 @@ def suffix_weighted_rmse(
         raise ValueError(f"offsets must lie in [0, {horizon}), got {o}")
     sq = (e**2).reshape(e.shape[0], horizon, -1).mean(axis=-1)  # (N, H)
     keep = np.arange(horizon)[None] >= o[:, None]
-    per = np.sum(sq * keep, axis=1) / np.sum(keep, axis=1)
-    w = (horizon - o).astype(np.float64)
-    return float(np.sqrt(np.sum(w * per) / np.sum(w)))
+    return np.sum(sq * keep, axis=1) / np.sum(keep, axis=1)
+
+
+def weighted_rmse(per_example_mse: Float[np.ndarray, " N"], offsets: Int[np.ndarray, " N"], horizon: int = 50) -> float:
+    """sqrt of the suffix-length weighted mean (weights H - i) of per-example suffix MSEs."""
+    w = (horizon - np.asarray(offsets)).astype(np.float64)
+    return float(np.sqrt(np.sum(w * np.asarray(per_example_mse, np.float64)) / np.sum(w)))
+
+
+def suffix_weighted_rmse(
+    errors: Float[np.ndarray, "N ..."], offsets: Int[np.ndarray, " N"], horizon: int = 50
+) -> float:
+    """RMSE over the regenerated suffixes, each example weighted by its suffix length H - i (paper Table force).
+
+    errors[n] are the per-step errors of example n over its suffix steps h >= offsets[n] (earlier steps ignored),
+    shaped (N, H, ...); the weighted mean of the per-example mean squared error is taken, then the square root.
+    """
+    return weighted_rmse(suffix_mse(errors, offsets, horizon), offsets, horizon)

@@ -62,11 +62,11 @@ def test_baseline_routes_dispatch(monkeypatch, tmp_path):
     ran = []
     monkeypatch.setattr(cli, "load_policy", lambda *a, **k: (Stub(), None))
 
-    def fake_steering(policy, dataset, out_dir, cfg):
+    def fake_steering(policy, dataset, out_dir, cfg, meta=None):
         ran.append(("steering", policy.route))
         (out_dir / "steering.md").write_text("table")
 
-    def fake_closed_loop(policy, out_dir, cfg, subtask_source=None):
+    def fake_closed_loop(policy, out_dir, cfg, subtask_source=None, meta=None):
         ran.append(("closed_loop", policy.route))
         (out_dir / "closed_loop.md").write_text("table")
 

@@ -46,8 +46,30 @@ def test_force_ablation(setup, tmp_path):
     r2 = {r["condition"]: r for r in res2["table"]}
     assert r2["shifted"] == {**r2["matched"], "condition": "shifted"}
     assert r2["matched"] == rows["matched"]
-    for f in ("force_ablation.md", "force_ablation.json", "force_ablation.png"):
+    for f in ("force_ablation.md", "force_ablation.json", "force_ablation.png", "records.jsonl.gz"):
         assert (tmp_path / f).exists()
+    # the table is rebuilt from the per-example records, and equals the RMSE of the raw suffix errors
+    from amc_jax.eval import metrics as M
+    from amc_jax.eval import records
+
+    head, recs = records.read_records(tmp_path, "force")
+    assert fa.summarize(head, recs) == res and len(recs) == 4
+    import jax
+
+    run_noise = jax.random.normal(jax.random.fold_in(jax.random.key(0), 0), np.shape(b1["actions"]))  # seed 0, batch 0
+    forces = (b1["wrench_slow"], b1["wrench_fast"], b1["fast_valid"])
+    j_m, t_m = fa.suffix_errors(pol, robot, b1, fa.regenerate(pol, b1, forces, run_noise))
+    assert recs[1]["joint_mse"]["matched"] == pytest.approx(float(M.suffix_mse(j_m, b1["rtc_offset"])[1]))
+    j_d, _ = fa.suffix_errors(pol, robot, b1, fa.regenerate(pol, b1, None, run_noise))
+    assert rows["disabled"]["joint_rad"] == pytest.approx(M.suffix_weighted_rmse(j_d, b1["rtc_offset"]))
+    assert rows["matched"]["tcp_mm"] == pytest.approx(M.suffix_weighted_rmse(t_m, b1["rtc_offset"]), rel=1e-6)
+    pm = {(p["better"], p["than"]): p for p in res["paired"]}["matched", "disabled"]["joint"]
+    wins = sum(r["joint_mse"]["matched"] < r["joint_mse"]["disabled"] for r in recs)
+    losses = sum(r["joint_mse"]["matched"] > r["joint_mse"]["disabled"] for r in recs)
+    assert (pm["wins"], pm["losses"], pm["ties"]) == (wins, losses, 4 - wins - losses)
+    # identical histories: matched and shifted tie on every example
+    same = {(p["better"], p["than"]): p for p in res2["paired"]}["matched", "shifted"]["joint"]
+    assert same["ties"] == 4 and same["p"] == 1.0
     with pytest.raises(ValueError, match="same RTC offsets"):
         fa.run_force_ablation(pol, robot, [(b1, b2)], tmp_path)
 
