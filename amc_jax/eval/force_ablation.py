@@ -142,11 +142,17 @@ def summarize(header: dict, records: list[dict]) -> dict:
             "episodes": len(episodes - {None}) or None}  # fmt: skip
 
 
-def markdown(res: dict, header: dict | None = None) -> str:
+def markdown(res: dict, header: dict | None = None, paper: dict | None = None) -> str:
+    """The ablation's tables; paper: {condition: (joint rad, TCP mm)} printed in parentheses beside ours."""
     header = header or {}
+
+    def ref(c, i):
+        return f" ({paper[c][i]})" if paper and c in paper else ""
+
     lines = ["### Force-route ablation (suffix-length weighted RMSE)", ""]
     lines += ["| Force condition | Joint (rad) | TCP (mm) |", "|---|---:|---:|"]
-    lines += [f"| {r['condition']} | {r['joint_rad']:.4f} | {r['tcp_mm']:.2f} |" for r in res["table"]]
+    lines += [f"| {r['condition']} | {r['joint_rad']:.4f}{ref(r['condition'], 0)} | {r['tcp_mm']:.2f}"
+              f"{ref(r['condition'], 1)} |" for r in res["table"]]  # fmt: skip
     lines += ["", "| Comparison | joint: wins / losses / ties | win share [95% CI] | p | TCP: wins / losses / ties | "
               "win share [95% CI] | p |", "|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
     for r in res["paired"]:

@@ -51,13 +51,18 @@ def _plain(x):
     return x
 
 
+def _file(path: str | os.PathLike) -> Path:
+    """A path ending in .gz is the file itself; anything else is the run folder holding FILENAME."""
+    path = Path(path)
+    return path if path.suffix == ".gz" else path / FILENAME
+
+
 def write_records(path: str | os.PathLike, protocol: str, header: dict, records: Iterable[dict]) -> Path:
-    """Write the header line and one line per record (gzip with mtime 0, so equal content gives equal bytes)."""
+    """Write the header line and one line per record into `path` (a run folder, or a .gz file path); gzip with
+    mtime 0, so equal content gives equal bytes."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; records exist for {PROTOCOLS}")
-    path = Path(path)
-    if path.is_dir():
-        path = path / FILENAME
+    path = _file(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     head = {"schema": SCHEMA, "protocol": protocol, **_plain(dict(header))}
     with open(path, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0) as f:
@@ -69,9 +74,7 @@ def write_records(path: str | os.PathLike, protocol: str, header: dict, records:
 
 def read_records(path: str | os.PathLike, protocol: str | None = None) -> tuple[dict, list[dict]]:
     """(header, records) of a records file (or of `DIR/records.jsonl.gz`); checks the schema and the protocol."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / FILENAME
+    path = _file(path)
     if not path.is_file():
         raise RecordsError(f"no records file at {path}")
     with gzip.open(path, "rt") as f:
