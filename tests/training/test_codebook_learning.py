@@ -72,7 +72,7 @@ def test_zt_moves_every_code_and_records_the_initial_codebook(tmp_path):
     cfg = load_config(f"configs/zt.py:tiny,dataset={root},steps={STEPS}",
                       ["progress=false", "tensorboard=false", f"save_interval={STEPS}"])  # fmt: skip
     res = train(cfg, tmp_path / "zt")
-    assets = load_assets(tmp_path / "zt")
+    _, assets = load_assets(tmp_path / "zt")
     raw = np.asarray(assets[ASSET_KEY], np.float64)  # the codebook as drawn by the loop's init
     assert abs(float(np.std(raw)) - 0.02) < 0.004
     init = initial_codebook(assets)
