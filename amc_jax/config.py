@@ -69,6 +69,7 @@ from typing import Any
 
 __all__ = [
     "ConfigError",
+    "FieldError",
     "add_config_flags",
     "apply_overrides",
     "config_from_args",
@@ -92,6 +93,34 @@ _NONE = ("none", "null")
 
 class ConfigError(ValueError):
     """A config file, key or value is wrong; the message names what and, where possible, the valid choices."""
+
+
+class FieldError(ValueError):
+    """A field's value breaks a rule; `key` is its dotted path relative to the dataclass whose check raised it.
+
+    Raise it from `__post_init__` (or a rule table) so that `--set` errors name the field that is wrong, not the
+    override that happened to trigger the check (`--set warmup_steps=9999 --set seed=1` blames warmup_steps). A rule
+    spanning fields names the others in `related`; the error then names whichever of them the user overrode."""
+
+    def __init__(self, key: str, message: str, related: tuple[str, ...] = ()):
+        super().__init__(message)
+        self.key, self.related = key, tuple(related)
+
+    def under(self, prefix: str) -> FieldError:
+        def up(k):
+            return f"{prefix}.{k}" if prefix else k
+
+        return FieldError(up(self.key), str(self), tuple(up(k) for k in self.related))
+
+
+def _blame(e: BaseException, prefix: str, overridden: Sequence[str]) -> str:
+    """The key an override error names: of the fields a FieldError involves, the last one overridden (else its
+    primary key); for any other error, the last override whose section failed."""
+    if not isinstance(e, FieldError):
+        return overridden[-1]
+    e = e.under(prefix)
+    involved = (e.key, *e.related)
+    return next((k for k in reversed(overridden) if k in involved), e.key)
 
 
 # ----------------------------------------------------------------------------------------------- loading files
@@ -470,7 +499,7 @@ def _set(root: Any, obj: Any, parts: list[str], raw: str, key: str, done: str, d
         raise
     except (ValueError, TypeError) as e:  # from the section's __post_init__ validation
         if deferred is None:
-            raise ConfigError(f"invalid value for config key '{key}': {e}") from e
+            raise ConfigError(f"invalid value for config key '{_blame(e, done, [key])}': {e}") from e
         # A cross-field rule may hold only once a later override lands (`--set num_processes=2 --set process_id=0`):
         # keep the value unvalidated and validate the final config as a whole (apply_overrides).
         deferred.append(key)
@@ -479,11 +508,20 @@ def _set(root: Any, obj: Any, parts: list[str], raw: str, key: str, done: str, d
         return new
 
 
-def _revalidate(x: Any) -> Any:
-    """Rebuild a dataclass tree through its constructors, so every __post_init__ check runs on the final values."""
+def _revalidate(x: Any, prefix: str = "") -> Any:
+    """Rebuild a dataclass tree through its constructors, so every __post_init__ check runs on the final values.
+
+    A FieldError leaves with its key made relative to the root (`prefix` is the path of `x`)."""
     if not (dataclasses.is_dataclass(x) and not isinstance(x, type)):
         return x
-    return type(x)(**{f.name: _revalidate(getattr(x, f.name)) for f in dataclasses.fields(x) if f.init})
+    kw = {}
+    for f in dataclasses.fields(x):
+        if f.init:
+            kw[f.name] = _revalidate(getattr(x, f.name), f"{prefix}.{f.name}" if prefix else f.name)
+    try:
+        return type(x)(**kw)
+    except FieldError as e:
+        raise e.under(prefix) from e
 
 
 def _allows_none(tp: Any) -> bool:
@@ -513,7 +551,8 @@ def apply_overrides(cfg: Any, overrides: Sequence[str] = ()) -> Any:
         try:
             cfg = _revalidate(cfg)
         except (ValueError, TypeError) as e:
-            raise ConfigError(f"invalid value for config key '{deferred[-1]}': {e}") from e
+            # A FieldError names its own key; otherwise the last override whose section failed is the best guess.
+            raise ConfigError(f"invalid value for config key '{_blame(e, '', deferred)}': {e}") from e
     return cfg
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from amc_jax import config_rules
 from amc_jax.data import DataConfig
 from amc_jax.training import losses
 from amc_jax.training import optim
@@ -68,6 +69,7 @@ class TrainConfig:
     guidance: float | None = None  # RSS: evaluation samples with guided_sample_actions at this gamma (route none)
 
     def __post_init__(self):
+        config_rules.check(self)  # every numeric rule, naming the key (amc_jax/config_rules.py)
         get_stage(self.stage)
         if self.loss.stage != self.stage:
             raise ValueError(f"loss.stage {self.loss.stage!r} differs from stage {self.stage!r}")
