@@ -151,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--regenerate", action="store_true", help="regenerate the dataset even if it exists")
     p.add_argument("--steps", type=int, default=None, help="updates per stage (default: the tiny configs')")
     args = p.parse_args(argv)
+    if args.steps is not None and args.steps < 1:
+        p.error(f"--steps must be >= 1, got {args.steps}")  # before minutes of data generation
 
     from amc_jax.train import train
 
@@ -194,4 +196,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from amc_jax import entry
+
+    sys.exit(entry.run(main, prog="python -m amc_jax.quickstart"))

@@ -153,4 +153,6 @@ def _has(plat: str) -> bool:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from amc_jax import entry
+
+    raise SystemExit(entry.run(main, prog="tools/bench_fk.py"))

@@ -67,4 +67,6 @@ def main(argv=None, *, dataset=None) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(0 if main() else 1)
+    from amc_jax import entry
+
+    sys.exit(entry.run(main, prog="tools/compute_norm_stats.py"))

@@ -94,5 +94,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
-    sys.exit(0)
+    from amc_jax import entry
+
+    sys.exit(entry.run(main, prog="tools/export_torch.py"))

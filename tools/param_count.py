@@ -94,4 +94,6 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from amc_jax import entry
+
+    sys.exit(entry.run(main, prog="tools/param_count.py"))

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import io
 import itertools
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -82,11 +83,11 @@ def train(vocab_size: int = VOCAB_SIZE) -> bytes:
     return buf.getvalue()
 
 
-def main() -> None:
+def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
     ap.add_argument("--vocab-size", type=int, default=VOCAB_SIZE)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     model = train(args.vocab_size)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_bytes(model)
@@ -94,4 +95,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from amc_jax import entry
+
+    sys.exit(entry.run(main, prog="tools/train_tokenizer.py"))

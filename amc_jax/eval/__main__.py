@@ -3,7 +3,8 @@
 import sys
 
 import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
+from amc_jax import entry
 from amc_jax.eval.cli import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry.run(main, prog="python -m amc_jax.eval"))

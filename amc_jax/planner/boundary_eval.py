@@ -404,4 +404,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from amc_jax import entry
+
+    raise SystemExit(entry.run(main, prog="python -m amc_jax.planner.boundary_eval"))

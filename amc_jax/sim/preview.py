@@ -88,4 +88,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from amc_jax import entry
+
+    raise SystemExit(entry.run(main, prog="python -m amc_jax.sim.preview"))

@@ -7,12 +7,15 @@ run that replays a few steps still plots one curve.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import time
 from pathlib import Path
 
 __all__ = ["MetricsLogger", "plot_loss_curves", "read_jsonl"]
+
+log = logging.getLogger(__name__)
 
 
 class MetricsLogger:
@@ -54,6 +57,8 @@ class MetricsLogger:
 
             self._bar = tqdm(total=total_steps, initial=start_step, desc=desc, dynamic_ncols=True, smoothing=0.1)
         self.batch_size = batch_size
+        self.total_steps, self.desc = int(total_steps), desc
+        self.plot: Path | None = None
         self._last_step, self._last_time = start_step, time.perf_counter()
 
     def log(self, step: int, metrics: dict[str, float]) -> None:
@@ -74,6 +79,9 @@ class MetricsLogger:
                     self._tb.add_scalar(k, v, step)
         if self._bar is not None:
             self._bar.set_postfix(loss=f"{rec.get('loss', float('nan')):.4g}", sps=f"{rate:.1f}", refresh=False)
+        else:  # no bar (progress=false, e.g. a batch job's log file): one line per logged step
+            log.info("%s step %d/%d: loss %.4g, %.1f samples/s", self.desc, step, self.total_steps,
+                     rec.get("loss", float("nan")), rate)  # fmt: skip
 
     def advance(self, n: int = 1) -> None:
         if self._bar is not None:
@@ -87,7 +95,8 @@ class MetricsLogger:
             self._tb.close()
         if self._bar is not None:
             self._bar.close()
-        return plot_loss_curves(self.jsonl_path, self.workdir / "loss_curves.png") if plot else None
+        self.plot = plot_loss_curves(self.jsonl_path, self.workdir / "loss_curves.png") if plot else None
+        return self.plot
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
