@@ -20,8 +20,10 @@ import jax
 
 import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
 from amc_jax import config as config_lib
+from amc_jax import entry
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import losses
+from amc_jax.training import preflight
 from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import StageResult
@@ -127,9 +129,14 @@ def build_policy(cfg: TrainConfig, model) -> losses.LinenPolicy:
     return losses.LinenPolicy(model, vision_free_images=cfg.vision_free_images, **kw)
 
 
-def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
-    """Run (or resume) the stage described by `cfg` in `workdir`."""
+def train(cfg: TrainConfig, workdir: str | Path, *, allow_config_change: bool = False) -> StageResult:
+    """Run (or resume) the stage described by `cfg` in `workdir`.
+
+    Before any data or model work: the inputs must exist and a resume must keep the stored config's run-changing
+    fields (`amc_jax.training.preflight`; `allow_config_change` lets it continue under the new config)."""
     workdir = Path(workdir)
+    preflight.check_inputs(cfg)
+    preflight.check_resume(cfg, workdir, allow_change=allow_config_change)
     workdir.mkdir(parents=True, exist_ok=True)
     if jax.process_index() == 0:
         config_lib.save_config(cfg, workdir)
@@ -193,8 +200,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m amc_jax.train", description=__doc__.splitlines()[0])
     config_lib.add_config_flags(parser)
     parser.add_argument("--workdir", required=True, help="stage directory (checkpoints, metrics, plots)")
+    parser.add_argument(
+        "--allow-config-change",
+        action="store_true",
+        help="resume a run under a config that differs in run-changing fields (batch, steps, schedule, model)",
+    )
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = config_lib.config_from_args(args)
     if not isinstance(cfg, TrainConfig):
         parser.error(f"{args.config} does not build a TrainConfig (got {type(cfg).__name__})")
@@ -202,10 +213,10 @@ def main(argv: list[str] | None = None) -> int:
         initialize_distributed(cfg)
     log.info("stage %s, route %s, model %s, %d devices (%s)", cfg.stage, cfg.route, cfg.model_variant,
              jax.device_count(), jax.devices()[0])  # fmt: skip
-    res = train(cfg, args.workdir)
+    res = train(cfg, args.workdir, allow_config_change=args.allow_config_change)
     print(f"stage {cfg.stage}: step {res.step}; checkpoints in {res.checkpoint_dir}; loss curves: {res.plot}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry.run(main, prog="python -m amc_jax.train"))

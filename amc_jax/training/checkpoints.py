@@ -106,6 +106,17 @@ class Checkpointer:
     def all_steps(self) -> list[int]:
         return list(self.manager.all_steps())
 
+    def read_assets(self, step: int | None = None) -> dict | None:
+        """The JSON assets of a committed step (None if it has none), without touching the arrays."""
+        step = self.latest_step() if step is None else step
+        if step is None or not (self.directory / str(step) / "assets").is_dir():
+            return None
+        try:
+            out = self.manager.restore(step, args=ocp.args.Composite(assets=ocp.args.JsonRestore()))
+        except Exception as e:  # noqa: BLE001 - re-raised with the path
+            raise CheckpointError(f"cannot read the assets of {self.directory / str(step)}: {e}") from e
+        return out["assets"]
+
     # -------------------------------------------------------------- save / restore
     def save(self, state: TrainState, *, data_iterator=None, assets: dict | None = None, force: bool = False) -> bool:
         step = int(jax.device_get(state.step))
