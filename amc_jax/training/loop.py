@@ -5,6 +5,17 @@ onto the abstract sharded state and training continues from there; the rng is fo
 train step, so a run killed at any point and resumed reproduces the uninterrupted run's parameters exactly.
 Otherwise the state is initialized, optionally from `init_from` (the previous stage's params).
 
+Nothing lost, nothing poisoned:
+- SIGTERM / SIGINT (what SLURM and Kubernetes send before a kill; Ctrl-C) set a flag that the loop reads between
+  steps: it lets the save in flight commit, saves the current step and raises `amc_jax.entry.TrainingInterrupted`
+  (the CLI exits 75 with one line). A second signal acts as it would have without the handler. Multi-process runs
+  agree on stopping at the next log step (one tiny all-gather where the loop syncs anyway), so every process saves
+  the same step.
+- Each step returns an on-device `nonfinite` flag (step.py). The loop reads the flags where it already syncs: on
+  log steps and before every save, so a step with a non-finite loss, gradient norm or parameter norm is never saved;
+  the run stops with `NonFiniteError` naming the step, the metric and the last good checkpoint. `init_from` is
+  checked once (a resumed checkpoint needs no check: its first step would raise the flag).
+
 z_M sub-phases: from step `cf_from` the final-continuation objective (with L_cf) is used, from `stabilize_from` the
 final-stabilization one; each phase is its own jitted function (compiled on first use).
 """
@@ -14,6 +25,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import signal
+import threading
 from collections.abc import Callable
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +34,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from amc_jax.entry import TrainingInterrupted
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import losses
 from amc_jax.training import optim
@@ -29,15 +43,82 @@ from amc_jax.training.metrics import MetricsLogger
 from amc_jax.training.state import TrainState
 from amc_jax.training.state import abstract_train_state
 from amc_jax.training.state import init_train_state
+from amc_jax.training.step import NONFINITE
 from amc_jax.training.step import StageStep
 from amc_jax.training.step import jit_train_step
 from amc_jax.typing import Params
 from amc_jax.typing import PRNGKey
 from amc_jax.typing import PyTree
 
-__all__ = ["LoopConfig", "StageResult", "phase_at", "run_stage"]
+__all__ = ["LoopConfig", "NonFiniteError", "StageResult", "phase_at", "run_stage"]
 
 log = logging.getLogger(__name__)
+
+HEALTH_KEYS = ("loss", "grad_norm", "param_norm")  # what the nonfinite flag covers, named in the error
+
+
+class NonFiniteError(FloatingPointError):
+    """Training produced a non-finite loss, gradient norm or parameter norm; that step was not saved."""
+
+
+class _StopSignals:
+    """SIGTERM / SIGINT set `signum` for the loop to read between steps, instead of killing the process mid-save.
+
+    Installed only in the main thread (signal handlers cannot be set elsewhere). A second signal restores the
+    previous handlers and re-raises, so it acts as it would have without this (Ctrl-C twice: KeyboardInterrupt)."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._old: dict = {}
+
+    def __enter__(self) -> _StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        del frame
+        if self.signum is not None:
+            self._restore()
+            signal.raise_signal(signum)
+            return
+        self.signum = signum
+        log.warning("%s received: saving the current step, then exiting (send it again to stop without saving)",
+                    self.name)  # fmt: skip
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum is not None else ""
+
+    def _restore(self) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+        self._old = {}
+
+    def __exit__(self, *exc) -> None:
+        self._restore()
+
+
+def _any_process(flag: bool) -> bool:
+    """True on every process if `flag` is True on any (a collective: call it at the same step everywhere)."""
+    if jax.process_count() == 1:
+        return flag
+    from jax.experimental import multihost_utils
+
+    return bool(np.max(multihost_utils.process_allgather(np.int32(flag))))
+
+
+def _check_finite_host(params: Params, where: str) -> None:
+    """Raise NonFiniteError naming the first parameter of a host (numpy) tree with a non-finite value."""
+    from amc_jax.training.state import flatten_params
+
+    for path, x in flatten_params(params).items():
+        x = np.asarray(x)
+        if np.issubdtype(x.dtype, np.floating) and not np.all(np.isfinite(x)):
+            raise NonFiniteError(f"{where}: parameter {path!r} holds non-finite values")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,8 +207,10 @@ def run_stage(
             init_params, tx, mesh, ema_decay=loop.ema_decay, min_fsdp_bytes=loop.min_fsdp_bytes
         )
         state, _ = ckpt.restore(like, sharding, step=resumed_from, data_iterator=data_iter if resumable_data else None)
-        log.info("resumed %s from step %d", workdir, resumed_from)
+        log.info("resumed %s from step %d of %d", workdir, resumed_from, loop.num_steps)
     else:
+        if init_from is not None:
+            _check_finite_host(init_from, "init_from")
         state, sharding = init_train_state(
             init_params,
             tx,
@@ -151,10 +234,45 @@ def run_stage(
     data_sharding = shd.batch_sharding(mesh)
     done = 0
     step = start
+    last_saved = resumed_from
     window: list[dict] = []  # device metrics since the last log: the logged value is their mean (one batch is noise)
+    completed = False
+
+    def check_window() -> None:
+        """Fetch the window's metrics (a sync the caller makes anyway) and stop on the first non-finite step."""
+        nonlocal window
+        window = jax.device_get(window)
+        for i, m in enumerate(window):
+            if bool(m.get(NONFINITE, False)):
+                bad = step - len(window) + i + 1
+                what = ", ".join(f"{k} is {float(m[k]):g}" for k in HEALTH_KEYS if k in m and not np.isfinite(m[k]))
+                ckpt.wait()
+                last = ckpt.latest_step()
+                good = f"step {last} in {ckpt.directory}" if last is not None else "none (no checkpoint was written)"
+                raise NonFiniteError(
+                    f"non-finite training at step {bad} of {workdir}: {what or 'parameter norm overflow'}; that step "
+                    f"and the ones after it were not saved; the last good checkpoint is {good}"
+                )
+
+    def save() -> None:
+        nonlocal last_saved
+        check_window()  # never save parameters from a non-finite step
+        ckpt.save(state, data_iterator=data_iter if resumable_data else None, assets=assets)
+        last_saved = step
+
+    def interrupt(stop: _StopSignals):
+        saved = None
+        if step != last_saved and step > start:
+            save()
+            saved = step
+        ckpt.wait()  # the save in flight and this one are committed before the process exits
+        return TrainingInterrupted(stop.name, step, saved is not None, str(ckpt.directory))
+
     try:
-        with jax.set_mesh(mesh):
+        with jax.set_mesh(mesh), _StopSignals() as stop:
             while step < loop.num_steps:
+                if stop.signum is not None and jax.process_count() == 1:
+                    raise interrupt(stop)
                 phase = phase_at(step, loop)
                 if phase not in steps_fns:
                     cfg = StageStep(loss=loss_cfg, mask=mask, lr_fn=lr_fn, phase=phase, route=route)
@@ -171,22 +289,40 @@ def run_stage(
                 done += 1
                 logger.advance()
                 window.append(metrics)
-                if step % loop.log_interval == 0 or step == loop.num_steps:
-                    host = _window_mean(jax.device_get(window))
+                at_log = step % loop.log_interval == 0 or step == loop.num_steps
+                if at_log:
+                    check_window()
+                    host = _window_mean([{k: v for k, v in m.items() if k != NONFINITE} for m in window])
                     window = []
-                    if not np.isfinite(host["loss"]):
-                        raise FloatingPointError(f"loss is {host['loss']} at step {step} ({workdir})")
                     logger.log(step, host)
                 if stop_after is not None and done >= stop_after:
+                    check_window()
                     ckpt.wait()
+                    completed = True
                     return StageResult(state, workdir, ckpt.directory, step, None, resumed_from)
                 if step % loop.save_interval == 0 or step == loop.num_steps:
-                    ckpt.save(state, data_iterator=data_iter if resumable_data else None, assets=assets)
+                    save()
+                if at_log and jax.process_count() > 1 and _any_process(stop.signum is not None):
+                    raise interrupt(stop)
         ckpt.wait()
+        completed = True
     finally:
-        plot = logger.close(plot=stop_after is None)
+        _close(logger, ckpt, ok=completed, plot=stop_after is None)
+    return StageResult(state, workdir, ckpt.directory, step, logger.plot, resumed_from)
+
+
+def _close(logger: MetricsLogger, ckpt: ckpt_lib.Checkpointer, *, ok: bool, plot: bool) -> None:
+    """Close the sinks (the plot only after a completed run); after a failure, a second error while closing (e.g.
+    the full disk again) is logged, not chained onto the first."""
+    if ok:
+        logger.close(plot=plot)
         ckpt.close()
-    return StageResult(state, workdir, ckpt.directory, step, plot, resumed_from)
+        return
+    for close in (lambda: logger.close(plot=False), ckpt.close):
+        try:
+            close()
+        except Exception as e:  # noqa: BLE001 - the original error is the one to report
+            log.debug("while closing after an error: %s: %s", type(e).__name__, e)
 
 
 def _window_mean(window: list[dict]) -> dict:

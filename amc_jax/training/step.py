@@ -3,9 +3,9 @@
 `train_step(state, batch, rng, *, model, stage_cfg)` differentiates the stage objective with respect to the trainable
 leaves only (the frozen ones enter as constants, so no gradient memory is spent on them), applies the masked AdamW
 (frozen leaves get a zero update and, to keep them bit-identical, are taken from the old state), updates the EMA and
-returns metrics: loss and each term, gradient / parameter / update global norms (trainable leaves) and the
-learning rate of this step. The rng is folded with the step, so a resumed run draws the same noise as an
-uninterrupted one.
+returns metrics: loss and each term, gradient / parameter / update global norms (trainable leaves), the
+learning rate of this step and the `nonfinite` flag (a non-finite loss, gradient norm or parameter norm). The rng is
+folded with the step, so a resumed run draws the same noise as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -24,7 +24,9 @@ from amc_jax.training.state import TrainState
 from amc_jax.typing import PRNGKey
 from amc_jax.typing import PyTree
 
-__all__ = ["StageStep", "jit_train_step", "train_step"]
+__all__ = ["NONFINITE", "StageStep", "jit_train_step", "train_step"]
+
+NONFINITE = "nonfinite"  # metrics key: True when this step's loss, gradient norm or new parameter norm is not finite
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +85,11 @@ def train_step(
         param_norm=optax.global_norm([x for x, m in zip(new_leaves, mleaves) if m]),
         update_norm=optax.global_norm(upd_train),
         lr=jnp.asarray(stage_cfg.lr_fn(state.step), jnp.float32),
+    )
+    # On-device health flag, read by the loop where it syncs anyway (log and save steps): a parameter norm that
+    # overflows float32 counts as non-finite, so a blown-up step is caught before its parameters are saved.
+    metrics[NONFINITE] = ~(
+        jnp.isfinite(loss) & jnp.isfinite(metrics["grad_norm"]) & jnp.isfinite(metrics["param_norm"])
     )
     new_state = state.replace(step=state.step + 1, params=new_params, opt_state=opt_state, ema_params=ema)
     return new_state, metrics
