@@ -50,7 +50,7 @@ def _remote(path: str) -> bool:
 
 
 def check_inputs(cfg) -> None:
-    """Raise FileNotFoundError / ValueError for the first missing input or mismatched model input size."""
+    """Raise FileNotFoundError for the first missing input, ConfigError for a data size the model cannot take."""
     from amc_jax.nn.config import get_variant
 
     d = cfg.data
@@ -76,12 +76,12 @@ def check_inputs(cfg) -> None:
             raise FileNotFoundError(f"{key} {p} does not exist")
     mc = get_variant(cfg.model_variant)
     if d.vision and tuple(d.image_size) != (mc.image_size, mc.image_size):
-        raise ValueError(
+        raise ConfigError(
             f"data.image_size {tuple(d.image_size)} differs from model {cfg.model_variant!r}'s "
             f"{(mc.image_size, mc.image_size)}"
         )
     if d.max_token_len != mc.max_token_len:
-        raise ValueError(
+        raise ConfigError(
             f"data.max_token_len {d.max_token_len} differs from model {cfg.model_variant!r}'s {mc.max_token_len}"
         )
 
