@@ -7,6 +7,11 @@ linspace(-1, 1, 257)[:-1]) - 1, i.e. 256 bins over [-1, 1] with -1 below the ran
 real (unpadded) state dims are written. The PaliGemma SentencePiece file is a path (real checkpoints); the
 simulation uses the small model committed at `amc_jax/assets/amc_sp.model` (`tools/train_tokenizer.py`).
 
+A prompt longer than `max_len` tokens is fitted by cutting the task text, never the state tokens or "Action: ":
+the longest prefix of the cleaned text (at a word boundary where one is near) whose whole formatted prompt fits, with
+a warning saying how much was cut (once per distinct prompt). Only when the state and the frame alone exceed
+`max_len` is the encoding cut from the end, with a warning that says so.
+
 Axis legend: S max_len tokens; D state dims.
 """
 
@@ -19,6 +24,7 @@ import numpy as np
 
 SIM_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "amc_sp.model"
 _BINS = np.linspace(-1.0, 1.0, 257)[:-1]
+MAX_PIECE_CHARS = 16  # SentencePiece's default max_sentencepiece_length (also the PaliGemma model's)
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +60,7 @@ class PaligemmaTokenizer:
         self._sp = spm.SentencePieceProcessor(model_file=str(path))
         self.max_len = int(max_len)
         self.model_path = path
+        self._warned: dict[int, None] = {}  # prompts already warned about (bounded), so a long prompt warns once
 
     @property
     def vocab_size(self) -> int:
@@ -69,15 +76,46 @@ class PaligemmaTokenizer:
 
     def tokenize(self, prompt: str, state) -> tuple[np.ndarray, np.ndarray]:
         ids = self.encode_prompt(prompt, state)
+        if len(ids) > self.max_len:
+            ids = self._fit(prompt, state, len(ids))
         n = len(ids)
-        if n > self.max_len:
-            log.warning("prompt of %d tokens truncated to max_len=%d: %r", n, self.max_len, prompt)
-            ids, n = ids[: self.max_len], self.max_len
         tokens = np.zeros((self.max_len,), np.int32)
         tokens[:n] = ids
         mask = np.zeros((self.max_len,), bool)
         mask[:n] = True
         return tokens, mask
+
+    def _fit(self, prompt: str, state, n_full: int) -> list[int]:
+        """Ids of the prompt with its task text cut to the longest prefix that fits (binary search on characters)."""
+        text = clean_text(prompt)
+        fits = self.encode_prompt("", state)
+        key = hash((prompt, n_full))
+        warn_once = key not in self._warned
+        if warn_once and len(self._warned) < 4096:
+            self._warned[key] = None
+        if len(fits) > self.max_len:  # nothing to cut: the frame and state alone are too long
+            if warn_once:
+                log.warning("prompt of %d tokens truncated to max_len=%d: the state and the 'Action:' suffix alone take "
+                            "%d tokens (raise max_len)", n_full, self.max_len, len(fits))  # fmt: skip
+            return self.encode_prompt(prompt, state)[: self.max_len]
+        # text[:lo] fits; text[:hi + 1] may not. A piece spans at most MAX_PIECE_CHARS characters, so no more than
+        # that many per token can fit.
+        lo, hi = 0, min(len(text), MAX_PIECE_CHARS * self.max_len)
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            ids = self.encode_prompt(text[:mid], state)
+            if len(ids) <= self.max_len:
+                lo, fits = mid, ids
+            else:
+                hi = mid - 1
+        cut = text.rfind(" ", 0, lo + 1)
+        if lo < len(text) and cut >= max(lo - 32, 1):  # end on a word when one ends nearby
+            lo, fits = cut, self.encode_prompt(text[:cut], state)
+        if warn_once:
+            log.warning("prompt of %d tokens exceeds max_len=%d: task text cut from %d to %d characters (%d dropped; "
+                        "the state tokens and 'Action:' are kept): %r...", n_full, self.max_len, len(text), lo,
+                        len(text) - lo, text[:60])  # fmt: skip
+        return fits
 
     def tokenize_batch(self, prompts, states) -> tuple[np.ndarray, np.ndarray]:
         """(B, S) tokens and mask for B prompts and states (B, D)."""
