@@ -118,6 +118,8 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
     policy, cfg = load_policy(checkpoint, dataset, ecfg, config_spec=config_spec, use_force=use_force)
     if protocol in AMC_ONLY:
         policy.require_amc(f"protocol {protocol!r}")
+        if not cfg.data.vision:  # a vision-free stage (z_T, B1) still holds the whole policy; these read images
+            cfg = dataclasses.replace(cfg, data=cfg.data.replace(vision=True))
     if protocol == "steering":
         from amc_jax.eval.steering import run_on_dataset
 
@@ -190,4 +192,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    from amc_jax import entry
+
+    sys.exit(entry.run(main, prog="python -m amc_jax.eval"))
