@@ -31,12 +31,14 @@ import grain
 import jax
 import numpy as np
 
+from amc_jax import config_rules
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
 from amc_jax.data import norm as norm_lib
 from amc_jax.data import source as source_lib
 from amc_jax.data import spec as spec_lib
 from amc_jax.data import transforms as tf
+from amc_jax.data import validate
 
 __all__ = ["FAKE_NULL_LEN", "DataConfig", "FakeSource", "make_dataset", "fake_null_prompt", "make_source", "to_global"]
 
@@ -94,6 +96,7 @@ class DataConfig:
         object.__setattr__(
             self, "camera_map", tuple((str(a), None if b is None else str(b)) for a, b in self.camera_map)
         )
+        config_rules.check(self)  # numeric rules, naming the key (amc_jax/config_rules.py)
         chunks.check_action_mode(self.action_mode)
         if self.prompt_source not in source_lib.PROMPT_SOURCES:
             raise ValueError(f"DataConfig.prompt_source must be one of {source_lib.PROMPT_SOURCES}")
@@ -234,6 +237,8 @@ def make_dataset(
         src = make_source(cfg, split=split, dataset=dataset)
         stats = norm_stats if norm_stats is not None else norm_lib.NormStats.load(cfg.norm_stats_path)
         _check_stats(stats, cfg, src)
+        validate.check_stats_range(src.dataset, stats, states=src.raw_states, actions=src.raw_actions,
+                                   state_key=cfg.state_key, action_key=cfg.action_key)  # fmt: skip
         n = (len(src) // shard_count) * shard_count  # equal length on every host keeps the hosts in lockstep
         if n == 0:
             raise ValueError(f"{len(src)} samples cannot be split over {shard_count} hosts")

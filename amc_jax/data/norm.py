@@ -35,6 +35,7 @@ import numpy as np
 from jaxtyping import Float
 
 from amc_jax.data import chunks
+from amc_jax.data import validate
 from amc_jax.lerobot import select_episodes
 
 __all__ = [
@@ -307,6 +308,7 @@ def compute_norm_stats(
     state_dim = states.shape[1]
     if actions_all.ndim != 2 or actions_all.shape[1] < state_dim:
         raise ValueError(f"{action_key!r}: expected shape (N, >= {state_dim}), found {actions_all.shape}")
+    validate.check_columns(dataset, states=states, actions=actions_all, state_key=state_key, action_key=action_key)
     actions_all = actions_all[:, :state_dim]
     bounds = [dataset.episode_bounds(ep) for ep in episodes]
     n_frames = int(sum(b - a for a, b in bounds))
@@ -339,6 +341,7 @@ def compute_norm_stats(
         wrench = np.asarray(dataset.column(wrench_key), dtype=np.float32)
         if wrench.ndim != 4 or wrench.shape[-1] != 6:
             raise ValueError(f"{wrench_key!r}: expected shape (N, 4, 2, 6), found {wrench.shape}")
+        validate.check_wrench(dataset, wrench, wrench_key)
 
         def wrench_blocks():
             for a, b in bounds:

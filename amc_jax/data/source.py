@@ -38,6 +38,7 @@ from amc_jax.atoms import HOLD
 from amc_jax.atoms import atom_prompt
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
+from amc_jax.data import validate
 from amc_jax.lerobot import LeRobotDataset
 from amc_jax.lerobot import select_episodes
 
@@ -135,6 +136,8 @@ class LeRobotSource:
                     f"{wrench_key!r}: expected shape (N, {chunks.SAMPLES_PER_FRAME}, 2, 6), found {w.shape}"
                 )
             self._wrench = w
+        validate.check_columns(dataset, states=self._states, actions=actions, wrench=self._wrench,
+                               state_key=state_key, action_key=action_key, wrench_key=wrench_key)  # fmt: skip
 
         self.cameras: dict[str, str | None] = {}
         for slot, key in camera_map:
@@ -224,6 +227,16 @@ class LeRobotSource:
     def frames(self) -> np.ndarray:
         """Global frame index of each source index."""
         return self._frames
+
+    @property
+    def raw_states(self) -> np.ndarray:
+        """The whole (N, state_dim) state column, unnormalized."""
+        return self._states
+
+    @property
+    def raw_actions(self) -> np.ndarray:
+        """The whole (N, action_dim) action column (zero-padded to action_dim), unnormalized."""
+        return self._actions
 
     @property
     def delta_mask(self) -> np.ndarray | None:
