@@ -70,6 +70,17 @@ def setup_logging(debug: bool = False) -> None:
         force=True,
     )
     logging.getLogger("amc_jax").setLevel(logging.DEBUG if debug else logging.INFO)
+    if not debug:
+        for h in logging.getLogger().handlers:
+            h.addFilter(_no_library_tracebacks)
+
+
+def _no_library_tracebacks(record: logging.LogRecord) -> bool:
+    """Keep a library's error record to its one-line message: orbax logs the traceback of a failed background save
+    before re-raising it in the main thread, where the command reports it once (--debug keeps them)."""
+    if record.exc_info and not record.name.startswith("amc_jax"):
+        record.exc_info, record.exc_text = None, None
+    return True
 
 
 def _chain(e: BaseException):
@@ -80,9 +91,12 @@ def _chain(e: BaseException):
         e = e.__cause__ or e.__context__
 
 
-def _no_space(e: BaseException) -> OSError | None:
+def _no_space(e: BaseException) -> BaseException | None:
+    """The error in the chain that reports a full disk (an OSError, or tensorstore's ValueError quoting one)."""
     for x in _chain(e):
         if isinstance(x, OSError) and x.errno in (errno.ENOSPC, errno.EDQUOT):
+            return x
+        if "No space left on device" in str(x):
             return x
     return None
 
@@ -116,9 +130,9 @@ def describe(e: BaseException) -> str:
     msg = str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e)
     msg = msg or type(e).__name__
     full = _no_space(e)
-    if full is not None and full is not e:
-        where = f" ({full.filename})" if full.filename else ""
-        msg = f"{msg.splitlines()[0] if msg else type(e).__name__}: no space left on device{where}"
+    if full is not None and "no space left on device" not in msg.lower():
+        where = f" ({full.filename})" if getattr(full, "filename", None) else ""
+        msg = f"{msg.splitlines()[0][:300]}: no space left on device{where}"
     elif _out_of_memory(e) and not isinstance(e, MemoryError):
         msg = f"out of memory: {msg.splitlines()[0]}"
     return " ".join(line.strip() for line in msg.splitlines() if line.strip())

@@ -14,6 +14,7 @@ is re-raised with the checkpoint path.
 from __future__ import annotations
 
 import dataclasses
+import errno
 import os
 from pathlib import Path
 
@@ -32,7 +33,25 @@ ITEMS = ("params", "train_state", "data", "assets")
 
 
 class CheckpointError(RuntimeError):
-    """A checkpoint that is missing, corrupt, or does not match the model."""
+    """A checkpoint that is missing, corrupt, or does not match the model, or a save that failed."""
+
+
+def _disk_full(e: BaseException) -> bool:
+    """ENOSPC anywhere in the chain; tensorstore reports it as a ValueError whose text carries the OS error."""
+    while e is not None:
+        if isinstance(e, OSError) and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if "No space left on device" in str(e) or "os_error_code='28'" in str(e):
+            return True
+        e = e.__cause__ or e.__context__
+    return False
+
+
+def _short(e: BaseException) -> str:
+    if _disk_full(e):
+        return "no space left on device"
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0][:300] if text else ''}"
 
 
 def _grain_checkpoint():
@@ -90,6 +109,7 @@ class Checkpointer:
     async_save: bool = True
 
     def __post_init__(self):
+        self._pending: int | None = None  # the step whose async commit is in flight
         self.directory = Path(self.directory).absolute()
         opts = ocp.CheckpointManagerOptions(
             max_to_keep=self.max_to_keep,
@@ -129,13 +149,27 @@ class Checkpointer:
             args["data"] = _grain_checkpoint().CheckpointSave(data_iterator)
         if assets is not None:
             args["assets"] = ocp.args.JsonSave(assets)
-        return self.manager.save(step, args=ocp.args.Composite(**args), force=force)
+        # The previous step's background commit is waited for first (orbax would wait anyway), so that its failure
+        # names its own step; for a full disk the error says so in one line (orbax chains several tracebacks).
+        self.wait()
+        try:
+            saved = self.manager.save(step, args=ocp.args.Composite(**args), force=force)
+        except Exception as e:  # noqa: BLE001 - re-raised with the path
+            raise CheckpointError(f"saving step {step} in {self.directory} failed: {_short(e)}") from e
+        self._pending = step if saved else None
+        return saved
 
     def wait(self) -> None:
-        self.manager.wait_until_finished()
+        try:
+            self.manager.wait_until_finished()
+        except Exception as e:  # noqa: BLE001 - re-raised with the path
+            step = self._pending
+            what = f"step {step}" if step is not None else "a checkpoint"
+            raise CheckpointError(f"committing {what} in {self.directory} failed: {_short(e)}") from e
+        self._pending = None
 
     def close(self) -> None:
-        self.manager.wait_until_finished()
+        self.wait()
         self.manager.close()
 
     def restore(
