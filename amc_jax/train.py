@@ -58,6 +58,12 @@ def _data_iterator(cfg: TrainConfig, vocab_size: int):
     return iter(ds)
 
 
+def _vocab_size(cfg: TrainConfig) -> int:
+    from amc_jax.nn.config import get_variant
+
+    return get_variant(cfg.model_variant).vocab_size
+
+
 def _norm_stats_json(cfg: TrainConfig) -> dict | None:
     if cfg.data.fake:
         return None
@@ -140,6 +146,8 @@ def train(cfg: TrainConfig, workdir: str | Path, *, allow_config_change: bool = 
     workdir.mkdir(parents=True, exist_ok=True)
     if jax.process_index() == 0:
         config_lib.save_config(cfg, workdir)
+    # the data opens (and is validated) before the model is built: a bad frame fails in seconds
+    data_iter = _data_iterator(cfg, _vocab_size(cfg))
     model, init_params, shapes = build_model(cfg)
     mask = route_mask(shapes, cfg.stage, cfg.route)
     mesh = shd.make_mesh(cfg.fsdp)
@@ -174,7 +182,7 @@ def train(cfg: TrainConfig, workdir: str | Path, *, allow_config_change: bool = 
         loss_cfg=cfg.loss,
         schedule=cfg.schedule,
         optim_cfg=cfg.optim,
-        data_iter=_data_iterator(cfg, model.config.vocab_size),
+        data_iter=data_iter,
         workdir=workdir,
         mesh=mesh,
         init_from=None if has_ckpt else _init_from(cfg),
