@@ -30,7 +30,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-exact", type=int, default=50_000_000, help="exact quantiles up to this many values")
     p.add_argument("--bins", type=int, default=20_000, help="histogram bins per dim beyond --max-exact")
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    for name in ("horizon", "max_exact", "bins"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    return args
 
 
 def main(argv=None, *, dataset=None) -> str:

@@ -57,7 +57,10 @@ def _check_info(root: Path, state_key: str) -> dict:
     info_path = root / "meta" / "info.json"
     if not info_path.exists():
         raise DatasetError(f"{root}: not a LeRobot dataset (meta/info.json is missing)")
-    info = json.loads(info_path.read_text())
+    try:
+        info = json.loads(info_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{info_path}: not valid JSON ({e})") from e
     feats = info.get("features", {})
     if state_key not in feats:
         raise DatasetError(f"{root}: no feature {state_key!r} in meta/info.json; features: {sorted(feats)}")
@@ -85,6 +88,13 @@ def read_states(root: str | Path, state_key: str = "observation.state") -> State
     index = np.arange(n)
     if states.ndim != 2:
         raise DatasetError(f"{root}: {state_key!r} must be a vector per frame, got shape {states.shape[1:]}")
+    bad = np.flatnonzero(~np.isfinite(states).all(axis=1))
+    if len(bad):  # FK of a NaN state labels garbage silently
+        f = int(bad[0])
+        raise DatasetError(
+            f"{root}: {state_key} at episode {int(ep[f])}, frame {int(fr[f])} (global frame {f}) is not finite "
+            f"({len(bad)} frames in all)"
+        )
     n = len(states)
     change = np.flatnonzero(np.diff(ep) != 0) + 1
     starts = np.concatenate([[0], change])
