@@ -35,6 +35,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "amc_jax.conventions",
             "amc_jax.typing",
             "amc_jax.config",
+            "amc_jax.config_rules",
+            "amc_jax.entry",
             "amc_jax._env",
             "amc_jax.lerobot",
         ),

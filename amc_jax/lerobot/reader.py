@@ -6,6 +6,9 @@ the one place that picks episodes by split and family: the data pipeline, the no
 protocols and the planner's boundary evaluation all call it, on this reader or on any object with its
 `num_episodes` / `episode_meta` interface.
 
+A corrupt or truncated metadata or parquet file raises `DatasetFormatError` naming the file (`_read_json`,
+`_read_parquet`), never a bare JSONDecodeError or ArrowInvalid.
+
 Axis legend: N frames, T frames of one episode, H, W image height and width.
 """
 
@@ -51,8 +54,22 @@ def _flatten_to_numpy(col: pa.ChunkedArray | pa.Array, n: int, shape: Sequence[i
     return values.reshape(n, *shape)
 
 
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetFormatError(f"{path}: corrupt JSON ({e})") from e
+
+
+def _read_parquet(path: Path, **kw) -> pa.Table:
+    try:
+        return pq.read_table(path, **kw)
+    except (pa.ArrowInvalid, pa.ArrowIOError, OSError) as e:  # truncated / not parquet / unreadable
+        raise DatasetFormatError(f"{path}: unreadable parquet file ({e})") from e
+
+
 def _index_table_texts(path: Path, value_name: str, index_name: str) -> list[str]:
-    table = pq.read_table(path)
+    table = _read_parquet(path)
     names = table.column_names
     text_col = None
     if index_name in names:
@@ -96,7 +113,9 @@ class LeRobotDataset:
         info_path = self.root / INFO_PATH
         if not info_path.exists():
             raise DatasetFormatError(f"{self.root}: not a LeRobot dataset ({INFO_PATH} is missing)")
-        self.info: dict = json.loads(info_path.read_text())
+        self.info: dict = _read_json(info_path)
+        if not isinstance(self.info, dict):
+            raise DatasetFormatError(f"{info_path}: expected a JSON object, found {type(self.info).__name__}")
         version = str(self.info.get("codebase_version", ""))
         if not version.startswith("v3"):
             raise DatasetFormatError(
@@ -127,14 +146,14 @@ class LeRobotDataset:
             self.image_keys = mapping
         self._decoders: dict[Path, VideoDecoder] = {}
         self._lock = threading.Lock()
-        self.stats = json.loads((self.root / STATS_PATH).read_text()) if (self.root / STATS_PATH).exists() else None
+        self.stats = _read_json(self.root / STATS_PATH) if (self.root / STATS_PATH).exists() else None
 
     # ---------------------------------------------------------------- loading
     def _load_episodes(self) -> None:
         files = sorted((self.root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
         if not files:
             raise DatasetFormatError(f"{self.root}: no episode metadata (meta/episodes/chunk-*/file-*.parquet)")
-        tables = [pq.read_table(f) for f in files]
+        tables = [_read_parquet(f) for f in files]
         cols = sorted(set().union(*[t.column_names for t in tables]))
         rows: list[dict] = []
         for t in tables:
@@ -188,7 +207,7 @@ class LeRobotDataset:
 
     def _read_table(self) -> pa.Table:
         """All data files as one table ordered by global frame index (memory-mapped, image bytes stay on disk)."""
-        tables = [pq.read_table(path, memory_map=True) for path in self._data_files]
+        tables = [_read_parquet(path, memory_map=True) for path in self._data_files]
         table = pa.concat_tables(tables, promote_options="default") if len(tables) > 1 else tables[0]
         if "index" in table.column_names:
             order = np.argsort(table.column("index").to_numpy(), kind="stable")

@@ -58,8 +58,8 @@ def write_tiny_dataset(root: Path, mutate=None, *, episodes: int = 3, frames: in
                        robot_type: str | None = "amc_dual_arm") -> Path:  # fmt: skip
     """A LeRobot v3.0 dataset without images: state, action (state layout, padded to 32), wrench, subtasks;
     `mutate(episode, frames_dict)` edits an episode's arrays before writing."""
-    from amc_jax.sim.lerobot import EpisodeData
-    from amc_jax.sim.lerobot import write_dataset
+    from amc_jax.lerobot import EpisodeData
+    from amc_jax.lerobot import write_dataset
 
     rng = np.random.default_rng(0)
     eps = []
@@ -80,7 +80,7 @@ def tiny_dataset(tmp_path_factory) -> Path:
     """A valid dataset with its norm stats (shared, read-only: copy it to break it)."""
     from amc_jax.data import compute_norm_stats
     from amc_jax.data.norm import STATS_FILENAME
-    from amc_jax.sim.lerobot import LeRobotDataset
+    from amc_jax.lerobot import LeRobotDataset
 
     root = write_tiny_dataset(tmp_path_factory.mktemp("data") / "tiny")
     compute_norm_stats(LeRobotDataset(root), action_horizon=8).save(root / STATS_FILENAME)
