@@ -156,8 +156,11 @@ def run(main: Callable[[list[str]], object], argv: Sequence[str] | None = None, 
     setup_logging(debug)
     try:
         rc = main(argv)
-    except SystemExit as e:  # argparse: 2 for usage; parser.error() already printed its message
-        return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_RUNTIME)
+    except SystemExit as e:  # argparse: 2 for usage, its message already printed; SystemExit("why"): exit 1
+        if e.code is None or isinstance(e.code, int):
+            return e.code or 0
+        print(f"{prog}: error: {' '.join(str(e.code).split())}", file=sys.stderr)
+        return EXIT_RUNTIME
     except TrainingInterrupted as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return EXIT_INTERRUPTED

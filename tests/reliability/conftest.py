@@ -39,7 +39,7 @@ def run_py(args, env, timeout=300, **kw) -> subprocess.CompletedProcess:
 def error_line(stderr: str) -> str:
     """The command's one error line; fails on a traceback or on more than one error line."""
     assert "Traceback" not in stderr, stderr[-3000:]
-    lines = [ln for ln in stderr.splitlines() if ": error: " in ln]
+    lines = [ln for ln in stderr.splitlines() if ": error: " in ln or ln.startswith("error: ")]
     assert len(lines) == 1, stderr[-3000:]
     return lines[0]
 

@@ -102,7 +102,7 @@ def test_ten_kills_during_saves_always_resume_to_the_same_state(tmp_path, sub_en
         ahead = rng.randint(0, 2)  # kill during the save of a step this far past the newest committed one
         target = (before[-1] if before else 0) + 1 + ahead
         proc = subprocess.Popen(toy(wd), env=sub_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        _wait_for(lambda: any(s >= target for s in in_flight(wd)), proc)
+        _wait_for(lambda t=target: any(s >= t for s in in_flight(wd)), proc)
         time.sleep(rng.uniform(0.0, 0.02))
         proc.kill()
         _, err = proc.communicate(timeout=60)
