@@ -25,7 +25,8 @@ def test_cli_two_steps_then_resume_to_four(tmp_path):
     assert ck.Checkpointer(wd / "checkpoints").all_steps() == [2]
     p2, assets = ck.load_params(wd)
     assert len(assets["robot_model_sha256"]) == 64 and assets["config"]["stage"] == "b1"
-    assert train.main([*common, "--set", "num_steps=4", "--set", "save_interval=2"]) == 0
+    # more steps change the cosine schedule: a run-changing field, so the resume must say it is meant
+    assert train.main([*common, "--set", "num_steps=4", "--set", "save_interval=2", "--allow-config-change"]) == 0
     steps = ck.Checkpointer(wd / "checkpoints").all_steps()
     assert steps == [2, 4]
     p4, _ = ck.load_params(wd)

@@ -25,7 +25,7 @@ from .conftest import run_py
 
 pytestmark = pytest.mark.slow
 
-STEPS = 40
+STEPS = 30
 
 
 def committed(workdir: Path) -> list[int]:
@@ -66,28 +66,40 @@ def _wait_for(pred, proc: subprocess.Popen, timeout: float = 240.0) -> None:
         time.sleep(0.01)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
-def test_signal_saves_the_current_step_and_resumes_to_the_same_state(tmp_path, sub_env, reference, sig):
-    wd = tmp_path / "wd"
+def _interrupt(wd: Path, sig: signal.Signals, env: dict, after_records: int) -> int:
+    """Start the run in `wd`, send `sig` once it has logged `after_records` more records; returns the saved step."""
+    metrics = wd / "metrics.jsonl"
+    n0 = metrics.read_text().count("\n") if metrics.is_file() else 0
     # no periodic save before the end: the step at the signal is saved only because of the signal
-    proc = subprocess.Popen(toy(wd, "--save-interval", 1000), env=sub_env, stdout=subprocess.PIPE,
+    proc = subprocess.Popen(toy(wd, "--save-interval", 1000), env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)  # fmt: skip
-    _wait_for(lambda: (wd / "metrics.jsonl").is_file() and (wd / "metrics.jsonl").read_text().count("\n") >= 1, proc)
-    time.sleep(0.3)
+    _wait_for(lambda: metrics.is_file() and metrics.read_text().count("\n") >= n0 + after_records, proc)
+    time.sleep(0.2)
     t0 = time.time()
     proc.send_signal(sig)
-    out, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=120)
     assert proc.returncode == 75, err[-3000:]
-    assert "Traceback" not in err
+    assert "Traceback" not in err and time.time() - t0 < 60
     line = next(ln for ln in err.splitlines() if "interrupted by" in ln)
     step = int(line.split(" at step ")[1].split(";")[0])
-    assert f"interrupted by {sig.name} at step {step}; saved step {step}" in line and "rerun" in line, line
-    assert 4 <= step < STEPS, line
-    assert committed(wd) == [step] and not in_flight(wd)
-    assert time.time() - t0 < 60
+    assert line == (f"_toy_train.py: interrupted by {sig.name} at step {step}; saved step {step} in "
+                    f"{wd / 'checkpoints'}; rerun the same command to resume")  # fmt: skip
+    assert committed(wd)[-1] == step and not in_flight(wd)
+    return step
+
+
+def test_sigterm_then_sigint_save_the_current_step_and_resume_to_the_same_state(tmp_path, sub_env, reference):
+    """SIGTERM mid-run, the same command again, SIGINT (Ctrl-C) mid-run, the same command to the end: each signal
+    saves the step it interrupts, and the end state is bitwise the uninterrupted run's."""
+    wd = tmp_path / "wd"
+    first = _interrupt(wd, signal.SIGTERM, sub_env, after_records=1)
+    assert committed(wd) == [first] and 4 <= first < STEPS
+    second = _interrupt(wd, signal.SIGINT, sub_env, after_records=1)
+    assert committed(wd) == [first, second] and first < second < STEPS
     r = run_py(toy(wd, "--save-interval", 1000)[1:], sub_env)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert f"resumed from {step}" in r.stdout and f"from step {step} of {STEPS}" in r.stderr  # visible by default
+    assert f"resumed from {second}" in r.stdout
+    assert f"from step {second} of {STEPS}" in r.stderr  # the resume message is visible by default
     same_npz(wd / "final.npz", reference)
 
 
