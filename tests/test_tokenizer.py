@@ -76,3 +76,28 @@ def test_retraining_reproduces_committed_model():
 def test_missing_model_file():
     with pytest.raises(FileNotFoundError, match="SentencePiece model not found"):
         PaligemmaTokenizer("/nonexistent/tokenizer.model")
+
+
+def test_a_long_prompt_keeps_the_state_and_the_action_suffix(caplog):
+    """A 44,000-character prompt: the task text is cut (at a word end), never the state tokens or "Action: "."""
+    import logging
+
+    tok = PaligemmaTokenizer(max_len=96)
+    state = np.linspace(-1, 1, 16)
+    prompt = "pick up the red plug and insert it into the socket " * 880
+    with caplog.at_level(logging.WARNING, logger="amc_jax.tokenizer"):
+        ids, mask = tok.tokenize(prompt, state)
+        tok.tokenize(prompt, state)  # the same prompt again: no second warning
+    n = int(mask.sum())
+    text = tok.decode(ids[:n])
+    assert text.endswith(format_prompt("", state).split("Task: , ")[1])  # "State: 0 17 ... 255;\nAction: " intact
+    assert text.startswith("Task: pick up the red plug") and n <= 96
+    kept = text[len("Task: ") : text.index(", State:")]
+    assert prompt.startswith(kept) and prompt[len(kept)] == " "  # cut at a word end
+    longer = tok.encode_prompt(prompt[: len(kept) + 40], state)
+    assert len(longer) > 96  # and not much shorter than what fits
+    warnings = [r.getMessage() for r in caplog.records]
+    assert len(warnings) == 1 and f"cut from {len(prompt.strip())} to {len(kept)} characters" in warnings[0]
+    # a prompt that fits is untouched
+    ids2, mask2 = tok.tokenize("move the right arm up", state)
+    assert tok.decode(ids2[: int(mask2.sum())]) == format_prompt("move the right arm up", state)
