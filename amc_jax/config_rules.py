@@ -132,7 +132,7 @@ def _data_cross(c) -> Broken:
         return ("dct_k", "action_horizon"), f"dct_k={c.dct_k} must be <= action_horizon={c.action_horizon}"
     for o in c.rtc_offsets:
         if not 0 <= o <= c.action_horizon:
-            msg = f"rtc_offsets holds {o}, outside [0, action_horizon={c.action_horizon}]"
+            msg = f"RTC offset {o} outside [0, action_horizon={c.action_horizon}] (rtc_offsets)"
             return ("rtc_offsets", "action_horizon"), msg
     if len(c.image_size) != 2 or min(c.image_size) < 1:
         return ("image_size",), f"image_size must be (h, w) with sides >= 1, got {c.image_size}"

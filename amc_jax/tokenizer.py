@@ -95,8 +95,8 @@ class PaligemmaTokenizer:
             self._warned[key] = None
         if len(fits) > self.max_len:  # nothing to cut: the frame and state alone are too long
             if warn_once:
-                log.warning("prompt of %d tokens truncated to max_len=%d: the state and the 'Action:' suffix alone take "
-                            "%d tokens (raise max_len)", n_full, self.max_len, len(fits))  # fmt: skip
+                log.warning("prompt of %d tokens truncated to max_len=%d: the state and the 'Action:' suffix alone "
+                            "take %d tokens (raise max_len)", n_full, self.max_len, len(fits))  # fmt: skip
             return self.encode_prompt(prompt, state)[: self.max_len]
         # text[:lo] fits; text[:hi + 1] may not. A piece spans at most MAX_PIECE_CHARS characters, so no more than
         # that many per token can fit.

@@ -237,8 +237,11 @@ def make_dataset(
         src = make_source(cfg, split=split, dataset=dataset)
         stats = norm_stats if norm_stats is not None else norm_lib.NormStats.load(cfg.norm_stats_path)
         _check_stats(stats, cfg, src)
-        validate.check_stats_range(src.dataset, stats, states=src.raw_states, actions=src.raw_actions,
-                                   state_key=cfg.state_key, action_key=cfg.action_key)  # fmt: skip
+        if train:  # training frames only: an evaluation split (OOD) may lie outside the training stats by design
+            validate.check_stats_range(
+                src.dataset, stats, states=src.raw_states, actions=src.raw_actions, frames=src.frames,
+                state_key=cfg.state_key, action_key=cfg.action_key,
+            )  # fmt: skip
         n = (len(src) // shard_count) * shard_count  # equal length on every host keeps the hosts in lockstep
         if n == 0:
             raise ValueError(f"{len(src)} samples cannot be split over {shard_count} hosts")

@@ -114,9 +114,11 @@ def check_values(
     lo: np.ndarray | None = None,
     hi: np.ndarray | None = None,
     range_text: str = "",
+    rows: np.ndarray | None = None,
 ) -> None:
     """Raise DataError for the first frame of `values` (N, ...) with a non-finite value, or one outside [lo, hi]
-    (broadcast over the trailing axes). `locate(frame) -> (episode, frame in episode)` names the frame."""
+    (broadcast over the trailing axes). `rows` are the global frame indices of `values` (default 0..N-1);
+    `locate(global frame) -> (episode, frame in episode)` names the frame."""
     x = np.asarray(values)
     flat = x.reshape(len(x), -1)
     bad = ~np.isfinite(flat)
@@ -126,19 +128,20 @@ def check_values(
         hi_f = np.broadcast_to(np.asarray(hi, np.float64), x.shape[1:]).reshape(-1)
         bad = (flat < lo_f) | (flat > hi_f)
         reason = "out of range"
-    rows = np.flatnonzero(bad.any(axis=1))
-    if not len(rows):
+    bad_rows = np.flatnonzero(bad.any(axis=1))
+    if not len(bad_rows):
         return
-    f = int(rows[0])
+    f = int(bad_rows[0])
     c = int(np.flatnonzero(bad[f])[0])
     chan = names[c] if names is not None and c < len(names) else _channel(x.shape[1:], c)
-    loc = locate(f)
-    at = f"episode {loc[0]}, frame {loc[1]} (global frame {f})" if loc else f"frame {f}"
+    g = f if rows is None else int(rows[f])
+    loc = locate(g)
+    at = f"episode {loc[0]}, frame {loc[1]} (global frame {g})" if loc else f"frame {g}"
     msg = f"{where}: {key} at {at}: {chan} = {float(flat[f, c]):g} is {reason}"
     if reason == "out of range":
         msg += f" [{lo_f[c]:g}, {hi_f[c]:g}] ({range_text})"
-    if len(rows) > 1:
-        msg += f"; {len(rows)} frames in all"
+    if len(bad_rows) > 1:
+        msg += f"; {len(bad_rows)} frames in all"
     raise DataError(msg)
 
 
@@ -182,9 +185,11 @@ def check_wrench(dataset, wrench: np.ndarray, key: str = "observation.wrench") -
 
 
 def check_stats_range(dataset, stats, *, states: np.ndarray, actions: np.ndarray | None = None,
-                      state_key: str = "observation.state", action_key: str = "action") -> None:  # fmt: skip
-    """Without known robot limits: states and action targets within RANGE_FACTOR quantile ranges of the state
-    stats' [q01, q99] (a unit-free bound that catches 1e6-rad joints and a gripper of 50, not long tails)."""
+                      frames: np.ndarray | None = None, state_key: str = "observation.state",
+                      action_key: str = "action") -> None:  # fmt: skip
+    """Without known robot limits: states and action targets of the training `frames` (global indices; default all)
+    within RANGE_FACTOR quantile ranges of the state stats' [q01, q99] (a unit-free bound that catches 1e6-rad
+    joints and a gripper of 50, not long tails)."""
     d = states.shape[1]
     if robot_limits(dataset, d) is not None or "state" not in stats or stats["state"].dim != d:
         return
@@ -194,6 +199,8 @@ def check_stats_range(dataset, stats, *, states: np.ndarray, actions: np.ndarray
     lo, hi = q01 - RANGE_FACTOR * width, q99 + RANGE_FACTOR * width
     text = f"{RANGE_FACTOR:g} quantile ranges around the norm stats' [q01, q99]"
     where, locate = _where(dataset), _locator(dataset)
-    check_values(states, state_key, where=where, locate=locate, lo=lo, hi=hi, range_text=text)
+    rows = np.arange(len(states)) if frames is None else np.asarray(frames, np.int64)
+    kw = {"where": where, "locate": locate, "lo": lo, "hi": hi, "range_text": text, "rows": rows}
+    check_values(states[rows], state_key, **kw)
     if actions is not None:
-        check_values(actions[:, :d], action_key, where=where, locate=locate, lo=lo, hi=hi, range_text=text)
+        check_values(actions[rows, :d], action_key, **kw)

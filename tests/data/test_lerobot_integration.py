@@ -41,7 +41,9 @@ def root(tmp_path_factory):
         _episode(rng, 15, "train", "fruit", "pick up the apple with the right arm"),
         _episode(rng, 10, "ood", "fruit", "pick up the kiwi with the left arm"),
     ]
-    lerobot.write_dataset(root, eps, image_mode="png")
+    # random-walk states are no joint configuration of the built-in robot (joint 4 would pass 0): name no robot, so
+    # the reader does not hold them to its joint limits
+    lerobot.write_dataset(root, eps, image_mode="png", robot_type=None)
     return root
 
 
