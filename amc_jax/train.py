@@ -6,6 +6,10 @@ route's stage mask (`amc_jax.training.stages`), the grain data iterator and the
 checkpoint exists (the same command continues a killed run), else initializes from `init_from` (the previous stage)
 and/or `openpi_params`. Writes `DIR/config.json`, `DIR/metrics.jsonl`, TensorBoard events in `DIR/tb`,
 `DIR/loss_curves.png` and orbax checkpoints with the norm stats, config and robot-model hash as assets.
+
+Before any data or model work the config's rules, the inputs and (on resume) the stored config are checked
+(`--allow-config-change` to resume under a different one); SIGTERM / SIGINT save the current step and exit 75;
+expected failures print one line (`amc_jax.entry`; WORKSPACE.md "Reliability").
 """
 
 from __future__ import annotations
