@@ -6,6 +6,10 @@ plain pi0.5 backbone or ForceVLA), the route's stage mask (`amc_jax.training.sta
 checkpoint exists (the same command continues a killed run), else initializes from `init_from` (the previous stage)
 and/or `openpi_params`. Writes `DIR/config.json`, `DIR/metrics.jsonl`, TensorBoard events in `DIR/tb`,
 `DIR/loss_curves.png` and orbax checkpoints with the norm stats, config and robot-model hash as assets.
+
+Before any data or model work the config's rules, the inputs and (on resume) the stored config are checked
+(`--allow-config-change` to resume under a different one); SIGTERM / SIGINT save the current step and exit 75;
+expected failures print one line (`amc_jax.entry`; WORKSPACE.md "Reliability").
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import amc_jax._env  # noqa: F401  (the CPU XLA flag must be set before jax is f
 import jax
 
 from amc_jax import config as config_lib
+from amc_jax import entry
 from amc_jax.data import NormStats
 from amc_jax.data import make_dataset
 from amc_jax.nn.routes import build_model
@@ -30,6 +35,7 @@ from amc_jax.paths import flatten
 from amc_jax.paths import unflatten
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import codebook_record
+from amc_jax.training import preflight
 from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import StageResult
@@ -62,6 +68,12 @@ def _data_iterator(cfg: TrainConfig, vocab_size: int):
     return iter(ds)
 
 
+def _vocab_size(cfg: TrainConfig) -> int:
+    from amc_jax.nn.config import get_variant
+
+    return get_variant(cfg.model_variant).vocab_size
+
+
 def _norm_stats_json(cfg: TrainConfig) -> dict | None:
     if cfg.data.fake:
         return None
@@ -90,12 +102,19 @@ def build_policy(cfg: TrainConfig, model) -> LinenPolicy:
     return LinenPolicy(model, vision_free_images=cfg.vision_free_images, encode_kwargs_fn=route.encode_kwargs)
 
 
-def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
-    """Run (or resume) the stage described by `cfg` in `workdir`."""
+def train(cfg: TrainConfig, workdir: str | Path, *, allow_config_change: bool = False) -> StageResult:
+    """Run (or resume) the stage described by `cfg` in `workdir`.
+
+    Before any data or model work: the inputs must exist and a resume must keep the stored config's run-changing
+    fields (`amc_jax.training.preflight`; `allow_config_change` lets it continue under the new config)."""
     workdir = Path(workdir)
+    preflight.check_inputs(cfg)
+    preflight.check_resume(cfg, workdir, allow_change=allow_config_change)
     workdir.mkdir(parents=True, exist_ok=True)
     if jax.process_index() == 0:
         config_lib.save_config(cfg, workdir)
+    # the data opens (and is validated) before the model is built: a bad frame fails in seconds
+    data_iter = _data_iterator(cfg, _vocab_size(cfg))
     model, init_params, shapes = build_model(cfg)
     mask = route_mask(shapes, cfg.stage, cfg.route)
     mesh = shd.make_mesh(cfg.fsdp)
@@ -132,7 +151,7 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
         loss_cfg=cfg.loss,
         schedule=cfg.schedule,
         optim_cfg=cfg.optim,
-        data_iter=_data_iterator(cfg, model.config.vocab_size),
+        data_iter=data_iter,
         workdir=workdir,
         mesh=mesh,
         init_from=init_from,
@@ -158,8 +177,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m amc_jax.train", description=__doc__.splitlines()[0])
     config_lib.add_config_flags(parser)
     parser.add_argument("--workdir", required=True, help="stage directory (checkpoints, metrics, plots)")
+    parser.add_argument(
+        "--allow-config-change",
+        action="store_true",
+        help="resume a run under a config that differs in run-changing fields (batch, steps, schedule, model)",
+    )
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     cfg = config_lib.config_from_args(args)
     if not isinstance(cfg, TrainConfig):
         parser.error(f"{args.config} does not build a TrainConfig (got {type(cfg).__name__})")
@@ -167,10 +190,10 @@ def main(argv: list[str] | None = None) -> int:
         initialize_distributed(cfg)
     log.info("stage %s, route %s, model %s, %d devices (%s)", cfg.stage, cfg.route, cfg.model_variant,
              jax.device_count(), jax.devices()[0])  # fmt: skip
-    res = train(cfg, args.workdir)
+    res = train(cfg, args.workdir, allow_config_change=args.allow_config_change)
     print(f"stage {cfg.stage}: step {res.step}; checkpoints in {res.checkpoint_dir}; loss curves: {res.plot}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(entry.run(main, prog="python -m amc_jax.train"))

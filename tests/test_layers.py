@@ -36,6 +36,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
             "amc_jax.typing",
             "amc_jax.paths",
             "amc_jax.config",
+            "amc_jax.config_rules",
+            "amc_jax.entry",
             "amc_jax._env",
             "amc_jax.lerobot",
         ),

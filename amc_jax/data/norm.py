@@ -39,6 +39,7 @@ from amc_jax.conventions import SAMPLES_PER_FRAME
 from amc_jax.conventions import WRENCH_DIM
 from amc_jax.conventions import StateLayout
 from amc_jax.data import chunks
+from amc_jax.data import validate
 from amc_jax.lerobot import select_episodes
 
 __all__ = [
@@ -311,6 +312,7 @@ def compute_norm_stats(
     state_dim = states.shape[1]
     if actions_all.ndim != 2 or actions_all.shape[1] < state_dim:
         raise ValueError(f"{action_key!r}: expected shape (N, >= {state_dim}), found {actions_all.shape}")
+    validate.check_columns(dataset, states=states, actions=actions_all, state_key=state_key, action_key=action_key)
     actions_all = actions_all[:, :state_dim]
     bounds = [dataset.episode_bounds(ep) for ep in episodes]
     n_frames = int(sum(b - a for a, b in bounds))
@@ -345,6 +347,7 @@ def compute_norm_stats(
             raise ValueError(
                 f"{wrench_key!r}: expected shape (N, {SAMPLES_PER_FRAME}, 2, {WRENCH_DIM}), found {wrench.shape}"
             )
+        validate.check_wrench(dataset, wrench, wrench_key)
 
         def wrench_blocks():
             for a, b in bounds:

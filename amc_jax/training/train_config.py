@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from amc_jax import config_rules
 from amc_jax.data import DataConfig
 from amc_jax.nn.config import ModelOptions
 from amc_jax.nn.routes import ROUTES
@@ -81,6 +82,7 @@ class TrainConfig:
     def __post_init__(self):
         # configs and checkpoints written before the rename say route none: store the registry name
         object.__setattr__(self, "route", canonical_route(self.route))
+        config_rules.check(self)  # every numeric rule, naming the key (amc_jax/config_rules.py)
         get_stage(self.stage)
         if self.loss.stage != self.stage:
             raise ValueError(f"loss.stage {self.loss.stage!r} differs from stage {self.stage!r}")
