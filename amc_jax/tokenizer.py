@@ -6,12 +6,15 @@ cleaned = prompt.strip() with "_" and "\n" replaced by spaces (case kept); s_i =
 linspace(-1, 1, 257)[:-1]) - 1, i.e. 256 bins over [-1, 1] with -1 below the range and 255 above it; only the
 real (unpadded) state dims are written. The PaliGemma SentencePiece file is a path (real checkpoints); the
 simulation uses the small model committed at `amc_jax/assets/amc_sp.model` (`tools/train_tokenizer.py`).
+Checkpoints carry their tokenizer as an asset (`tokenizer_asset` / `tokenizer_from_asset`).
 
 Axis legend: S max_len tokens; D state dims.
 """
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import logging
 from pathlib import Path
 
@@ -45,15 +48,25 @@ def format_prompt(prompt: str, state) -> str:
 class PaligemmaTokenizer:
     """`tokenize(prompt, state) -> (tokens int32 (S,), mask bool (S,))` for one example."""
 
-    def __init__(self, model_path: str | Path = SIM_MODEL_PATH, max_len: int = 200):
+    def __init__(self, model_path: str | Path | None = SIM_MODEL_PATH, max_len: int = 200, *,
+                 model_proto: bytes | None = None):  # fmt: skip
+        """From a SentencePiece file, or from its serialized bytes (`model_proto`, e.g. a checkpoint asset)."""
         import sentencepiece as spm
 
-        path = Path(model_path)
-        if not path.is_file():
-            raise FileNotFoundError(f"SentencePiece model not found: {path}")
-        self._sp = spm.SentencePieceProcessor(model_file=str(path))
+        if model_proto is not None:
+            self._sp = spm.SentencePieceProcessor(model_proto=bytes(model_proto))
+            path = None
+        else:
+            path = Path(model_path)
+            if not path.is_file():
+                raise FileNotFoundError(f"SentencePiece model not found: {path}")
+            self._sp = spm.SentencePieceProcessor(model_file=str(path))
         self.max_len = int(max_len)
         self.model_path = path
+
+    def serialized(self) -> bytes:
+        """The model's serialized bytes (`model_proto=` rebuilds the same tokenizer)."""
+        return self._sp.serialized_model_proto()
 
     @property
     def vocab_size(self) -> int:
@@ -89,3 +102,21 @@ class PaligemmaTokenizer:
 
     def decode(self, ids) -> str:
         return self._sp.decode([int(i) for i in ids])
+
+
+def tokenizer_asset(path: str | Path | None) -> dict:
+    """A SentencePiece model file (None: the simulation vocabulary) as a JSON checkpoint asset: bytes (base64) and
+    their sha256 (`tokenizer_from_asset` rebuilds it)."""
+    p = Path(SIM_MODEL_PATH if path is None else path)
+    if not p.is_file():
+        raise FileNotFoundError(f"tokenizer: SentencePiece model not found at {p}")
+    blob = p.read_bytes()
+    return {"sentencepiece_b64": base64.b64encode(blob).decode("ascii"), "sha256": hashlib.sha256(blob).hexdigest()}
+
+
+def tokenizer_from_asset(asset: dict, max_len: int) -> PaligemmaTokenizer:
+    """The tokenizer of a `tokenizer_asset` dict; a corrupt asset (sha256 mismatch) is an error."""
+    blob = base64.b64decode(asset["sentencepiece_b64"])
+    if hashlib.sha256(blob).hexdigest() != asset.get("sha256"):
+        raise ValueError("tokenizer asset: the SentencePiece bytes do not match their sha256 (corrupt assets)")
+    return PaligemmaTokenizer(None, max_len, model_proto=blob)

@@ -22,6 +22,7 @@ import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
 from amc_jax import config as config_lib
 from amc_jax.nn.routes import build_model
 from amc_jax.nn.routes import get_route
+from amc_jax.tokenizer import tokenizer_asset
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import losses
 from amc_jax.training import sharding as shd
@@ -121,6 +122,8 @@ def train(cfg: TrainConfig, workdir: str | Path) -> StageResult:
         "config": config_lib.config_to_dict(cfg),
         "norm_stats": _norm_stats_json(cfg),
         "robot_model_sha256": _robot_hash(cfg.robot_xml),
+        # the tokenizer travels with the checkpoint: serving needs nothing but the checkpoint directory
+        "tokenizer": tokenizer_asset(cfg.data.tokenizer),
     }
     return run_stage(
         loop,

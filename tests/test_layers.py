@@ -57,6 +57,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("entry", ("amc_jax.train", "amc_jax.quickstart")),
     # the PyTorch port: above the library so that no amc_jax module imports torch code (see also SELF_CONTAINED)
     ("amc_torch", ("amc_torch",)),
+    # the policy server: above amc_torch (its torch backend loads the port) and eval (it drives InferencePolicy)
+    ("serve", ("amc_jax.serve",)),
     # CLIs, benchmarks and per-table experiment scripts: may import everything above
     ("scripts", ("tools", "experiments")),
 )

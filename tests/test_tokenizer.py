@@ -76,3 +76,24 @@ def test_retraining_reproduces_committed_model():
 def test_missing_model_file():
     with pytest.raises(FileNotFoundError, match="SentencePiece model not found"):
         PaligemmaTokenizer("/nonexistent/tokenizer.model")
+
+
+def test_checkpoint_asset_rebuilds_the_same_tokenizer(tmp_path):
+    """A checkpoint carries its SentencePiece model (tokenizer_asset): the rebuilt tokenizer encodes identically, and
+    corrupt bytes are refused."""
+    from amc_jax.tokenizer import tokenizer_asset
+    from amc_jax.tokenizer import tokenizer_from_asset
+
+    asset = tokenizer_asset(None)
+    assert asset == tokenizer_asset(SIM_MODEL_PATH)
+    tok, ref = tokenizer_from_asset(asset, 48), PaligemmaTokenizer(SIM_MODEL_PATH, 48)
+    state = np.linspace(-1.2, 1.2, 16)
+    for prompt in ("pick up the apple", "Insert_the plug\n now"):
+        for a, b in zip(tok.tokenize(prompt, state), ref.tokenize(prompt, state)):
+            np.testing.assert_array_equal(a, b)
+    assert tok.serialized() == SIM_MODEL_PATH.read_bytes() and tok.model_path is None
+    bad = {**asset, "sha256": "0" * 64}
+    with pytest.raises(ValueError, match="do not match their sha256"):
+        tokenizer_from_asset(bad, 48)
+    with pytest.raises(FileNotFoundError):
+        tokenizer_asset(tmp_path / "missing.model")

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from amc_jax import train
+from amc_jax.tokenizer import tokenizer_asset
 from amc_jax.training import checkpoints as ck
 from amc_jax.training.metrics import read_jsonl
 from amc_jax.training.state import flatten_params
@@ -25,6 +26,7 @@ def test_cli_two_steps_then_resume_to_four(tmp_path):
     assert ck.Checkpointer(wd / "checkpoints").all_steps() == [2]
     p2, assets = ck.load_params(wd)
     assert len(assets["robot_model_sha256"]) == 64 and assets["config"]["stage"] == "b1"
+    assert assets["tokenizer"] == tokenizer_asset(None)  # the checkpoint carries its (simulation) tokenizer
     assert train.main([*common, "--set", "num_steps=4", "--set", "save_interval=2"]) == 0
     steps = ck.Checkpointer(wd / "checkpoints").all_steps()
     assert steps == [2, 4]

@@ -1,5 +1,6 @@
 """`python -m amc_jax.eval --protocol steering|latent|force|closed_loop --checkpoint DIR --dataset DIR --out DIR
-[--config zm.py:tiny] [--set key=value ...]`.
+[--config zm.py:tiny] [--set key=value ...]` (the closed loop reads no dataset: --dataset is optional there; a
+served checkpoint's closed loop: `python -m amc_jax.serve.sim_robot --server ws://HOST:PORT --out DIR`).
 
 The checkpoint's assets give the training config (model variant, data conventions) and the norm stats; `--config`
 replaces the stored config (checkpoints written without assets). `--set` overrides fields of `EvalConfig`
@@ -46,51 +47,31 @@ class EvalConfig:
     seed: int = 0
     xla_opt_level: int | None = None  # e.g. 0 for fast CPU compiles of tiny models
     guidance: float | None = None  # RSS gamma; None: the checkpoint config's TrainConfig.guidance
+    dtype: str | None = None  # compute dtype override of the model (None: the checkpoint's; float32: exact on CPU)
 
 
-def _train_config(assets: dict | None, config_spec: str | None, dataset: str):
-    from amc_jax.config import config_from_dict
-    from amc_jax.config import load_config
-    from amc_jax.training.train_config import TrainConfig
-
-    if config_spec is not None:
-        cfg = load_config(config_spec, [f"data.dataset={dataset}"])
-    elif assets and "config" in assets:
-        cfg = config_from_dict(TrainConfig, assets["config"])
-        cfg = dataclasses.replace(cfg, data=cfg.data.replace(dataset=str(dataset), norm_stats=None))
-    else:
-        raise ValueError("the checkpoint stores no config asset: pass --config (e.g. zm.py:tiny)")
-    return cfg
-
-
-def load_policy(checkpoint: str, dataset: str, ecfg: EvalConfig, *, config_spec: str | None = None,
+def load_policy(checkpoint: str, dataset: str | None, ecfg: EvalConfig, *, config_spec: str | None = None,
                 use_force: bool = True):  # fmt: skip
-    """(InferencePolicy, TrainConfig) from a checkpoint directory (params + assets) and the dataset."""
-    from amc_jax.data import NormStats
-    from amc_jax.data.loader import _default_tokenizer
-    from amc_jax.eval.policy import InferenceConfig
+    """(InferencePolicy, TrainConfig) from a checkpoint directory (params + assets); `dataset` replaces the stored
+    dataset path (None: keep it; closed loop reads no data). The state width is the trained one (its norm stats)."""
+    from amc_jax.eval.checkpoint import inference_config
+    from amc_jax.eval.checkpoint import load_checkpoint
     from amc_jax.eval.policy import InferencePolicy
     from amc_jax.nn.routes import build_model
     from amc_jax.nn.routes import get_route
-    from amc_jax.training.checkpoints import load_params
 
-    params, assets = load_params(checkpoint)
-    cfg = _train_config(assets, config_spec, dataset)
+    ck = load_checkpoint(checkpoint, config_spec=config_spec, dataset=dataset)
+    cfg = ck.config
     guidance = ecfg.guidance if ecfg.guidance is not None else cfg.guidance
     route = get_route(cfg.route)
     if guidance is not None and not route.guidance:
         raise ValueError(f"guidance (RSS) needs a route with guided sampling; this checkpoint is route {route.name!r}")
     model, _, _ = build_model(cfg)
-    if assets and assets.get("norm_stats"):
-        stats = NormStats.from_json(assets["norm_stats"])
-    else:
-        stats = NormStats.load(cfg.data.norm_stats_path)
-    icfg = InferenceConfig(action_mode=cfg.data.action_mode, num_steps=ecfg.num_steps,
-                           use_force=use_force and route.uses_force, rtc_offsets=tuple(cfg.data.rtc_offsets),
-                           route=cfg.route, guidance=guidance, wrench_channels=cfg.data.wrench_channels,
-                           normalize_wrench=cfg.data.normalize_wrench and cfg.data.wrench_key is not None)  # fmt: skip
+    if ecfg.dtype is not None:
+        model = model.clone(config=model.config.replace(dtype=ecfg.dtype))
+    icfg = inference_config(cfg, ck.stats, num_steps=ecfg.num_steps, use_force=use_force, guidance=guidance)
     opts = None if ecfg.xla_opt_level is None else {"xla_backend_optimization_level": int(ecfg.xla_opt_level)}
-    pol = InferencePolicy(model, params, stats, _default_tokenizer(cfg.data)(), icfg, compiler_options=opts)
+    pol = InferencePolicy(model, ck.params, ck.stats, ck.tokenizer, icfg, compiler_options=opts)
     return pol, cfg
 
 
@@ -111,7 +92,9 @@ def _latent(policy, cfg, ecfg: EvalConfig, out: Path) -> dict:
     return run_latent(policy, batches(), out, max_samples=ecfg.latent_samples, rms_batches=rms, seed=ecfg.seed)
 
 
-def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig, config_spec: str | None = None):
+def run(
+    protocol: str, checkpoint: str, dataset: str | None, out: str, ecfg: EvalConfig, config_spec: str | None = None
+):
     """Dispatch one protocol; returns its result dict."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose from {PROTOCOLS}")
@@ -141,12 +124,8 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
         md = out_dir / "force_ablation.md"
     else:
         from amc_jax.eval.closed_loop import run_closed_loop
-        from amc_jax.eval.closed_loop import task_state_oracle
 
-        if ecfg.closed_loop_oracle not in ("task_state", "expert"):
-            raise ValueError(f"closed_loop_oracle must be task_state|expert, got {ecfg.closed_loop_oracle!r}")
-        src = task_state_oracle() if ecfg.closed_loop_oracle == "task_state" else None  # None: expert schedule
-        res = run_closed_loop(policy, out_dir, ecfg.closed_loop, subtask_source=src)
+        res = run_closed_loop(policy, out_dir, ecfg.closed_loop, subtask_source=closed_loop_subtask_source(ecfg))
         md = out_dir / "closed_loop.md"
     (out_dir / "eval_config.json").write_text(
         json.dumps(
@@ -163,6 +142,15 @@ def run(protocol: str, checkpoint: str, dataset: str, out: str, ecfg: EvalConfig
     return res
 
 
+def closed_loop_subtask_source(ecfg: EvalConfig):
+    """The closed loop's subtask source of `closed_loop_oracle` (None: the expert schedule of each layout)."""
+    from amc_jax.eval.closed_loop import task_state_oracle
+
+    if ecfg.closed_loop_oracle not in ("task_state", "expert"):
+        raise ValueError(f"closed_loop_oracle must be task_state|expert, got {ecfg.closed_loop_oracle!r}")
+    return task_state_oracle() if ecfg.closed_loop_oracle == "task_state" else None  # None: expert schedule
+
+
 def _jsonable(x):
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}
@@ -175,7 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m amc_jax.eval", description=__doc__.splitlines()[0])
     p.add_argument("--protocol", required=True, choices=PROTOCOLS)
     p.add_argument("--checkpoint", required=True, help="stage work dir, its checkpoints/ dir, or one step dir")
-    p.add_argument("--dataset", required=True, help="LeRobot dataset root (with amc_labels/ for steering/latent)")
+    p.add_argument("--dataset", default=None,
+                   help="LeRobot dataset root (amc_labels/ for steering/latent; closed loop reads none)")  # fmt: skip
     p.add_argument("--out", required=True, help="output directory (markdown, JSON, PNGs)")
     p.add_argument("--config", default=None, help="training config spec when the checkpoint has no config asset")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -186,7 +175,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from amc_jax.config import apply_overrides
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.dataset is None and args.protocol != "closed_loop":
+        parser.error(f"--dataset is required for protocol {args.protocol!r}")
     ecfg = apply_overrides(EvalConfig(), args.overrides)
     run(args.protocol, args.checkpoint, args.dataset, args.out, ecfg, config_spec=args.config)
     return 0

@@ -27,7 +27,6 @@ import jax
 import numpy as np
 
 from amc_jax.eval.policy import RTCRunner
-from amc_jax.eval.policy import WrenchHistory
 
 __all__ = ["TASKS", "ClosedLoopConfig", "expert_oracle", "run_closed_loop", "run_episode", "task_state_oracle"]
 
@@ -104,7 +103,7 @@ def run_episode(runner: RTCRunner, env, subtask_source: SubtaskSource, rng, max_
     offsets = runner.offsets
     limit = env.task.max_steps if max_steps is None else min(int(max_steps), env.task.max_steps)
     obs = env.observe()
-    hist = WrenchHistory()
+    hist = runner.new_history()
     hist.append(obs)
     prompts, k, done = [], 0, False
     while not done:
@@ -137,13 +136,15 @@ def run_closed_loop(
     subtask_source: SubtaskSource | None = None,
     *,
     subtask_factory: Callable[[str, int, str], SubtaskSource] = expert_oracle,
+    runner=None,
 ) -> dict:
     """All tasks x trials. subtask_source: one callable (env, obs, t) -> subtask shared by every trial (e.g. a
     planner source, which resets itself per episode); None: a fresh `subtask_factory(family, seed, split)` per trial
-    (default: the expert oracle of that layout)."""
+    (default: the expert oracle of that layout). runner: what drives the policy (default `RTCRunner(policy)`; a
+    served checkpoint: `amc_jax.serve.client.RemoteRunner`, with policy None)."""
     from amc_jax.sim.env import SimEnv
 
-    runner = RTCRunner(policy)
+    runner = RTCRunner(policy) if runner is None else runner
     results: dict[str, list[dict]] = {}
     for task in cfg.tasks:
         family, split = TASKS[task]

@@ -23,7 +23,8 @@ force correction and the latent / force-ablation protocols exist for the route w
 (`require_amc` names the problem).
 
 Every jitted function is pure (params and all inputs are arguments); the runner keeps the per-cycle values (prefix
-cache, z_M, noise, committed chunk) as plain Python attributes between calls.
+cache, z_M, noise, committed chunk) as plain Python attributes between calls. The input assembly is plain numpy
+(`observation_batch`, `force_arrays`), shared with the policy server's host side (`amc_jax.serve.host`).
 
 Axis legend: B batch, H horizon (50), A action width (32), S state dims (16), Z latent width, W 120 Hz samples,
 C force channels (6 or 6 + S), arm axis 2 = [right, left].
@@ -56,7 +57,15 @@ from amc_jax.nn.routes import Route
 from amc_jax.nn.routes import canonical_route
 from amc_jax.nn.routes import get_route
 
-__all__ = ["CAMERA_ALIASES", "InferenceConfig", "InferencePolicy", "RTCRunner", "WrenchHistory"]
+__all__ = [
+    "CAMERA_ALIASES",
+    "InferenceConfig",
+    "InferencePolicy",
+    "RTCRunner",
+    "WrenchHistory",
+    "force_arrays",
+    "observation_batch",
+]
 
 # The simulator's camera names (SimEnv obs) and the dataset's keys, mapped to the model's camera slots.
 CAMERA_ALIASES = {
@@ -122,6 +131,82 @@ def _encode_guided(route: Route, model, images: str, params, obs: Observation, w
     pre_c, _ = route.encode(model, params, obs, images, wrench)
     pre_u, _ = route.encode(model, params, null_obs, images, wrench)
     return (pre_c, pre_u), None
+
+
+# ------------------------------------------------------------------------------------------- host-side inputs
+def observation_batch(
+    obs_dicts: Sequence[dict], prompts: Sequence[str], *, stats: NormStats, tokenizer, state_dim: int,
+    action_dim: int, image_size: int, discrete_state: bool = True,
+) -> tuple[dict, np.ndarray]:  # fmt: skip
+    """The training-batch layout (numpy) of B raw observations and prompts, and the raw padded states (B, A).
+
+    Pure numpy (no model): `InferencePolicy.observation` wraps it in an `Observation`, the serving host feeds any
+    backend with it. Images are keyed by the model's camera slots or their `CAMERA_ALIASES`; a slot without an
+    image is a zero image with mask False, as the training pipeline masks a missing camera.
+    """
+    if len(obs_dicts) != len(prompts):
+        raise ValueError(f"{len(obs_dicts)} observations for {len(prompts)} prompts")
+    sd, a = state_dim, action_dim
+    raw, images, masks, toks, tmasks = [], {s: [] for s in CAMERA_SLOTS}, {s: [] for s in CAMERA_SLOTS}, [], []
+    for o, prompt in zip(obs_dicts, prompts):
+        st = np.asarray(o["state"], np.float32).reshape(-1)
+        if st.shape[0] < sd or not np.all(np.isfinite(st[:sd])):
+            raise ValueError(f"observation state must be finite with >= {sd} entries, got {st.shape}")
+        pad = np.zeros(a, np.float32)
+        pad[:sd] = st[:sd]
+        raw.append(pad)
+        norm_state = np.asarray(normalize(pad, stats["state"]))
+        got = {}
+        for name, img in (o.get("images") or {}).items():
+            if name not in CAMERA_ALIASES:
+                raise KeyError(f"unknown camera {name!r}; known: {sorted(CAMERA_ALIASES)}")
+            got[CAMERA_ALIASES[name]] = img
+        for slot in CAMERA_SLOTS:
+            if slot in got:
+                img = np.asarray(got[slot])
+                if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
+                    raise ValueError(f"image {slot!r} must be uint8 (h, w, 3), got {img.dtype} {img.shape}")
+                images[slot].append(resize_with_pad(img, (image_size, image_size)))
+                masks[slot].append(True)
+            else:
+                images[slot].append(np.zeros((image_size, image_size, 3), np.uint8))
+                masks[slot].append(False)
+        t, m = tokenizer.tokenize(str(prompt), norm_state[:sd] if discrete_state else None)
+        toks.append(np.asarray(t, np.int32))
+        tmasks.append(np.asarray(m, bool))
+    batch = {
+        "image": {s: np.stack(v) for s, v in images.items()},
+        "image_mask": {s: np.asarray(v, bool) for s, v in masks.items()},
+        "state": np.asarray(normalize(np.stack(raw), stats["state"])),
+        "tokenized_prompt": np.stack(toks),
+        "tokenized_prompt_mask": np.stack(tmasks),
+    }
+    return batch, np.stack(raw)
+
+
+def force_arrays(
+    windows: Sequence[tuple[np.ndarray, ...]], stats: NormStats, *, normalize_wrench: bool, slow_samples: int,
+    fast_samples: int, channels: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Normalized numpy (slow (B, 2, Ws, C), fast (B, 2, Wf, C), fast_valid (B, 2, Wf)) from raw
+    `WrenchHistory.windows` tuples: wrench channels with the wrench stats, state channels with the state stats,
+    invalid slots 0 (the training transform's layout)."""
+    if any(len(w) != 4 for w in windows):
+        raise ValueError("force windows must be (slow, slow_valid, fast, fast_valid) tuples (WrenchHistory.windows)")
+    slow, slow_valid, fast, valid = (np.stack([w[k] for w in windows]) for k in range(4))
+    for name, x, n in (("slow", slow, slow_samples), ("fast", fast, fast_samples)):
+        if x.shape[1:] != (2, n, channels):
+            raise ValueError(f"{name} window must be (B, 2, {n}, {channels}), got {x.shape}")
+
+    def norm(x, v):
+        if normalize_wrench:
+            parts = [np.asarray(normalize(x[..., :6], stats["wrench"]))]
+            if x.shape[-1] > 6:
+                parts.append(np.asarray(normalize(x[..., 6:], stats["state"])))
+            x = np.concatenate(parts, axis=-1)
+        return np.where(v[..., None], x, 0.0).astype(np.float32)
+
+    return norm(slow, slow_valid), norm(fast, valid), np.asarray(valid)
 
 
 # ------------------------------------------------------------------------------------------- wrench history
@@ -252,65 +337,17 @@ class InferencePolicy:
     # ---- inputs
     def observation(self, obs_dicts: Sequence[dict], prompts: Sequence[str]) -> tuple[Observation, np.ndarray]:
         """Model inputs for B raw observations and prompts; also returns the raw padded states (B, A)."""
-        if len(obs_dicts) != len(prompts):
-            raise ValueError(f"{len(obs_dicts)} observations for {len(prompts)} prompts")
-        sd, a = self.cfg.state_dim, self.action_dim
-        raw, images, masks, toks, tmasks = [], {s: [] for s in CAMERA_SLOTS}, {s: [] for s in CAMERA_SLOTS}, [], []
-        for o, prompt in zip(obs_dicts, prompts):
-            st = np.asarray(o["state"], np.float32).reshape(-1)
-            if st.shape[0] < sd or not np.all(np.isfinite(st[:sd])):
-                raise ValueError(f"observation state must be finite with >= {sd} entries, got {st.shape}")
-            pad = np.zeros(a, np.float32)
-            pad[:sd] = st[:sd]
-            raw.append(pad)
-            norm_state = np.asarray(normalize(pad, self.stats["state"]))
-            got = {}
-            for name, img in (o.get("images") or {}).items():
-                if name not in CAMERA_ALIASES:
-                    raise KeyError(f"unknown camera {name!r}; known: {sorted(CAMERA_ALIASES)}")
-                got[CAMERA_ALIASES[name]] = img
-            for slot in CAMERA_SLOTS:
-                if slot in got:
-                    img = np.asarray(got[slot])
-                    if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
-                        raise ValueError(f"image {slot!r} must be uint8 (h, w, 3), got {img.dtype} {img.shape}")
-                    images[slot].append(resize_with_pad(img, (self.image_size, self.image_size)))
-                    masks[slot].append(True)
-                else:
-                    images[slot].append(np.zeros((self.image_size, self.image_size, 3), np.uint8))
-                    masks[slot].append(False)
-            t, m = self.tokenizer.tokenize(str(prompt), norm_state[:sd] if self.cfg.discrete_state else None)
-            toks.append(np.asarray(t, np.int32))
-            tmasks.append(np.asarray(m, bool))
-        batch = {
-            "image": {s: np.stack(v) for s, v in images.items()},
-            "image_mask": {s: np.asarray(v, bool) for s, v in masks.items()},
-            "state": np.asarray(normalize(np.stack(raw), self.stats["state"])),
-            "tokenized_prompt": np.stack(toks),
-            "tokenized_prompt_mask": np.stack(tmasks),
-        }
-        return Observation.from_batch(batch), np.stack(raw)
+        batch, raw = observation_batch(obs_dicts, prompts, stats=self.stats, tokenizer=self.tokenizer,
+                                       state_dim=self.cfg.state_dim, action_dim=self.action_dim,
+                                       image_size=self.image_size, discrete_state=self.cfg.discrete_state)  # fmt: skip
+        return Observation.from_batch(batch), raw
 
     def force_inputs(self, windows: Sequence[tuple[np.ndarray, ...]]):
         """Normalized (slow, fast, fast_valid) batches from raw `WrenchHistory.windows` tuples (training layout)."""
-        if any(len(w) != 4 for w in windows):
-            raise ValueError(
-                "force windows must be (slow, slow_valid, fast, fast_valid) tuples (WrenchHistory.windows)"
-            )
-        slow, slow_valid, fast, valid = (np.stack([w[k] for w in windows]) for k in range(4))
-        for name, x, n in (("slow", slow, self.slow_samples), ("fast", fast, self.fast_samples)):
-            if x.shape[1:] != (2, n, self.channels):
-                raise ValueError(f"{name} window must be (B, 2, {n}, {self.channels}), got {x.shape}")
-
-        def norm(x, v):
-            if self.cfg.normalize_wrench:
-                parts = [np.asarray(normalize(x[..., :6], self.stats["wrench"]))]
-                if x.shape[-1] > 6:
-                    parts.append(np.asarray(normalize(x[..., 6:], self.stats["state"])))
-                x = np.concatenate(parts, axis=-1)
-            return np.where(v[..., None], x, 0.0).astype(np.float32)
-
-        return jnp.asarray(norm(slow, slow_valid)), jnp.asarray(norm(fast, valid)), jnp.asarray(valid)
+        arrays = force_arrays(windows, self.stats, normalize_wrench=self.cfg.normalize_wrench,
+                              slow_samples=self.slow_samples, fast_samples=self.fast_samples,
+                              channels=self.channels)  # fmt: skip
+        return tuple(jnp.asarray(x) for x in arrays)
 
     def noise(self, rng, batch: int = 1) -> jax.Array:
         return jax.random.normal(rng, (batch, self.horizon, self.action_dim), jnp.float32)
@@ -374,6 +411,10 @@ class RTCRunner:
         self.policy = policy
         self.offsets = policy.cfg.rtc_offsets
         self._cycle = None  # per-horizon values, replaced by every start()
+
+    def new_history(self) -> WrenchHistory:
+        """The wrench history of a new episode (a remote runner returns one that also streams to its server)."""
+        return WrenchHistory()
 
     @property
     def z_m(self) -> jax.Array:

@@ -45,8 +45,10 @@ def test_dispatch_force_flags(monkeypatch, tmp_path):
 
 
 def test_config_asset_required():
+    from amc_jax.eval.checkpoint import train_config
+
     with pytest.raises(ValueError, match="--config"):
-        cli._train_config({}, None, "data")
+        train_config({}, None, "data")
 
 
 def test_baseline_routes_dispatch(monkeypatch, tmp_path):
@@ -85,10 +87,14 @@ def test_guidance_override_needs_route_plain(monkeypatch):
     import dataclasses
 
     from amc_jax.config import load_config
+    from amc_jax.data.norm import NormStats
+    from amc_jax.eval import checkpoint
     from amc_jax.training import checkpoints
+    from tests.eval.conftest import _stats
 
     cfg = load_config("configs/baseline_forcevla.py:tiny")
-    monkeypatch.setattr(checkpoints, "load_params", lambda path: ({}, {"config": {}}))
-    monkeypatch.setattr(cli, "_train_config", lambda assets, spec, dataset: cfg)
+    stats = NormStats({"state": _stats(16, -1, 1), "actions": _stats(16, -1, 1)}).to_json()
+    monkeypatch.setattr(checkpoints, "load_params", lambda path, step=None: ({}, {"config": {}, "norm_stats": stats}))
+    monkeypatch.setattr(checkpoint, "train_config", lambda assets, spec, dataset: cfg)
     with pytest.raises(ValueError, match="guidance"):
         cli.load_policy("ckpt", "data", dataclasses.replace(cli.EvalConfig(), guidance=1.5))

@@ -1,0 +1,215 @@
+"""The websocket policy server: a checkpoint loaded from its assets alone, one host `Session` per connection.
+
+Protocol (openpi's, so `openpi_client.websocket_client_policy.WebsocketClientPolicy` works unmodified): on connect
+the server sends the metadata (a msgpack map, `HostSpec.metadata` + backend and session id); then each binary
+msgpack request gets one binary msgpack reply, `{"actions": (H, state_dim) float32, ..., "server_timing": {...}}`,
+or, for a bad request, a text frame `amc_jax.serve: bad request: ...` (openpi's client raises it as RuntimeError);
+the connection stays open and the session unchanged after a bad request. A message sent with `"ack": false` gets
+no reply; if it fails, its error comes with the next reply (`deferred_errors`, or appended to the next error text).
+A message over `max_message_mb` closes that connection with code 1009 (message too big; the limit is named in the
+close reason) before it is read into memory. `GET /healthz` answers 200.
+
+Compute runs on one worker thread (requests of all clients queue there; the event loop keeps answering pings and
+new connections); a client that disconnects while its chunk is computed is dropped after the computation.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import dataclasses
+import http
+import itertools
+import logging
+import time
+import traceback
+
+from websockets.asyncio.server import serve
+from websockets.exceptions import ConnectionClosed
+
+from amc_jax.serve import wire
+from amc_jax.serve.host import HostSpec
+from amc_jax.serve.host import RequestError
+from amc_jax.serve.host import Session
+
+__all__ = ["BACKENDS", "PolicyServer", "ServeConfig", "build", "run"]
+
+log = logging.getLogger("amc_jax.serve")
+BACKENDS = ("jax", "torch")
+
+
+@dataclasses.dataclass(frozen=True)
+class ServeConfig:
+    """`--set` options of `python -m amc_jax.serve`."""
+
+    backend: str = "jax"  # "jax" | "torch" (the exported amc_torch port)
+    host: str = "0.0.0.0"
+    port: int = 8000
+    num_steps: int = 10  # Euler steps
+    use_force: bool | None = None  # None: on when the checkpoint's route and training data have a force input
+    optional_cameras: tuple[str, ...] = ()  # cameras a request may omit (zero image, mask False, as in training)
+    dtype: str | None = None  # JAX compute dtype (None: the checkpoint's); "float32" matches the torch backend
+    xla_opt_level: int | None = None  # e.g. 0: fast CPU compiles of tiny models
+    guidance: float | None = None  # RSS gamma (route plain); None: the checkpoint config's
+    seed: int = 0  # noise of requests that send none: per session, from (seed, session id)
+    max_message_mb: float = 16.0
+    max_image_side: int = 4096
+    export_dir: str | None = None  # torch: where the export is written (None: a temporary directory)
+    warmup: bool = True  # compile (one chunk + one RTC update) before accepting clients
+
+    def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.dtype not in (None, "float32", "bfloat16"):
+            raise ValueError(f"dtype must be float32 or bfloat16 (or None), got {self.dtype!r}")
+        if not self.max_message_mb > 0:
+            raise ValueError(f"max_message_mb must be > 0, got {self.max_message_mb}")
+        object.__setattr__(self, "optional_cameras", tuple(self.optional_cameras))
+
+
+def build(checkpoint: str, scfg: ServeConfig):
+    """(HostSpec, backend, norm stats, tokenizer) of a checkpoint directory, from its assets alone."""
+    from amc_jax.data.source import CAMERA_SLOTS
+    from amc_jax.eval.checkpoint import inference_config
+    from amc_jax.eval.checkpoint import load_checkpoint
+    from amc_jax.eval.policy import InferencePolicy
+    from amc_jax.nn.routes import build_model
+    from amc_jax.nn.routes import get_route
+
+    ck = load_checkpoint(checkpoint)
+    cfg = ck.config
+    route = get_route(cfg.route)
+    model, _, _ = build_model(cfg)
+    if scfg.dtype is not None:
+        model = model.clone(config=model.config.replace(dtype=scfg.dtype))
+    has_force = route.uses_force and cfg.data.wrench_key is not None
+    use_force = has_force if scfg.use_force is None else bool(scfg.use_force)
+    if use_force and not route.uses_force:
+        raise ValueError(f"use_force: this checkpoint is route {route.name!r}, which has no force input")
+    guidance = scfg.guidance if scfg.guidance is not None else cfg.guidance
+    if guidance is not None and not route.guidance:
+        raise ValueError(f"guidance (RSS) needs a route with guided sampling; this checkpoint is route {route.name!r}")
+    icfg = inference_config(cfg, ck.stats, num_steps=scfg.num_steps, use_force=use_force, guidance=guidance)
+    opts = None if scfg.xla_opt_level is None else {"xla_backend_optimization_level": int(scfg.xla_opt_level)}
+    policy = InferencePolicy(model, ck.params, ck.stats, ck.tokenizer, icfg, compiler_options=opts)
+    cmap = dict(cfg.data.camera_map) if cfg.data.vision else {}
+    cameras = tuple((cmap[s], s) for s in CAMERA_SLOTS if cmap.get(s) is not None)
+    mc = model.config
+    spec = HostSpec(
+        state_dim=icfg.state_dim, model_action_dim=mc.action_dim, horizon=mc.action_horizon,
+        image_size=mc.image_size, max_token_len=mc.max_token_len, cameras=cameras,
+        optional_cameras=scfg.optional_cameras, rtc_offsets=icfg.rtc_offsets, action_mode=icfg.action_mode,
+        route=route.name, use_force=icfg.use_force, normalize_wrench=icfg.normalize_wrench,
+        slow_samples=policy.slow_samples, fast_samples=policy.fast_samples, channels=policy.channels,
+        guided=guidance is not None, discrete_state=icfg.discrete_state, state_key=cfg.data.state_key,
+        wrench_key=cfg.data.wrench_key or "observation.wrench", max_image_side=scfg.max_image_side,
+    )  # fmt: skip
+    if scfg.backend == "jax":
+        from amc_jax.serve.backend_jax import JaxBackend
+
+        backend = JaxBackend(policy)
+    else:
+        from amc_jax.serve.backend_torch import TorchBackend
+
+        backend = TorchBackend.from_policy(policy, scfg.export_dir)
+    return spec, backend, ck.stats, ck.tokenizer
+
+
+def warmup(spec: HostSpec, backend, stats, tokenizer) -> float:
+    """One chunk and one RTC update on a scratch session (compiles every jitted function); seconds taken."""
+    import numpy as np
+
+    t = time.perf_counter()
+    s = Session(spec, backend, stats, tokenizer, session_id=2**32 - 1)
+    state = np.zeros(spec.state_dim, np.float32)
+    msg = {"prompt": "warm up", spec.state_key: state,
+           **{k: np.zeros((spec.image_size, spec.image_size, 3), np.uint8) for k, _ in spec.cameras}}  # fmt: skip
+    if spec.use_force:
+        msg[spec.wrench_key] = np.zeros((4, 2, 6), np.float32)
+    s.handle(msg)
+    if len(spec.rtc_offsets) > 1:
+        off = spec.rtc_offsets[1]
+        up = {"rtc_offset": off}
+        if spec.use_force:
+            up |= {spec.wrench_key: np.zeros((4 * off, 2, 6), np.float32), spec.state_key: state}
+        s.handle(up)
+    return time.perf_counter() - t
+
+
+class PolicyServer:
+    def __init__(self, spec: HostSpec, backend, stats, tokenizer, scfg: ServeConfig):
+        self.spec, self.backend, self.stats, self.tokenizer, self.cfg = spec, backend, stats, tokenizer, scfg
+        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="amc-serve")
+        self._ids = itertools.count()
+        self.metadata = {**spec.metadata(), "backend": backend.name, "num_steps": scfg.num_steps}
+
+    def _health(self, connection, request):
+        if request.path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        return None
+
+    async def handler(self, ws) -> None:
+        sid = next(self._ids)
+        session = Session(self.spec, self.backend, self.stats, self.tokenizer, seed=self.cfg.seed, session_id=sid)
+        loop = asyncio.get_running_loop()
+        log.info("session %d: connected from %s", sid, ws.remote_address)
+        prev_total = None
+        deferred: list[str] = []  # errors of unacknowledged messages, reported with the next reply
+        try:
+            await ws.send(wire.encode({**self.metadata, "session": sid}))
+            async for message in ws:
+                t0 = time.perf_counter()
+                msg = None
+                try:
+                    msg = wire.decode(message)
+                    reply = await loop.run_in_executor(self._executor, session.handle, msg)
+                except Exception as e:  # noqa: BLE001 - bad requests, and server bugs: report, keep serving
+                    if isinstance(e, (wire.WireError, RequestError)):
+                        log.info("session %d: bad request: %s", sid, e)
+                        text = f"amc_jax.serve: bad request: {e}"
+                    else:
+                        log.error("session %d: internal error\n%s", sid, traceback.format_exc())
+                        text = f"amc_jax.serve: internal error: {type(e).__name__}: {e}"
+                    if isinstance(msg, dict) and msg.get("ack", True) is False:
+                        deferred.append(text)  # no reply to this one: a text frame now would desync the client
+                        continue
+                    if deferred:
+                        text += f" (and {len(deferred)} unacknowledged messages failed: {deferred})"
+                        deferred = []
+                    await ws.send(text)
+                    continue
+                if "actions" not in reply and isinstance(msg, dict) and msg.get("ack", True) is False:
+                    continue  # a wrench message sent without acknowledgement
+                if deferred:
+                    reply["deferred_errors"], deferred = deferred, []
+                if "server_timing" in reply:
+                    reply["server_timing"]["prev_total_ms"] = prev_total
+                await ws.send(wire.encode(reply))
+                prev_total = 1e3 * (time.perf_counter() - t0)
+        except ConnectionClosed as e:
+            log.info("session %d: connection closed (%s)", sid, e)
+        finally:
+            log.info("session %d: ended after %d horizons", sid, session.horizons)
+
+    async def serve_forever(self, host: str, port: int, ready=None) -> None:
+        async with serve(self.handler, host, port, compression=None, max_size=int(self.cfg.max_message_mb * 2**20),
+                         process_request=self._health) as server:  # fmt: skip
+            bound = server.sockets[0].getsockname()[:2] if server.sockets else (host, port)
+            if ready is not None:
+                ready(bound)
+            await server.serve_forever()
+
+
+def run(checkpoint: str, scfg: ServeConfig) -> None:
+    spec, backend, stats, tok = build(checkpoint, scfg)
+    if scfg.warmup:
+        secs = warmup(spec, backend, stats, tok)
+        log.info("warm-up (compile) took %.1f s", secs)
+    srv = PolicyServer(spec, backend, stats, tok, scfg)
+
+    def ready(bound):
+        # tests and scripts wait for this line
+        print(f"amc_jax.serve: serving {checkpoint} ({scfg.backend}, route {spec.route}) on ws://{bound[0]}:{bound[1]}",
+              flush=True)  # fmt: skip
+
+    asyncio.run(srv.serve_forever(scfg.host, scfg.port, ready))
