@@ -22,13 +22,25 @@ import json
 import os
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
+from typing import Protocol
+from typing import runtime_checkable
 
 import jax
 import numpy as np
 
 from amc_jax.eval.policy import RTCRunner
+from amc_jax.eval.policy import WrenchHistory
 
-__all__ = ["TASKS", "ClosedLoopConfig", "expert_oracle", "run_closed_loop", "run_episode", "task_state_oracle"]
+__all__ = [
+    "TASKS",
+    "ClosedLoopConfig",
+    "EpisodeRunner",
+    "expert_oracle",
+    "run_closed_loop",
+    "run_episode",
+    "task_state_oracle",
+]
 
 # table column -> (family, split)
 TASKS = {
@@ -39,6 +51,21 @@ TASKS = {
 }
 
 SubtaskSource = Callable[[object, dict, int], str]
+
+
+@runtime_checkable
+class EpisodeRunner(Protocol):
+    """What drives the policy in an episode: `RTCRunner`, or a served checkpoint's `amc_jax.serve.client.RemoteRunner`
+    (`.policy` gives the horizon and the noise draw, `.offsets` the RTC offsets)."""
+
+    policy: Any
+    offsets: tuple[int, ...]
+
+    def new_history(self) -> WrenchHistory: ...
+
+    def start(self, obs_dict: dict, prompt: str, history=None, *, noise=None, rng=None) -> np.ndarray: ...
+
+    def update(self, offset: int, history=None) -> np.ndarray: ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +124,7 @@ def task_state_oracle(*, period_steps: int = 30) -> SubtaskSource:
     return source
 
 
-def run_episode(runner: RTCRunner, env, subtask_source: SubtaskSource, rng, max_steps: int | None = None) -> dict:
+def run_episode(runner: EpisodeRunner, env, subtask_source: SubtaskSource, rng, max_steps: int | None = None) -> dict:
     """One closed-loop trial from env's current reset state; returns progress, steps, success, the prompts used."""
     h = runner.policy.horizon
     offsets = runner.offsets
@@ -136,7 +163,7 @@ def run_closed_loop(
     subtask_source: SubtaskSource | None = None,
     *,
     subtask_factory: Callable[[str, int, str], SubtaskSource] = expert_oracle,
-    runner=None,
+    runner: EpisodeRunner | None = None,
 ) -> dict:
     """All tasks x trials. subtask_source: one callable (env, obs, t) -> subtask shared by every trial (e.g. a
     planner source, which resets itself per episode); None: a fresh `subtask_factory(family, seed, split)` per trial

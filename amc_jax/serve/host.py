@@ -32,6 +32,7 @@ import dataclasses
 import time
 from typing import Any
 from typing import Protocol
+from typing import runtime_checkable
 
 import numpy as np
 
@@ -56,6 +57,7 @@ class RequestError(ValueError):
     """A request the server refuses; its message goes back to the client, the session is unchanged."""
 
 
+@runtime_checkable
 class Backend(Protocol):
     """Model compute on numpy inputs (the training-batch layout); returns materialized results."""
 
