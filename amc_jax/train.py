@@ -33,6 +33,7 @@ from amc_jax.nn.routes import build_model
 from amc_jax.nn.routes import get_route
 from amc_jax.paths import flatten
 from amc_jax.paths import unflatten
+from amc_jax.tokenizer import tokenizer_asset
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import codebook_record
 from amc_jax.training import preflight
@@ -140,6 +141,8 @@ def train(cfg: TrainConfig, workdir: str | Path, *, allow_config_change: bool = 
         "config": config_lib.config_to_dict(cfg),
         "norm_stats": _norm_stats_json(cfg),
         "robot_model_sha256": _robot_hash(cfg.robot_xml),
+        # the tokenizer travels with the checkpoint: serving needs nothing but the checkpoint directory
+        "tokenizer": tokenizer_asset(cfg.data.tokenizer),
     }
     init_from, prev_assets = (None, None) if has_ckpt else _init_from(cfg)
     assets = codebook_record.carry(assets, prev_assets)  # the first stage's random codebook travels on

@@ -101,3 +101,24 @@ def test_a_long_prompt_keeps_the_state_and_the_action_suffix(caplog):
     # a prompt that fits is untouched
     ids2, mask2 = tok.tokenize("move the right arm up", state)
     assert tok.decode(ids2[: int(mask2.sum())]) == format_prompt("move the right arm up", state)
+
+
+def test_checkpoint_asset_rebuilds_the_same_tokenizer(tmp_path):
+    """A checkpoint carries its SentencePiece model (tokenizer_asset): the rebuilt tokenizer encodes identically, and
+    corrupt bytes are refused."""
+    from amc_jax.tokenizer import tokenizer_asset
+    from amc_jax.tokenizer import tokenizer_from_asset
+
+    asset = tokenizer_asset(None)
+    assert asset == tokenizer_asset(SIM_MODEL_PATH)
+    tok, ref = tokenizer_from_asset(asset, 48), PaligemmaTokenizer(SIM_MODEL_PATH, 48)
+    state = np.linspace(-1.2, 1.2, 16)
+    for prompt in ("pick up the apple", "Insert_the plug\n now"):
+        for a, b in zip(tok.tokenize(prompt, state), ref.tokenize(prompt, state)):
+            np.testing.assert_array_equal(a, b)
+    assert tok.serialized() == SIM_MODEL_PATH.read_bytes() and tok.model_path is None
+    bad = {**asset, "sha256": "0" * 64}
+    with pytest.raises(ValueError, match="do not match their sha256"):
+        tokenizer_from_asset(bad, 48)
+    with pytest.raises(FileNotFoundError):
+        tokenizer_asset(tmp_path / "missing.model")

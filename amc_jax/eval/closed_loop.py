@@ -29,6 +29,9 @@ import json
 import os
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
+from typing import Protocol
+from typing import runtime_checkable
 
 import jax
 import numpy as np
@@ -43,8 +46,8 @@ from amc_jax.planner.scripted import scripted_planner
 from amc_jax.sim.env import SimEnv
 from amc_jax.sim.scoring import MilestoneTracker
 
-__all__ = ["PRIMARY", "TASKS", "ClosedLoopConfig", "expert_oracle", "run_closed_loop", "run_episode", "summarize",
-           "task_state_oracle"]  # fmt: skip
+__all__ = ["PRIMARY", "TASKS", "ClosedLoopConfig", "EpisodeRunner", "expert_oracle", "run_closed_loop", "run_episode",
+           "summarize", "task_state_oracle"]  # fmt: skip
 
 # table column -> (family, split)
 TASKS = {
@@ -59,6 +62,21 @@ TASKS = {
 PRIMARY = {"fruit": "final", "fruit_ood": "final", "plug": "milestone", "vase": "milestone"}
 
 SubtaskSource = Callable[[object, dict, int], str]
+
+
+@runtime_checkable
+class EpisodeRunner(Protocol):
+    """What drives the policy in an episode: `RTCRunner`, or a served checkpoint's `amc_jax.serve.client.RemoteRunner`
+    (`.policy` gives the horizon and the noise draw, `.offsets` the RTC offsets)."""
+
+    policy: Any
+    offsets: tuple[int, ...]
+
+    def new_history(self) -> WrenchHistory: ...
+
+    def start(self, obs_dict: dict, prompt: str, history=None, *, noise=None, rng=None) -> np.ndarray: ...
+
+    def update(self, offset: int, history=None) -> np.ndarray: ...
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,7 +130,7 @@ def task_state_oracle(*, period_steps: int = 30) -> SubtaskSource:
     return source
 
 
-def run_episode(runner: RTCRunner, env, subtask_source: SubtaskSource, rng, max_steps: int | None = None,
+def run_episode(runner: EpisodeRunner, env, subtask_source: SubtaskSource, rng, max_steps: int | None = None,
                 primary: str = "final") -> dict:  # fmt: skip
     """One closed-loop trial from env's current reset state: final and milestone points (scored after every control
     step), steps, success, the prompts used; `progress` is the `primary` score ("final" | "milestone")."""
@@ -124,7 +142,7 @@ def run_episode(runner: RTCRunner, env, subtask_source: SubtaskSource, rng, max_
     tracker = MilestoneTracker(env.task.family)
     tracker.update(env.model, env.data, env.layout)
     obs = env.observe()
-    hist = WrenchHistory()
+    hist = runner.new_history()
     hist.append(obs)
     prompts, k, done = [], 0, False
     while not done:
@@ -165,12 +183,14 @@ def run_closed_loop(
     *,
     subtask_factory: Callable[[str, int, str], SubtaskSource] = expert_oracle,
     meta: dict | None = None,
+    runner: EpisodeRunner | None = None,
 ) -> dict:
     """All tasks x trials. subtask_source: one callable (env, obs, t) -> subtask shared by every trial (e.g. a
     planner source, which resets itself per episode); None: a fresh `subtask_factory(family, seed, split)` per trial
     (default: the expert oracle of that layout). meta: the policy's description for the records header (checkpoint,
-    route, training budget; `amc_jax.eval.cli` fills it)."""
-    runner = RTCRunner(policy)
+    route, training budget; `amc_jax.eval.cli` fills it). runner: what drives the policy (default `RTCRunner(policy)`;
+    a served checkpoint: `amc_jax.serve.client.RemoteRunner`, with policy None)."""
+    runner = RTCRunner(policy) if runner is None else runner
     trials: list[dict] = []
     for task in cfg.tasks:
         family, split = TASKS[task]
