@@ -46,10 +46,10 @@ def random_checkpoint(variant: str, out: Path, seed: int = 0) -> Path:
     from amc_jax.nn import get_variant
     from amc_jax.nn.policy import model_from_config
     from amc_jax.nn.policy import policy_param_shapes
+    from amc_jax.paths import flatten
     from amc_jax.tokenizer import tokenizer_asset
     from amc_jax.training.checkpoints import Checkpointer
     from amc_jax.training.state import TrainState
-    from amc_jax.paths import flatten
     from amc_jax.weights import unflatten
 
     cfg = load_config(str(REPO / "configs" / f"zm.py:{variant}"))  # route amc: the AMCPolicy of the variant
