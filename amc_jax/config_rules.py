@@ -5,7 +5,8 @@ DataConfig alone) and raises `amc_jax.config.FieldError` naming the dotted key o
 
 - every float anywhere in the tree is finite (a nan / inf learning rate, weight, angle or margin never makes sense);
 - per-field bounds (`RULES`, by class name so this module imports none of the config classes);
-- rules spanning fields (`CROSS`): min_lr <= peak_lr, warmup_steps < num_steps, free angle <= cap angle, ...
+- rules spanning fields (`CROSS`): min_lr <= peak_lr, warmup_steps < num_steps, loss.free_angle_deg <= the
+  model's theta_max, ...
 
 TrainConfig and DataConfig call it first thing in `__post_init__`, so a bad value fails at construction, which is
 before any data or model work, and every `--set` override goes through it.
@@ -95,12 +96,10 @@ RULES: dict[str, dict[str, Bound]] = {
         "w_top5": NON_NEG,
         "w_cone": NON_NEG,
         "free_angle_deg": ANGLE_DEG,
-        "cap_angle_deg": ANGLE_DEG,
         "w_cf": NON_NEG,
         "cf_margin": NON_NEG,
         "b1_beta": POSITIVE,
         "b1_channels": Bound(1, 6),
-        "samples_per_frame": AT_LEAST_1,
         "w_b2_nf_hinge": NON_NEG,
         "b2_nf_margin": NON_NEG,
     },
@@ -119,6 +118,12 @@ Broken = tuple[tuple[str, ...], str] | None
 
 
 def _train_cross(c) -> Broken:
+    # The free cone sits inside the hard cap of each spherical update (the hinges are 0 inside free_angle_deg).
+    bound = min(c.model.theta_max_deg, c.model.force_theta_max_deg)
+    if c.loss.free_angle_deg > bound:
+        msg = (f"loss.free_angle_deg={c.loss.free_angle_deg:g} must be <= the updates' bound "
+               f"min(model.theta_max_deg, model.force_theta_max_deg)={bound:g}")  # fmt: skip
+        return ("loss.free_angle_deg", "model.theta_max_deg", "model.force_theta_max_deg"), msg
     if c.min_lr > c.peak_lr:
         msg = f"min_lr={c.min_lr:g} must be <= peak_lr={c.peak_lr:g} (the schedule decays to min_lr)"
         return ("min_lr", "peak_lr"), msg
@@ -139,19 +144,9 @@ def _data_cross(c) -> Broken:
     return None
 
 
-def _loss_cross(c) -> Broken:
-    if c.free_angle_deg > c.cap_angle_deg:
-        msg = f"free_angle_deg={c.free_angle_deg:g} must be <= cap_angle_deg={c.cap_angle_deg:g}"
-        return ("free_angle_deg", "cap_angle_deg"), msg
-    if len(c.time_beta) != 2 or not all(b > 0 for b in c.time_beta):
-        return ("time_beta",), f"time_beta must be two positive Beta parameters, got {c.time_beta}"
-    return None
-
-
 CROSS: dict[str, Callable[[Any], Broken]] = {
     "TrainConfig": _train_cross,
     "DataConfig": _data_cross,
-    "LossConfig": _loss_cross,
 }
 
 
