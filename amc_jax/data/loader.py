@@ -112,11 +112,11 @@ class DataConfig:
         if self.prompt_source not in source_lib.PROMPT_SOURCES:
             raise ValueError(f"DataConfig.prompt_source must be one of {source_lib.PROMPT_SOURCES}")
         if self.row_label_kinds is not None and (
-            not self.row_label_kinds or any(not 0 <= int(k) < labels_lib.NUM_KINDS for k in self.row_label_kinds)
+            not self.row_label_kinds or any(not 0 <= int(k) < NUM_LABEL_KINDS for k in self.row_label_kinds)
         ):
             raise ValueError(
                 f"DataConfig.row_label_kinds must be None or a non-empty tuple of label kinds in "
-                f"[0, {labels_lib.NUM_KINDS}) (0 none, 1 single, 2 dual, 3 drop, 4 hold), got {self.row_label_kinds}"
+                f"[0, {NUM_LABEL_KINDS}) (0 none, 1 single, 2 dual, 3 drop, 4 hold), got {self.row_label_kinds}"
             )
         if self.flow_mask not in tf.FLOW_MASK_MODES:
             raise ValueError(f"DataConfig.flow_mask must be one of {tf.FLOW_MASK_MODES}, got {self.flow_mask!r}")

@@ -43,6 +43,7 @@ from amc_jax.atoms import atom_prompt
 from amc_jax.conventions import ACTION_DIM
 from amc_jax.conventions import CAMERA_SLOTS
 from amc_jax.conventions import FAST_SAMPLES
+from amc_jax.conventions import NUM_LABEL_KINDS
 from amc_jax.conventions import RTC_OFFSETS
 from amc_jax.conventions import SAMPLES_PER_FRAME
 from amc_jax.conventions import SLOT_OF_CAMERA
@@ -200,10 +201,10 @@ class LeRobotSource:
     # ---------------------------------------------------------------- construction helpers
     def _keep_labeled_rows(self, labels, splits, families) -> None:
         """Drop the anchor frames where no arm's label kind is in `row_label_kinds`."""
-        bad = [k for k in self.row_label_kinds if not 0 <= k < labels_lib.NUM_KINDS]
+        bad = [k for k in self.row_label_kinds if not 0 <= k < NUM_LABEL_KINDS]
         if bad or not self.row_label_kinds:
             raise ValueError(
-                f"row_label_kinds must be a non-empty set of label kinds in [0, {labels_lib.NUM_KINDS}), "
+                f"row_label_kinds must be a non-empty set of label kinds in [0, {NUM_LABEL_KINDS}), "
                 f"got {self.row_label_kinds}"
             )
         if labels is None:
