@@ -29,6 +29,7 @@ from amc_jax import config as config_lib
 from amc_jax import entry
 from amc_jax.data import NormStats
 from amc_jax.data import make_dataset
+from amc_jax.data import source as source_lib
 from amc_jax.nn.routes import build_model
 from amc_jax.nn.routes import get_route
 from amc_jax.paths import flatten
@@ -38,6 +39,7 @@ from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import codebook_record
 from amc_jax.training import preflight
 from amc_jax.training import sharding as shd
+from amc_jax.training import teacher as teacher_lib
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import StageResult
 from amc_jax.training.loop import run_stage
@@ -60,13 +62,13 @@ def _robot_hash(path: str | None) -> str:
     return hashlib.sha256(p.read_bytes()).hexdigest()
 
 
-def _data_iterator(cfg: TrainConfig, vocab_size: int):
+def _dataset(cfg: TrainConfig, vocab_size: int):
     ds = make_dataset(cfg.data, split="train", seed=cfg.seed, global_batch=cfg.batch_size)
     if cfg.data.fake:
         # Fake batches draw token ids from the full PaliGemma vocabulary; the tiny / small models embed a smaller
         # one, and an out-of-range gather yields NaN. Fold the ids into the model's vocabulary.
         ds = ds.map(lambda b: {**b, "tokenized_prompt": (b["tokenized_prompt"] % vocab_size).astype("int32")})
-    return iter(ds)
+    return ds
 
 
 def _vocab_size(cfg: TrainConfig) -> int:
@@ -95,6 +97,41 @@ def _init_from(cfg: TrainConfig) -> tuple[dict | None, dict | None]:
     return unflatten(flat), prev_assets
 
 
+def _zm_teacher(cfg: TrainConfig, workdir: Path, policy, init_params, init_from, has_ckpt: bool):
+    """The frozen z_T teacher table of a z_M run (`training.teacher`), or None where the loss computes it online.
+
+    Computed once from the z_T parameters (`init_from`) before the first update and kept in the workdir, so a
+    resumed run reads the table of its own start rather than recomputing it from drifted parameters."""
+    if cfg.stage != "zm" or cfg.route != "amc" or cfg.loss.teacher != "zt" or cfg.data.fake:
+        return None
+    path = workdir / teacher_lib.FILENAME
+    if path.is_file():
+        table = teacher_lib.TeacherTable.load(path)
+        log.info("z_M teacher: %s (%d rows, from %s)", path, table.meta.get("rows", -1), table.meta.get("init_from"))
+        return table
+    if has_ckpt:
+        raise FileNotFoundError(
+            f"{path} is missing: this z_M run has checkpoints but no frozen z_T teacher table (it started before "
+            "the teacher existed, or the file was deleted); resume with --set loss.teacher=online, or start afresh"
+        )
+    if not cfg.init_from:
+        log.warning("z_M without init_from: no z_T parameters to take the teacher from; it is computed online")
+        return None
+    flat = flatten(init_from)
+    missing = set(flatten(jax.eval_shape(init_params, jax.random.key(0)))) - set(flat)
+    if missing:  # e.g. an openpi backbone without AMC heads: complete the tree with the run's own init
+        full = flatten(jax.jit(init_params)(jax.random.key(cfg.seed)))
+        flat = {**full, **flat}
+    n = source_lib.open_dataset(cfg.data.dataset).num_frames
+    table = teacher_lib.compute_teacher(policy, unflatten(flat), cfg.data, num_frames=int(n),
+                                        atomic_kinds=tuple(cfg.loss.atomic_kinds), batch_size=max(32, cfg.batch_size),
+                                        meta={"init_from": str(cfg.init_from)})  # fmt: skip
+    log.info("z_M teacher: frozen z_T directions of %d rows on their atomic prompts -> %s", table.meta["rows"], path)
+    if jax.process_index() == 0:
+        table.save(path)
+    return table
+
+
 def build_policy(cfg: TrainConfig, model) -> LinenPolicy:
     """The training objectives' view of `model` (`model_view.Policy`): vision-free image mode and the route's extra
     encode inputs (ForceVLA: the current wrench)."""
@@ -115,7 +152,7 @@ def train(cfg: TrainConfig, workdir: str | Path, *, allow_config_change: bool = 
     if jax.process_index() == 0:
         config_lib.save_config(cfg, workdir)
     # the data opens (and is validated) before the model is built: a bad frame fails in seconds
-    data_iter = _data_iterator(cfg, _vocab_size(cfg))
+    dataset = _dataset(cfg, _vocab_size(cfg))
     model, init_params, shapes = build_model(cfg)
     mask = route_mask(shapes, cfg.stage, cfg.route)
     mesh = shd.make_mesh(cfg.fsdp)
@@ -146,15 +183,19 @@ def train(cfg: TrainConfig, workdir: str | Path, *, allow_config_change: bool = 
     }
     init_from, prev_assets = (None, None) if has_ckpt else _init_from(cfg)
     assets = codebook_record.carry(assets, prev_assets)  # the first stage's random codebook travels on
+    policy = build_policy(cfg, model)
+    table = _zm_teacher(cfg, workdir, policy, init_params, init_from, has_ckpt)
+    if table is not None:
+        dataset = dataset.map(teacher_lib.attach(table))
     return run_stage(
         loop,
-        policy=build_policy(cfg, model),
+        policy=policy,
         init_params=init_params,
         mask=mask,
         loss_cfg=cfg.loss,
         schedule=cfg.schedule,
         optim_cfg=cfg.optim,
-        data_iter=data_iter,
+        data_iter=iter(dataset),
         workdir=workdir,
         mesh=mesh,
         init_from=init_from,

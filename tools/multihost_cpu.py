@@ -83,7 +83,7 @@ def _shard_iterator(cfg, vocab_size: int, shard_index: int, shard_count: int):
         cfg.data, split="train", seed=cfg.seed, global_batch=cfg.batch_size, shard_index=shard_index,
         shard_count=shard_count,
     )  # fmt: skip
-    # As amc_jax.train._data_iterator: fake token ids come from the PaliGemma vocabulary, fold them into the model's.
+    # As amc_jax.train._dataset: fake token ids come from the PaliGemma vocabulary, fold them into the model's.
     ds = ds.map(lambda b: {**b, "tokenized_prompt": (b["tokenized_prompt"] % vocab_size).astype("int32")})
     return iter(ds)
 

@@ -77,6 +77,7 @@ __all__ = [
 ]
 
 STAGES = ("zt", "zm", "b1", "b2")
+TEACHERS = ("zt", "online")  # LossConfig.teacher: where the z_M teacher d_T comes from
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +101,10 @@ class LossConfig:
     cf_margin: float = 2e-3
     # Label kinds that carry an atomic (strict) target: single, dual and hold (a single "hold" atom).
     atomic_kinds: tuple[int, ...] = ATOMIC_LABEL_KINDS
+    # z_M teacher d_T: "zt" the frozen z_T direction on the row's atomic prompt (`training.teacher`, the batch's
+    # teacher_d); "online" the training parameters' vision-free direction on the row's own prompt (the earlier
+    # behaviour, kept for comparison; also the fallback when a batch carries no teacher_d)
+    teacher: str = "zt"
     zt_condition: str = "d"  # z_T conditions the expert on the unit directions d_T ("d") or on S(d_T, r) ("z")
     state_dim: int = STATE_DIM  # robot state width: where each arm's joints sit in the action vector (L_cf)
     b1_beta: float = 1.0  # smooth-L1 transition point
@@ -126,6 +131,8 @@ class LossConfig:
     def __post_init__(self):
         if self.stage not in STAGES:
             raise ValueError(f"unknown stage {self.stage!r}; expected one of {STAGES}")
+        if self.teacher not in TEACHERS:
+            raise ValueError(f"loss.teacher must be one of {TEACHERS}, got {self.teacher!r}")
         if self.zt_condition not in ("d", "z"):
             raise ValueError(f"zt_condition must be 'd' or 'z', got {self.zt_condition!r}")
         if self.tau <= 0:
@@ -302,7 +309,9 @@ def zm_loss(
 ) -> tuple[Array, dict]:
     """z_M full observation (paper Sec. Full-Observation Motion Latent).
 
-    teacher d_T = sg(vision-free direction of the same model on the same prompt/state); atomic rows align d_M to it,
+    teacher d_T = the batch's `teacher_d` (frozen z_T, atomic prompt, vision-free: `training.teacher`) or, without
+    one (loss.teacher="online"), sg(vision-free direction of the training model on the row's prompt); atomic rows
+    (with a valid teacher) align d_M to it,
     drop rows to their frozen Top-5 mixture u_P; the free-cone hinge bounds angle(z_M, d_M) (cap: the model's
     theta_max). With `phase.stabilize` the expert is conditioned on S(teacher, r_M) (teacher d_T on atomic rows, u_P
     on drop rows, d_M elsewhere) with the tangent detail still predicted. With `phase.counterfactual`,
@@ -319,15 +328,20 @@ def zm_loss(
     prefix = policy.encode(params, batch, vision=True)
     coords = policy.coordinates(params, prefix)
     d_m = coords.d
-    teacher_prefix = policy.encode(params, batch, vision=False)
-    d_t = jax.lax.stop_gradient(policy.coordinates(params, teacher_prefix).d)
     codebook = jax.lax.stop_gradient(policy.codebook(params))
     weights = batch["label_weights"].astype(jnp.float32)
     kind = batch["label_kind"]
     atomic = jnp.isin(kind, jnp.asarray(cfg.atomic_kinds))
+    if "teacher_d" in batch:  # the frozen z_T direction on the atomic prompt (training.teacher)
+        d_t = jax.lax.stop_gradient(batch["teacher_d"].astype(d_m.dtype))
+        taught = atomic & batch["teacher_valid"].astype(bool)
+    else:  # loss.teacher="online": the training parameters, vision-free, on the row's own prompt
+        teacher_prefix = policy.encode(params, batch, vision=False)
+        d_t = jax.lax.stop_gradient(policy.coordinates(params, teacher_prefix).d)
+        taught = atomic
     drop = kind == LabelKind.DROP
 
-    l_teacher = _row_mean_sum_arms(cosine_distance(d_m, d_t), atomic)
+    l_teacher = _row_mean_sum_arms(cosine_distance(d_m, d_t), taught)
     l_top5 = _row_mean_sum_arms(weighted_cosine_loss(d_m, codebook[None], weights), drop)
     all_rows = jnp.ones(kind.shape, bool)
     l_cone = _row_mean_sum_arms(free_cone_hinge(coords.z_M, d_m, cfg.free_angle, policy.theta_max), all_rows)
@@ -335,7 +349,7 @@ def zm_loss(
     base_d = d_m
     if phase.stabilize:
         u_p = jax.lax.stop_gradient(mixture_target(codebook[None], weights))
-        base_d = jnp.where(atomic[..., None], d_t, jnp.where(drop[..., None], u_p, d_m))
+        base_d = jnp.where(taught[..., None], d_t, jnp.where(drop[..., None], u_p, d_m))
         z = policy.coordinates(params, prefix, d_override=base_d).z_M
     else:
         z = coords.z_M

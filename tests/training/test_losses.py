@@ -195,9 +195,14 @@ def test_zt_loss_by_hand():
     np.testing.assert_allclose(float(loss), l_fm + 0.1 * tw + 0.1 * t2, rtol=2e-4)
 
 
+@pytest.mark.parametrize("teacher", ["online", "table"])
 @pytest.mark.parametrize("stabilize", [False, True])
-def test_zm_loss_by_hand(stabilize):
+def test_zm_loss_by_hand(stabilize, teacher):
     params, batch = make_case(1)
+    if teacher == "table":  # the frozen z_T table's rows (training.teacher): they replace the vision-free pass
+        rs = np.random.default_rng(7)
+        batch["teacher_d"] = np_normalize(rs.standard_normal(params["d_free"].shape)).astype(np.float32)
+        batch["teacher_valid"] = rs.random(batch["label_kind"].shape) < 0.7
     probe = Probe()
     cfg = losses.LossConfig(stage="zm")
     phase = losses.Phase(counterfactual=True, stabilize=stabilize)
@@ -208,12 +213,15 @@ def test_zm_loss_by_hand(stabilize):
     np.testing.assert_allclose(call_cf["x_t"], call["x_t"])  # same noise and time in the counterfactual pass
     d_m, d_t = np_normalize(params["d_full"]), np_normalize(params["d_free"])
     atomic, drop = np.isin(kind, (1, 2, 4)), kind == 3
+    taught = atomic  # rows whose teacher aligns d_M (and replaces it at stabilization)
+    if teacher == "table":
+        d_t, taught = batch["teacher_d"], atomic & batch["teacher_valid"]
     e = np_normalize(params["cb"])
     mix = np.einsum("bam,amz->baz", w, e)
     u_p = mix / np.maximum(np.linalg.norm(mix, axis=-1, keepdims=True), 1e-300)
     base = d_m
     if stabilize:
-        base = np.where(atomic[..., None], d_t, np.where(drop[..., None], u_p, d_m))
+        base = np.where(taught[..., None], d_t, np.where(drop[..., None], u_p, d_m))
     z = np_spherical_update(base, params["r"], math.pi / 4)
     z_pred = np_spherical_update(d_m, params["r"], math.pi / 4)
     np.testing.assert_allclose(np.asarray(call["z"]), z, atol=1e-5)
@@ -223,7 +231,7 @@ def test_zm_loss_by_hand(stabilize):
     def arm_mean(per, valid):
         return sum(per[valid[:, a], a].mean() if valid[:, a].any() else 0.0 for a in range(2))
 
-    l_teacher = arm_mean(1 - np.sum(d_m * d_t, -1), atomic)
+    l_teacher = arm_mean(1 - np.sum(d_m * d_t, -1), taught)
     top5 = np.array([[np_weighted_cos(d_m[i, a], params["cb"][a], w[i, a]) for a in range(2)] for i in range(B)])
     l_top5 = arm_mean(top5, drop)
     l_cone = arm_mean(np_hinge(z_pred, d_m), np.ones_like(atomic))
