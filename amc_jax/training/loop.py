@@ -36,6 +36,7 @@ import numpy as np
 
 from amc_jax.data import to_global
 from amc_jax.entry import TrainingInterrupted
+from amc_jax.paths import flatten
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import codebook_record
 from amc_jax.training import losses
@@ -116,9 +117,7 @@ def _any_process(flag: bool) -> bool:
 
 def _check_finite_host(params: Params, where: str) -> None:
     """Raise NonFiniteError naming the first parameter of a host (numpy) tree with a non-finite value."""
-    from amc_jax.training.state import flatten_params
-
-    for path, x in flatten_params(params).items():
+    for path, x in flatten(params).items():
         x = np.asarray(x)
         if np.issubdtype(x.dtype, np.floating) and not np.all(np.isfinite(x)):
             raise NonFiniteError(f"{where}: parameter {path!r} holds non-finite values")

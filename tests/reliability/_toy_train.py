@@ -28,12 +28,12 @@ import numpy as np
 from amc_jax import entry
 from amc_jax.data import DataConfig
 from amc_jax.data import make_dataset
+from amc_jax.paths import flatten
 from amc_jax.training import losses
 from amc_jax.training import optim
 from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import run_stage
-from amc_jax.training.state import flatten_params
 
 FUTURE = 8  # B1 future samples the toy predicts
 DATA = DataConfig(fake=True, vision=False, image_size=(8, 8), max_token_len=8, action_horizon=8,
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
         progress=False, tensorboard=False, route="amc",
     )  # fmt: skip
     state = jax.device_get(res.state)
-    leaves = {f"params/{k}": np.asarray(v) for k, v in flatten_params(state.params).items()}
+    leaves = {f"params/{k}": np.asarray(v) for k, v in flatten(state.params).items()}
     leaves.update({f"opt/{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state.opt_state))})
     leaves["step"] = np.asarray(state.step)
     leaves["data_state"] = np.frombuffer(json.dumps(data.get_state(), sort_keys=True).encode(), np.uint8)
