@@ -28,7 +28,8 @@ def test_stage_configs_chain(tmp_path):
     zm = quickstart._stage_config("zm", data, None, None)
     assert zm.cf_from_frac == zm.stabilize_from_frac == 0.8
     total = sum(quickstart._stage_config(s, data, None, None).num_steps for s in quickstart.STAGES)
-    assert 100 <= total <= 600  # "a few hundred steps total"
+    # about a thousand updates in all: z_M's 1000 are what it takes the tiny policy to imitate (experiments/imitation)
+    assert 100 <= total <= 1500
 
 
 def test_eval_hook_skips_when_missing(tmp_path, monkeypatch, capsys):

@@ -84,7 +84,10 @@ GEMMA_VARIANTS: dict[str, GemmaConfig] = {
     "small_llm": GemmaConfig(width=512, depth=8, mlp_dim=4096, num_heads=4, num_kv_heads=1, head_dim=128),
     "small_expert": GemmaConfig(width=256, depth=8, mlp_dim=1024, num_heads=4, num_kv_heads=1, head_dim=128),
     "tiny_llm": GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=2, num_kv_heads=1, head_dim=16),
-    "tiny_expert": GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16),
+    # Wider than the 32 action channels it denoises: at width 32 the residual stream had to carry the noisy action,
+    # the flow time and the context in 32 dims, and its chunks kept a third of the flow noise (issue 16 item 0:
+    # 600 z_M updates on two episodes, TCP RMS 72 mm at width 32, 9.8 mm at 128; experiments/imitation).
+    "tiny_expert": GemmaConfig(width=128, depth=2, mlp_dim=256, num_heads=2, num_kv_heads=1, head_dim=16),
 }
 
 

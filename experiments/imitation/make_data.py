@@ -1,6 +1,6 @@
 """The imitation sweep's dataset: N atomic episodes of the built-in simulator (32 x 32 images), FK labels, norm stats.
 
-    python experiments/imitation/make_data.py --out runs/imitation/data [--episodes 2]
+python experiments/imitation/make_data.py --out runs/imitation/data [--episodes 2]
 """
 
 from __future__ import annotations

@@ -9,7 +9,8 @@ route (AMC vs plain pi0.5), the action expert's width, the update count and the 
     python experiments/imitation/make_data.py --out runs/imitation/data           # CPU: MuJoCo + labels + stats
     python experiments/imitation/sweep.py --data runs/imitation/data --out runs/imitation/sweep [--only A,C]
 
-Writes one JSON line per variant to OUT/results.jsonl (the summary, the last logged training loss, seconds).
+Writes one JSON line per variant to OUT/results.jsonl (the summary, the first and last logged training loss, seconds)
+and the per-frame records to OUT/<variant>/eval/imitation.{json,md}. Results: experiments/imitation/README.md.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from amc_jax.training.metrics import read_jsonl
 
 # name -> (route, expert width, z_M updates, peak lr)
 VARIANTS = {
-    "A": ("amc", 32, 600, 1e-3),  # the slow test's setting (tiny)
+    "A": ("amc", 32, 600, 1e-3),  # the tiny expert before issue 16 (width 32)
     "B": ("plain", 32, 600, 1e-3),
     "C": ("amc", 128, 600, 1e-3),
     "D": ("plain", 128, 600, 1e-3),
@@ -45,6 +46,8 @@ VARIANTS = {
     "F": ("amc", 32, 600, 3e-4),
     "G": ("amc", 64, 600, 1e-3),
     "H": ("amc", 32, 1500, 1e-3),
+    "I": ("amc", 128, 600, 3e-3),
+    "J": ("amc", 128, 1000, 3e-3),
 }
 
 
@@ -71,13 +74,17 @@ def run_variant(name: str, data: Path, out: Path, steps_override: int | None = N
         policy, _ = load_policy(str(out / name), str(data), EvalConfig())
         result = imitation.run_on_source(policy, make_source(cfg.data, split="train"), Robot.builtin(),
                                          imitation.ImitationConfig(frames_per_episode=4))  # fmt: skip
+        imitation.write_outputs(result, out / name / "eval")  # per-frame records: imitation.json / .md
         losses = [r["loss"] for r in read_jsonl(out / name / "metrics.jsonl") if "loss" in r]
         row = {"variant": name, "route": route, "expert_width": width, "steps": steps, "lr": lr,
                **result["summary"], "loss_first": losses[0] if losses else None,
                "loss_last": losses[-1] if losses else None, "train_s": t_train, "total_s": time.time() - t0,
                "device": str(jax.devices()[0])}  # fmt: skip
-        print(f"[{name}] {route} w{width} {steps} upd lr {lr:g}: {imitation.format_summary(result['summary'])}; "
-              f"loss {row['loss_first']} -> {row['loss_last']} ({row['total_s']:.0f} s)", flush=True)
+        print(
+            f"[{name}] {route} w{width} {steps} upd lr {lr:g}: {imitation.format_summary(result['summary'])}; "
+            f"loss {row['loss_first']} -> {row['loss_last']} ({row['total_s']:.0f} s)",
+            flush=True,
+        )
         return row
     finally:
         nn_config.GEMMA_VARIANTS["tiny_expert"] = original
