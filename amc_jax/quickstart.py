@@ -2,12 +2,15 @@
 
 1. generates the built-in simulation dataset (`amc_jax.sim.generate.quickstart_dataset`) into WORKDIR/data,
 2. writes its FK atomic labels (`amc_jax.labels`) and quantile norm stats (train split),
-3. trains z_T -> z_M -> B1 -> B2 with the tiny model (a few hundred updates in all; each stage starts from the
+3. trains z_T -> z_M -> B1 -> B2 with the tiny model (about 1,300 updates in all; each stage starts from the
    previous stage's params), in WORKDIR/{zt,zm,b1,b2}, and prints each stage's objective on one fixed batch
    (training episodes, no augmentation, fixed flow noise and time) before and after the stage, so that a falling
    loss is visible through the batch-to-batch noise of the logged losses (batch 8-32),
-4. prints where the checkpoints and loss-curve plots are, and (`--eval`, default on) the atomic steering table via
-   `amc_jax.eval.steering.run_quick` when that module is available.
+4. with `--eval` (default on): after z_M the imitation line (`amc_jax.eval.imitation`: TCP step predicted vs
+   demonstrated, TCP RMS, chunk-to-noise correlation), after training the grounding diagnostic on the held-out
+   split (`amc_jax.eval.grounding`: nearest-code accuracy of z_T's and z_M's directions on single-atom rows, hold
+   apart, against updates, drawn to WORKDIR/grounding_curves.png), and at the end the atomic steering table via
+   `amc_jax.eval.steering.run_quick`; it prints where the checkpoints and loss-curve plots are.
 
 Every step is skipped when its output already exists, so an interrupted quickstart continues where it stopped
 (a stage itself resumes from its last checkpoint).
@@ -154,6 +157,40 @@ def _imitation(cfg, params) -> dict:
     return res["summary"]
 
 
+def _grounding(workdir: Path, data_dir: Path, zt_start) -> None:
+    """Nearest-code accuracy and angle on held-out single-atom rows against updates (`amc_jax.eval.grounding`):
+    z_T's view (vision-free, atomic prompt) over the z_T checkpoints, z_M's (full observation, native prompt) over
+    the z_M ones; printed after each stage's last checkpoint and drawn to WORKDIR/grounding_curves.png."""
+    from amc_jax.eval import grounding
+    from amc_jax.eval.latent import codebooks
+    from amc_jax.lerobot import LeRobotDataset
+    from amc_jax.lerobot import select_episodes
+
+    if not select_episodes(LeRobotDataset(str(data_dir)), splits=("heldout",)):
+        print("[quickstart] grounding diagnostic skipped: the dataset has no held-out split (--regenerate)")
+        return
+    t0 = time.time()
+    curves = {}
+    for view, stage, start in (("zt", "zt", zt_start), ("zm", "zm", None)):
+        cfg = _stage_config(stage, data_dir, None, None)
+        model, _, _ = build_model(cfg)
+        dcfg = grounding.view_data_config(cfg.data, view)
+
+        def batches(dcfg=dcfg):
+            return make_dataset(dcfg, split="heldout", train=False, num_epochs=1, global_batch=EVAL_BATCH)
+
+        if start is None:  # z_M starts where z_T ended
+            start = load_params(workdir / "zt")[0]
+        pts = grounding.grounding_curve(LinenPolicy(model), workdir / stage, batches, codebooks,
+                                        vision=view == "zm", start_params=start)  # fmt: skip
+        curves[f"{stage} ({'full obs, native prompt' if view == 'zm' else 'vision-free, atomic prompt'})"] = pts
+        last = pts[-1]
+        label = f"{stage} after {last['step']} updates"
+        print(f"[quickstart] {grounding.summary_line(last['report'], label)}")
+    png = grounding.plot_curves(curves, workdir / "grounding_curves.png")
+    print(f"[quickstart] grounding curves: {png} ({time.time() - t0:.0f} s)")
+
+
 def _evaluate(workdir: Path, data_dir: Path) -> None:
     # A guarded local import: the quickstart still finishes (and says so) where the steering protocol is missing.
     try:
@@ -207,6 +244,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[quickstart] {stage}: {line}")
         if stage == "zm" and args.eval:
             _imitation(cfg, res.state.params)
+    if args.eval:
+        _grounding(workdir, data_dir, first_init)
     print("\n[quickstart] done in %.0f s. Outputs:" % (time.time() - t_start))
     for stage, (res, dt, before, after) in results.items():
         plot = res.workdir / "loss_curves.png"

@@ -38,7 +38,9 @@ import numpy as np  # noqa: E402
 from amc_jax.sim import vocab  # noqa: E402
 
 # Same counts as `--task all --episodes 6 --split both` (atomic 4x, OOD a quarter, at least 1 per family).
-QUICKSTART = {"atomic": 24, "task": 6, "atomic_ood": 6, "task_ood": 1}
+# *_heldout: episodes of the training layout under their own seeds (split "heldout"), for the quickstart's grounding
+# diagnostic (training never reads them); the CLI's --heldout-episodes 1 (atomic 4x)
+QUICKSTART = {"atomic": 24, "task": 6, "atomic_ood": 6, "task_ood": 1, "atomic_heldout": 4, "task_heldout": 1}
 
 
 SPLITS = ("train", "ood", "heldout")  # dataset splits, in the order they are written
@@ -205,16 +207,19 @@ def quickstart_dataset(
     out_dir: str | Path, *, workers: int = 2, seed: int = 0, image_size=(96, 96), overwrite: bool = True,
     progress_bar: bool = False,
 ) -> Path:  # fmt: skip
-    """The default small dataset: 24 atomic + 6 per task family (train) and 6 atomic + 1 per family (OOD), 96x96.
+    """The default small dataset: 24 atomic + 6 per task family (train), 6 atomic + 1 per family (OOD) and 4 atomic
+    + 1 per family held out (split "heldout", training layouts), 96x96.
 
-    Same as `python -m amc_jax.sim.generate --task all --episodes 6 --split both --workers 2 --out DIR`.
+    Same as `python -m amc_jax.sim.generate --task all --episodes 6 --split both --heldout-episodes 1 --workers 2
+    --out DIR`.
     """
     from amc_jax.sim.tasks import available_families
 
     fams = available_families()
     train = {f: QUICKSTART["atomic"] if f == "atomic" else QUICKSTART["task"] for f in fams}
     ood = {f: QUICKSTART["atomic_ood"] if f == "atomic" else QUICKSTART["task_ood"] for f in fams}
-    jobs = make_jobs(fams, train, ood, seed=seed, image_size=image_size, render=True)
+    heldout = {f: QUICKSTART["atomic_heldout"] if f == "atomic" else QUICKSTART["task_heldout"] for f in fams}
+    jobs = make_jobs(fams, train, ood, seed=seed, image_size=image_size, render=True, heldout_episodes=heldout)
     generate(out_dir, jobs, workers=workers, overwrite=overwrite, progress_bar=progress_bar)
     return Path(out_dir)
 

@@ -155,15 +155,16 @@ def test_quickstart_is_the_documented_cli_command(monkeypatch):
 
     monkeypatch.setattr(gen, "generate", fake)
     gen.quickstart_dataset("unused")
-    gen.main(["--task", "all", "--episodes", "6", "--split", "both", "--workers", "2", "--out", "unused", "--quiet"])
+    gen.main(["--task", "all", "--episodes", "6", "--split", "both", "--heldout-episodes", "1", "--workers", "2",
+              "--out", "unused", "--quiet"])  # fmt: skip
     quick, cli = calls
     assert quick == cli
     counts = {}
     for job in quick:
         counts[(job.family, job.split)] = counts.get((job.family, job.split), 0) + 1
-    assert counts[("atomic", "train")] == 24 and counts[("atomic", "ood")] == 6
+    assert counts[("atomic", "train")] == 24 and counts[("atomic", "ood")] == 6 and counts[("atomic", "heldout")] == 4
     for fam in set(available_families()) - {"atomic"}:
-        assert counts[(fam, "train")] == 6 and counts[(fam, "ood")] == 1
+        assert counts[(fam, "train")] == 6 and counts[(fam, "ood")] == 1 and counts[(fam, "heldout")] == 1
     assert all(job.image_size == (96, 96) for job in quick)
 
 
