@@ -35,10 +35,13 @@ from amc_jax.data import make_dataset
 from amc_jax.data.loader import _default_tokenizer
 from amc_jax.data.loader import make_source
 from amc_jax.data.norm import STATS_FILENAME
+from amc_jax.eval import grounding
 from amc_jax.eval import imitation
+from amc_jax.eval.latent import codebooks
 from amc_jax.eval.policy import InferencePolicy
 from amc_jax.labels.cli import main as labels_main
 from amc_jax.lerobot import LeRobotDataset
+from amc_jax.lerobot import select_episodes
 from amc_jax.nn.routes import build_model
 from amc_jax.sim.generate import quickstart_dataset
 from amc_jax.train import train
@@ -161,11 +164,6 @@ def _grounding(workdir: Path, data_dir: Path, zt_start) -> None:
     """Nearest-code accuracy and angle on held-out single-atom rows against updates (`amc_jax.eval.grounding`):
     z_T's view (vision-free, atomic prompt) over the z_T checkpoints, z_M's (full observation, native prompt) over
     the z_M ones; printed after each stage's last checkpoint and drawn to WORKDIR/grounding_curves.png."""
-    from amc_jax.eval import grounding
-    from amc_jax.eval.latent import codebooks
-    from amc_jax.lerobot import LeRobotDataset
-    from amc_jax.lerobot import select_episodes
-
     if not select_episodes(LeRobotDataset(str(data_dir)), splits=("heldout",)):
         print("[quickstart] grounding diagnostic skipped: the dataset has no held-out split (--regenerate)")
         return

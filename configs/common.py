@@ -28,11 +28,11 @@ _INPUTS = {"paper": ((224, 224), 200), "small": ((112, 112), 96), "tiny": ((32, 
 # Small-scale runs: (batch, steps, peak lr, warmup, log, save) per stage; the tiny model needs a larger lr to move
 # in a few hundred updates. Tiny B2 (action expert + force adapter only) needs 3x z_M's lr: on a fixed batch of the
 # quickstart data its loss moved 0.648 -> 0.588 in 60 updates of batch 8 at 1e-3, 0.648 -> 0.448 at 3e-3 x 100 x 16.
-# Tiny z_M: 1000 updates at 3e-3 is what it takes the tiny policy to imitate (issue 16 item 0, experiments/imitation:
-# on two episodes TCP RMS 5.0 mm and step 1.7x the demonstration's; 600 at 3e-3 left the step at 2.3x, 600 at 1e-3
-# at 3.2x).
+# Tiny z_M at 3e-3: on two episodes 1000 updates imitate (TCP RMS 5.0 mm, step 1.7x the demonstration's; 600 left
+# the step at 2.3x; experiments/imitation, the slow imitation test). The quickstart's 15 minutes hold 300 z_T + 800
+# z_M updates: its held-out z_T accuracy was still rising steeply at 120 z_T updates, z_M's slowly after 600.
 _SMALL = {
-    "tiny": {"zt": (8, 120, 1e-3, 10, 10, 60), "zm": (8, 1000, 3e-3, 30, 50, 500),
+    "tiny": {"zt": (8, 300, 1e-3, 10, 10, 150), "zm": (8, 800, 3e-3, 30, 50, 400),
              "b1": (8, 60, 3e-3, 5, 10, 30), "b2": (16, 100, 3e-3, 10, 10, 50)},
     "small": {"zt": (32, 3000, 1e-4, 100, 50, 500), "zm": (32, 3000, 1e-4, 100, 50, 500),
               "b1": (32, 1000, 3e-4, 50, 50, 500), "b2": (32, 1000, 5e-5, 50, 50, 500)},

@@ -31,6 +31,7 @@ from amc_jax.atoms import HOLD
 from amc_jax.conventions import LabelKind
 from amc_jax.eval import metrics as M
 from amc_jax.eval.stats import wilson_interval
+from amc_jax.training import checkpoints as ck
 
 __all__ = ["VIEWS", "directions", "grounding_curve", "grounding_report", "oracle_directions", "plot_curves",
            "view_data_config"]  # fmt: skip
@@ -120,8 +121,6 @@ def grounding_curve(policy, stage_dir: str | Path, batches_fn, codebook_fn, *, v
     `start_params` (the stage's initial params) is given: [{"step", "report"}, ...].
 
     `batches_fn()` gives a fresh iterable of the view's batches, `codebook_fn(params)` the (2, M, Z) codebook."""
-    from amc_jax.training import checkpoints as ck
-
     out = []
     ckpt = ck.Checkpointer(Path(stage_dir) / "checkpoints", async_save=False)
     try:

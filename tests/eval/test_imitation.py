@@ -2,10 +2,10 @@
 
 Fast tests check the metrics of `amc_jax.eval.imitation` against hand computations and MuJoCo FK. The slow test
 records two atomic episodes (32x32 PNG frames), trains the tiny AMC policy's z_M stage on them with the tiny config
-of `configs/zm.py` (1000 updates at 3e-3; no final phases: the episodes carry no labels), then samples its training
-frames with their own prompts and the protocol noise and requires the chunks to follow the demonstrations: TCP RMS
-(MuJoCo FK of the predicted joints) under 10 mm, chunk-to-noise correlation under 0.1, TCP step under 2x the
-demonstration's.
+of `configs/zm.py` (its 3e-3 schedule over 1000 updates; no final phases: the episodes carry no labels), then
+samples its training frames with their own prompts and the protocol noise and requires the chunks to follow the
+demonstrations: TCP RMS (MuJoCo FK of the predicted joints) under 10 mm, chunk-to-noise correlation under 0.1, TCP
+step under 2x the demonstration's.
 
 Before issue 16 the chunks stayed mostly noise, for two reasons (experiments/imitation/README.md): the flow loss
 skipped the 16 padded action channels and the steps padded past the episode end, so at sampling those inputs
@@ -104,7 +104,7 @@ def test_config_errors():
 
 
 # ------------------------------------------------------------------------------------------- the slow check
-ZM_STEPS = 1000  # z_M updates of batch 8 on the two episodes (the tiny config's)
+ZM_STEPS = 1000  # z_M updates of batch 8 on the two episodes (the tiny config's lr; it runs 800 in the quickstart)
 MAX_TCP_RMS_MM = 10.0
 MAX_NOISE_CORR = 0.1
 
