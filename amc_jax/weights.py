@@ -21,7 +21,7 @@ from amc_jax.paths import flatten
 from amc_jax.paths import unflatten
 
 
-def to_pure_dict(tree) -> dict:
+def to_pure_dict(tree):  # a dict for a mapping, the leaf itself otherwise (recursion)
     """FrozenDict / nested mappings -> plain nested dicts."""
     if isinstance(tree, Mapping):
         return {k: to_pure_dict(v) for k, v in tree.items()}

@@ -161,7 +161,7 @@ def check_columns(
     wrench: np.ndarray | None = None,
     state_key: str = "observation.state",
     action_key: str = "action",
-    wrench_key: str = "observation.wrench",
+    wrench_key: str | None = "observation.wrench",
 ) -> StateLimits | None:
     """Open-time checks of the raw columns (see the module docstring); returns the robot limits applied, if any."""
     where, locate = _where(dataset), _locator(dataset)

@@ -134,7 +134,7 @@ def run(
                                             families=tuple(ecfg.force_families))  # fmt: skip
         md = out_dir / "force_ablation.md"
     elif protocol == "imitation":
-        source = make_source(cfg.data, split=ecfg.split)
+        source = make_source(cfg.data, split="train")  # imitation is a fitting check: the frames trained on
         res = imitation.run_on_source(policy, source, cfg=ecfg.imitation)
         md = imitation.write_outputs(res, out_dir, ecfg.imitation)
     else:

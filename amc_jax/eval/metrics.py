@@ -97,7 +97,7 @@ def _passes(disp, atoms, trans_threshold, rot_threshold) -> np.ndarray:
     is_rot = np.array([kind for kind, _, _ in SIGNED_COMPONENTS])[np.clip(atoms, 0, None)] == 1
     thr = np.where(is_rot, rot_threshold, trans_threshold)
     ok = np.where(atoms >= 0, comp > thr, True)  # the padded slot of a single never fails
-    return np.all(ok, axis=-1)
+    return np.asarray(np.all(ok, axis=-1))  # a 0-d array for one endpoint, not a numpy scalar
 
 
 def relative_disp(disp_a: Float[np.ndarray, "... 6"], disp_b: Float[np.ndarray, "... 6"]) -> np.ndarray:

@@ -28,6 +28,9 @@ from scipy.stats import t as student_t
 __all__ = ["mcnemar_exact", "paired_binary", "sign_test", "t_interval", "wilson_interval"]
 
 
+Count = int | np.integer  # a count: Python or numpy integer (validated by _count)
+
+
 def _z(confidence: float) -> float:
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
@@ -43,7 +46,7 @@ def _count(k, n) -> tuple[int, int]:
     return k, n
 
 
-def wilson_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+def wilson_interval(k: Count, n: Count, confidence: float = 0.95) -> tuple[float, float]:
     """Wilson score interval (lower, upper) of a proportion k / n, in [0, 1]; (nan, nan) for n = 0."""
     k, n = _count(k, n)
     if n == 0:
@@ -64,7 +67,7 @@ def _binom_cdf_half(x: int, m: int) -> float:
     return sum(math.comb(m, i) for i in range(x + 1)) / 2**m
 
 
-def mcnemar_exact(b: int, c: int) -> float:
+def mcnemar_exact(b: Count, c: Count) -> float:
     """Two-sided exact McNemar p-value from the discordant counts b (A right, B wrong) and c (A wrong, B right)."""
     if int(b) != b or int(c) != c or b < 0 or c < 0:
         raise ValueError(f"discordant counts must be non-negative integers, got b={b!r}, c={c!r}")
@@ -75,7 +78,7 @@ def mcnemar_exact(b: int, c: int) -> float:
     return min(1.0, 2.0 * _binom_cdf_half(min(b, c), m))
 
 
-def paired_binary(a: Sequence[bool], b: Sequence[bool]) -> dict:
+def paired_binary(a: Sequence[bool] | np.ndarray, b: Sequence[bool] | np.ndarray) -> dict:
     """Exact McNemar test of two policies' 0/1 outcomes on the same units (a[i] and b[i] are one unit).
 
     Returns n, the successes of each, the discordant counts (b10: a right and b wrong, b01: the reverse) and p."""
@@ -87,7 +90,7 @@ def paired_binary(a: Sequence[bool], b: Sequence[bool]) -> dict:
             "p": mcnemar_exact(b10, b01)}  # fmt: skip
 
 
-def sign_test(a: Sequence[float], b: Sequence[float]) -> dict:
+def sign_test(a: Sequence[float] | np.ndarray, b: Sequence[float] | np.ndarray) -> dict:
     """Exact two-sided sign test of paired numbers: wins (a > b), losses (a < b), ties, p (ties dropped)."""
     x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if x.shape != y.shape or x.ndim != 1:
@@ -99,7 +102,7 @@ def sign_test(a: Sequence[float], b: Sequence[float]) -> dict:
             "p": mcnemar_exact(wins, losses)}  # fmt: skip
 
 
-def t_interval(values: Sequence[float], confidence: float = 0.95) -> tuple[float, float]:
+def t_interval(values: Sequence[float] | np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
     """Student-t interval of the mean of independent values; (nan, nan) below 2 values, (m, m) with zero spread."""
     x = np.asarray(values, np.float64)
     if x.ndim != 1 or not np.all(np.isfinite(x)):

@@ -116,7 +116,7 @@ def cluster_states(states: np.ndarray, num_clusters: int, seed: int = 0) -> np.n
     return km.labels_.astype(np.int32)
 
 
-def canonical_mode(kind: int, atoms: Sequence[int]) -> tuple[int, int] | None:
+def canonical_mode(kind: int, atoms: Sequence[int] | np.ndarray) -> tuple[int, int] | None:
     """Mode of one arm's label: single (k, -1), dual (min, max); None for none / drop / hold."""
     if kind == LabelKind.SINGLE and 0 <= atoms[0] < HOLD:
         return (int(atoms[0]), -1)

@@ -35,7 +35,7 @@ def save_file(tensors: Mapping[str, np.ndarray], path: str | Path, metadata: Map
 
 
 def save_streaming(
-    specs: Mapping[str, tuple[tuple[int, ...], np.dtype]],
+    specs: Mapping[str, tuple[tuple[int, ...], np.dtype | type]],  # dtype: np.dtype or a scalar type (np.float32)
     get: Callable[[str], np.ndarray],
     path: str | Path,
     metadata: Mapping[str, str] | None = None,

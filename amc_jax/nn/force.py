@@ -130,7 +130,7 @@ def get_force_variant(name: str, **kw) -> ForceConfig:
 
 
 def fast_valid_mask(
-    rtc_offset: Int[Array, " B"], fast_samples: int = FAST_SAMPLES, samples_per_action: int = SAMPLES_PER_FRAME
+    rtc_offset: Int[ArrayLike, " B"], fast_samples: int = FAST_SAMPLES, samples_per_action: int = SAMPLES_PER_FRAME
 ) -> Bool[Array, "B W"]:
     """Which entries of the end-aligned fast window exist at RTC offset i: the last min(4 i, fast_samples)."""
     n = jnp.minimum(samples_per_action * jnp.asarray(rtc_offset, jnp.int32), fast_samples)

@@ -37,14 +37,11 @@ VISION_FREE_IMAGES = ("drop", "mask")
 class Policy(Protocol):
     """What the objectives need from the network (all functions of explicit params; batch is a training batch).
 
-    `theta_max` / `force_theta_max` (radians) are the bounds of the model's own updates z_M = S(d, r; theta_max) and
-    z_exec = S(z_M, z_F; force_theta_max); the hinges use them as their caps.
+    An AMC policy also has `theta_max` / `force_theta_max` (radians), the bounds of the model's own updates
+    z_M = S(d, r; theta_max) and z_exec = S(z_M, z_F; force_theta_max); the hinges use them as their caps. They are
+    not members of the protocol: the plain routes have no bounds (LinenPolicy raises AttributeError naming that),
+    and a runtime-checkable protocol's isinstance would read them.
     """
-
-    @property
-    def theta_max(self) -> float: ...
-    @property
-    def force_theta_max(self) -> float: ...
 
     def encode(self, params: Params, batch: dict, *, vision: bool) -> Any: ...
     def codebook(self, params: Params) -> Float[Array, "2 M Z"]: ...

@@ -24,6 +24,7 @@ from amc_jax.nn import Pi05
 from amc_jax.nn import get_variant
 from amc_jax.nn import param_shapes
 from amc_jax.nn.pi05 import Observation
+from amc_jax.typing import unchecked
 from tests.nn.conftest import random_params
 
 B, H, S_TXT = 2, 6, 8
@@ -89,10 +90,11 @@ def test_prompt_dropout_bad_input():
     tok, mask = jnp.zeros((2, 4), jnp.int32), jnp.ones((2, 4), bool)
     with pytest.raises(ValueError, match="p must be in"):
         prompt_dropout(tok, mask, tok[0], mask[0], jax.random.key(0), 1.5)
-    with pytest.raises(ValueError, match="null_tokens"):
-        prompt_dropout(tok, mask, jnp.zeros((3,), jnp.int32), mask[0], jax.random.key(0), 0.1)
-    with pytest.raises(ValueError, match=r"\(B, S\)"):
-        prompt_dropout(tok, mask[:, :3], tok[0], mask[0], jax.random.key(0), 0.1)
+    with unchecked():  # wrong shapes: the annotations would answer first
+        with pytest.raises(ValueError, match="null_tokens"):
+            prompt_dropout(tok, mask, jnp.zeros((3,), jnp.int32), mask[0], jax.random.key(0), 0.1)
+        with pytest.raises(ValueError, match=r"\(B, S\)"):
+            prompt_dropout(tok, mask[:, :3], tok[0], mask[0], jax.random.key(0), 0.1)
 
 
 # ------------------------------------------------------------------------------------------- guided sampling

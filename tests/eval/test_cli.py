@@ -107,12 +107,11 @@ def test_imitation_dispatch(monkeypatch, tmp_path):
 
     import numpy as np
 
-    from amc_jax.data import loader
     from amc_jax.eval import imitation
 
     data = types.SimpleNamespace(name="data-config")
     monkeypatch.setattr(cli, "load_policy", lambda *a, **k: ("policy", types.SimpleNamespace(data=data)))
-    monkeypatch.setattr(loader, "make_source", lambda cfg, split: ("source", cfg, split))
+    monkeypatch.setattr(cli, "make_source", lambda cfg, split: ("source", cfg, split))  # cli's own name
     rec = {"frames": np.array([3]), "step_pred_mm": np.array([[2.0, 0.0]]), "step_demo_mm": np.array([[1.0, 0.0]]),
            "rms_mm": np.array([[4.0, 1.0]]), "demo_path_mm": np.array([[50.0, 0.0]]), "noise_corr": 0.05}  # fmt: skip
 

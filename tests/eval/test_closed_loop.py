@@ -101,6 +101,9 @@ class _HoldRunner:
         self.env = env
         self.policy = type("P", (), {"horizon": 50, "noise": staticmethod(lambda rng, b: None)})()
 
+    def new_history(self):  # the EpisodeRunner protocol (a list takes the observations as a WrenchHistory would)
+        return []
+
     def start(self, obs, prompt, hist, noise=None):
         return np.repeat(self.env.state16()[None], 50, 0)
 

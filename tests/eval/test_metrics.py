@@ -7,6 +7,7 @@ from scipy.spatial.transform import Rotation
 
 from amc_jax.atoms import ATOM_INDEX as I
 from amc_jax.eval import metrics as m
+from amc_jax.typing import unchecked
 
 HAIR_T = 1e-6  # 1 um
 HAIR_R = np.deg2rad(1e-4)
@@ -82,9 +83,9 @@ def test_bad_atoms():
         m.absolute_success(_disp(), _dual("+x", "-x"))
     with pytest.raises(ValueError, match="non-opposite"):
         m.absolute_success(_disp(), _dual("+x", "+x"))
-    with pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):
+    with unchecked(), pytest.raises(ValueError, match=r"\(\.\.\., 2\)"):  # the annotation would answer first
         m.absolute_success(_disp(), np.array([0]))
-    with pytest.raises(ValueError, match="6"):
+    with unchecked(), pytest.raises(ValueError, match="6"):
         m.absolute_success(np.zeros(5), _single("+x"))
 
 
@@ -167,7 +168,7 @@ def test_latent_accuracies_and_angles():
     assert m.codebook_separation_deg(code) == pytest.approx(90.0)
     simplex = np.eye(4) - 0.25
     assert m.codebook_separation_deg(simplex) == pytest.approx(np.degrees(np.arccos(-1 / 3)))
-    with pytest.raises(ValueError, match="share Z"):
+    with unchecked(), pytest.raises(ValueError, match="share Z"):
         m.nearest_code_accuracy(d[:, :5], code, target)
 
 

@@ -10,6 +10,7 @@ import pytest
 from scipy import stats as sps
 
 from amc_jax.eval import stats as S
+from amc_jax.typing import unchecked
 
 
 @pytest.mark.parametrize("k,n", [(0, 1), (1, 1), (0, 7), (3, 7), (7, 7), (12, 48), (180, 412), (1, 1000)])
@@ -37,7 +38,7 @@ def test_wilson_is_the_score_test_inversion():
 def test_wilson_errors_and_empty():
     assert all(math.isnan(v) for v in S.wilson_interval(0, 0))
     for k, n in ((3, 2), (-1, 4), (1.5, 4)):
-        with pytest.raises(ValueError, match="k"):
+        with unchecked(), pytest.raises(ValueError, match="k"):  # 1.5: the annotation would answer first
             S.wilson_interval(k, n)
     with pytest.raises(ValueError, match="confidence"):
         S.wilson_interval(1, 2, confidence=1.0)

@@ -86,8 +86,9 @@ def test_param_tree_names(setup):
     flat = flatten(params)
     L = cfg.llm.depth
     assert flat["PaliGemma/llm/layers/attn/q_einsum_1/w"].shape == (L, 2, cfg.expert.width, 16)
-    assert flat["PaliGemma/llm/layers/pre_attention_norm_1/Dense_0/kernel"].shape == (L, 32, 96)
-    assert flat["PaliGemma/llm/final_norm_1/Dense_0/kernel"].shape == (32, 96)
+    w = cfg.expert.width  # AdaRMS: the time embedding (width) -> scale, shift, gate (3 x width)
+    assert flat["PaliGemma/llm/layers/pre_attention_norm_1/Dense_0/kernel"].shape == (L, w, 3 * w)
+    assert flat["PaliGemma/llm/final_norm_1/Dense_0/kernel"].shape == (w, 3 * w)
     assert "PaliGemma/llm/layers/pre_attention_norm/scale" in flat
     assert not any(k.startswith("PaliGemma/llm/layers/pre_attention_norm_1/scale") for k in flat)
     for name in ("ln/scale", "q/kernel", "k/kernel", "v/kernel", "out/kernel"):

@@ -218,7 +218,8 @@ class EulerIntegrateTest(chex.TestCase):
             euler_integrate(v, x, 2, rtc_prefix=x)
         with pytest.raises(ValueError, match="go together"):
             euler_integrate(v, x, 2, rtc_offset=3)
-        with pytest.raises(ValueError, match="noise's shape"):
-            euler_integrate(v, x, 2, rtc_prefix=jnp.zeros((B, HZ + 1, A)), rtc_offset=3)
-        with pytest.raises(ValueError, match="B, H, A"):
-            euler_integrate(v, jnp.zeros((HZ, A)), 2)
+        with unchecked():  # wrong shapes: the annotations would answer first
+            with pytest.raises(ValueError, match="noise's shape"):
+                euler_integrate(v, x, 2, rtc_prefix=jnp.zeros((B, HZ + 1, A)), rtc_offset=3)
+            with pytest.raises(ValueError, match="B, H, A"):
+                euler_integrate(v, jnp.zeros((HZ, A)), 2)

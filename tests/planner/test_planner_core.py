@@ -17,6 +17,7 @@ from amc_jax.planner.core import Planner
 from amc_jax.planner.core import PlannerState
 from amc_jax.planner.core import Proposal
 from amc_jax.sim import vocab
+from amc_jax.typing import unchecked
 
 PLUG = vocab.vocabulary("plug")
 FAMILIES = sorted(vocab.SUBTASKS)
@@ -215,13 +216,13 @@ def test_bad_construction_errors():
         Planner("kitchen", "g", Replay([]))
     with pytest.raises(ValueError, match="global task"):
         Planner("plug", "  ", Replay([]))
-    with pytest.raises(TypeError, match="no propose"):
+    with unchecked(), pytest.raises(TypeError, match="no propose"):  # the annotation would answer first
         Planner("plug", "g", object())
     with pytest.raises(ValueError, match="prev_subtask"):
         Planner("plug", "g", Replay([]), state=PlannerState(Memory(), "wipe the vase", 0))
-    with pytest.raises(TypeError, match="no reader"):
+    with unchecked(), pytest.raises(TypeError, match="no reader"):
         Planner("plug", "g", Replay(["open the drawer"])).tick(object())
-    with pytest.raises(TypeError, match="sequence of strings"):
+    with unchecked(), pytest.raises(TypeError, match="sequence of strings"):
         Memory("drawer opened")
 
 
@@ -269,7 +270,7 @@ def test_subtask_source_with_a_factory_builds_one_planner_per_episode():
     assert len(made) == 2 and src.planner.task == "task b" and made[1].state.tick == 1
     with pytest.raises(TypeError, match="factory returned"):
         core.planner_subtask_source(lambda env: "not a planner")(env_a, None, 0)
-    with pytest.raises(TypeError, match="Planner or a factory"):
+    with unchecked(), pytest.raises(TypeError, match="Planner or a factory"):
         core.planner_subtask_source(42)
 
 

@@ -25,12 +25,16 @@ def _dataset(root):
     one-hot labels, so z_T's label prompts name every atom), with its label sidecar and norm stats."""
     from amc_jax import lerobot
     from amc_jax.data import compute_norm_stats
+    from amc_jax.data.validate import _builtin_limits
 
+    lim = _builtin_limits()  # the loader rejects states outside the built-in robot's joint limits
+    lo, hi = lim.lo + 0.05, lim.hi - 0.05
     rng = np.random.default_rng(0)
     eps = []
     for _ in range(4):
         n = 60
-        state = np.cumsum(rng.normal(0, 0.02, (n, 16)), 0).astype(np.float32)
+        walk = np.cumsum(rng.normal(0, 0.02, (n, 16)), 0)
+        state = np.clip((lo + hi) / 2 + walk, lo, hi).astype(np.float32)
         frames = {
             "observation.state": state,
             "action": np.pad(state + 0.01, ((0, 0), (0, 16))).astype(np.float32),
