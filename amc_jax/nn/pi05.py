@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Bool
 from jaxtyping import Float
 from jaxtyping import Int
@@ -47,11 +48,12 @@ ImageMode = Literal["full", "drop", "mask"]
 class Observation:
     """Model inputs. images: {camera: float (B, h, w, 3) in [-1, 1]}; image_masks: {camera: bool (B,)}."""
 
-    images: dict[str, Float[Array, "B h w 3"]]
-    image_masks: dict[str, Bool[Array, " B"]]
-    state: Float[Array, "B A"]
-    tokenized_prompt: Int[Array, "B S"]
-    tokenized_prompt_mask: Bool[Array, "B S"]
+    # ArrayLike: outside jit an Observation also holds host (numpy) batches
+    images: dict[str, Float[ArrayLike, "B h w 3"]]
+    image_masks: dict[str, Bool[ArrayLike, " B"]]
+    state: Float[ArrayLike, "B A"]
+    tokenized_prompt: Int[ArrayLike, "B S"]
+    tokenized_prompt_mask: Bool[ArrayLike, "B S"]
 
     @classmethod
     def from_batch(cls, batch: dict) -> Observation:
