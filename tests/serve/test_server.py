@@ -160,6 +160,7 @@ def test_closed_loop_through_the_socket_equals_in_process(server, amc_checkpoint
     """`python -m amc_jax.serve.sim_robot --server ws://...` (both wrench modes) executes exactly the actions, and
     so scores exactly, what `python -m amc_jax.eval --protocol closed_loop --checkpoint` executes for the seed."""
     from amc_jax.eval import cli
+    from amc_jax.eval.records import read_records
     from amc_jax.serve import sim_robot
     from amc_jax.sim.env import SimEnv
 
@@ -183,7 +184,8 @@ def test_closed_loop_through_the_socket_equals_in_process(server, amc_checkpoint
         executed.clear()
         main(["--out", str(tmp_path / name), *extra, *[a for s in sets for a in ("--set", s)]])
         res = json.loads((tmp_path / name / "closed_loop.json").read_text())
-        runs[name] = (res["table"], res["trials"], np.stack(executed))
+        _, trials = read_records(tmp_path / name / "records.jsonl.gz", "closed_loop")  # the per-trial records
+        runs[name] = (res["table"], trials, np.stack(executed))
     table, trials, acts = runs["in_process"]
     assert acts.shape[0] > 60 and acts.shape[1] == 16  # the expert oracle's own rollout, then the trial
     for name in ("served", "served_streaming"):
