@@ -110,7 +110,7 @@ MAX_NOISE_CORR = 0.1
 
 
 @pytest.mark.slow
-def test_policy_imitates_its_training_episodes(tmp_path):
+def test_policy_imitates_its_training_episodes(tmp_path, monkeypatch):
     from amc_jax.config import load_config
     from amc_jax.data import NormStats
     from amc_jax.data import compute_norm_stats
@@ -133,6 +133,16 @@ def test_policy_imitates_its_training_episodes(tmp_path):
     over = ["progress=false", "tensorboard=false", "async_save=false", "cf_from_frac=null",
             "stabilize_from_frac=null", f"save_interval={ZM_STEPS}", "log_interval=50"]  # fmt: skip
     cfg = load_config(f"zm.py:tiny,dataset={data},steps={ZM_STEPS}", over)
+    # One device: the suite's 8 fake CPU devices on 2 cores make every step a cross-device rendezvous, and with the
+    # 128-wide expert a straggling device beside another test worker aborted the process (XLA's CPU collectives).
+    import jax
+
+    from amc_jax.training import sharding
+
+    one = sharding.make_mesh
+    monkeypatch.setattr(
+        sharding, "make_mesh", lambda fsdp=1, data=None, devices=None: one(fsdp, data, jax.devices()[:1])
+    )
     res = train(cfg, tmp_path / "zm")
     model, _, _ = build_model(cfg)
     policy = InferencePolicy(model, res.state.params, NormStats.load(cfg.data.norm_stats_path),
