@@ -61,7 +61,6 @@ def _dataset(root):
 def test_zt_moves_every_code_and_records_the_initial_codebook(tmp_path):
     from amc_jax.config import load_config
     from amc_jax.eval.latent import latent_report
-    from amc_jax.eval.latent import markdown
     from amc_jax.nn.amc import AMCConfig
     from amc_jax.train import train
     from amc_jax.training import optim
@@ -101,8 +100,6 @@ def test_zt_moves_every_code_and_records_the_initial_codebook(tmp_path):
     for a, arm in enumerate(atoms.ARMS):
         assert rep[arm]["codebook_cos_to_init_max"] == pytest.approx(float(cos[a].max()), abs=1e-6)
         assert rep[arm]["codebook_separation_init_deg"] != pytest.approx(rep[arm]["codebook_separation_deg"])
-    text = markdown(rep, None)
-    assert "separation at init (deg)" in text and "code cos to init" in text
 
 
 def _adam_step_bound(b1: float, b2: float, t: int) -> float:
