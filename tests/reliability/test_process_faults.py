@@ -25,7 +25,7 @@ from .conftest import run_py
 
 pytestmark = pytest.mark.slow
 
-STEPS = 30
+STEPS = 60  # long enough that a signal sent after one more logged record lands before the end on a loaded machine
 
 
 def committed(workdir: Path) -> list[int]:
