@@ -19,8 +19,37 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 import pytest  # noqa: E402
 
+# Files that take minutes on a 2-core CPU, heaviest first (`--durations`, 2026-12-17: imitation 570 s, the loss-falls
+# fixture 360 s, multihost 350 s, baselines 320 s, process faults 290 s, teacher 210 s, codebook 170 s, backbone
+# 150 s). Under `-n 2 --dist loadfile` xdist hands out whole files; by default it sorts them by test count, which
+# starts these one-test files last and leaves one worker running them alone at the end. They go first instead (the
+# longest-first rule), and every other file keeps its collection order.
+HEAVY_FIRST = (
+    "tests/eval/test_imitation.py",
+    "tests/training/test_loss_falls.py",
+    "tests/training/test_multihost.py",
+    "tests/training/test_baselines.py",
+    "tests/reliability/test_process_faults.py",
+    "tests/training/test_teacher.py",
+    "tests/training/test_codebook_learning.py",
+    "tests/nn/test_backbone.py",
+    "tests/eval/test_baselines.py",
+    "tests/test_train_e2e.py",
+)
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):  # pytest-xdist: schedule files in the order collected below
+        config.option.loadscopereorder = False
+
+
+def _heavy_rank(item) -> int:
+    path = item.nodeid.split("::", 1)[0]
+    return HEAVY_FIRST.index(path) if path in HEAVY_FIRST else len(HEAVY_FIRST)
+
 
 def pytest_collection_modifyitems(config, items):
+    items.sort(key=_heavy_rank)  # stable: files keep their tests' order, the rest their collection order
     try:
         import jax
 
