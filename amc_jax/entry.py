@@ -77,9 +77,15 @@ def setup_logging(debug: bool = False) -> None:
 
 def _no_library_tracebacks(record: logging.LogRecord) -> bool:
     """Keep a library's error record to its one-line message: orbax logs the traceback of a failed background save
-    before re-raising it in the main thread, where the command reports it once (--debug keeps them)."""
-    if record.exc_info and not record.name.startswith("amc_jax"):
-        record.exc_info, record.exc_text = None, None
+    before re-raising it in the main thread, where the command reports it once (--debug keeps them). Some put the
+    traceback in the message itself (orbax's signaling thread, when the disk filled up mid-save), so a library record
+    keeps its first line only."""
+    if record.name.startswith("amc_jax"):
+        return True
+    record.exc_info, record.exc_text, record.stack_info = None, None, None
+    msg = record.getMessage()
+    if "\n" in msg:
+        record.msg, record.args = msg.split("\n", 1)[0] + " [...]", ()
     return True
 
 
