@@ -240,7 +240,7 @@ class ForceAdapter(nn.Module):
         z_m: Float[Array, "B 2 Z"],
         memory: Float[Array, "B 2 S Z"],
         memory_valid: Bool[Array, "B 2 S"],
-        rtc_offset: Int[Array, " B"],
+        rtc_offset: Int[ArrayLike, " B"],
     ) -> Float[Array, "B 2 Z"]:
         cfg = self.config
         z = cfg.latent_dim
@@ -298,10 +298,10 @@ class ForceRoute(nn.Module):
     def correct(
         self,
         z_m: Float[Array, "B 2 Z"],
-        wrench_slow: Float[Array, "B 2 Ws C"],
-        wrench_fast: Float[Array, "B 2 Wf C"],
-        fast_valid: Bool[Array, "B 2 Wf"],
-        rtc_offset: Int[Array, " B"],
+        wrench_slow: Float[ArrayLike, "B 2 Ws C"],
+        wrench_fast: Float[ArrayLike, "B 2 Wf C"],
+        fast_valid: Bool[ArrayLike, "B 2 Wf"],
+        rtc_offset: Int[ArrayLike, " B"],
     ) -> tuple[Float[Array, "B 2 Z"], Float[Array, "B 2 Z"]]:
         """(z_F, z_exec) for the current histories; z_exec = S(z_M, z_F; theta_max), always from the nominal z_M."""
         cfg = self.config

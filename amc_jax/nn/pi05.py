@@ -297,7 +297,7 @@ class Pi05(nn.Module):
         obs: Observation,
         *,
         num_steps: int = 10,
-        noise: Float[Array, "B H A"] | None = None,
+        noise: Float[ArrayLike, "B H A"] | None = None,
         images: ImageMode = "full",
         xattn_cond=None,
     ) -> Float[Array, "B H A"]:
@@ -316,12 +316,12 @@ class Pi05(nn.Module):
     def denoise(
         self,
         prefix,
-        z: Float[Array, "B 2 Z"] | None,
-        noise: Float[Array, "B H A"],
+        z: Float[ArrayLike, "B 2 Z"] | None,
+        noise: Float[ArrayLike, "B H A"],
         *,
-        num_steps: int | Int[Array, ""] = 10,
-        rtc_prefix: Float[Array, "B H A"] | None = None,
-        rtc_offset: Int[Array, " B"] | Int[Array, ""] | None = None,
+        num_steps: int | Int[ArrayLike, ""] = 10,
+        rtc_prefix: Float[ArrayLike, "B H A"] | None = None,
+        rtc_offset: Int[ArrayLike, " B"] | Int[ArrayLike, ""] | None = None,
     ) -> Float[Array, "B H A"]:
         """The Euler / RTC loop on a cached prefix: `integrate` over `self.velocity(prefix, x_t, t, z, update_mask)`.
 
@@ -355,11 +355,11 @@ class Pi05(nn.Module):
     def integrate(
         self,
         velocity,
-        noise: Float[Array, "B H A"],
-        num_steps: int | Int[Array, ""],
+        noise: Float[ArrayLike, "B H A"],
+        num_steps: int | Int[ArrayLike, ""],
         *,
-        rtc_prefix: Float[Array, "B H A"] | None = None,
-        rtc_offset: Int[Array, " B"] | Int[Array, ""] | None = None,
+        rtc_prefix: Float[ArrayLike, "B H A"] | None = None,
+        rtc_offset: Int[ArrayLike, " B"] | Int[ArrayLike, ""] | None = None,
     ) -> Float[Array, "B H A"]:
         """`ops.flow.euler_integrate` over `velocity(module, x_t, t)`, a function of this (bound) module.
 

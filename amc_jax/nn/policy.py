@@ -35,6 +35,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Bool
 from jaxtyping import Float
 from jaxtyping import Int
@@ -174,10 +175,10 @@ class AMCPolicy(Pi05):
     def force_correct(
         self,
         z_m: Float[Array, "B 2 Z"],
-        wrench_slow: Float[Array, "B 2 Ws C"],
-        wrench_fast: Float[Array, "B 2 Wf C"],
-        fast_valid: Bool[Array, "B 2 Wf"],
-        rtc_offset: Int[Array, " B"],
+        wrench_slow: Float[ArrayLike, "B 2 Ws C"],
+        wrench_fast: Float[ArrayLike, "B 2 Wf C"],
+        fast_valid: Bool[ArrayLike, "B 2 Wf"],
+        rtc_offset: Int[ArrayLike, " B"],
     ) -> tuple[Float[Array, "B 2 Z"], Float[Array, "B 2 Z"]]:
         """(z_F, z_exec), z_exec = S(z_M, z_F; theta_max) from the nominal z_M (no input for a previous z_exec)."""
         return self.force.correct(z_m, wrench_slow, wrench_fast, fast_valid, rtc_offset)
@@ -192,7 +193,7 @@ class AMCPolicy(Pi05):
         prefix: Prefix,
         x_t: Float[Array, "B H A"],
         time: Float[Array, " B"] | Float[Array, "B H"],
-        z: Float[Array, "B 2 Z"] | None = None,
+        z: Float[ArrayLike, "B 2 Z"] | None = None,
         update_mask: Float[Array, "B H"] | None = None,
         *,
         return_hidden: bool = False,
@@ -222,12 +223,12 @@ class AMCPolicy(Pi05):
         obs: Observation,
         *,
         num_steps: int = 10,
-        noise: Float[Array, "B H A"] | None = None,
+        noise: Float[ArrayLike, "B H A"] | None = None,
         images: ImageMode = "full",
-        z_override: Float[Array, "B 2 Z"] | None = None,
+        z_override: Float[ArrayLike, "B 2 Z"] | None = None,
         force: ForceInputs | None = None,
-        rtc_prefix: Float[Array, "B H A"] | None = None,
-        rtc_offset: Int[Array, " B"] | None = None,
+        rtc_prefix: Float[ArrayLike, "B H A"] | None = None,
+        rtc_offset: Int[ArrayLike, " B"] | None = None,
         return_latent: bool = False,
     ):
         """Euler from t = 1 to 0 with the prefix KV cache computed once (`denoise`: `ops.flow.euler_integrate`).
@@ -378,7 +379,7 @@ class PlainPolicy(Pi05):
         prefix: PlainPrefix,
         x_t: Float[Array, "B H A"],
         time: Float[Array, " B"] | Float[Array, "B H"],
-        z: Float[Array, "B 2 Z"] | None = None,
+        z: Float[ArrayLike, "B 2 Z"] | None = None,
         update_mask: Float[Array, "B H"] | None = None,
         *,
         return_hidden: bool = False,

@@ -30,6 +30,7 @@ from typing import Any
 from typing import NamedTuple
 
 from jaxtyping import Array
+from jaxtyping import ArrayLike
 from jaxtyping import Float
 from jaxtyping import Int
 
@@ -75,11 +76,11 @@ def sample(
     model,
     params,
     prefix,
-    z: Float[Array, "B 2 Z"] | None,
-    noise: Float[Array, "B H A"],
-    rtc_prefix: Float[Array, "B H A"],
-    rtc_offset: Int[Array, " B"] | Int[Array, ""],
-    num_steps: int | Int[Array, ""],
+    z: Float[ArrayLike, "B 2 Z"] | None,
+    noise: Float[ArrayLike, "B H A"],
+    rtc_prefix: Float[ArrayLike, "B H A"],
+    rtc_offset: Int[ArrayLike, " B"] | Int[ArrayLike, ""],
+    num_steps: int | Int[ArrayLike, ""],
 ) -> Float[Array, "B H A"]:
     """Every route's sampler on a cached prefix: the model's `denoise` (`ops.flow.euler_integrate` over its
     velocity), steps h < rtc_offset clamped to rtc_prefix; the offset is traced (one compile for every offset)."""
