@@ -164,7 +164,8 @@ def _grounding(workdir: Path, data_dir: Path, zt_start) -> None:
     """Nearest-code accuracy and angle on held-out single-atom rows against updates (`amc_jax.eval.grounding`):
     z_T's view (vision-free, atomic prompt) over the z_T checkpoints, z_M's (full observation, native prompt) over
     the z_M ones; printed after each stage's last checkpoint and drawn to WORKDIR/grounding_curves.png."""
-    if not select_episodes(LeRobotDataset(str(data_dir)), splits=("heldout",)):
+    dataset = LeRobotDataset(str(data_dir))
+    if not select_episodes(dataset, splits=("heldout",)):
         print("[quickstart] grounding diagnostic skipped: the dataset has no held-out split (--regenerate)")
         return
     t0 = time.time()
@@ -179,12 +180,16 @@ def _grounding(workdir: Path, data_dir: Path, zt_start) -> None:
 
         if start is None:  # z_M starts where z_T ended
             start = load_params(workdir / "zt")[0]
-        pts = grounding.grounding_curve(LinenPolicy(model), workdir / stage, batches, codebooks,
-                                        vision=view == "zm", start_params=start)  # fmt: skip
+        pts = grounding.grounding_curve(
+            LinenPolicy(model), workdir / stage, batches, codebooks, vision=view == "zm", start_params=start,
+            episode_of=dataset.episode_of,
+        )  # fmt: skip
         curves[f"{stage} ({'full obs, native prompt' if view == 'zm' else 'vision-free, atomic prompt'})"] = pts
         last = pts[-1]
         label = f"{stage} after {last['step']} updates"
         print(f"[quickstart] {grounding.summary_line(last['report'], label)}")
+        for line in grounding.per_atom_lines(last["per_atom"]):  # which atoms fail, and as what they are read
+            print(f"[quickstart]   {stage} single-atom rows by atom, {line}")
     png = grounding.plot_curves(curves, workdir / "grounding_curves.png")
     print(f"[quickstart] grounding curves: {png} ({time.time() - t0:.0f} s)")
 

@@ -27,14 +27,15 @@ import jax
 import numpy as np
 
 from amc_jax.atoms import ARMS
+from amc_jax.atoms import ATOM_NAMES
 from amc_jax.atoms import HOLD
 from amc_jax.conventions import LabelKind
 from amc_jax.eval import metrics as M
 from amc_jax.eval.stats import wilson_interval
 from amc_jax.training import checkpoints as ck
 
-__all__ = ["VIEWS", "directions", "grounding_curve", "grounding_report", "oracle_directions", "plot_curves",
-           "view_data_config"]  # fmt: skip
+__all__ = ["VIEWS", "directions", "grounding_curve", "grounding_report", "oracle_directions", "per_atom",
+           "per_atom_lines", "plot_curves", "view_data_config"]  # fmt: skip
 
 VIEWS = ("zt", "zm")
 
@@ -52,20 +53,23 @@ def view_data_config(data, view: str):
 
 
 def directions(policy, params, batches: Iterable[dict], *, vision: bool, max_rows: int | None = None) -> dict:
-    """d (N, 2, Z), label_kind (N, 2), label_weights (N, 2, M) of the batches (a `model_view.Policy`)."""
+    """d (N, 2, Z), label_kind (N, 2), label_weights (N, 2, M) and, where batches carry it, frame_index (N,) of the
+    batches (a `model_view.Policy`)."""
     fn = jax.jit(lambda p, b: policy.coordinates(p, policy.encode(p, b, vision=vision)).d)
-    out = {"d": [], "label_kind": [], "label_weights": []}
+    out = {"d": [], "label_kind": [], "label_weights": [], "frame_index": []}
     n = 0
     for b in batches:
         out["d"].append(np.asarray(fn(params, b), np.float64))
         out["label_kind"].append(np.asarray(b["label_kind"]))
         out["label_weights"].append(np.asarray(b["label_weights"], np.float64))
+        if "frame_index" in b:
+            out["frame_index"].append(np.asarray(b["frame_index"]))
         n += len(out["d"][-1])
         if max_rows is not None and n >= max_rows:
             break
     if not out["d"]:
         raise ValueError("grounding: the split holds no row with a single or hold FK label")
-    return {k: np.concatenate(v)[:max_rows] for k, v in out.items()}
+    return {k: np.concatenate(v)[:max_rows] for k, v in out.items() if v}
 
 
 def _unit(x):
@@ -94,7 +98,50 @@ def grounding_report(d: np.ndarray, kind: np.ndarray, weights: np.ndarray, codeb
     return rep
 
 
-def summary_line(rep: dict, label: str) -> str:
+def per_atom(d: np.ndarray, kind: np.ndarray, weights: np.ndarray, codebook: np.ndarray,
+             groups: np.ndarray | None = None) -> dict:  # fmt: skip
+    """Single-atom rows by target atom, per arm: {arm: {atom name: {n, acc, predicted: [(name, count), ...], groups}}}.
+
+    Where the accuracy of `grounding_report` falls short, this says which atoms fail and what they are read as.
+    `groups` (N,), e.g. each row's episode, counts the independent groups behind each atom's rows: rows of one
+    episode share its state path, so an atom seen in one held-out episode is one sample, however many rows it has.
+    """
+    cb = _unit(np.asarray(codebook, np.float64))
+    out = {}
+    for a, arm in enumerate(ARMS):
+        rows = kind[:, a] == LabelKind.SINGLE
+        tgt = np.argmax(weights[rows, a], axis=-1)
+        pred = np.argmax(_unit(np.asarray(d[rows, a], np.float64)) @ cb[a].T, axis=-1)
+        g = None if groups is None else np.asarray(groups)[rows]
+        arm_out = {}
+        for t in np.unique(tgt):
+            m = tgt == t
+            names, counts = np.unique(pred[m], return_counts=True)
+            order = np.argsort(-counts, kind="stable")
+            arm_out[ATOM_NAMES[t]] = {
+                "n": int(m.sum()),
+                "acc": float(np.mean(pred[m] == t)),
+                "predicted": [(ATOM_NAMES[names[i]], int(counts[i])) for i in order],
+                "groups": None if g is None else int(len(np.unique(g[m]))),
+            }
+        out[arm] = arm_out
+    return out
+
+
+def per_atom_lines(table: dict) -> list[str]:
+    """One line per arm: `+x 46% of 35 (1 ep; read as +rz 19, +x 16)` for each target atom."""
+    lines = []
+    for arm, atoms_ in table.items():
+        parts = []
+        for name, r in atoms_.items():
+            ep = "" if r["groups"] is None else f"{r['groups']} ep; "
+            read = ", ".join(f"{p} {c}" for p, c in r["predicted"][:2])
+            parts.append(f"{name} {100 * r['acc']:.0f}% of {r['n']} ({ep}read as {read})")
+        lines.append(f"{arm}: " + "; ".join(parts))
+    return lines
+
+
+def summary_line(rep: dict, label: str, split: str = "held-out") -> str:
     parts = []
     for arm in ARMS:
         r = rep[arm]
@@ -103,7 +150,7 @@ def summary_line(rep: dict, label: str) -> str:
             f"{arm} single {100 * r['single_acc']:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}] of {r['n_single']} "
             f"({r['single_angle_deg']:.0f} deg), hold {100 * r['hold_acc']:.0f}% of {r['n_hold']}"
         )
-    return f"{label} nearest-code accuracy (held-out): " + "; ".join(parts)
+    return f"{label} nearest-code accuracy ({split}): " + "; ".join(parts)
 
 
 def oracle_directions(weights: np.ndarray, kind: np.ndarray, codebook: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -116,9 +163,10 @@ def oracle_directions(weights: np.ndarray, kind: np.ndarray, codebook: np.ndarra
 
 
 def grounding_curve(policy, stage_dir: str | Path, batches_fn, codebook_fn, *, vision: bool,
-                    start_params=None) -> list[dict]:  # fmt: skip
+                    start_params=None, episode_of=None) -> list[dict]:  # fmt: skip
     """`grounding_report` at every kept checkpoint of `stage_dir` (ascending steps), preceded by step 0 when
-    `start_params` (the stage's initial params) is given: [{"step", "report"}, ...].
+    `start_params` (the stage's initial params) is given: [{"step", "report"}, ...]; the last point also carries
+    "per_atom" (`per_atom`, episodes counted through `episode_of(frame_index)` when given).
 
     `batches_fn()` gives a fresh iterable of the view's batches, `codebook_fn(params)` the (2, M, Z) codebook."""
     out = []
@@ -128,12 +176,18 @@ def grounding_curve(policy, stage_dir: str | Path, batches_fn, codebook_fn, *, v
     finally:
         ckpt.close()
     points = ([(0, start_params)] if start_params is not None else []) + [(s, None) for s in steps]
-    for step, params in points:
+    for i, (step, params) in enumerate(points):
         if params is None:
             params, _ = ck.load_params(stage_dir, step=step)
         data = directions(policy, params, batches_fn(), vision=vision)
-        rep = grounding_report(data["d"], data["label_kind"], data["label_weights"], codebook_fn(params))
-        out.append({"step": int(step), "report": rep})
+        cb = codebook_fn(params)
+        out.append({"step": int(step), "report": grounding_report(data["d"], data["label_kind"], data["label_weights"],
+                                                                  cb)})  # fmt: skip
+        if i == len(points) - 1:
+            groups = None
+            if episode_of is not None and "frame_index" in data:
+                groups = np.array([episode_of(int(f)) for f in data["frame_index"]])
+            out[-1]["per_atom"] = per_atom(data["d"], data["label_kind"], data["label_weights"], cb, groups)
     return out
 
 

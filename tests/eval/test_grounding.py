@@ -86,3 +86,29 @@ def test_plot_curves(tmp_path):
     curves = {"zt": [{"step": 0, "report": rep}, {"step": 60, "report": rep}], "zm": [{"step": 60, "report": rep}]}
     png = G.plot_curves(curves, tmp_path / "g.png")
     assert png.stat().st_size > 1000
+
+
+def test_per_atom_against_a_loop():
+    from amc_jax.atoms import ATOM_NAMES
+
+    d, kind, w, cb, tgt = _case(seed=3, n=120)
+    groups = np.arange(len(d)) // 10
+    table = G.per_atom(d, kind, w, cb, groups)
+    for a, arm in enumerate(("right", "left")):
+        seen = {}
+        for i in range(len(d)):
+            if kind[i, a] != 1:
+                continue
+            cos = [np.dot(d[i, a], cb[a, m]) / np.linalg.norm(d[i, a]) / np.linalg.norm(cb[a, m]) for m in range(M)]
+            seen.setdefault(int(tgt[i, a]), []).append((int(np.argmax(cos)), int(groups[i])))
+        assert set(table[arm]) == {ATOM_NAMES[t] for t in seen}
+        for t, rows in seen.items():
+            r = table[arm][ATOM_NAMES[t]]
+            preds = [p for p, _ in rows]
+            assert r["n"] == len(rows) and r["acc"] == pytest.approx(np.mean([p == t for p in preds]))
+            assert r["groups"] == len({g for _, g in rows})
+            assert sum(c for _, c in r["predicted"]) == len(rows)
+            top = max(set(preds), key=preds.count)
+            assert r["predicted"][0][1] == preds.count(top)
+    lines = G.per_atom_lines(table)
+    assert len(lines) == 2 and lines[0].startswith("right: ") and "ep; read as" in lines[0]
