@@ -194,7 +194,7 @@ class AMCPolicy(Pi05):
         x_t: Float[Array, "B H A"],
         time: Float[Array, " B"] | Float[Array, "B H"],
         z: Float[ArrayLike, "B 2 Z"] | None = None,
-        update_mask: Float[Array, "B H"] | None = None,
+        update_mask: Float[ArrayLike, "B H"] | Bool[ArrayLike, "B H"] | None = None,
         *,
         return_hidden: bool = False,
     ):
@@ -380,7 +380,7 @@ class PlainPolicy(Pi05):
         x_t: Float[Array, "B H A"],
         time: Float[Array, " B"] | Float[Array, "B H"],
         z: Float[ArrayLike, "B 2 Z"] | None = None,
-        update_mask: Float[Array, "B H"] | None = None,
+        update_mask: Float[ArrayLike, "B H"] | Bool[ArrayLike, "B H"] | None = None,
         *,
         return_hidden: bool = False,
     ):

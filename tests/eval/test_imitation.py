@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from amc_jax.eval import imitation
+from amc_jax.typing import unchecked
 
 FAST = {"xla_backend_optimization_level": 0}
 
@@ -92,7 +93,7 @@ def test_noise_correlation():
     mixed[:, 40:] = noise[:, 40:]  # padded steps are left out
     want = np.corrcoef(mixed[:, :40][..., joints].ravel(), noise[:, :40][..., joints].ravel())[0, 1]
     assert imitation.noise_correlation(mixed, noise, joints, valid) == pytest.approx(want)
-    with pytest.raises(ValueError, match="differ in shape"):
+    with unchecked(), pytest.raises(ValueError, match="differ in shape"):
         imitation.noise_correlation(mixed[:1], noise, joints, valid)
 
 
