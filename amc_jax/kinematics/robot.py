@@ -2,8 +2,9 @@
 
 FK (SPEC section 1, paper Sec. "An Atomic Vocabulary Fixed by Forward Kinematics"): for each arm,
   p_tcp = p_link + R_link @ offset,   R_tcp = R_link,
-expressed in the base body's frame: p_b = R_base^T (p_tcp - p_base), R_b = R_base^T R_tcp. Arms are ordered
-[right, left].
+expressed in THAT ARM's base body frame (`ArmSpec.base_body`, default the robot's): p_b = R_base^T (p_tcp - p_base),
+R_b = R_base^T R_tcp. Arms are ordered [right, left] by role. State vectors are read through the spec's
+`StateLayout` (its column map), not by position.
 
 Axis legend: `...` arbitrary leading axes (batch, horizon, ...); Q = nq of the model; A = number of arms
 (1 or 2); S = the spec's state dim ([q_L, g_L, q_R, g_R] layout); J = summed arm DoF.
@@ -168,12 +169,22 @@ class Robot:
         if spec.base_body not in bodies:
             raise SpecError(f"base body {spec.base_body!r} not in the model; the model has bodies: {_listing(bodies)}")
         self._base_id = bodies.index(spec.base_body)
+        self.layout = spec.layout()
+        self._base_ids = []
         one_dof = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
         self._arm_qadr: dict[str, np.ndarray] = {}
         self._grip_qadr: dict[str, np.ndarray] = {}
-        self._grip_range: dict[str, tuple[float, float]] = {}
+        self._grip_lo: dict[str, np.ndarray] = {}
+        self._grip_hi: dict[str, np.ndarray] = {}
         self._tcp_ids = []
         for arm in spec.arms:
+            base = arm.base_body or spec.base_body
+            if base not in bodies:
+                raise SpecError(
+                    f"base_body {base!r} of arm {arm.name!r} is not in the model; the model has bodies: "
+                    f"{_listing(bodies)}"
+                )
+            self._base_ids.append(bodies.index(base))
             for role, names in (("joint", arm.joints), ("gripper joint", arm.gripper_joints)):
                 for j in names:
                     if j not in joints:
@@ -188,7 +199,7 @@ class Robot:
                     f"the model has bodies: {_listing(bodies)}"
                 )
             tcp = bodies.index(arm.tcp_body)
-            self._check_chain(arm, tcp, joints, bodies)
+            self._check_chain(arm, tcp, joints, bodies, self._base_ids[-1])
             if arm.gripper_actuator is not None:
                 actuators = _names(m, mujoco.mjtObj.mjOBJ_ACTUATOR, m.nu)
                 if arm.gripper_actuator not in actuators:
@@ -197,25 +208,27 @@ class Robot:
                         f"actuators: {_listing(actuators)}"
                     )
             self._tcp_ids.append(tcp)
-            self._arm_qadr[arm.name] = np.array([m.jnt_qposadr[joints.index(j)] for j in arm.joints])
-            if arm.has_gripper:
+            self._arm_qadr[arm.role] = np.array([m.jnt_qposadr[joints.index(j)] for j in arm.joints])
+            if arm.gripper_joints:
                 gid = [joints.index(j) for j in arm.gripper_joints]
-                self._grip_qadr[arm.name] = np.array([m.jnt_qposadr[i] for i in gid])
-                if arm.gripper_range is not None:
-                    self._grip_range[arm.name] = arm.gripper_range
-                elif m.jnt_limited[gid[0]]:
-                    lo, hi = m.jnt_range[gid[0]]
-                    self._grip_range[arm.name] = (float(lo), float(hi))
-                else:
-                    raise SpecError(
-                        f"gripper joint {arm.gripper_joints[0]!r} of arm {arm.name!r} has no range; "
-                        "give gripper_range=(closed, open) in the spec"
-                    )
+                self._grip_qadr[arm.role] = np.array([m.jnt_qposadr[i] for i in gid])
+                ranges = arm.gripper_ranges()
+                if ranges is None:  # each finger joint its own range: a mirrored finger moves the other way
+                    unlimited = [arm.gripper_joints[k] for k, i in enumerate(gid) if not m.jnt_limited[i]]
+                    if unlimited:
+                        raise SpecError(
+                            f"gripper joints {unlimited} of arm {arm.name!r} have no range; "
+                            "give gripper_range=(closed, open) (or one pair per finger joint) in the spec"
+                        )
+                    ranges = tuple((float(m.jnt_range[i][0]), float(m.jnt_range[i][1])) for i in gid)
+                self._grip_lo[arm.role] = np.array([r[0] for r in ranges])
+                self._grip_hi[arm.role] = np.array([r[1] for r in ranges])
         self._tcp_ids = np.array(self._tcp_ids)
+        self._base_ids = np.array(self._base_ids)
         self._offsets = np.array([a.tcp_offset for a in spec.arms], dtype=np.float64)
 
-    def _check_chain(self, arm, tcp: int, joints: list[str], bodies: list[str]) -> None:
-        """The arm's joints must be exactly the joints between the base body and the TCP body."""
+    def _check_chain(self, arm, tcp: int, joints: list[str], bodies: list[str], base_id: int) -> None:
+        """The arm's joints must be exactly the joints between its base body and the TCP body."""
         m = self.model
 
         def up(b):
@@ -225,7 +238,8 @@ class Robot:
                 path.append(b)
             return path  # b, parent, ..., world
 
-        up_tcp, up_base = up(tcp), up(self._base_id)
+        up_tcp, up_base = up(tcp), up(base_id)
+        base_name = bodies[base_id]
         lca = next(b for b in up_tcp if b in set(up_base))
         tcp_path = set(up_tcp[: up_tcp.index(lca)])
         base_path = set(up_base[: up_base.index(lca)])
@@ -235,18 +249,18 @@ class Robot:
             if jb not in tcp_path:
                 raise SpecError(
                     f"joint {j!r} of arm {arm.name!r} does not move its TCP body {arm.tcp_body!r} relative to the base "
-                    f"{self.spec.base_body!r} (it sits on body {bodies[jb]!r}); the chain from base to TCP has "
+                    f"{base_name!r} (it sits on body {bodies[jb]!r}); the chain from base to TCP has "
                     f"joints: {chain}"
                 )
         between = [joints[j] for j in range(m.njnt) if int(m.jnt_bodyid[j]) in base_path]
         if between:
             raise SpecError(
-                f"base body {self.spec.base_body!r} moves relative to arm {arm.name!r}'s chain through joints {between}"
+                f"base body {base_name!r} moves relative to arm {arm.name!r}'s chain through joints {between}"
             )
         unlisted = [j for j in chain if j not in arm.joints]
         if unlisted:
             raise SpecError(
-                f"arm {arm.name!r} lists {arm.dof} joints, but its chain from {self.spec.base_body!r} to "
+                f"arm {arm.name!r} lists {arm.dof} joints, but its chain from {base_name!r} to "
                 f"{arm.tcp_body!r} has {len(chain)}: {chain}; missing from the spec: {unlisted}"
             )
         order = [chain.index(j) for j in arm.joints]
@@ -263,28 +277,29 @@ class Robot:
         return self.spec.arm_names
 
     def arm_qpos_indices(self, arm: str) -> np.ndarray:
-        """qpos addresses of one arm's joints, proximal to distal."""
-        return self._arm_qadr[self.spec.arm(arm).name].copy()
+        """qpos addresses of one arm's joints (by role or name), proximal to distal."""
+        return self._arm_qadr[self.spec.arm(arm).role].copy()
 
     def arm_joint_slices(self) -> dict[str, slice]:
         return self.spec.arm_joint_slices()
 
     def qpos_from_state(self, state: Float[ArrayLike, "... S"], qpos0=None) -> Float[Array, "... Q"]:
-        """Model qpos from a state vector [q_L, g_L, q_R, g_R]; other joints keep `qpos0` (default model qpos0).
+        """Model qpos from a state vector in the spec's column layout (`self.layout`); other joints keep `qpos0`
+        (default model qpos0), columns the layout does not use are ignored.
 
-        Each gripper joint gets closed + g * (open - closed)."""
+        Finger joint k gets closed_k + g * (open_k - closed_k) (each finger joint its own range)."""
         state = jnp.asarray(state)
-        self._check_last(state, self.spec.state_dim, "state")
+        lay = self.layout
+        self._check_last(state, lay.state_dim, "state")
         base = jnp.asarray(self.model.qpos0 if qpos0 is None else qpos0, dtype=state.dtype)
         qpos = jnp.broadcast_to(base, state.shape[:-1] + (self.nq,))
-        for name, (qs, gs) in self.spec.state_slices().items():
-            qpos = qpos.at[..., self._arm_qadr[name]].set(state[..., qs])
-            if gs is not None:
-                lo, hi = self._grip_range[name]
-                g = lo + state[..., gs] * (hi - lo)
-                qpos = qpos.at[..., self._grip_qadr[name]].set(
-                    jnp.broadcast_to(g, g.shape[:-1] + (len(self._grip_qadr[name]),))
-                )
+        for role in lay.arms:
+            qpos = qpos.at[..., self._arm_qadr[role]].set(state[..., lay.joint_dims(role)])
+            if lay.has_gripper(role) and role in self._grip_qadr:
+                lo = jnp.asarray(self._grip_lo[role], state.dtype)
+                hi = jnp.asarray(self._grip_hi[role], state.dtype)
+                g = state[..., lay.gripper_dim(role), None]
+                qpos = qpos.at[..., self._grip_qadr[role]].set(lo + g * (hi - lo))
         return qpos
 
     def qpos_from_arm_joints(self, q: Float[ArrayLike, "... J"], qpos0=None) -> Float[Array, "... Q"]:
@@ -301,29 +316,30 @@ class Robot:
         return qpos
 
     def state_from_qpos(self, qpos: Float[ArrayLike, "... Q"]) -> Float[Array, "... S"]:
-        """Inverse of `qpos_from_state` (g read from the first gripper joint)."""
+        """Inverse of `qpos_from_state` (g read from the first finger joint; unused columns 0)."""
         qpos = jnp.asarray(qpos)
         self._check_last(qpos, self.nq, "qpos")
-        parts = []
-        for name, (_, gs) in self.spec.state_slices().items():
-            parts.append(qpos[..., self._arm_qadr[name]])
-            if gs is not None:
-                lo, hi = self._grip_range[name]
-                parts.append((qpos[..., self._grip_qadr[name][:1]] - lo) / (hi - lo))
-        return jnp.concatenate(parts, axis=-1)
+        lay = self.layout
+        out = jnp.zeros(qpos.shape[:-1] + (lay.state_dim,), qpos.dtype)
+        for role in lay.arms:
+            out = out.at[..., lay.joint_dims(role)].set(qpos[..., self._arm_qadr[role]])
+            if lay.has_gripper(role) and role in self._grip_qadr:
+                lo, hi = self._grip_lo[role][0], self._grip_hi[role][0]
+                out = out.at[..., lay.gripper_dim(role)].set((qpos[..., self._grip_qadr[role][0]] - lo) / (hi - lo))
+        return out
 
     def qpos_from_any(self, x: Float[ArrayLike, "... D"]) -> Float[Array, "... Q"]:
         """qpos from a state vector (S), an arm-joint vector (J) or a full qpos (Q), chosen by the last dim."""
         x = jnp.asarray(x)
         d = x.shape[-1] if x.ndim else None
-        if d == self.spec.state_dim:
+        if d == self.layout.state_dim:
             return self.qpos_from_state(x)
         if d == self.spec.arm_joints_dim:
             return self.qpos_from_arm_joints(x)
         if d == self.nq:
             return x
         raise SpecError(
-            f"last dim {d} matches neither the state ({self.spec.state_dim}: [q_L, g_L, q_R, g_R]), the arm "
+            f"last dim {d} matches neither the state ({self.layout.state_dim}, the spec's state_columns), the arm "
             f"joints ({self.spec.arm_joints_dim}) nor qpos ({self.nq}) of this robot"
         )
 
@@ -353,7 +369,7 @@ class Robot:
         mx = self.mjx_model
         d0 = self._mjx_data
         tcp_ids = jnp.asarray(self._tcp_ids)
-        base_id = self._base_id
+        base_ids = jnp.asarray(self._base_ids)
 
         def one(q):
             d = mjx.kinematics(mx, d0.replace(qpos=q.astype(d0.qpos.dtype)))
@@ -363,9 +379,9 @@ class Robot:
         offsets = jnp.asarray(self._offsets, dtype=xpos.dtype)
         p_link, r_link = xpos[:, tcp_ids], xmat[:, tcp_ids]
         p_tcp = p_link + jnp.einsum("naij,aj->nai", r_link, offsets)
-        p_base, r_base = xpos[:, base_id], xmat[:, base_id]
-        pos = jnp.einsum("nji,naj->nai", r_base, p_tcp - p_base[:, None])
-        rot = jnp.einsum("nji,najk->naik", r_base, r_link)
+        p_base, r_base = xpos[:, base_ids], xmat[:, base_ids]  # each arm's own base frame
+        pos = jnp.einsum("naji,naj->nai", r_base, p_tcp - p_base)
+        rot = jnp.einsum("naji,najk->naik", r_base, r_link)
         return pos, rot
 
     def _compiled(self):
@@ -405,16 +421,16 @@ class Robot:
         for i, q in enumerate(flat):
             d.qpos[:] = q
             mujoco.mj_kinematics(self.model, d)
-            rb = d.xmat[self._base_id].reshape(3, 3)
-            pb = d.xpos[self._base_id]
             for k, b in enumerate(self._tcp_ids):
+                rb = d.xmat[self._base_ids[k]].reshape(3, 3)
+                pb = d.xpos[self._base_ids[k]]
                 r = d.xmat[b].reshape(3, 3)
                 pos[i, k] = rb.T @ (d.xpos[b] + r @ self._offsets[k] - pb)
                 rot[i, k] = rb.T @ r
         return pos.reshape(lead + (a, 3)), rot.reshape(lead + (a, 3, 3))
 
     def __repr__(self) -> str:
-        arms = ", ".join(f"{a.name}: {a.dof} DoF -> {a.tcp_body}" for a in self.spec.arms)
+        arms = ", ".join(f"{a.name} ({a.role}): {a.dof} DoF -> {a.tcp_body}" for a in self.spec.arms)
         return f"Robot(nq={self.nq}, base={self.spec.base_body!r}, arms=[{arms}])"
 
 
