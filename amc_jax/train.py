@@ -40,6 +40,7 @@ from amc_jax.training import codebook_record
 from amc_jax.training import preflight
 from amc_jax.training import sharding as shd
 from amc_jax.training import teacher as teacher_lib
+from amc_jax.training.dataset_fit import fit_to_dataset
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import StageResult
 from amc_jax.training.loop import run_stage
@@ -147,6 +148,7 @@ def train(cfg: TrainConfig, workdir: str | Path, *, allow_config_change: bool = 
     fields (`amc_jax.training.preflight`; `allow_config_change` lets it continue under the new config)."""
     workdir = Path(workdir)
     preflight.check_inputs(cfg)
+    cfg = fit_to_dataset(cfg)  # the robot's state layout, no wrench stream -> force route off, fps warning
     preflight.check_resume(cfg, workdir, allow_change=allow_config_change)
     workdir.mkdir(parents=True, exist_ok=True)
     if jax.process_index() == 0:

@@ -1,7 +1,7 @@
 """Quantile normalization stats of a LeRobot dataset, from its training split only (SPEC section 1).
 
     python tools/compute_norm_stats.py --dataset DIR [--out FILE] [--action-mode delta|absolute] [--horizon 50]
-        [--split train] [--family fruit --family plug] [--max-exact 50000000]
+        [--split train] [--family fruit --family plug] [--max-exact 50000000] [--robot builtin|SPEC.json]
 
 Writes `DIR/amc_norm_stats.json` by default: q01 / q99 / mean / std of state, actions (the 50-step chunks the
 pipeline yields, in the chosen action mode) and wrench, plus how they were computed (`amc_jax.data.norm`). Exact
@@ -26,7 +26,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--family", action="append", default=None, help="restrict to these task families")
     p.add_argument("--state-key", default="observation.state")
     p.add_argument("--action-key", default="action")
-    p.add_argument("--wrench-key", default="observation.wrench", help="'' for a dataset without wrench")
+    p.add_argument("--wrench-key", default="observation.wrench", help="wrench feature (absent from the dataset: none)")
+    p.add_argument(
+        "--robot",
+        default=None,
+        help="'builtin' or a robot spec file (default: the label sidecar's spec, else the built-in robot)",
+    )
     p.add_argument("--max-exact", type=int, default=50_000_000, help="exact quantiles up to this many values")
     p.add_argument("--bins", type=int, default=20_000, help="histogram bins per dim beyond --max-exact")
     p.add_argument("--no-progress", action="store_true")
@@ -45,6 +50,12 @@ def main(argv=None, *, dataset=None) -> str:
         from amc_jax.lerobot import LeRobotDataset
 
         dataset = LeRobotDataset(args.dataset)
+    from amc_jax.data import robot_layout
+
+    width = int(dataset.column(args.state_key).shape[-1])
+    side = os.path.join(args.dataset, "amc_labels")
+    layout = robot_layout.resolve_layout(width, robot=args.robot, labels_dir=side if os.path.isdir(side) else None,
+                                         where=f"dataset {args.dataset}")  # fmt: skip
     t0 = time.time()
     stats = norm.compute_norm_stats(
         dataset,
@@ -58,6 +69,7 @@ def main(argv=None, *, dataset=None) -> str:
         max_exact_values=args.max_exact,
         bins=args.bins,
         progress=not args.no_progress,
+        layout=layout,
     )
     stats.meta["dataset"] = os.path.abspath(args.dataset)
     out = args.out or os.path.join(args.dataset, norm.STATS_FILENAME)

@@ -42,12 +42,23 @@ from amc_jax.conventions import WRENCH_DIM
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
 from amc_jax.data import norm as norm_lib
+from amc_jax.data import robot_layout
 from amc_jax.data import source as source_lib
 from amc_jax.data import spec as spec_lib
 from amc_jax.data import transforms as tf
 from amc_jax.data import validate
 
-__all__ = ["FAKE_NULL_LEN", "DataConfig", "FakeSource", "make_dataset", "fake_null_prompt", "make_source", "to_global"]
+__all__ = [
+    "FAKE_NULL_LEN",
+    "DataConfig",
+    "FakeSource",
+    "data_layout",
+    "fake_null_prompt",
+    "labels_dir",
+    "make_dataset",
+    "make_source",
+    "to_global",
+]
 
 FAKE_NULL_LEN = 1  # fake batches have no tokenizer: their null prompt is one token id 0, the rest padding
 
@@ -94,6 +105,9 @@ class DataConfig:
     action_key: str = "action"
     fake_len: int = 1 << 20
     prompt_dropout: float = 0.0  # RSS: per example, the task text becomes "" (the null prompt) with this probability
+    # "builtin" or a robot spec file (.json / .py): where the state / action columns sit (`robot_layout`); None: the
+    # spec the label sidecar or the norm stats recorded, else the built-in robot's 16-D layout
+    robot: str | None = None
 
     def __post_init__(self):
         # configs loaded from JSON / --set give lists: store tuples so the config stays hashable and comparable
@@ -165,15 +179,36 @@ def _splits(cfg: DataConfig, split) -> tuple[str, ...] | None:
     return (split,) if isinstance(split, str) else tuple(split)
 
 
-def make_source(cfg: DataConfig, *, split="train", dataset=None) -> source_lib.LeRobotSource:
-    """The random-access source for `cfg` (opens the dataset unless one is given)."""
+def labels_dir(cfg: DataConfig) -> str | None:
+    """The label sidecar directory `cfg` reads (None: no labels)."""
+    if cfg.labels is None:
+        return None
+    if cfg.labels != "auto":
+        return cfg.labels
+    side = os.path.join(cfg.dataset, "amc_labels") if cfg.dataset is not None else None
+    return side if side is not None and os.path.isdir(side) else None
+
+
+def data_layout(cfg: DataConfig, state_dim: int, stats: norm_lib.NormStats | None = None):
+    """The dataset's `StateLayout` (`robot_layout.resolve_layout`: cfg.robot, the sidecar, the norm stats)."""
+    if stats is None and not cfg.fake and cfg.dataset is not None and os.path.isfile(cfg.norm_stats_path):
+        stats = norm_lib.NormStats.load(cfg.norm_stats_path)
+    return robot_layout.resolve_layout(
+        state_dim, robot=cfg.robot, labels_dir=labels_dir(cfg), stats=stats, where=f"dataset {cfg.dataset}"
+    )
+
+
+def make_source(
+    cfg: DataConfig, *, split="train", dataset=None, stats: norm_lib.NormStats | None = None
+) -> source_lib.LeRobotSource:
+    """The random-access source for `cfg` (opens the dataset unless one is given), in the robot's state layout."""
     ds = dataset if dataset is not None else source_lib.open_dataset(cfg.dataset)
     labels = None
-    if cfg.labels is not None:
-        root = cfg.dataset if cfg.labels == "auto" else cfg.labels
-        side = os.path.join(root, "amc_labels") if cfg.labels == "auto" else root
-        if cfg.labels != "auto" or (root is not None and os.path.isdir(side)):
-            labels = labels_lib.load_labels(side, int(ds.num_frames))
+    side = labels_dir(cfg)
+    if side is not None:
+        labels = labels_lib.load_labels(side, int(ds.num_frames))
+    width = np.asarray(ds.column(cfg.state_key)).shape[-1] if cfg.state_key in (ds.features or {}) else None
+    layout = data_layout(cfg, int(width), stats) if width is not None else None
     needs = [
         name
         for name, on in (
@@ -206,8 +241,9 @@ def make_source(cfg: DataConfig, *, split="train", dataset=None) -> source_lib.L
         state_key=cfg.state_key,
         action_key=cfg.action_key,
         row_label_kinds=cfg.row_label_kinds,
+        layout=layout,
     )
-    if src.wrench_channels != cfg.wrench_channels:
+    if src.wrench_key is not None and src.wrench_channels != cfg.wrench_channels:
         raise ValueError(
             f"DataConfig.wrench_channels={cfg.wrench_channels}, but the dataset gives {src.wrench_channels} "
             f"(6 wrench + {src.state_dim} state, or 6 without state)"
@@ -264,8 +300,8 @@ def make_dataset(
         ds = grain.MapDataset.source(fake)
         ds = ds[shard_index::shard_count]
     else:
-        src = make_source(cfg, split=split, dataset=dataset)
         stats = norm_stats if norm_stats is not None else norm_lib.NormStats.load(cfg.norm_stats_path)
+        src = make_source(cfg, split=split, dataset=dataset, stats=stats)
         _check_stats(stats, cfg, src)
         if train:  # training frames only: an evaluation split (OOD) may lie outside the training stats by design
             validate.check_stats_range(
@@ -289,7 +325,7 @@ def make_dataset(
             wrench_channels=cfg.wrench_channels,
             rtc_offsets=cfg.rtc_offsets,
             rtc_offset=rtc_offset,
-            normalize_wrench=cfg.normalize_wrench and cfg.wrench_key is not None,
+            normalize_wrench=cfg.normalize_wrench and src.wrench_key is not None,
             flow_mask=cfg.flow_mask,
             dct_k=cfg.dct_k,
             dct_label_kinds=cfg.dct_label_kinds,
@@ -297,6 +333,7 @@ def make_dataset(
             mask_padded_steps=cfg.mask_padded_steps,
             future_samples=cfg.future_samples,
             prompt_dropout=cfg.prompt_dropout if train else 0.0,
+            layout=src.layout,
         )
     if len(ds) < per_host and drop_remainder:
         raise ValueError(f"shard {shard_index} has {len(ds)} samples, fewer than one batch of {per_host}")
@@ -335,13 +372,23 @@ def _check_stats(stats: norm_lib.NormStats, cfg: DataConfig, src: source_lib.LeR
     h = stats.meta.get("action_horizon")
     if h is not None and int(h) != cfg.action_horizon:
         raise ValueError(f"norm stats were computed for action_horizon={h}, the config uses {cfg.action_horizon}")
-    need = ["state", "actions"] + (["wrench"] if cfg.normalize_wrench and cfg.wrench_key is not None else [])
+    need = ["state", "actions"] + (["wrench"] if cfg.normalize_wrench and src.wrench_key is not None else [])
     missing = [k for k in need if k not in stats]
     if missing:
         raise KeyError(f"norm stats lack keys {missing}; present: {sorted(stats.stats)}")
     for k in ("state", "actions"):
         if stats[k].dim != src.state_dim:
             raise ValueError(f"norm stats[{k!r}] have width {stats[k].dim}, the dataset's state has {src.state_dim}")
+    recorded = robot_layout.layout_from_stats(stats)
+    if recorded is not None and (recorded.arm_joints, recorded.grippers, recorded.action_columns) != (
+        src.layout.arm_joints,
+        src.layout.grippers,
+        src.layout.action_columns,
+    ):
+        raise ValueError(
+            f"norm stats were computed with state layout {recorded.to_dict()}, the data is read with "
+            f"{src.layout.to_dict()} (data.robot / the label sidecar's robot): recompute them with the same robot"
+        )
 
 
 class FakeSource:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 from collections.abc import Callable
 from collections.abc import Iterable
@@ -39,8 +40,11 @@ from amc_jax.conventions import SAMPLES_PER_FRAME
 from amc_jax.conventions import WRENCH_DIM
 from amc_jax.conventions import StateLayout
 from amc_jax.data import chunks
+from amc_jax.data import robot_layout
 from amc_jax.data import validate
 from amc_jax.lerobot import select_episodes
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "EPS",
@@ -293,6 +297,7 @@ def compute_norm_stats(
     max_exact_values: int = 50_000_000,
     bins: int = 20_000,
     progress: bool = False,
+    layout: StateLayout | None = None,
 ) -> NormStats:
     """Stats of state / actions / wrench over the episodes of `splits` (training split only by default), picked by
     `amc_jax.lerobot.select_episodes` as the data source picks them.
@@ -300,6 +305,10 @@ def compute_norm_stats(
     `dataset` follows the `amc_jax.lerobot.LeRobotDataset` interface (num_episodes, episode_bounds,
     episode_meta, column). Action stats use exactly the chunks the data source yields (same action mode and
     horizon), excluding steps padded past the episode end.
+
+    `layout`: the robot spec's state layout (`amc_jax.data.robot_layout`; None: the built-in robot's at width 16, else
+    the width guess with a warning); it decides which columns are delta-encoded and is recorded in the meta. A
+    dataset without the `wrench_key` feature gets no wrench stats (its force route is off).
     """
     chunks.check_action_mode(action_mode)
     episodes = select_episodes(dataset, splits=splits, families=families)
@@ -312,11 +321,15 @@ def compute_norm_stats(
     state_dim = states.shape[1]
     if actions_all.ndim != 2 or actions_all.shape[1] < state_dim:
         raise ValueError(f"{action_key!r}: expected shape (N, >= {state_dim}), found {actions_all.shape}")
+    where = f"dataset {getattr(dataset, 'root', '')}".strip()
+    if layout is None:
+        layout = robot_layout.resolve_layout(state_dim, where=where)
+    if layout.state_dim != state_dim:
+        raise ValueError(f"{where}: {state_key!r} is {state_dim} wide, the robot layout has {layout.state_dim} columns")
     validate.check_columns(dataset, states=states, actions=actions_all, state_key=state_key, action_key=action_key)
-    actions_all = actions_all[:, :state_dim]
+    actions_all = layout.actions_to_state_order(actions_all)[:, :state_dim]
     bounds = [dataset.episode_bounds(ep) for ep in episodes]
     n_frames = int(sum(b - a for a, b in bounds))
-    layout = StateLayout.from_dims(state_dim)
     delta_mask = layout.delta_mask() if action_mode == "delta" else None
 
     def _iter(seq, desc):
@@ -341,6 +354,10 @@ def compute_norm_stats(
         "state": _stats_from_blocks(state_blocks, state_dim, n_frames, max_exact_values, bins),
         "actions": _stats_from_blocks(action_blocks, state_dim, n_steps, max_exact_values, bins),
     }
+    features = getattr(dataset, "features", None)
+    if wrench_key == "observation.wrench" and features is not None and wrench_key not in features:
+        log.info("%s has no wrench stream %r: no wrench stats (the force route is off)", where, wrench_key)
+        wrench_key = None
     if wrench_key is not None:
         wrench = np.asarray(dataset.column(wrench_key), dtype=np.float32)
         if wrench.ndim != 4 or wrench.shape[-1] != WRENCH_DIM:
@@ -364,6 +381,7 @@ def compute_norm_stats(
         "num_frames": n_frames,
         "num_action_steps": n_steps,
         "state_dim": int(state_dim),
+        robot_layout.LAYOUT_META_KEY: layout.to_dict(),
         "method": "exact" if max(n_frames, n_steps) * state_dim <= max_exact_values else "histogram",
     }
     return NormStats(stats=out, meta=meta)

@@ -53,6 +53,7 @@ from amc_jax.conventions import LabelKind
 from amc_jax.conventions import StateLayout
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
+from amc_jax.data import robot_layout
 from amc_jax.data import validate
 from amc_jax.lerobot import LeRobotDataset
 from amc_jax.lerobot import select_episodes
@@ -65,6 +66,7 @@ WRIST_SLOTS = tuple(s for s in CAMERA_SLOTS if s != SLOT_OF_CAMERA["base"])
 # Model slot -> dataset feature: the simulator records view v as `observation.images.{v}` (WORKSPACE "Dataset").
 DEFAULT_CAMERA_MAP = tuple((slot, f"observation.images.{view}") for view, slot in SLOT_OF_CAMERA.items())
 PROMPT_SOURCES = ("subtask", "task", "label")
+DEFAULT_WRENCH_KEY = "observation.wrench"
 
 
 def open_dataset(root, *, image_keys=None):
@@ -105,6 +107,7 @@ class LeRobotSource:
         state_key: str = "observation.state",
         action_key: str = "action",
         row_label_kinds: Sequence[int] | None = None,
+        layout: StateLayout | None = None,
     ):
         chunks.check_action_mode(action_mode)
         if prompt_source not in PROMPT_SOURCES:
@@ -126,8 +129,24 @@ class LeRobotSource:
         self.state_dim = self._states.shape[1]
         if self.state_dim > self.action_dim:
             raise ValueError(f"{state_key!r}: state width {self.state_dim} exceeds the action width {self.action_dim}")
-        self.layout = StateLayout.from_dims(self.state_dim)
+        where = f"dataset {getattr(dataset, 'root', '')}".strip()
+        if layout is None:
+            layout = robot_layout.resolve_layout(self.state_dim, where=where)
+        if layout.state_dim != self.state_dim:
+            raise ValueError(
+                f"{where}: {state_key!r} is {self.state_dim} wide, the robot spec's state_columns lay out "
+                f"{layout.state_dim} columns"
+            )
+        self.layout = layout
+        robot_layout.check_fps(getattr(dataset, "info", None) or {}, where)
         actions = self._load_column(dataset, features, action_key, ndim=2)
+        if layout.action_columns is not None:  # the spec's action_columns: reorder into the state's column order
+            need = max(c for c in layout.action_columns if c is not None) + 1
+            if actions.shape[1] < need:
+                raise ValueError(
+                    f"{action_key!r}: the spec's action_columns need {need} columns, found {actions.shape}"
+                )
+            actions = layout.actions_to_state_order(actions)[:, : self.state_dim]
         if actions.shape[1] < self.state_dim or actions.shape[1] > self.action_dim:
             raise ValueError(
                 f"{action_key!r}: expected width in [{self.state_dim}, {self.action_dim}] (state layout, padded), "
@@ -140,6 +159,17 @@ class LeRobotSource:
         self._wrench = None
         self.wrench_channels = WRENCH_DIM + (self.state_dim if wrench_with_state else 0)
         self._with_state = bool(wrench_with_state)
+        # The default key absent: a dataset without wrench (force route off); a key named on purpose must exist.
+        if wrench_key == DEFAULT_WRENCH_KEY and wrench_key not in features:
+            if future_samples:
+                raise robot_layout.NoWrenchError(
+                    f"{where} has no wrench stream {wrench_key!r} (features: {sorted(features)}): B1 forecasts the "
+                    "wrench and B2 adapts to it, so these stages need one; z_T and z_M train without it"
+                )
+            log.info("%s has no wrench stream %r: force windows are zero and invalid (force route off)",
+                     where, wrench_key)  # fmt: skip
+            wrench_key = None
+        self.wrench_key = wrench_key
         if wrench_key is not None:
             w = self._load_column(dataset, features, wrench_key, ndim=4,
                                   hint=" (a dataset without wrench: set DataConfig.wrench_key=None)")  # fmt: skip
@@ -197,6 +227,7 @@ class LeRobotSource:
         self._task_text = {ep: self._episode_task(ep) for ep in self.episodes}
         self._atomic = {ep for ep in self.episodes if dataset.episode_meta(ep).get("family") == "atomic"}
         self._subtasks = self._subtask_table()
+        self._check_texts(where)
 
     # ---------------------------------------------------------------- construction helpers
     def _keep_labeled_rows(self, labels, splits, families) -> None:
@@ -244,7 +275,10 @@ class LeRobotSource:
         return str(tasks or "")
 
     def _subtask_table(self):
-        """Per-frame subtask text as (index array, strings), if the dataset exposes them; else None (read lazily)."""
+        """Per-frame subtask text as (index array, strings), if the dataset exposes them; else None (read lazily).
+
+        A `subtask_index` column without `meta/subtasks.parquet` (LeRobot's `aggregate_datasets` drops the table)
+        warns, naming the file: every prompt then falls back to the episode task text."""
         ds = self.dataset
         names = getattr(ds, "subtasks", None)
         if names is None:
@@ -253,7 +287,52 @@ class LeRobotSource:
             idx = np.asarray(ds.column("subtask_index"), dtype=np.int64)
         except (KeyError, ValueError):
             return None
+        root = getattr(ds, "root", None)
+        table = f"{root}/meta/subtasks.parquet" if root is not None else "meta/subtasks.parquet"
+        if not len(names):
+            if self.prompt_source != "task":
+                log.warning(
+                    "the data has a subtask_index column but %s is missing: the subtask texts are unknown, so every "
+                    "prompt is the episode task text (restore the table, or set data.prompt_source='task' to say so)",
+                    table,
+                )
+            return idx, []
+        sel = idx[self._frames]
+        bad = np.flatnonzero((sel < 0) | (sel >= len(names)))
+        if len(bad):
+            f = int(self._frames[bad[0]])
+            raise ValueError(
+                f"frame {f} (episode {int(self._eps[bad[0]])}) has subtask_index {int(idx[f])}, but {table} holds "
+                f"{len(names)} subtasks ({len(bad)} frames out of range)"
+            )
         return idx, [str(s) for s in names]
+
+    def _check_texts(self, where: str) -> None:
+        """Unknown task indices are an error; frames whose prompt text is empty are counted in a warning."""
+        ds = self.dataset
+        tasks = getattr(ds, "tasks", None)
+        root = getattr(ds, "root", None)
+        if tasks is not None and "task_index" in (getattr(ds, "features", None) or {}):
+            t = np.asarray(ds.column("task_index"), dtype=np.int64)[self._frames]
+            bad = np.flatnonzero((t < 0) | (t >= len(tasks)))
+            if len(bad):
+                raise ValueError(
+                    f"{where}: frame {int(self._frames[bad[0]])} has task_index {int(t[bad[0]])}, but "
+                    f"{root}/meta/tasks.parquet holds {len(tasks)} tasks ({len(bad)} frames out of range)"
+                )
+        if self.prompt_source == "label" or self._subtasks is None:
+            return
+        idx, names = self._subtasks
+        empty_sub = np.ones(len(self._frames), bool) if not names else ~np.array([bool(n.strip()) for n in names])[
+            idx[self._frames]]  # fmt: skip
+        empty_task = np.array([not self._task_text[int(e)].strip() for e in self._eps])
+        both = empty_task & (empty_sub | (self.prompt_source == "task"))
+        if both.any():
+            log.warning(
+                "%s: %d of %d frames have an empty prompt (no subtask text in %s/meta/subtasks.parquet and no "
+                "episode task in %s/meta/tasks.parquet): the model sees only the state there",
+                where, int(both.sum()), len(both), root, root,
+            )  # fmt: skip
 
     # ---------------------------------------------------------------- access
     def __len__(self) -> int:

@@ -165,6 +165,7 @@ class FlowTargets:
     k: int = 3
     mode: str = "labeled_arms"
     label_kinds: tuple[int, ...] = ATOMIC_LABEL_KINDS
+    layout: StateLayout | None = None  # the robot spec's layout; None: the width guess of StateLayout(state_dim)
 
     def __post_init__(self):
         if self.mode not in FLOW_MASK_MODES:
@@ -174,11 +175,11 @@ class FlowTargets:
         out = dict(sample)
         actions = require(out, "actions")
         kind = require(out, "label_kind", (2,))
-        layout = StateLayout.from_dims(self.state_dim)
+        layout = self.layout if self.layout is not None else StateLayout.from_dims(self.state_dim)
         target = np.zeros_like(actions, dtype=np.float32)
         mask = np.zeros_like(actions, dtype=np.float32)
         for arm in (0, 1):
-            if int(kind[arm]) not in self.label_kinds:
+            if int(kind[arm]) not in self.label_kinds or not layout.has_arm(arm):  # an absent arm has no channels
                 continue
             dims = layout.joint_dims(arm)
             target[:, dims] = dct_lowpass(actions[:, dims].astype(np.float32), self.k, axis=0)
@@ -296,6 +297,7 @@ class SampleTransform:
         mask_padded_steps: bool = False,
         future_samples: int = 0,
         prompt_dropout: float = 0.0,
+        layout: StateLayout | None = None,
     ):
         if not 0.0 <= prompt_dropout <= 1.0:
             raise ValueError(f"prompt_dropout must be in [0, 1], got {prompt_dropout}")
@@ -303,7 +305,7 @@ class SampleTransform:
         self.mask_rtc_prefix, self.mask_padded_steps = bool(mask_rtc_prefix), bool(mask_padded_steps)
         self.select = SelectRtcOffset(tuple(rtc_offsets), rtc_offset, fast_samples, wrench_channels)
         self.normalize = Normalize(stats, state_dim, normalize_wrench, slow_samples)
-        self.targets = FlowTargets(state_dim, dct_k, flow_mask, tuple(dct_label_kinds))
+        self.targets = FlowTargets(state_dim, dct_k, flow_mask, tuple(dct_label_kinds), layout)
         self.images = Images(tuple(image_size), vision, augment)
         self.tokenize = Tokenize(tokenizer, max_len=max_token_len, state_dim=state_dim)
         self.slow_samples, self.wrench_channels = slow_samples, wrench_channels
@@ -348,17 +350,21 @@ def finalize(sample: dict, spec: dict) -> dict:
 
 
 def output_actions(
-    actions: np.ndarray, state: np.ndarray, stats: NormStats, action_mode: str, state_dim: int = STATE_DIM
+    actions: np.ndarray,
+    state: np.ndarray,
+    stats: NormStats,
+    action_mode: str,
+    state_dim: int = STATE_DIM,
+    layout: StateLayout | None = None,
 ) -> np.ndarray:
     """Model-space actions (..., H, A) -> absolute joint targets in the state layout (the inverse of the pipeline).
 
     Unnormalizes with the action stats, then (delta mode) adds the raw anchor state (..., >= state_dim) back on the
-    arm joints. Padding dims pass through unchanged.
+    arm joints (the columns `layout` names; None: the width guess). Padding dims pass through unchanged.
     """
     chunks.check_action_mode(action_mode)
     out = np.asarray(unnormalize(np.asarray(actions, np.float32), stats["actions"]))
     if action_mode == "delta":
-        out = chunks.to_absolute(
-            out, np.asarray(state, np.float32)[..., :state_dim], StateLayout.from_dims(state_dim).delta_mask()
-        )
+        layout = layout if layout is not None else StateLayout.from_dims(state_dim)
+        out = chunks.to_absolute(out, np.asarray(state, np.float32)[..., :state_dim], layout.delta_mask())
     return out

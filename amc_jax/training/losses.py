@@ -85,8 +85,10 @@ class LossConfig:
     """Loss weights and constants; defaults are the paper's (SPEC section 3) or, where it is silent, the authors'.
 
     The hinges' caps are the model's bounds (`TrainConfig.model.theta_max_deg`, `...force_theta_max_deg`), read from
-    the policy; the flow time distribution is `ops.flow.sample_time`'s; the arm joint channels of L_cf come from
-    `StateLayout.from_dims(state_dim)`.
+    the policy; the flow time distribution is `ops.flow.sample_time`'s; the arm joint channels of L_cf and which
+    arms exist come from `layout`: the robot spec's columns in `arm_joints` (`amc_jax.train` fills them from the
+    dataset's robot), else `StateLayout.from_dims(state_dim)`. An absent arm (single-arm robot) has no rows in any
+    per-arm term: its label kind is always "none", and the free-cone hinges skip it.
     """
 
     stage: str = "zm"
@@ -107,6 +109,9 @@ class LossConfig:
     teacher: str = "zt"
     zt_condition: str = "d"  # z_T conditions the expert on the unit directions d_T ("d") or on S(d_T, r) ("z")
     state_dim: int = STATE_DIM  # robot state width: where each arm's joints sit in the action vector (L_cf)
+    # [right, left] state columns of each arm's joints, from the robot spec (() for an absent arm); None: the width
+    # guess of StateLayout(state_dim). Set by amc_jax.train only where the spec differs from that guess.
+    arm_joints: tuple[tuple[int, ...], tuple[int, ...]] | None = None
     b1_beta: float = 1.0  # smooth-L1 transition point
     b1_channels: int = WRENCH_DIM  # wrench channels [fx fy fz tx ty tz] predicted by B1
     w_b2_nf_hinge: float = 0.0  # authors' B2 option: relu(l(force) - sg l(no force) + margin), weight 1 there
@@ -137,7 +142,9 @@ class LossConfig:
             raise ValueError(f"zt_condition must be 'd' or 'z', got {self.zt_condition!r}")
         if self.tau <= 0:
             raise ValueError(f"tau must be > 0, got {self.tau}")
-        StateLayout.from_dims(self.state_dim)  # validates
+        if self.arm_joints is not None:
+            object.__setattr__(self, "arm_joints", tuple(tuple(int(i) for i in js) for js in self.arm_joints))
+        _ = self.layout  # validates the columns
 
     @property
     def free_angle(self) -> float:
@@ -145,7 +152,12 @@ class LossConfig:
 
     @property
     def layout(self) -> StateLayout:
-        return StateLayout.from_dims(self.state_dim)
+        return StateLayout(self.state_dim, arm_joints=self.arm_joints)
+
+    @property
+    def arms_present(self) -> tuple[bool, bool]:
+        """[right, left]: which arms the robot has (the absent arm's terms are masked out)."""
+        return self.layout.present
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,10 +199,7 @@ def _arm_channel_mask(cfg: LossConfig, dim: int) -> Float[Array, "2 A"]:
     layout = cfg.layout
     if layout.state_dim > dim:
         raise ValueError(f"loss.state_dim {layout.state_dim} exceeds the action dim {dim}")
-    m = jnp.zeros((2, dim), jnp.float32)
-    for arm in (0, 1):
-        m = m.at[arm, layout.joint_slice(arm)].set(1.0)
-    return m
+    return jnp.asarray(layout.arm_joint_mask(dim), jnp.float32)
 
 
 def _row_mean_sum_arms(per_row: Float[Array, "B 2"], valid: Bool[Array, "B 2"]) -> Float[Array, ""]:
@@ -343,8 +352,8 @@ def zm_loss(
 
     l_teacher = _row_mean_sum_arms(cosine_distance(d_m, d_t), taught)
     l_top5 = _row_mean_sum_arms(weighted_cosine_loss(d_m, codebook[None], weights), drop)
-    all_rows = jnp.ones(kind.shape, bool)
-    l_cone = _row_mean_sum_arms(free_cone_hinge(coords.z_M, d_m, cfg.free_angle, policy.theta_max), all_rows)
+    present = jnp.broadcast_to(jnp.asarray(cfg.arms_present), kind.shape)  # an absent arm has no z_M to bound
+    l_cone = _row_mean_sum_arms(free_cone_hinge(coords.z_M, d_m, cfg.free_angle, policy.theta_max), present)
 
     base_d = d_m
     if phase.stabilize:
@@ -435,8 +444,8 @@ def b2_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: Loss
     )
     loss_mask = fmask * suffix[..., None].astype(jnp.float32)
     l_flow = masked_mean(_sq_err(policy.velocity(params, prefix, x_t, time, z_exec, suffix), target), loss_mask)
-    all_rows = jnp.ones(z_m.shape[:2], bool)
-    l_cone = _row_mean_sum_arms(free_cone_hinge(z_exec, z_m, cfg.free_angle, policy.force_theta_max), all_rows)
+    present = jnp.broadcast_to(jnp.asarray(cfg.arms_present), z_m.shape[:2])
+    l_cone = _row_mean_sum_arms(free_cone_hinge(z_exec, z_m, cfg.free_angle, policy.force_theta_max), present)
     loss = l_flow + cfg.w_cone * l_cone
     metrics = {"flow_suffix": l_flow, "force_cone": l_cone}
     if cfg.w_b2_nf_hinge > 0:

@@ -1,0 +1,68 @@
+"""Fit a training config to its dataset's robot before the run: the state layout, the wrench stream, the frame rate.
+
+`fit_to_dataset(cfg)` (called by `amc_jax.train` right after the input checks, before the config is saved):
+
+  layout   the robot spec's `StateLayout` (`amc_jax.data.robot_layout`: `data.robot`, the label sidecar's spec, the
+           norm stats' layout) goes into `loss.state_dim` / `loss.arm_joints`, so L_cf's arm channels and the
+           absent arm's masks follow the robot. The fields change only where the spec differs from the built-in
+           16-D layout, so configs of built-in runs (and resumes of them) are unchanged.
+  wrench   a dataset without the default wrench feature trains z_T and z_M with the force route off
+           (`data.wrench_key=None`, zero windows, nothing valid); stages that need the wrench (B1, B2) and the
+           force-token baseline raise `NoWrenchError`, naming the dataset.
+  fps      a dataset not at 30 Hz warns (`robot_layout.check_fps`: horizons count frames, the gate's speeds seconds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+from amc_jax.conventions import StateLayout
+from amc_jax.data import robot_layout
+from amc_jax.data.loader import data_layout
+from amc_jax.nn.routes import get_route
+
+__all__ = ["fit_to_dataset"]
+
+log = logging.getLogger(__name__)
+
+WRENCH_STAGES = ("b1", "b2")  # stages whose objective reads the wrench
+
+
+def fit_to_dataset(cfg):
+    """`cfg` (a TrainConfig) with its robot-dependent fields taken from the dataset (see the module docstring)."""
+    if cfg.data.fake:
+        return cfg
+    info = robot_layout.dataset_info(cfg.data.dataset)
+    features = info.get("features", {}) or {}
+    where = f"dataset {cfg.data.dataset}"
+    robot_layout.check_fps(info, where)
+    data = cfg.data
+    if data.wrench_key == "observation.wrench" and data.wrench_key not in features:
+        needs = cfg.stage in WRENCH_STAGES or get_route(cfg.route).force_token
+        if needs:
+            what = f"stage {cfg.stage}" if cfg.stage in WRENCH_STAGES else f"route {cfg.route!r} (its force token)"
+            raise robot_layout.NoWrenchError(
+                f"{what} needs a wrench stream, but {where} has no feature {data.wrench_key!r} (features: "
+                f"{sorted(features)}); z_T and z_M train without one"
+            )
+        log.info("%s has no wrench stream: the force route is off (data.wrench_key=None)", where)
+        data = dataclasses.replace(data, wrench_key=None)
+    shape = (features.get(data.state_key) or {}).get("shape")
+    if not shape:
+        return dataclasses.replace(cfg, data=data)  # the data source reports the missing state feature
+    layout = data_layout(data, int(shape[-1]))
+    loss = cfg.loss
+    if layout.state_dim != loss.state_dim:
+        loss = dataclasses.replace(loss, state_dim=layout.state_dim)
+    if layout.arm_joints != _width_guess(layout.state_dim):
+        loss = dataclasses.replace(loss, arm_joints=layout.arm_joints)
+    return dataclasses.replace(cfg, data=data, loss=loss)
+
+
+def _width_guess(state_dim: int):
+    """The arm columns `StateLayout(state_dim)` guesses (None where no guess fits the width)."""
+    try:
+        return StateLayout.from_dims(state_dim).arm_joints
+    except ValueError:
+        return None
