@@ -102,10 +102,34 @@ def policy_meta(checkpoint: str, cfg, use_force: bool) -> dict:
             "route": getattr(cfg, "route", None), "use_force": bool(use_force), "budget": budget}  # fmt: skip
 
 
+def dataset_robot(dataset: str | None, robot: str | None = None) -> Robot:
+    """The robot FK of the protocols: `robot` ("builtin" or a spec file), else the spec file the dataset's label
+    sidecar was written with (`python -m amc_jax.labels --robot SPEC`), else the built-in robot."""
+    if robot:
+        return Robot.from_spec_arg(robot)
+    meta_file = Path(dataset) / "amc_labels" / "meta.json" if dataset else None
+    if meta_file is not None and meta_file.is_file():
+        rec = json.loads(meta_file.read_text()).get("robot") or {}
+        arg = rec.get("arg")
+        if arg and arg != "builtin":
+            if not Path(arg).is_file():
+                raise FileNotFoundError(
+                    f"{meta_file} was labeled with robot spec {arg!r}, which no longer exists: pass --robot SPEC"
+                )
+            return Robot.from_spec_arg(arg, model=rec.get("model"))
+    return Robot.builtin()
+
+
 def run(
-    protocol: str, checkpoint: str, dataset: str | None, out: str, ecfg: EvalConfig, config_spec: str | None = None
+    protocol: str,
+    checkpoint: str,
+    dataset: str | None,
+    out: str,
+    ecfg: EvalConfig,
+    config_spec: str | None = None,
+    robot: str | None = None,
 ):
-    """Dispatch one protocol; returns its result dict."""
+    """Dispatch one protocol; returns its result dict (`robot`: see `dataset_robot`)."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose from {PROTOCOLS}")
     out_dir = Path(out)
@@ -119,7 +143,8 @@ def run(
             cfg = dataclasses.replace(cfg, data=cfg.data.replace(vision=True))
     meta = policy_meta(checkpoint, cfg, use_force)
     if protocol == "steering":
-        res = steering.run_on_dataset(policy, dataset, out_dir, ecfg.steering, meta=meta)
+        res = steering.run_on_dataset(policy, dataset, out_dir, ecfg.steering, robot=dataset_robot(dataset, robot),
+                                      meta=meta)  # fmt: skip
         md = out_dir / "steering.md"
     elif protocol == "latent":
         init = initial_codebook(load_assets(checkpoint)[1])
@@ -129,7 +154,7 @@ def run(
                                     init_codebook=init)  # fmt: skip
         md = out_dir / "latent.md"
     elif protocol == "force":
-        res = force_ablation.run_on_dataset(policy, Robot.builtin(), cfg.data, out_dir, split=ecfg.split,
+        res = force_ablation.run_on_dataset(policy, dataset_robot(dataset, robot), cfg.data, out_dir, split=ecfg.split,
                                             num_examples=ecfg.force_examples, seed=ecfg.seed, meta=meta,
                                             families=tuple(ecfg.force_families))  # fmt: skip
         md = out_dir / "force_ablation.md"
@@ -179,6 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="LeRobot dataset root (amc_labels/ for steering/latent; closed loop reads none)")  # fmt: skip
     p.add_argument("--out", required=True, help="output directory (markdown, JSON, PNGs)")
     p.add_argument("--config", default=None, help="training config spec when the checkpoint has no config asset")
+    p.add_argument("--robot", default=None,
+                   help="'builtin' or a robot spec file (default: the dataset's label sidecar's)")  # fmt: skip
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="EvalConfig override, e.g. steering.num_clusters=20 (repeatable)")  # fmt: skip
     return p
@@ -190,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.dataset is None and args.protocol != "closed_loop":
         parser.error(f"--dataset is required for protocol {args.protocol!r}")
     ecfg = apply_overrides(EvalConfig(), args.overrides)
-    run(args.protocol, args.checkpoint, args.dataset, args.out, ecfg, config_spec=args.config)
+    run(args.protocol, args.checkpoint, args.dataset, args.out, ecfg, config_spec=args.config, robot=args.robot)
     return 0
 
 

@@ -49,6 +49,7 @@ from amc_jax.conventions import SLOW_SAMPLES
 from amc_jax.conventions import STATE_DIM
 from amc_jax.conventions import WRENCH_DIM
 from amc_jax.data import chunks
+from amc_jax.data import robot_layout
 from amc_jax.data.image import resize_with_pad
 from amc_jax.data.norm import NormStats
 from amc_jax.data.norm import normalize
@@ -277,6 +278,8 @@ class InferencePolicy:
                 raise KeyError(f"norm stats lack {key!r}")
             if norm_stats[key].dim != self.cfg.state_dim:
                 raise ValueError(f"norm stats {key!r} width {norm_stats[key].dim} != state_dim {self.cfg.state_dim}")
+        # the robot's state layout travels in the norm stats' meta (checkpoints carry them); older stats: the guess
+        self.layout = robot_layout.resolve_layout(self.cfg.state_dim, stats=norm_stats, where="the checkpoint")
         if getattr(tokenizer, "max_len", mc.max_token_len) != mc.max_token_len:
             raise ValueError(f"tokenizer max_len {tokenizer.max_len} != model max_token_len {mc.max_token_len}")
         self.route = self.cfg.route  # the registry name
@@ -369,7 +372,8 @@ class InferencePolicy:
     # ---- outputs
     def to_robot(self, actions: np.ndarray, raw_state: np.ndarray) -> np.ndarray:
         """Model-space (B, H, A) -> absolute joint targets (B, H, 16) in the state layout."""
-        out = output_actions(np.asarray(actions), raw_state, self.stats, self.cfg.action_mode, self.cfg.state_dim)
+        out = output_actions(np.asarray(actions), raw_state, self.stats, self.cfg.action_mode, self.cfg.state_dim,
+                             self.layout)  # fmt: skip
         return out[..., : self.cfg.state_dim]
 
     def infer_batch(

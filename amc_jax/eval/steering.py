@@ -95,21 +95,22 @@ class Intervention:
 
 
 # ------------------------------------------------------------------------------------------- selection
-def standardize_joints(states: np.ndarray) -> np.ndarray:
-    """z-score of the 14 arm joints over the given states (N, >=16) -> (N, 14); constant dims stay 0."""
+def standardize_joints(states: np.ndarray, layout: StateLayout = LAYOUT) -> np.ndarray:
+    """z-score of the arm joints (grippers excluded; the built-in robot's 14) over the given states (N, >= S) ->
+    (N, J); constant dims stay 0. `layout`: the robot's state layout (default the built-in robot's)."""
     s = np.asarray(states, np.float64)
-    if s.ndim != 2 or s.shape[1] < LAYOUT.state_dim:
-        raise ValueError(f"states must be (N, >= {LAYOUT.state_dim}) in the [q_L, g_L, q_R, g_R] layout, got {s.shape}")
-    q = s[:, JOINT_DIMS]
+    if s.ndim != 2 or s.shape[1] < layout.state_dim:
+        raise ValueError(f"states must be (N, >= {layout.state_dim}) in the robot's state layout, got {s.shape}")
+    q = s[:, layout.arm_joint_dims]
     std = q.std(axis=0)
     return (q - q.mean(axis=0)) / np.where(std > 0, std, 1.0)
 
 
-def cluster_states(states: np.ndarray, num_clusters: int, seed: int = 0) -> np.ndarray:
-    """k-means cluster index per state (N,) over the standardized 14-D joints (sklearn, seeded)."""
+def cluster_states(states: np.ndarray, num_clusters: int, seed: int = 0, layout: StateLayout = LAYOUT) -> np.ndarray:
+    """k-means cluster index per state (N,) over the standardized arm joints (sklearn, seeded)."""
     from sklearn.cluster import KMeans
 
-    x = standardize_joints(states)
+    x = standardize_joints(states, layout)
     if not 1 <= num_clusters <= len(x):
         raise ValueError(f"num_clusters must be in [1, {len(x)}] (number of states), got {num_clusters}")
     km = KMeans(n_clusters=num_clusters, n_init=4, random_state=seed).fit(x)
@@ -196,14 +197,27 @@ def endpoint_displacements(robot, start_state: np.ndarray, chunks16: np.ndarray,
     n_p, h = chunks16.shape[:2]
     q0 = np.asarray(robot.qpos_from_state(np.asarray(start_state, np.float64)[:s]))
     qs = np.asarray(robot.qpos_from_state(chunks16.reshape(-1, s)))
-    p0, r0 = robot.fk_numpy(q0)
-    p, r = robot.fk_numpy(qs)  # (P*H, 2, 3), (P*H, 2, 3, 3)
+    p0, r0 = _arm_slots(robot, *robot.fk_numpy(q0))
+    p, r = _arm_slots(robot, *robot.fk_numpy(qs))  # (P*H, 2, 3), (P*H, 2, 3, 3)
     p, r = p.reshape(n_p, h, 2, 3), r.reshape(n_p, h, 2, 3, 3)
     prev = np.concatenate([np.broadcast_to(r0, (n_p, 1, 2, 3, 3)), r[:, :-1]], axis=1)
     step = np.einsum("phaij,phakj->phaik", r, prev)  # R_h R_{h-1}^T
     rv = np.cumsum(Rotation.from_matrix(step.reshape(-1, 3, 3)).as_rotvec().reshape(n_p, h, 2, 3), axis=1)
     out = np.concatenate([p - p0[None, None], rv], axis=-1)
     return out if path else out[:, -1]
+
+
+def _arm_slots(robot, pos: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """FK outputs (..., A, ...) of the robot's arms -> the [right, left] slots (..., 2, ...); an absent arm stays at
+    the origin with the identity rotation (it never moves, and no intervention asks it to)."""
+    names = tuple(robot.arm_names)
+    if names == ARMS:
+        return pos, rot
+    p = np.zeros(pos.shape[:-2] + (2, 3))
+    r = np.broadcast_to(np.eye(3), rot.shape[:-3] + (2, 3, 3)).copy()
+    for k, name in enumerate(names):
+        p[..., ARMS.index(name), :], r[..., ARMS.index(name), :, :] = pos[..., k, :], rot[..., k, :, :]
+    return p, r
 
 
 # ------------------------------------------------------------------------------------------- running
@@ -261,7 +275,8 @@ def run_steering(
     states = np.asarray(states, np.float32)
     if frame_meta is not None and len(frame_meta) != len(states):
         raise ValueError(f"frame_meta has {len(frame_meta)} entries for {len(states)} states")
-    clusters = cluster_states(states, cfg.num_clusters, cfg.seed)
+    layout = getattr(robot, "layout", LAYOUT)  # the robot spec's state layout (the built-in robot's by default)
+    clusters = cluster_states(states, cfg.num_clusters, cfg.seed, layout)
     supported = supported_modes(clusters, label_kind, label_atoms, cfg.min_support)
     chosen = select_states(clusters, cfg.states_per_cluster, cfg.seed)
     items = build_interventions(supported, chosen)

@@ -25,6 +25,7 @@ from amc_jax.atoms import ATOM_NAMES
 from amc_jax.atoms import NUM_ATOMS
 from amc_jax.config import ConfigError
 from amc_jax.config import apply_overrides
+from amc_jax.conventions import CONTROL_HZ
 from amc_jax.conventions import LABEL_KIND_NAMES
 from amc_jax.conventions import LabelKind
 from amc_jax.kinematics import Robot
@@ -122,8 +123,9 @@ def label_dataset(
     d = data.states.shape[1]
     if d != robot.spec.state_dim:
         raise DatasetError(
-            f"state dim {d} of the dataset does not match the robot spec: {robot.spec.state_dim} "
-            f"([q_L, g_L, q_R, g_R] with {', '.join(f'{a.name}: {a.dof} joints' for a in robot.spec.arms)})"
+            f"state dim {d} of the dataset does not match the robot spec's state_columns: {robot.spec.state_dim} "
+            f"({', '.join(f'{a.name} ({a.role}): {a.dof} joints' for a in robot.spec.arms)}; give one state_columns "
+            "entry per dataset column, null for a column the robot does not use)"
         )
     labeler = shared_labeler(robot, cfg)
     n = len(data.states)
@@ -207,6 +209,13 @@ def main(argv: list[str] | None = None) -> int:
         fps_set = any(o.split("=", 1)[0].strip() == "fps" for o in args.set)
         if not fps_set and data.fps != cfg.fps:
             cfg = dataclasses.replace(cfg, fps=data.fps)  # scores are per second: use the dataset's rate
+        if data.fps != CONTROL_HZ:
+            print(
+                f"warning: {args.dataset} records {data.fps:g} fps, not the {CONTROL_HZ} Hz the recipes assume: the "
+                f"{cfg.horizon}-step horizon covers {cfg.horizon / data.fps:.2f} s (the gate's speeds are per second "
+                f"at {cfg.fps:g} fps; horizons and blocks count frames)",
+                file=sys.stderr,
+            )
         if args.batch <= 0:
             raise DatasetError(f"--batch must be positive, got {args.batch}")
         arrays = label_dataset(data, robot, cfg, batch=args.batch, progress=not args.no_progress)

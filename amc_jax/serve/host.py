@@ -36,6 +36,7 @@ from typing import runtime_checkable
 
 import numpy as np
 
+from amc_jax.data import robot_layout
 from amc_jax.data.chunks import SAMPLES_PER_FRAME
 from amc_jax.data.norm import NormStats
 from amc_jax.data.norm import normalize
@@ -176,6 +177,8 @@ class Session:
     def __init__(self, spec: HostSpec, backend: Backend, stats: NormStats, tokenizer, *, seed: int = 0,
                  session_id: int = 0):  # fmt: skip
         self.spec, self.backend, self.stats, self.tokenizer = spec, backend, stats, tokenizer
+        # the robot's state layout (recorded in the norm stats): which columns are delta-encoded joints
+        self.layout = robot_layout.resolve_layout(spec.state_dim, stats=stats, where="the served checkpoint")
         self.rng = np.random.default_rng([seed, session_id & 0xFFFFFFFF])
         self.history = WrenchHistory()
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []  # (sample (2, 6), state (S,)) of an open frame
@@ -442,7 +445,7 @@ class Session:
 
     def _reply(self, chunk: np.ndarray, timing: dict) -> dict:
         sp, c = self.spec, self._cycle
-        acts = output_actions(np.asarray(chunk), c["raw"], self.stats, sp.action_mode, sp.state_dim)[
+        acts = output_actions(np.asarray(chunk), c["raw"], self.stats, sp.action_mode, sp.state_dim, self.layout)[
             0, :, : sp.state_dim
         ]
         return {
