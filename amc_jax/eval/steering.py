@@ -444,8 +444,16 @@ def frame_meta(ds, frames: np.ndarray) -> list[dict]:
     """Per dataset frame: {"dataset_frame", "episode", "family"} (the episode's meta family: atomic or a task)."""
     bounds = np.array([ds.episode_bounds(e) for e in range(int(ds.num_episodes))], np.int64).reshape(-1, 2)
     eps = np.searchsorted(bounds[:, 1], np.asarray(frames, np.int64), side="right")
-    fams = {int(e): episode_family(ds.episode_meta(int(e)), int(e)) for e in np.unique(eps)}
+    fams = {int(e): _family(ds, int(e)) for e in np.unique(eps)}
     return [{"dataset_frame": int(f), "episode": int(e), "family": fams[int(e)]} for f, e in zip(frames, eps)]
+
+
+def _family(ds, ep: int) -> str | None:
+    """The episode's task family, or None for a dataset that records none (not written by amc_jax.sim)."""
+    try:
+        return episode_family(ds.episode_meta(ep), ep)
+    except KeyError:
+        return None
 
 
 def run_on_dataset(policy, dataset, out_dir, cfg: SteeringConfig = SteeringConfig(), robot=None,
