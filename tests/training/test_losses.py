@@ -370,3 +370,24 @@ def test_padded_steps_keep_their_flow_loss(stage):
         v = np.asarray(params["v"]) + np.einsum("brz,rzhc->bhc", np.asarray(probe.calls[0]["z"]), params["w"])
         m = fn(Probe(), to_jax(params), to_jax(padded), jax.random.key(4), cfg)[1]
         np.testing.assert_allclose(float(m["flow"]), np.mean((v - (noise - clean)) ** 2), rtol=2e-4)
+
+
+def test_single_arm_robot_masks_the_absent_arm():
+    """A one-arm robot (8-D state, the arm in the right slot): the left arm's rows are out of every term and its
+    z_M is not bounded by the cone hinge; L_cf's arm channels are the spec's columns."""
+    params, batch = make_case(4)
+    batch["label_kind"][:, 1] = 0  # the labels CLI never labels an absent arm
+    batch["label_weights"][:, 1] = 0.0
+    cfg = losses.LossConfig(stage="zm", state_dim=8, arm_joints=(tuple(range(7)), ()))
+    assert cfg.arms_present == (True, False)
+    mask = np.asarray(losses._arm_channel_mask(cfg, A))
+    assert mask[0].tolist() == [1.0] * 7 + [0.0] * (A - 7) and not mask[1].any()
+    _, m = losses.zm_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(0), cfg)
+    d_m = np_normalize(params["d_full"])
+    z_pred = np_spherical_update(d_m, params["r"], math.pi / 4)
+    np.testing.assert_allclose(float(m["cone"]), np_hinge(z_pred, d_m)[:, 0].mean(), rtol=2e-4, atol=1e-7)
+    two = losses.LossConfig(stage="zm")  # both arms present: the left arm's hinge counts too
+    _, m2 = losses.zm_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(0), two)
+    np.testing.assert_allclose(float(m2["cone"]), np_hinge(z_pred, d_m).mean(0).sum(), rtol=2e-4, atol=1e-7)
+    with pytest.raises(ValueError, match="outside"):
+        losses.LossConfig(stage="zm", state_dim=8, arm_joints=(tuple(range(9)), ()))
