@@ -322,6 +322,7 @@ def compute_norm_stats(
     if actions_all.ndim != 2 or actions_all.shape[1] < state_dim:
         raise ValueError(f"{action_key!r}: expected shape (N, >= {state_dim}), found {actions_all.shape}")
     where = f"dataset {getattr(dataset, 'root', '')}".strip()
+    robot_layout.check_fps(getattr(dataset, "info", None) or {}, where)
     if layout is None:
         layout = robot_layout.resolve_layout(state_dim, where=where)
     if layout.state_dim != state_dim:

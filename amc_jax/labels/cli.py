@@ -231,8 +231,9 @@ def main(argv: list[str] | None = None) -> int:
         "robot": {
             "spec": robot.spec.to_dict(),
             "model_sha256": robot.model_hash,
-            "arg": args.robot,
-            "model": str(args.model) if args.model else None,
+            # absolute paths: the evaluation reads the robot back from here, from whatever working directory
+            "arg": args.robot if args.robot == "builtin" else str(Path(args.robot).resolve()),
+            "model": str(Path(args.model).resolve()) if args.model else None,
         },
         "dataset": {"root": str(Path(args.dataset).resolve()), "fps": data.fps, "state_key": args.state_key},
         "counts": stats,
