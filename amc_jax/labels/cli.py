@@ -123,7 +123,7 @@ def label_dataset(
     d = data.states.shape[1]
     if d != robot.spec.state_dim:
         raise DatasetError(
-            f"state dim {d} of the dataset does not match the robot spec's state_columns: {robot.spec.state_dim} "
+            f"state dim {d} of the dataset does not match the robot spec: {robot.spec.state_dim} state_columns "
             f"({', '.join(f'{a.name} ({a.role}): {a.dof} joints' for a in robot.spec.arms)}; give one state_columns "
             "entry per dataset column, null for a column the robot does not use)"
         )
