@@ -32,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from amc_jax.conventions import StateLayout
 from amc_jax.data import loader
 from amc_jax.data.norm import unnormalize
 from amc_jax.eval import metrics as M
@@ -69,12 +68,12 @@ def suffix_errors(policy, robot, batch: dict, x: np.ndarray) -> tuple[np.ndarray
     pred = policy.to_robot(x, raw_state)
     true = policy.to_robot(np.asarray(batch["actions"]), raw_state)
     s = robot.spec.state_dim
-    dims = StateLayout.from_dims(s).arm_joint_dims  # [q_L, q_R], grippers excluded
+    dims = robot.layout.arm_joint_dims  # [q_L, q_R] of the robot's spec, grippers excluded
     joint = pred[..., dims] - true[..., dims]
     b, h = pred.shape[:2]
     pp, _ = robot.fk_numpy(np.asarray(robot.qpos_from_state(pred.reshape(-1, s).astype(np.float64))))
     pt, _ = robot.fk_numpy(np.asarray(robot.qpos_from_state(true.reshape(-1, s).astype(np.float64))))
-    tcp = 1000.0 * np.linalg.norm(pp - pt, axis=-1).reshape(b, h, 2)
+    tcp = 1000.0 * np.linalg.norm(pp - pt, axis=-1).reshape(b, h, robot.spec.n_arms)
     return joint, tcp
 
 

@@ -169,7 +169,8 @@ def evaluate(policy, source, indices: Sequence[int], robot, cfg: ImitationConfig
     if policy.cfg.action_mode != source.action_mode:
         raise ValueError(f"policy action mode {policy.cfg.action_mode!r} != the source's {source.action_mode!r}")
     sd = policy.cfg.state_dim
-    joints = np.flatnonzero(StateLayout(sd).delta_mask())
+    layout = getattr(policy, "layout", None) or StateLayout(sd)  # the robot's layout (from the checkpoint's stats)
+    joints = np.flatnonzero(layout.delta_mask())
     starts, demos, preds, valids, model, noises, frames = [], [], [], [], [], [], []
     indices = [int(i) for i in indices]
     for k in range(0, len(indices), cfg.batch):
