@@ -102,9 +102,9 @@ def policy_meta(checkpoint: str, cfg, use_force: bool) -> dict:
             "route": getattr(cfg, "route", None), "use_force": bool(use_force), "budget": budget}  # fmt: skip
 
 
-def dataset_robot(dataset: str | None, robot: str | None = None) -> Robot:
+def dataset_robot(dataset: str | None, robot: str | None = None) -> Robot | None:
     """The robot FK of the protocols: `robot` ("builtin" or a spec file), else the spec file the dataset's label
-    sidecar was written with (`python -m amc_jax.labels --robot SPEC`), else the built-in robot."""
+    sidecar was written with (`python -m amc_jax.labels --robot SPEC`); None: the built-in robot."""
     if robot:
         return Robot.from_spec_arg(robot)
     meta_file = Path(dataset) / "amc_labels" / "meta.json" if dataset else None
@@ -117,7 +117,7 @@ def dataset_robot(dataset: str | None, robot: str | None = None) -> Robot:
                     f"{meta_file} was labeled with robot spec {arg!r}, which no longer exists: pass --robot SPEC"
                 )
             return Robot.from_spec_arg(arg, model=rec.get("model"))
-    return Robot.builtin()
+    return None
 
 
 def run(
@@ -143,8 +143,9 @@ def run(
             cfg = dataclasses.replace(cfg, data=cfg.data.replace(vision=True))
     meta = policy_meta(checkpoint, cfg, use_force)
     if protocol == "steering":
-        res = steering.run_on_dataset(policy, dataset, out_dir, ecfg.steering, robot=dataset_robot(dataset, robot),
-                                      meta=meta)  # fmt: skip
+        own = dataset_robot(dataset, robot)  # None: the built-in robot, the protocol's default
+        res = steering.run_on_dataset(policy, dataset, out_dir, ecfg.steering, meta=meta,
+                                      **({} if own is None else {"robot": own}))  # fmt: skip
         md = out_dir / "steering.md"
     elif protocol == "latent":
         init = initial_codebook(load_assets(checkpoint)[1])
@@ -154,7 +155,8 @@ def run(
                                     init_codebook=init)  # fmt: skip
         md = out_dir / "latent.md"
     elif protocol == "force":
-        res = force_ablation.run_on_dataset(policy, dataset_robot(dataset, robot), cfg.data, out_dir, split=ecfg.split,
+        res = force_ablation.run_on_dataset(policy, dataset_robot(dataset, robot) or Robot.builtin(), cfg.data, out_dir,
+                                            split=ecfg.split,
                                             num_examples=ecfg.force_examples, seed=ecfg.seed, meta=meta,
                                             families=tuple(ecfg.force_families))  # fmt: skip
         md = out_dir / "force_ablation.md"
