@@ -43,12 +43,13 @@ class NoWrenchError(ValueError):
     """A stage that needs a wrench stream was given a dataset without one."""
 
 
-def dataset_info(root: str | os.PathLike) -> dict:
-    """`meta/info.json` of a LeRobot dataset ({} when it cannot be read: the reader reports that properly)."""
+def dataset_info(root: str | os.PathLike) -> dict | None:
+    """`meta/info.json` of a LeRobot dataset (None when it cannot be read: the reader reports that properly)."""
     try:
-        return json.loads((Path(root) / "meta" / "info.json").read_text())
+        info = json.loads((Path(root) / "meta" / "info.json").read_text())
     except (OSError, ValueError):
-        return {}
+        return None
+    return info if isinstance(info, dict) else None
 
 
 def spec_layout(robot: str) -> StateLayout:

@@ -34,7 +34,9 @@ def fit_to_dataset(cfg):
     if cfg.data.fake:
         return cfg
     info = robot_layout.dataset_info(cfg.data.dataset)
-    features = info.get("features", {}) or {}
+    if info is None or not isinstance(info.get("features"), dict):
+        return cfg  # unreadable metadata: the dataset reader names the file and the problem when the data opens
+    features = info["features"]
     where = f"dataset {cfg.data.dataset}"
     robot_layout.check_fps(info, where)
     data = cfg.data
