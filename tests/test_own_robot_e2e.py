@@ -26,12 +26,16 @@ REPO = Path(__file__).resolve().parents[1]
 T = 70  # frames per episode: a still start, then one joint ramps (the TCP moves), so holds and motions are labeled
 
 
-def _trajectory(dim: int, joint_cols: list[int], grip_cols: list[int], moving: int, rate: float, seed: int):
-    """(T, dim) states: a fixed start pose, still for 20 frames, then column `moving` ramps at `rate` rad/frame."""
-    rng = np.random.default_rng(seed)
-    s = np.zeros((T, dim), np.float32)
-    s[:, joint_cols] = rng.uniform(-0.3, 0.3, len(joint_cols))
-    s[:, grip_cols] = 0.5
+def _trajectory(layout, moving: int, rate: float):
+    """(T, S) states: every arm at the same start pose (its joints, in order), still for 20 frames, then column
+    `moving` ramps at `rate` rad/frame."""
+    pose = np.random.default_rng(0).uniform(-0.3, 0.3, 7)
+    s = np.zeros((T, layout.state_dim), np.float32)
+    for arm in layout.arms:
+        dims = layout.joint_dims(arm)
+        s[:, dims] = pose[: len(dims)]
+        if layout.has_gripper(arm):
+            s[:, layout.gripper_dim(arm)] = 0.5
     ramp = np.clip(np.arange(T) - 20, 0, None) * rate
     s[:, moving] += ramp.astype(np.float32)
     return s
@@ -41,11 +45,9 @@ def _write_dataset(root: Path, layout, robot_type: str, moves: list[tuple[int, f
     from amc_jax.lerobot import EpisodeData
     from amc_jax.lerobot import write_dataset
 
-    joints = [int(i) for i in layout.arm_joint_dims]
-    grips = [layout.gripper_dim(a) for a in layout.arms if layout.has_gripper(a)]
     eps = []
     for k, (col, rate) in enumerate(moves):
-        s = _trajectory(layout.state_dim, joints, grips, col, rate, seed=k)
+        s = _trajectory(layout, col, rate)
         a = np.concatenate([s[1:], s[-1:]])  # the next state is the joint target
         img = np.full((T, 32, 32, 3), 40 * k, np.uint8)
         frames = {"observation.state": s, "action": a, "observation.images.base": img}
@@ -163,3 +165,9 @@ def test_bimanual_aloha_14d_no_wrench_end_to_end(tmp_path, caplog):
     _check_common(r, (True, True))
     assert r["layout"].state_dim == 14
     assert "no wrench stream" in r["log"]
+    # the same waist motion of either arm from the same pose: the same labels and displacement in its own frame
+    disp, kind = r["side"]["displacement"], r["side"]["label_kind"]
+    left_ep0, right_ep1 = slice(0, T), slice(T, 2 * T)
+    assert np.abs(disp[left_ep0, 1]).max() > 0.01  # it moved
+    np.testing.assert_allclose(disp[left_ep0, 1], disp[right_ep1, 0], atol=2e-5)
+    np.testing.assert_array_equal(kind[left_ep0, 1], kind[right_ep1, 0])
