@@ -207,8 +207,8 @@ class StateLayout:
                 int(d["state_dim"]),
                 arm_joints=tuple(tuple(d["arm_joints"].get(a, ())) for a in ARMS),
                 grippers=tuple(d.get("grippers", {}).get(a) for a in ARMS),
-                action_columns=d.get("action_columns"),
-                names=d.get("names"),
+                action_columns=None if d.get("action_columns") is None else tuple(d["action_columns"]),
+                names=None if d.get("names") is None else tuple(d["names"]),
             )
         except (KeyError, TypeError, AttributeError) as e:
             raise ValueError(f"not a stored StateLayout ({e!r}): {d!r}") from e

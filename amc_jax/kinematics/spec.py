@@ -259,7 +259,7 @@ class RobotSpec:
 
     def layout(self) -> StateLayout:
         """The dataset state / action vector layout this spec describes (`amc_jax.conventions.StateLayout`)."""
-        cols = self.default_columns() if self.state_columns is None else tuple(self.state_columns)
+        cols = tuple(self.default_columns() if self.state_columns is None else self.state_columns)
         where = self._column_indices(cols, "state_columns")
         joints = tuple(tuple(where[j] for j in self.arm(r).joints) if r in self.arm_names else () for r in ARMS)
         grips = tuple(
@@ -269,7 +269,7 @@ class RobotSpec:
         if self.action_columns is not None:
             aw = self._column_indices(self.action_columns, "action_columns")
             action = tuple(None if c is None else aw[c] for c in cols)
-        return StateLayout(len(cols), arm_joints=joints, grippers=grips, action_columns=action, names=cols)
+        return StateLayout(len(cols), arm_joints=joints, grippers=grips, action_columns=action, names=tuple(cols))
 
     @property
     def state_dim(self) -> int:
