@@ -161,7 +161,9 @@ def demonstration(sample: dict, delta_mask: np.ndarray | None, state_dim: int = 
     return state, acts, ~np.asarray(sample["action_is_pad"], bool)
 
 
-def evaluate(policy, source, indices: Sequence[int], robot, cfg: ImitationConfig = ImitationConfig()) -> dict:
+def evaluate(
+    policy, source, indices: Sequence[int] | np.ndarray, robot, cfg: ImitationConfig = ImitationConfig()
+) -> dict:
     """Sample the policy on source samples `indices` with their training prompts; per-frame records + summary.
 
     `policy` is an `InferencePolicy` whose action mode matches the source's; the force route sees a zero history.

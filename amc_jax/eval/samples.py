@@ -98,7 +98,9 @@ def sample_transform(cfg, src, stats, tokenizer, rtc_offset: int = 0, *, flow_ma
     )  # fmt: skip
 
 
-def sample_batches(src, indices: Sequence[int], transform, batch_size: int, *, min_last: int = 1) -> Iterator[dict]:
+def sample_batches(
+    src, indices: Sequence[int] | np.ndarray, transform, batch_size: int, *, min_last: int = 1
+) -> Iterator[dict]:
     """Batches of the given source indices in order; a last batch smaller than `min_last` joins the one before."""
     idx = [int(i) for i in indices]
     if batch_size < 1:

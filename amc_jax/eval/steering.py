@@ -418,7 +418,7 @@ def source_arrays(dataset, labels: dict | None = None, split: str | None = "trai
     return states[frames], kind[frames], atoms[frames], frames, ds
 
 
-def dataset_obs(ds, frame: int) -> dict:
+def dataset_obs(ds, frame: int | np.integer) -> dict:
     """The raw observation dict (state, images) of one dataset frame."""
     state = np.asarray(ds.column("observation.state")[int(frame)], np.float32)
     images = {k: np.asarray(ds.images(k, [int(frame)])[0]) for k in ds.image_keys}

@@ -195,7 +195,7 @@ class ForceEncoder(nn.Module):
 
     @nn.compact
     def __call__(
-        self, samples: Float[Array, "B 2 W C"], valid: Bool[Array, "B 2 W"] | None = None
+        self, samples: Float[ArrayLike, "B 2 W C"], valid: Bool[ArrayLike, "B 2 W"] | None = None
     ) -> tuple[Float[Array, "B 2 T Z"], Bool[Array, "B 2 T"]]:
         cfg = self.config
         if samples.ndim != 4 or samples.shape[1] != 2 or samples.shape[-1] != cfg.channels:

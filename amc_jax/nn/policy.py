@@ -88,9 +88,9 @@ class Prefix:
 class ForceInputs:
     """The force histories of one RTC update (training-batch layout, WORKSPACE.md)."""
 
-    wrench_slow: Float[Array, "B 2 Ws C"]
-    wrench_fast: Float[Array, "B 2 Wf C"]
-    fast_valid: Bool[Array, "B 2 Wf"]
+    wrench_slow: Float[ArrayLike, "B 2 Ws C"]  # host arrays too: the serving path builds them from numpy windows
+    wrench_fast: Float[ArrayLike, "B 2 Wf C"]
+    fast_valid: Bool[ArrayLike, "B 2 Wf"]
 
     @classmethod
     def from_batch(cls, batch: dict) -> ForceInputs:

@@ -126,10 +126,10 @@ def rtc_clamp_mask(
 
 def euler_integrate(
     velocity_fn: VelocityFn,
-    noise: Float[Array, "B H A"],
-    num_steps: int | Int[Array, ""],
+    noise: Float[ArrayLike, "B H A"],
+    num_steps: int | Int[ArrayLike, ""],
     *,
-    rtc_prefix: Float[Array, "B H A"] | None = None,
+    rtc_prefix: Float[ArrayLike, "B H A"] | None = None,
     rtc_offset: Int[ArrayLike, ""] | Int[ArrayLike, " B"] | None = None,
 ) -> Float[Array, "B H A"]:
     """x_0 from x_1 = noise by `num_steps` Euler steps x <- x - dt v, dt = 1 / num_steps, t_i = 1 - i dt.

@@ -49,6 +49,12 @@ class ToyForcePolicy:
         y = x @ params["w"] + params["b"]  # (B, 2, F * 6)
         return y.reshape(*y.shape[:2], FUTURE, 6)
 
+    # The rest of `amc_jax.training.model_view.Policy` (run_stage's annotation checks the protocol): B1 never calls it.
+    def _unused(self, *args, **kwargs):
+        raise NotImplementedError("the toy policy only predicts future wrench increments (B1)")
+
+    encode = codebook = coordinates = velocity = force_correct = _unused
+
 
 def init_params(width: int):
     def init(rng):
