@@ -31,6 +31,7 @@ HEAVY_FIRST = (
     "tests/training/test_baselines.py",
     "tests/reliability/test_process_faults.py",
     "tests/training/test_teacher.py",
+    "tests/test_own_robot_e2e.py",
     "tests/training/test_codebook_learning.py",
     "tests/nn/test_backbone.py",
     "tests/eval/test_baselines.py",
