@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 
+from amc_jax.conventions import WRENCH_DIM
 from amc_jax.conventions import StateLayout
 from amc_jax.data import robot_layout
 from amc_jax.data.loader import data_layout
@@ -54,12 +55,29 @@ def fit_to_dataset(cfg):
     if not shape:
         return dataclasses.replace(cfg, data=data)  # the data source reports the missing state feature
     layout = data_layout(data, int(shape[-1]))
+    _check_force_width(cfg, data, layout.state_dim, where)
     loss = cfg.loss
     if layout.state_dim != loss.state_dim:
         loss = dataclasses.replace(loss, state_dim=layout.state_dim)
     if layout.arm_joints != _width_guess(layout.state_dim):
         loss = dataclasses.replace(loss, arm_joints=layout.arm_joints)
     return dataclasses.replace(cfg, data=data, loss=loss)
+
+
+def _check_force_width(cfg, data, state_dim: int, where: str) -> None:
+    """The force encoder of every variant (`nn.force.ForceConfig.channels`) reads 6 wrench + the built-in robot's 16
+    state values per 120 Hz sample; a stage that reads the wrench with another state width would fail deep in the
+    first step, so it is refused here. A known limitation (issue 18): B1/B2 need the 16-D state for now."""
+    if data.wrench_key is None or data.wrench_channels <= WRENCH_DIM:
+        return
+    uses = cfg.stage in WRENCH_STAGES or get_route(cfg.route).force_token
+    if uses and data.wrench_channels != WRENCH_DIM + state_dim:
+        raise ValueError(
+            f"stage {cfg.stage}: the force encoder reads {data.wrench_channels} channels per wrench sample "
+            f"({WRENCH_DIM} wrench + {data.wrench_channels - WRENCH_DIM} state), but {where} has a {state_dim}-D "
+            f"state; B1/B2 and the force-token baseline support only the built-in 16-D state layout for now "
+            f"(z_T and z_M train on any layout)"
+        )
 
 
 def _width_guess(state_dim: int):

@@ -25,7 +25,7 @@ from tests.kinematics.third_party import spec_path
 PANDA = str(spec_path("panda"))
 
 
-def _panda_dataset(root, *, fps=30, task="reach", subtasks=True, n_eps=2, length=60):
+def _panda_dataset(root, *, fps=30, task="reach", subtasks=True, n_eps=2, length=60, with_wrench=False):
     rng = np.random.default_rng(0)
     eps = []
     for k in range(n_eps):
@@ -33,7 +33,10 @@ def _panda_dataset(root, *, fps=30, task="reach", subtasks=True, n_eps=2, length
         s[:, 7] = 0.5
         a = np.concatenate([s[1:], s[-1:]])
         sub = [f"step {k}"] * length if subtasks else None
-        eps.append(EpisodeData(frames={"observation.state": s, "action": a}, task=task, subtasks=sub))
+        frames = {"observation.state": s, "action": a}
+        if with_wrench:
+            frames["observation.wrench"] = rng.normal(0, 1, (length, 4, 2, 6)).astype(np.float32)
+        eps.append(EpisodeData(frames=frames, task=task, subtasks=sub))
     write_dataset(root, eps, fps=fps, image_mode="png", robot_type="panda_like")
     return root
 
@@ -122,3 +125,15 @@ def test_unknown_task_index_is_an_error(dataset):
     dataset.tasks = ["only one task"]  # the memory dataset's episodes 1.. point past it
     with pytest.raises(ValueError, match=r"has task_index 1, but .*meta/tasks.parquet holds 1 tasks"):
         LeRobotSource(dataset)
+
+
+def test_force_stages_refuse_a_state_the_force_encoder_was_not_built_for(tmp_path):
+    from amc_jax.config import load_config
+    from amc_jax.training.dataset_fit import fit_to_dataset
+
+    root = _panda_dataset(tmp_path / "ds", with_wrench=True)
+    b1 = load_config(f"configs/b1.py:tiny,dataset={root}", [f"data.robot={PANDA}"])
+    with pytest.raises(ValueError, match="8-D state; B1/B2 and the force-token baseline support only the built-in"):
+        fit_to_dataset(b1)
+    zm = load_config(f"configs/zm.py:tiny,dataset={root}", [f"data.robot={PANDA}"])
+    assert fit_to_dataset(zm).data.wrench_key == "observation.wrench"  # z_M keeps the stream it does not need
