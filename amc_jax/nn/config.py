@@ -151,16 +151,22 @@ class ModelOptions:
 
     theta_max_deg: hard cap of z_M = S(d_M, r_M; theta_max) (paper 45 deg); also the cap of the z_M free-cone hinge.
     force_theta_max_deg: hard cap of z_exec = S(z_M, z_F; theta_max) (paper 45 deg); also the cap of the B2 hinge.
+    force_channels: channels per 120 Hz force sample the force encoder reads, 6 (wrench) + the robot's state width;
+        None: the variant's (6 + 16, the built-in robot). Set from the robot's layout by `training.dataset_fit`.
     """
 
     theta_max_deg: float = THETA_MAX_DEG
     force_theta_max_deg: float = THETA_MAX_DEG
+    force_channels: int | None = None
 
     def __post_init__(self):
         for name in ("theta_max_deg", "force_theta_max_deg"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 < v <= 180.0):
                 raise ValueError(f"ModelOptions.{name} must be in (0, 180] degrees, got {v!r}")
+        c = self.force_channels
+        if c is not None and not (isinstance(c, int) and not isinstance(c, bool) and c >= 6):
+            raise ValueError(f"ModelOptions.force_channels must be None or an int >= 6 (6 wrench + state), got {c!r}")
 
     @property
     def theta_max(self) -> float:

@@ -237,7 +237,7 @@ class ForceAdapter(nn.Module):
     @nn.compact
     def __call__(
         self,
-        z_m: Float[Array, "B 2 Z"],
+        z_m: Float[ArrayLike, "B 2 Z"],
         memory: Float[Array, "B 2 S Z"],
         memory_valid: Bool[Array, "B 2 S"],
         rtc_offset: Int[ArrayLike, " B"],
@@ -297,7 +297,7 @@ class ForceRoute(nn.Module):
 
     def correct(
         self,
-        z_m: Float[Array, "B 2 Z"],
+        z_m: Float[ArrayLike, "B 2 Z"],
         wrench_slow: Float[ArrayLike, "B 2 Ws C"],
         wrench_fast: Float[ArrayLike, "B 2 Wf C"],
         fast_valid: Bool[ArrayLike, "B 2 Wf"],

@@ -174,7 +174,7 @@ class AMCPolicy(Pi05):
     # ------------------------------------------------------------------ force route
     def force_correct(
         self,
-        z_m: Float[Array, "B 2 Z"],
+        z_m: Float[ArrayLike, "B 2 Z"],
         wrench_slow: Float[ArrayLike, "B 2 Ws C"],
         wrench_fast: Float[ArrayLike, "B 2 Wf C"],
         fast_valid: Bool[ArrayLike, "B 2 Wf"],
@@ -322,6 +322,8 @@ def model_from_config(
     if options is not None:
         amc_config = amc_config.replace(theta_max=options.theta_max)
         force_config = force_config.replace(theta_max=options.force_theta_max)
+        if options.force_channels is not None:
+            force_config = force_config.replace(channels=options.force_channels)
     if not (amc_config.latent_dim == force_config.latent_dim == model_config.amc_latent_dim):
         raise ValueError(
             f"latent widths disagree: AMCConfig {amc_config.latent_dim}, ForceConfig {force_config.latent_dim}, "

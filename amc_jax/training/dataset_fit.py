@@ -9,6 +9,8 @@
   wrench   a dataset without the default wrench feature trains z_T and z_M with the force route off
            (`data.wrench_key=None`, zero windows, nothing valid); stages that need the wrench (B1, B2) and the
            force-token baseline raise `NoWrenchError`, naming the dataset.
+  force    the force samples are 6 wrench + the robot's state: `data.wrench_channels` and `model.force_channels`
+           follow the state width (every stage, so the force encoder's parameters keep one shape along the chain).
   fps      a dataset not at 30 Hz warns (`robot_layout.check_fps`: horizons count frames, the gate's speeds seconds).
 """
 
@@ -55,29 +57,24 @@ def fit_to_dataset(cfg):
     if not shape:
         return dataclasses.replace(cfg, data=data)  # the data source reports the missing state feature
     layout = data_layout(data, int(shape[-1]))
-    _check_force_width(cfg, data, layout.state_dim, where)
+    data, model = _fit_force_width(data, cfg.model, layout.state_dim)
     loss = cfg.loss
     if layout.state_dim != loss.state_dim:
         loss = dataclasses.replace(loss, state_dim=layout.state_dim)
     if layout.arm_joints != _width_guess(layout.state_dim):
         loss = dataclasses.replace(loss, arm_joints=layout.arm_joints)
-    return dataclasses.replace(cfg, data=data, loss=loss)
+    return dataclasses.replace(cfg, data=data, loss=loss, model=model)
 
 
-def _check_force_width(cfg, data, state_dim: int, where: str) -> None:
-    """The force encoder of every variant (`nn.force.ForceConfig.channels`) reads 6 wrench + the built-in robot's 16
-    state values per 120 Hz sample; a stage that reads the wrench with another state width would fail deep in the
-    first step, so it is refused here. A known limitation (issue 18): B1/B2 need the 16-D state for now."""
-    if data.wrench_key is None or data.wrench_channels <= WRENCH_DIM:
-        return
-    uses = cfg.stage in WRENCH_STAGES or get_route(cfg.route).force_token
-    if uses and data.wrench_channels != WRENCH_DIM + state_dim:
-        raise ValueError(
-            f"stage {cfg.stage}: the force encoder reads {data.wrench_channels} channels per wrench sample "
-            f"({WRENCH_DIM} wrench + {data.wrench_channels - WRENCH_DIM} state), but {where} has a {state_dim}-D "
-            f"state; B1/B2 and the force-token baseline support only the built-in 16-D state layout for now "
-            f"(z_T and z_M train on any layout)"
-        )
+def _fit_force_width(data, model, state_dim: int):
+    """(data, model options) with the force samples' width 6 + `state_dim`: the data source appends the robot's state
+    to each 120 Hz wrench sample, and the force encoder (`ModelOptions.force_channels`) reads as many channels. A
+    wrench-only config (6) and the built-in width are left as they are, so built-in runs resume unchanged."""
+    if data.wrench_channels <= WRENCH_DIM or data.wrench_channels == WRENCH_DIM + state_dim:
+        return data, model
+    width = WRENCH_DIM + state_dim
+    log.info("force samples carry the %d-D state: data.wrench_channels and model.force_channels = %d", state_dim, width)
+    return dataclasses.replace(data, wrench_channels=width), dataclasses.replace(model, force_channels=width)
 
 
 def _width_guess(state_dim: int):

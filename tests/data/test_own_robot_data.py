@@ -127,13 +127,36 @@ def test_unknown_task_index_is_an_error(dataset):
         LeRobotSource(dataset)
 
 
-def test_force_stages_refuse_a_state_the_force_encoder_was_not_built_for(tmp_path):
+@pytest.mark.slow
+def test_force_samples_and_encoder_follow_the_state_width(tmp_path):
+    import jax
+
     from amc_jax.config import load_config
+    from amc_jax.nn.force import ForceRoute
+    from amc_jax.nn.routes import get_route
     from amc_jax.training.dataset_fit import fit_to_dataset
 
     root = _panda_dataset(tmp_path / "ds", with_wrench=True)
-    b1 = load_config(f"configs/b1.py:tiny,dataset={root}", [f"data.robot={PANDA}"])
-    with pytest.raises(ValueError, match="8-D state; B1/B2 and the force-token baseline support only the built-in"):
-        fit_to_dataset(b1)
-    zm = load_config(f"configs/zm.py:tiny,dataset={root}", [f"data.robot={PANDA}"])
-    assert fit_to_dataset(zm).data.wrench_key == "observation.wrench"  # z_M keeps the stream it does not need
+    ds = LeRobotDataset(root)
+    compute_norm_stats(ds, layout=robot_layout.spec_layout(PANDA)).save(os.path.join(root, STATS_FILENAME))
+    for stage in ("zt", "zm", "b1", "b2"):  # one width along the chain: the force encoder's params keep their shape
+        cfg = fit_to_dataset(load_config(f"configs/{stage}.py:tiny,dataset={root}", [f"data.robot={PANDA}"]))
+        assert cfg.data.wrench_key == "observation.wrench"
+        assert cfg.data.wrench_channels == cfg.model.force_channels == 6 + 8, stage
+    model = get_route(cfg.route).build(cfg.model_variant, options=cfg.model)  # as build_model builds it
+    assert model.force_config.channels == 14
+    data = cfg.data.replace(vision=False, labels=None, future_samples=0)
+    tok = FakeTokenizer(max_len=data.max_token_len)
+    batch = next(iter(make_dataset(data, global_batch=2, tokenizer=tok, shard_index=0, shard_count=1)))
+    assert batch["wrench_slow"].shape[-1] == 14 and batch["wrench_fast"].shape[-1] == 14
+    # the model's force route (its config, as built) takes those samples: B2's correction on this robot's windows
+    route = ForceRoute(model.force_config)
+    z = np.zeros((2, 2, model.force_config.latent_dim), np.float32)
+    z[..., 0] = 1.0
+    args = (z, batch["wrench_slow"], batch["wrench_fast"], batch["fast_valid"], np.zeros(2, np.int32))
+    variables = route.init(jax.random.key(0), *args, method=ForceRoute.correct)
+    z_f, z_exec = route.apply(variables, *args, method=ForceRoute.correct)
+    assert z_exec.shape == z.shape and np.isfinite(np.asarray(z_exec)).all()
+    # the built-in robot keeps the variant's width (and its configs stay as they were)
+    builtin = load_config("configs/b1.py:tiny")
+    assert fit_to_dataset(builtin).model.force_channels is None
