@@ -2,7 +2,8 @@
 modelled, its FK labels, norm stats, z_T and z_M through `amc_jax.train`'s real entry, the steering protocol and one
 served request, for
 
-  * a single-arm 7-DoF Franka-Panda-like robot with an 8-D state [q(7), g] (role right: the left slot is absent), and
+  * a single-arm 7-DoF Franka-Panda-like robot with an 8-D state [q(7), g] (role right: the left slot is absent) and a
+    wrench stream (its force samples are 6 wrench + 8 state; B1 trains 2 updates from z_M, z_M is served force-on), and
   * an ALOHA-like bimanual robot: two 6-DoF ViperX-like arms facing each other (per-arm base frames), 14-D state,
     mirrored fingers, no wrench stream.
 
@@ -41,7 +42,7 @@ def _trajectory(layout, moving: int, rate: float):
     return s
 
 
-def _write_dataset(root: Path, layout, robot_type: str, moves: list[tuple[int, float]]) -> None:
+def _write_dataset(root: Path, layout, robot_type: str, moves: list[tuple[int, float]], wrench: bool = False) -> None:
     from amc_jax.lerobot import EpisodeData
     from amc_jax.lerobot import write_dataset
 
@@ -51,12 +52,16 @@ def _write_dataset(root: Path, layout, robot_type: str, moves: list[tuple[int, f
         a = np.concatenate([s[1:], s[-1:]])  # the next state is the joint target
         img = np.full((T, 32, 32, 3), 40 * k, np.uint8)
         frames = {"observation.state": s, "action": a, "observation.images.base": img}
+        if wrench:  # 4 samples per frame at 120 Hz, [right, left] x 6 (an absent arm's slot stays zero)
+            w = np.random.default_rng(k).normal(0, 1, (T, 4, 2, 6)).astype(np.float32)
+            w[..., [not p for p in layout.present], :] = 0.0
+            frames["observation.wrench"] = w
         subtasks = ["stay still"] * 20 + ["move the arm"] * (T - 20)
         eps.append(EpisodeData(frames=frames, task="move one joint", subtasks=subtasks))
     write_dataset(root, eps, fps=30, image_mode="png", robot_type=robot_type)
 
 
-def _pipeline(tmp_path: Path, name: str, robot_type: str, moves, caplog) -> dict:
+def _pipeline(tmp_path: Path, name: str, robot_type: str, moves, caplog, wrench: bool = False) -> dict:
     """The README's commands for one robot; returns what the checks below need."""
     from amc_jax import train
     from amc_jax.data import robot_layout
@@ -72,7 +77,7 @@ def _pipeline(tmp_path: Path, name: str, robot_type: str, moves, caplog) -> dict
     spec, model = spec_path(name), write_model(tmp_path, name)
     layout = RobotSpec.from_file(spec).layout()
     data = tmp_path / "data"
-    _write_dataset(data, layout, robot_type, moves)
+    _write_dataset(data, layout, robot_type, moves, wrench)
 
     # 1. FK labels with the robot's spec (the sidecar records the spec: every later step reads the layout from it)
     assert labels_cli.main(["--dataset", str(data), "--robot", str(spec), "--model", str(model), "--no-progress",
@@ -96,6 +101,12 @@ def _pipeline(tmp_path: Path, name: str, robot_type: str, moves, caplog) -> dict
     assert train.main(["--config", f"configs/zm.py:tiny,dataset={data},steps=2,batch=8", "--workdir", str(zm), *common,
                        "--set", f"init_from={zt}"]) == 0  # fmt: skip
     _, assets = ck.load_params(zm)
+    b1_assets = None
+    if wrench:  # the force route on this robot: B1 from z_M, its force samples 6 wrench + the robot's state
+        b1 = tmp_path / "b1"
+        assert train.main(["--config", f"configs/b1.py:tiny,dataset={data},steps=2,batch=8", "--workdir", str(b1),
+                           *common, "--set", f"init_from={zm}"]) == 0  # fmt: skip
+        _, b1_assets = ck.load_params(b1)
     # 4. the steering protocol on the z_M checkpoint (robot FK from the sidecar's spec)
     out = tmp_path / "steering"
     small = ["steering.num_clusters=2", "steering.min_support=1", "steering.states_per_cluster=1",
@@ -109,7 +120,8 @@ def _pipeline(tmp_path: Path, name: str, robot_type: str, moves, caplog) -> dict
         {"prompt": "move the arm", sp.state_key: state, **{k: np.zeros((32, 32, 3), np.uint8) for k, _ in sp.cameras}}
     )
     return {"layout": layout, "side": side, "stats": stats, "assets": assets, "steer": steer, "spec": sp,
-            "reply": reply, "state": state, "log": caplog.text, "fitted": robot_layout}  # fmt: skip
+            "reply": reply, "state": state, "log": caplog.text, "fitted": robot_layout,
+            "b1_assets": b1_assets}  # fmt: skip
 
 
 def _norm_stats_tool():
@@ -127,14 +139,19 @@ def _first_state(data: Path) -> np.ndarray:
     return np.asarray(LeRobotDataset(data, image_keys=[]).column("observation.state")[30])
 
 
-def _check_common(r: dict, present: tuple[bool, bool]) -> None:
+def _check_common(r: dict, present: tuple[bool, bool], wrench: bool = False) -> None:
     lay = r["layout"]
     assert lay.present == present
     # the norm stats and the checkpoint carry the spec's layout, and the run's loss config its arm columns
     assert r["stats"]["meta"]["layout"] == lay.to_dict()
-    assert "wrench" not in r["stats"]["norm_stats"]  # no wrench stream: no wrench stats, nothing to set
     cfg = r["assets"]["config"]
-    assert cfg["data"]["wrench_key"] is None  # the force route is off
+    if wrench:  # every stage's force samples and force encoder take 6 wrench + the robot's state
+        assert cfg["data"]["wrench_key"] == "observation.wrench"
+        for c in (cfg, r["b1_assets"]["config"]):
+            assert c["data"]["wrench_channels"] == c["model"]["force_channels"] == 6 + lay.state_dim
+    else:
+        assert "wrench" not in r["stats"]["norm_stats"]  # no wrench stream: no wrench stats, nothing to set
+        assert cfg["data"]["wrench_key"] is None  # the force route is off
     assert cfg["loss"]["state_dim"] == lay.state_dim
     # an absent arm is never labeled (kind 0) and never steered
     for slot, p in enumerate(present):
@@ -144,15 +161,17 @@ def _check_common(r: dict, present: tuple[bool, bool]) -> None:
     # the served chunk: absolute joint targets in the dataset's own state layout, anchored at the sent state
     acts = r["reply"]["actions"]
     assert acts.shape == (50, lay.state_dim) and np.isfinite(acts).all()
-    assert r["spec"].state_dim == lay.state_dim and not r["spec"].use_force
+    assert r["spec"].state_dim == lay.state_dim and r["spec"].use_force == wrench
+    if wrench:  # served with the force route on: the session's force samples are 6 wrench + this robot's state
+        assert r["spec"].channels == 6 + lay.state_dim
 
 
 @pytest.mark.slow
 def test_single_arm_panda_end_to_end(tmp_path, caplog):
     lay_cols = 8
     # joint 2 (shoulder) and joint 4 (elbow) ramps move the hand; joint 1 yaws it
-    r = _pipeline(tmp_path, "panda", "panda_like", [(1, 0.01), (3, -0.01), (0, 0.012)], caplog)
-    _check_common(r, (True, False))
+    r = _pipeline(tmp_path, "panda", "panda_like", [(1, 0.01), (3, -0.01), (0, 0.012)], caplog, wrench=True)
+    _check_common(r, (True, False), wrench=True)
     assert r["layout"].state_dim == lay_cols
     # a 7-D arm in an 8-D state is not the width guess (two 3-DoF arms): the loss got the spec's columns
     assert r["assets"]["config"]["loss"]["arm_joints"] == [list(range(7)), []]

@@ -33,7 +33,7 @@ def cfg():
 def test_the_bound_is_recorded_in_the_config(cfg):
     assert cfg.model == ModelOptions(theta_max_deg=30.0, force_theta_max_deg=25.0)
     saved = json.loads(json.dumps(config_to_dict(cfg)))  # the checkpoint's config asset
-    assert saved["model"] == {"theta_max_deg": 30.0, "force_theta_max_deg": 25.0}
+    assert saved["model"] == {"theta_max_deg": 30.0, "force_theta_max_deg": 25.0, "force_channels": None}
     assert config_from_dict(TrainConfig, saved).model == cfg.model
     old = {k: v for k, v in saved.items() if k != "model"}  # a config written before the section existed
     assert config_from_dict(TrainConfig, old).model == ModelOptions()
