@@ -1,5 +1,10 @@
 """The whole recipe on a laptop: `python -m amc_jax.quickstart [--workdir runs/quickstart] [--no-eval]`.
 
+Knobs for a larger run of the same pipeline (a GPU, or a longer CPU run): `--steps N` (updates per stage),
+`--atomic-episodes N` (training atomic episodes; default 24) and `--set [STAGE.]key=value` (a stage-config override,
+`zt.batch_size=32`, `zm.peak_lr=1e-3`; without a stage prefix it applies to all four stages; unknown keys are
+refused before any work).
+
 1. generates the built-in simulation dataset (`amc_jax.sim.generate.quickstart_dataset`) into WORKDIR/data,
 2. writes its FK atomic labels (`amc_jax.labels`) and quantile norm stats (train split),
 3. trains z_T -> z_M -> B1 -> B2 with the tiny model (about 1,300 updates in all; each stage starts from the
@@ -28,6 +33,7 @@ import amc_jax._env  # noqa: F401  (the CPU XLA flag must be set before jax is f
 # isort: split
 import jax
 
+from amc_jax.config import ConfigError
 from amc_jax.config import load_config
 from amc_jax.data import NormStats
 from amc_jax.data import compute_norm_stats
@@ -43,6 +49,7 @@ from amc_jax.labels.cli import main as labels_main
 from amc_jax.lerobot import LeRobotDataset
 from amc_jax.lerobot import select_episodes
 from amc_jax.nn.routes import build_model
+from amc_jax.sim.generate import QUICKSTART
 from amc_jax.sim.generate import quickstart_dataset
 from amc_jax.train import train
 from amc_jax.training import losses
@@ -56,13 +63,13 @@ EVAL_SEED = 1234  # its shuffle and its flow noise / time
 FAST = {"xla_backend_optimization_level": 0}
 
 
-def _dataset(data_dir: Path, regenerate: bool) -> None:
+def _dataset(data_dir: Path, regenerate: bool, atomic_episodes: int | None = None, workers: int = 2) -> None:
     if (data_dir / "meta" / "info.json").exists() and not regenerate:
         print(f"[quickstart] dataset exists: {data_dir}")
         return
 
     t0 = time.time()
-    quickstart_dataset(data_dir, overwrite=True)
+    quickstart_dataset(data_dir, overwrite=True, atomic_episodes=atomic_episodes, workers=workers)
     print(f"[quickstart] generated the simulation dataset in {time.time() - t0:.0f} s: {data_dir}")
 
 
@@ -88,9 +95,28 @@ def _norm_stats(data_dir: Path) -> Path:
     return out
 
 
+STAGE_SETS: dict[str, list[str]] = {}  # stage -> its --set overrides (main() fills it; one run per process)
+
+
+def split_sets(sets: list[str]) -> dict[str, list[str]]:
+    """`[STAGE.]key=value` overrides -> {stage: ["key=value", ...]}; an unprefixed one goes to every stage."""
+    out: dict[str, list[str]] = {s: [] for s in STAGES}
+    for item in sets:
+        key, eq, _ = item.partition("=")
+        if not eq or not key:
+            raise ConfigError(f"--set {item!r}: expected [STAGE.]key=value")
+        head, dot, rest = item.partition(".")
+        if dot and head in STAGES:
+            out[head].append(rest)
+        else:
+            for s in STAGES:
+                out[s].append(item)
+    return out
+
+
 def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | None):
     arg = f"tiny,dataset={data_dir}" + (f",steps={steps}" if steps else "")
-    overrides = ["progress=true"]
+    overrides = ["progress=true", *STAGE_SETS.get(stage, [])]
     if prev is not None:
         overrides.append(f"init_from={prev}")
     if stage == "zm":
@@ -201,7 +227,7 @@ def _evaluate(workdir: Path, data_dir: Path) -> None:
     except ImportError as e:
         print(f"[quickstart] steering evaluation skipped: amc_jax.eval.steering is not available ({e})")
         return
-    cfg = load_config(f"zm.py:tiny,dataset={data_dir}")
+    cfg = _stage_config("zm", data_dir, None, None)
     params, _ = load_params(workdir / "zm")
     run_quick(_inference_policy(cfg, params), str(data_dir), str(workdir / "eval"))
 
@@ -212,15 +238,32 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval", action=argparse.BooleanOptionalAction, default=True, help="atomic steering table")
     p.add_argument("--regenerate", action="store_true", help="regenerate the dataset even if it exists")
     p.add_argument("--steps", type=int, default=None, help="updates per stage (default: the tiny configs')")
+    p.add_argument(
+        "--atomic-episodes", type=int, default=None,
+        help=f"training atomic episodes (default {QUICKSTART['atomic']}); with an existing dataset add --regenerate",
+    )  # fmt: skip
+    p.add_argument("--workers", type=int, default=2, help="simulation processes for the dataset (default 2)")
+    p.add_argument(
+        "--set", dest="sets", action="append", default=[], metavar="[STAGE.]KEY=VALUE",
+        help="stage-config override, e.g. zt.batch_size=32 (no STAGE prefix: every stage); repeatable",
+    )  # fmt: skip
     args = p.parse_args(argv)
     if args.steps is not None and args.steps < 1:
         p.error(f"--steps must be >= 1, got {args.steps}")  # before minutes of data generation
+    if args.workers < 1:
+        p.error(f"--workers must be >= 1, got {args.workers}")
+    if args.atomic_episodes is not None and args.atomic_episodes < 1:
+        p.error(f"--atomic-episodes must be >= 1, got {args.atomic_episodes}")
+    STAGE_SETS.clear()
+    STAGE_SETS.update(split_sets(args.sets))
+    for stage in STAGES:  # every override is checked before minutes of data generation (a ConfigError: exit 2)
+        load_config(f"{stage}.py:tiny", STAGE_SETS[stage])
 
     t_start = time.time()
     workdir = Path(args.workdir).absolute()
     data_dir = workdir / "data"
     workdir.mkdir(parents=True, exist_ok=True)
-    _dataset(data_dir, args.regenerate)
+    _dataset(data_dir, args.regenerate, args.atomic_episodes, args.workers)
     _labels(data_dir)
     _norm_stats(data_dir)
     prev = None

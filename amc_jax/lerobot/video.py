@@ -12,12 +12,24 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import av
 import numpy as np
 
 from amc_jax.lerobot.format import DatasetFormatError
 
 os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration to stderr otherwise
+
+
+def _av():
+    """PyAV, imported on first use: a dataset with PNG or no cameras is read and written without it."""
+    try:
+        import av
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "PyAV (`pip install av`) is needed to read or write mp4 camera streams; "
+            "datasets written with --image-mode png need no video library"
+        ) from e
+    return av
+
 
 # encoder name -> codec name recorded in info.json
 VIDEO_CODECS = {"libsvtav1": "av1", "av1": "av1", "libx264": "h264", "h264": "h264"}
@@ -29,7 +41,7 @@ class VideoEncoder:
     def __init__(self, path: Path, fps: int, height: int, width: int, codec: str, crf: int, gop: int):
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
-        self.container = av.open(str(path), mode="w")
+        self.container = _av().open(str(path), mode="w")
         self.stream = self.container.add_stream(codec, rate=fps)
         self.stream.width, self.stream.height, self.stream.pix_fmt = width, height, "yuv420p"
         opts = {"g": str(gop), "crf": str(crf)}
@@ -42,7 +54,7 @@ class VideoEncoder:
     def add(self, images: np.ndarray) -> tuple[float, float]:
         start = self.frames
         for img in images:
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img, dtype=np.uint8), format="rgb24")
+            frame = _av().VideoFrame.from_ndarray(np.ascontiguousarray(img, dtype=np.uint8), format="rgb24")
             frame.pts = self.frames
             for packet in self.stream.encode(frame):
                 self.container.mux(packet)
@@ -64,7 +76,7 @@ class VideoDecoder:
 
     def __init__(self, path: Path, tolerance_s: float):
         self.path = path
-        self.container = av.open(str(path))
+        self.container = _av().open(str(path))
         self.stream = self.container.streams.video[0]
         self.stream.thread_type = "AUTO"
         self.tolerance_s = tolerance_s

@@ -205,10 +205,10 @@ def generate(
 
 def quickstart_dataset(
     out_dir: str | Path, *, workers: int = 2, seed: int = 0, image_size=(96, 96), overwrite: bool = True,
-    progress_bar: bool = False,
+    progress_bar: bool = False, atomic_episodes: int | None = None,
 ) -> Path:  # fmt: skip
     """The default small dataset: 24 atomic + 6 per task family (train), 6 atomic + 1 per family (OOD) and 4 atomic
-    + 1 per family held out (split "heldout", training layouts), 96x96.
+    + 1 per family held out (split "heldout", training layouts), 96x96. `atomic_episodes` replaces the 24.
 
     Same as `python -m amc_jax.sim.generate --task all --episodes 6 --split both --heldout-episodes 1 --workers 2
     --out DIR`.
@@ -216,7 +216,8 @@ def quickstart_dataset(
     from amc_jax.sim.tasks import available_families
 
     fams = available_families()
-    train = {f: QUICKSTART["atomic"] if f == "atomic" else QUICKSTART["task"] for f in fams}
+    n_atomic = QUICKSTART["atomic"] if atomic_episodes is None else int(atomic_episodes)
+    train = {f: n_atomic if f == "atomic" else QUICKSTART["task"] for f in fams}
     ood = {f: QUICKSTART["atomic_ood"] if f == "atomic" else QUICKSTART["task_ood"] for f in fams}
     heldout = {f: QUICKSTART["atomic_heldout"] if f == "atomic" else QUICKSTART["task_heldout"] for f in fams}
     jobs = make_jobs(fams, train, ood, seed=seed, image_size=image_size, render=True, heldout_episodes=heldout)

@@ -244,6 +244,9 @@ CASES = [
                                           "--no-images"], 1, ["exists and is not empty"]),
     ("quickstart: --steps -1", "quickstart", ["--workdir", "{tmp}/qs", "--steps", "-1"], 2, None),
     ("quickstart: --steps 0", "quickstart", ["--workdir", "{tmp}/qs", "--steps", "0"], 2, None),
+    ("quickstart: --set typo", "quickstart", ["--workdir", "{tmp}/qs", "--set", "zt.batch_sise=32"], 2, ["batch_sise"]),
+    ("quickstart: --set no '='", "quickstart", ["--workdir", "{tmp}/qs", "--set", "zt.batch_size"], 2, ["key=value"]),
+    ("quickstart: --atomic-episodes 0", "quickstart", ["--workdir", "{tmp}/qs", "--atomic-episodes", "0"], 2, None),
     ("export: no checkpoint", "export_torch", ["--checkpoint", "{tmp}/none", "--out", "{tmp}/ex"], 1, ["none"]),
     ("param_count: bad variant", "param_count", ["--variant", "huge"], 2, None),
 ]  # fmt: skip
