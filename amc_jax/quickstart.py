@@ -15,7 +15,8 @@ refused before any work).
    demonstrated, TCP RMS, chunk-to-noise correlation), after training the grounding diagnostic on the held-out
    split (`amc_jax.eval.grounding`: nearest-code accuracy of z_T's and z_M's directions on single-atom rows, hold
    apart, against updates, drawn to WORKDIR/grounding_curves.png), and at the end the atomic steering table via
-   `amc_jax.eval.steering.run_quick`; it prints where the checkpoints and loss-curve plots are.
+   `amc_jax.eval.steering.run_quick`, then the same interventions with the oracle coordinate (the requested mode's
+   code as the prompted arm's z: execution without grounding); it prints where the checkpoints and plots are.
 
 Every step is skipped when its output already exists, so an interrupted quickstart continues where it stopped
 (a stage itself resumes from its last checkpoint).
@@ -229,7 +230,12 @@ def _evaluate(workdir: Path, data_dir: Path) -> None:
         return
     cfg = _stage_config("zm", data_dir, None, None)
     params, _ = load_params(workdir / "zm")
-    run_quick(_inference_policy(cfg, params), str(data_dir), str(workdir / "eval"))
+    policy = _inference_policy(cfg, params)
+    run_quick(policy, str(data_dir), str(workdir / "eval"))
+    # Grounding vs execution: the same interventions with the requested mode's code as the prompted arm's
+    # coordinate. Steering that appears only here means z_M names the wrong code; none here, the expert ignores it.
+    print("[quickstart] the same interventions, oracle coordinate (the requested mode's code instead of z_M):")
+    run_quick(policy, str(data_dir), str(workdir / "eval_oracle"), coordinate="oracle")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,6 +15,11 @@
 5. Each intervention also scores the Empty endpoint against its requested atoms (the prompt-ignoring reference) and
    records its state's episode family, so the tables split atomic-episode from task-episode states.
 
+The oracle (issue 16, item 5; `SteeringConfig.coordinate="oracle"`, `oracle_sampler`): the same interventions, but
+the prompted arm's coordinate is the requested mode's code instead of the policy's z_M (everything else, the other
+arm's coordinate included, is the policy's under that prompt). It separates grounding from execution: a policy that
+steers with the oracle but not without it names the wrong code; one that does not steer with it cannot execute a code.
+
 Outputs (`write_outputs`): records.jsonl.gz (one record per intervention; `amc_jax.eval.records`), steering.md and
 steering.json rebuilt from the records alone (`amc_jax.eval.steering_table`: slices, Wilson intervals, pairs counted
 once), steering_paths.png (TCP paths and rotation trajectories per prompt from a common start).
@@ -78,6 +83,14 @@ class SteeringConfig:
     rot_threshold: float = M.ROT_THRESHOLD_RAD
     max_states: int | None = None  # cap on the number of evaluated states (quick runs); None: all
     figure_examples: int = 3
+    coordinate: str = "policy"  # "policy": the policy's z_M; "oracle": the requested mode's code (oracle_sampler)
+
+    def __post_init__(self):
+        if self.coordinate not in COORDINATES:
+            raise ValueError(f"steering.coordinate must be one of {COORDINATES}, got {self.coordinate!r}")
+
+
+COORDINATES = ("policy", "oracle")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,6 +257,51 @@ def policy_sampler(policy, *, bucket_minimum: int = 4) -> Sampler:
         n = len(prompts)
         padded = list(prompts) + [""] * (prompt_bucket(n, bucket_minimum) - n)
         return policy.infer_batch([obs] * len(padded), padded, noise=noise)[:n]
+
+    return sample
+
+
+def mode_code(codebook: np.ndarray, arm: int, atoms: Sequence[int]) -> np.ndarray:
+    """The unit code of one arm's mode from a (2, M, Z) codebook: a single atom's code, a dual mode's two codes'
+    normalized sum (the spherical midpoint, the Top-2 mixture at equal weights)."""
+    cb = np.asarray(codebook, np.float64)[arm]
+    cb = cb / np.linalg.norm(cb, axis=-1, keepdims=True)
+    v = sum(cb[int(k)] for k in atoms if k >= 0)
+    return v / np.linalg.norm(v)
+
+
+def prompt_modes() -> dict[str, tuple[int, tuple[int, int]]]:
+    """Every one-arm mode prompt of `mode_prompt` -> (arm, canonical atoms): singles and ascending duals."""
+    out = {}
+    for arm in range(len(ARMS)):
+        for a in range(HOLD):
+            out[mode_prompt(arm, (a, -1))] = (arm, (a, -1))
+            for b in range(a + 1, HOLD):
+                out[mode_prompt(arm, (a, b))] = (arm, (a, b))
+    return out
+
+
+def oracle_sampler(policy, codebook: np.ndarray, *, bucket_minimum: int = 4) -> Sampler:
+    """`policy_sampler` with the prompted arm's coordinate replaced by the requested mode's code (`mode_code`);
+    the Empty row, the other arm's coordinate, the prefix and the noise stay the policy's. Needs an AMC policy."""
+    modes = prompt_modes()
+    codes = {v: mode_code(codebook, *v).astype(np.float32) for v in modes.values()}
+
+    def sample(obs: dict, prompts: list[str], noise: np.ndarray) -> np.ndarray:
+        n = len(prompts)
+        padded = list(prompts) + [""] * (prompt_bucket(n, bucket_minimum) - n)
+        obs_b = [obs] * len(padded)
+        _, z_m, _ = policy.encode(obs_b, padded)
+        if z_m is None:
+            raise ValueError("the oracle coordinate needs a policy with the AMC route (it has no z_M)")
+        z = np.array(z_m, np.float32)
+        for i, p in enumerate(prompts):
+            if p:
+                if p not in modes:
+                    raise ValueError(f"oracle steering: {p!r} is not a one-arm mode prompt of mode_prompt()")
+                arm, atoms = modes[p]
+                z[i, arm] = codes[(arm, atoms)]
+        return policy.infer_batch(obs_b, padded, noise=noise, z_override=z)[:n]
 
     return sample
 
@@ -463,8 +521,13 @@ def run_on_dataset(policy, dataset, out_dir, cfg: SteeringConfig = SteeringConfi
 
     robot = robot or Robot.builtin()
     states, kind, atoms, frames, ds = source_arrays(dataset, labels)
+    if cfg.coordinate == "oracle":
+        raw = np.asarray(policy.params["amc"]["codebook"])  # (2, M, Z); mode_code normalizes
+        sampler = oracle_sampler(policy, raw)
+    else:
+        sampler = policy_sampler(policy)
     result = run_steering(
-        policy_sampler(policy),
+        sampler,
         lambda i: dataset_obs(ds, frames[i]),
         states,
         kind,
@@ -479,10 +542,10 @@ def run_on_dataset(policy, dataset, out_dir, cfg: SteeringConfig = SteeringConfi
 
 
 def run_quick(policy, dataset_dir, out_dir, *, num_clusters: int = 8, states_per_cluster: int = 2,
-              min_support: int = 5, max_states: int | None = 8, seed: int = 0) -> str:  # fmt: skip
+              min_support: int = 5, max_states: int | None = 8, seed: int = 0, coordinate: str = "policy") -> str:  # fmt: skip
     """The quickstart: a small protocol (few clusters and states); prints and returns the markdown table."""
     cfg = SteeringConfig(num_clusters=num_clusters, states_per_cluster=states_per_cluster, min_support=min_support,
-                         max_states=max_states, seed=seed)  # fmt: skip
+                         max_states=max_states, seed=seed, coordinate=coordinate)  # fmt: skip
     run_on_dataset(policy, dataset_dir, out_dir, cfg)
     md = (Path(out_dir) / "steering.md").read_text()
     print(md)

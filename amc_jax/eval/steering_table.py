@@ -167,6 +167,9 @@ def markdown_run(header: dict, records: Sequence[dict]) -> str:
            f"episodes); {c.get('interventions')} interventions. n: interventions; pairs: independent reversal pairs "
            "(each counted once); [95% Wilson interval]; p: exact McNemar test of the prompted against the Empty "
            "endpoint's Absolute on the same interventions.\n")  # fmt: skip
+    if ((header.get("config") or {}).get("coordinate")) == "oracle":
+        md += ("Oracle coordinate: the prompted arm's coordinate is the requested mode's code, not the policy's z_M "
+               "(execution alone; grounding removed).\n")  # fmt: skip
     pol = header.get("policy") or {}
     if pol:
         md += f"Training budget (updates / samples): {describe(pol.get('budget'))}.\n"

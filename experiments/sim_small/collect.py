@@ -46,8 +46,10 @@ PAPER_LATENT = "nearest-code 100 % (single), top-2 99.1 / 99.7 % (dual, right / 
     "(single), 14.91 / 11.84 deg (dual); codebook separation 94.61 / 94.66 deg; z_M removed 8.9 / 10.1 / 10.3 %, " \
     "shuffled 12.7 / 12.8 / 14.0 % RMS (Fruit / Plug / Vase, 32 samples per domain)"  # fmt: skip
 
+# "AMC, oracle coordinate" is a diagnostic, not a method: the z_M checkpoint with the requested mode's code as the
+# prompted arm's coordinate (amc_jax.eval.steering.oracle_sampler), on the same interventions.
 STEERING_RUNS = {"Fine-tuned pi0.5": "steering_pi05", "LA4VLA-style": "steering_la4vla", "RSS": "steering_rss",
-                 "AMC": "steering"}  # fmt: skip
+                 "AMC": "steering", "AMC, oracle coordinate (diagnostic)": "steering_oracle"}  # fmt: skip
 # (method, run folder, paper row, the AMC row it is compared with at the same training budget)
 AMC_FREE, AMC_FORCE = "AMC (force-free, z_M)", "AMC + Force (B2)"
 CLOSED_LOOP_RUNS = [

@@ -15,7 +15,7 @@
 #   contact closed loop                 vs AMC + Force (B2: z_T + z_M + B1 + B2): ForceVLA (one run), and pi0.5
 #                                       continued from its z_T + z_M run by B1 + B2's budget (pi05_long)
 # Every table prints the budget each checkpoint actually got (a run cut short by its time limit is marked *).
-# AMC evaluations: steering and latent on z_M; closed loop force-free on z_M (the paper's force-free recipe; all four
+# AMC evaluations: steering (and its oracle-coordinate diagnostic) and latent on z_M; closed loop force-free on z_M (the paper's force-free recipe; all four
 # tasks); AMC + Force on B2 (plug, vase); the route-disabled ablation on B2 (plug, vase); force ablation on B2.
 # Latent and force read the held-out split (HELDOUT episodes per task family, atomic 4x), which training never reads.
 #
@@ -120,6 +120,8 @@ if [[ $PIPELINE == amc || $PIPELINE == all ]]; then
   train zt zt.py "" "steps=$STEPS_ZT,batch=$BATCH_ZT" || exit 1
   train zm zm.py zt "steps=$STEPS_ZM,batch=$BATCH_ZM" || exit 1
   evaluate steering zm steering "${steer[@]}"
+  # the same interventions with the requested mode's code as the coordinate: execution without grounding (issue 16)
+  evaluate steering zm steering_oracle "${steer[@]}" --set steering.coordinate=oracle
   evaluate latent zm latent --set latent_per_kind="${LATENT_PER_KIND:-900}" \
     --set mechanism_per_domain="${MECH_PER_DOMAIN:-32}"
   # AMC (force-free): the z_M checkpoint, the paper's force-free recipe, on all four tasks

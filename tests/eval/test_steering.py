@@ -229,3 +229,81 @@ def test_source_arrays_and_obs_from_a_dataset():
         st.source_arrays(ds, {k: v[:10] for k, v in labels.items()})
     with pytest.raises(ValueError, match="no frames"):
         st.source_arrays(ds, labels, split="test")
+
+
+def test_mode_code_is_the_unit_code_or_the_spherical_midpoint():
+    rng = np.random.default_rng(0)
+    cb = rng.normal(size=(2, 13, 6)) * 3.0  # unnormalized, as the raw parameter
+    unit = cb / np.linalg.norm(cb, axis=-1, keepdims=True)
+    np.testing.assert_allclose(st.mode_code(cb, 1, (4, -1)), unit[1, 4])
+    mid = st.mode_code(cb, 0, (0, 5))
+    # the midpoint is on the sphere, equally far from both codes, and in their plane
+    assert np.isclose(np.linalg.norm(mid), 1.0)
+    assert np.isclose(mid @ unit[0, 0], mid @ unit[0, 5])
+    resid = mid - np.linalg.lstsq(unit[0, [0, 5]].T, mid, rcond=None)[0] @ unit[0, [0, 5]]
+    assert np.linalg.norm(resid) < 1e-12
+
+
+def test_prompt_modes_invert_mode_prompt():
+    modes = st.prompt_modes()
+    for arm in (0, 1):
+        for atoms in [(I["+x"], -1), (I["-rz"], -1), tuple(sorted((I["+x"], I["+z"])))]:
+            assert modes[st.mode_prompt(arm, atoms)] == (arm, atoms)
+    assert len(modes) == 2 * (12 + 12 * 11 // 2)  # no prompt of one arm's mode is another's
+
+
+class _StubPolicy:
+    """encode -> a fixed z_M per row; infer_batch records the coordinate it was given."""
+
+    def __init__(self, z_dim=6):
+        self.z_dim, self.seen = z_dim, []
+
+    def encode(self, obs_dicts, prompts, force_windows=None):
+        b = len(prompts)
+        return None, np.arange(b * 2 * self.z_dim, dtype=np.float32).reshape(b, 2, self.z_dim), None
+
+    def infer_batch(self, obs_dicts, prompts, *, noise=None, z_override=None):
+        self.seen.append((list(prompts), np.asarray(z_override)))
+        return np.zeros((len(prompts), 50, 16), np.float32)
+
+
+def test_oracle_sampler_replaces_only_the_prompted_arms_coordinate():
+    rng = np.random.default_rng(1)
+    cb = rng.normal(size=(2, 13, 6))
+    pol = _StubPolicy()
+    prompts = ["", st.mode_prompt(0, (I["+z"], -1)), st.mode_prompt(1, (I["+x"], I["+y"]))]
+    out = st.oracle_sampler(pol, cb)({}, prompts, np.zeros((50, 32)))
+    assert out.shape == (3, 50, 16)
+    (seen_prompts, z), = pol.seen
+    assert seen_prompts[:3] == prompts and len(seen_prompts) == st.prompt_bucket(3)
+    _, z_m, _ = pol.encode(None, seen_prompts)
+    np.testing.assert_array_equal(z[0], z_m[0])  # the Empty row keeps the policy's coordinate
+    np.testing.assert_allclose(z[1, 0], st.mode_code(cb, 0, (I["+z"], -1)), rtol=1e-6)
+    np.testing.assert_array_equal(z[1, 1], z_m[1, 1])  # the other arm is the policy's
+    np.testing.assert_allclose(z[2, 1], st.mode_code(cb, 1, (I["+x"], I["+y"])), rtol=1e-6)
+    np.testing.assert_array_equal(z[2, 0], z_m[2, 0])
+    np.testing.assert_array_equal(z[3:], z_m[3:])  # padding rows untouched
+    with pytest.raises(ValueError, match="not a one-arm mode prompt"):
+        st.oracle_sampler(pol, cb)({}, ["", "pick up the cup"], np.zeros((50, 32)))
+
+
+def test_oracle_steering_on_the_tiny_model(tiny, robot, tmp_path):
+    """The oracle run goes through the real InferencePolicy (z_override) and says so in its table."""
+    model, params, stats, tok = tiny
+    pol = InferencePolicy(model, params, stats, tok, InferenceConfig(num_steps=2, use_force=False),
+                          compiler_options=FAST)  # fmt: skip
+    obs = fake_obs(np.random.default_rng(7), wrench=False)
+    prompts = ["", st.mode_prompt(0, (I["+z"], -1)), st.mode_prompt(0, (I["-z"], -1))]
+    noise = np.asarray(np.random.default_rng(8).normal(size=(50, 32)), np.float32)
+    plain = st.policy_sampler(pol)(obs, prompts, noise)
+    oracle = st.oracle_sampler(pol, np.asarray(params["amc"]["codebook"]))(obs, prompts, noise)
+    np.testing.assert_allclose(oracle[0], plain[0], atol=1e-5)  # Empty: the policy's own coordinate
+    assert oracle.shape == plain.shape == (3, 50, 16) and np.isfinite(oracle).all()
+    cfg = st.SteeringConfig(num_clusters=1, states_per_cluster=1, min_support=1, coordinate="oracle")
+    kind, atoms = _labels([(1, (I["+z"], -1), 0, (-1, -1))] * 2)
+    res = st.run_steering(st.oracle_sampler(pol, np.asarray(params["amc"]["codebook"])), lambda i: obs,
+                          np.zeros((2, 16), np.float32), kind, atoms, robot, cfg)  # fmt: skip
+    md = st.write_outputs(res, tmp_path, cfg).read_text()
+    assert "Oracle coordinate" in md
+    with pytest.raises(ValueError, match="steering.coordinate"):
+        st.SteeringConfig(coordinate="orcale")
