@@ -542,7 +542,8 @@ def run_on_dataset(policy, dataset, out_dir, cfg: SteeringConfig = SteeringConfi
 
 
 def run_quick(policy, dataset_dir, out_dir, *, num_clusters: int = 8, states_per_cluster: int = 2,
-              min_support: int = 5, max_states: int | None = 8, seed: int = 0, coordinate: str = "policy") -> str:  # fmt: skip
+              min_support: int = 5, max_states: int | None = 8, seed: int = 0,
+              coordinate: str = "policy") -> str:  # fmt: skip
     """The quickstart: a small protocol (few clusters and states); prints and returns the markdown table."""
     cfg = SteeringConfig(num_clusters=num_clusters, states_per_cluster=states_per_cluster, min_support=min_support,
                          max_states=max_states, seed=seed, coordinate=coordinate)  # fmt: skip

@@ -274,7 +274,7 @@ def test_oracle_sampler_replaces_only_the_prompted_arms_coordinate():
     prompts = ["", st.mode_prompt(0, (I["+z"], -1)), st.mode_prompt(1, (I["+x"], I["+y"]))]
     out = st.oracle_sampler(pol, cb)({}, prompts, np.zeros((50, 32)))
     assert out.shape == (3, 50, 16)
-    (seen_prompts, z), = pol.seen
+    ((seen_prompts, z),) = pol.seen
     assert seen_prompts[:3] == prompts and len(seen_prompts) == st.prompt_bucket(3)
     _, z_m, _ = pol.encode(None, seen_prompts)
     np.testing.assert_array_equal(z[0], z_m[0])  # the Empty row keeps the policy's coordinate
