@@ -31,8 +31,10 @@ _INPUTS = {"paper": ((224, 224), 200), "small": ((112, 112), 96), "tiny": ((32, 
 # Tiny z_M at 3e-3: on two episodes 1000 updates imitate (TCP RMS 5.0 mm, step 1.7x the demonstration's; 600 left
 # the step at 2.3x; experiments/imitation, the slow imitation test). The quickstart's 15 minutes hold 300 z_T + 800
 # z_M updates: its held-out z_T accuracy was still rising steeply at 120 z_T updates, z_M's slowly after 600.
+# Tiny z_T at batch 32 and 3e-3 (4x the samples of batch 8): on the quickstart's data (72 atomic episodes) 300 updates
+# name 100% / 100% of held-out single-atom rows, against 63% / 65% at batch 8 and 1e-3 (experiments/grounding).
 _SMALL = {
-    "tiny": {"zt": (8, 300, 1e-3, 10, 10, 150), "zm": (8, 800, 3e-3, 30, 50, 400),
+    "tiny": {"zt": (32, 300, 3e-3, 10, 10, 150), "zm": (8, 800, 3e-3, 30, 50, 400),
              "b1": (8, 60, 3e-3, 5, 10, 30), "b2": (16, 100, 3e-3, 10, 10, 50)},
     "small": {"zt": (32, 3000, 1e-4, 100, 50, 500), "zm": (32, 3000, 1e-4, 100, 50, 500),
               "b1": (32, 1000, 3e-4, 50, 50, 500), "b2": (32, 1000, 5e-5, 50, 50, 500)},

@@ -2,8 +2,8 @@
 
 Every horizon that lies fully inside the commanded motion must carry exactly the commanded label: a single atom
 (kind single), a compatible pair (kind dual, both atoms), and hold for an arm without a command. And the FK labels
-of the quickstart's 24 atomic episodes (the generator's balanced schedule) cover every atom of both arms, as a
-single and inside a dual: the label judges the data, not the commanded atom.
+of one cycle of the generator's balanced schedule (24 atomic episodes; the quickstart has three) cover every atom of
+both arms, as a single and inside a dual: the label judges the data, not the commanded atom.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from amc_jax.sim.generate import QUICKSTART
 from amc_jax.sim.generate import generate
 from amc_jax.sim.generate import make_jobs
 
-QUICKSTART_ATOMIC = 24  # amc_jax.sim.generate.QUICKSTART["atomic"]
+CYCLE = 24  # one cycle of the balanced atomic schedule; the quickstart's 72 atomic episodes are three
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def labeled(tmp_path_factory):
     from amc_jax.labels.gate import LabelConfig
 
     root = tmp_path_factory.mktemp("atomic") / "ds"
-    jobs = make_jobs(["atomic"], {"atomic": QUICKSTART_ATOMIC}, {}, seed=1, image_size=(24, 24), render=False)
+    jobs = make_jobs(["atomic"], {"atomic": CYCLE}, {}, seed=1, image_size=(24, 24), render=False)
     generate(root, jobs, workers=2, progress_bar=False)
     cfg = LabelConfig()
     out = labels_cli.label_dataset(labels_cli.read_states(root), Robot.builtin(), cfg, progress=False)
@@ -64,7 +64,7 @@ def test_fk_labels_cover_every_atom_of_both_arms(labeled):
     from amc_jax.labels.cli import counts
 
     root, out, _ = labeled
-    assert QUICKSTART_ATOMIC == QUICKSTART["atomic"]
+    assert QUICKSTART["atomic"] % CYCLE == 0  # whole cycles: what one cycle covers, the quickstart covers
     stats = counts(out)
     for arm in atoms.ARMS:
         single, dual = stats[arm]["single_atoms"], stats[arm]["dual_atoms"]

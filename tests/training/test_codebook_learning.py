@@ -17,7 +17,7 @@ import pytest
 from amc_jax import atoms
 
 COS_BOUND = 0.99
-STEPS = 120  # the quickstart's z_T
+STEPS = 120  # the quickstart's z_T when the bound was found (batch 8, 1e-3)
 
 
 def _dataset(root):
@@ -72,8 +72,10 @@ def test_zt_moves_every_code_and_records_the_initial_codebook(tmp_path):
     assert AMCConfig().codebook_init_std == AMCConfig().query_init_std == 0.02  # the authors' scale
     root = tmp_path / "ds"
     _dataset(root)
-    cfg = load_config(f"configs/zt.py:tiny,dataset={root},steps={STEPS}",
-                      ["progress=false", "tensorboard=false", f"save_interval={STEPS}"])  # fmt: skip
+    # batch 8 at 1e-3: the bound below is for this schedule (the tiny z_T config trains batch 32 at 3e-3)
+    cfg = load_config(f"configs/zt.py:tiny,dataset={root},steps={STEPS},batch=8",
+                      ["progress=false", "tensorboard=false", f"save_interval={STEPS}", "peak_lr=1e-3",
+                       "min_lr=1e-4"])  # fmt: skip
     res = train(cfg, tmp_path / "zt")
     _, assets = load_assets(tmp_path / "zt")
     raw = np.asarray(assets[ASSET_KEY], np.float64)  # the codebook as drawn by the loop's init
