@@ -236,6 +236,19 @@ def _evaluate(workdir: Path, data_dir: Path) -> None:
     # coordinate. Steering that appears only here means z_M names the wrong code; none here, the expert ignores it.
     print("[quickstart] the same interventions, oracle coordinate (the requested mode's code instead of z_M):")
     run_quick(policy, str(data_dir), str(workdir / "eval_oracle"), coordinate="oracle")
+    _oracle_vs_policy(workdir / "eval_oracle", workdir / "eval")
+
+
+def _oracle_vs_policy(oracle_dir: Path, policy_dir: Path) -> None:
+    """Exact McNemar tests of the oracle coordinate against the policy's on the same interventions (all states)."""
+    from amc_jax.eval import records as rec_lib
+    from amc_jax.eval import steering_table as ST
+
+    cmp = ST.compare(rec_lib.read_records(oracle_dir, "steering")[1], rec_lib.read_records(policy_dir, "steering")[1])
+    for kind, c in cmp["all"].items():
+        parts = [f"{name} {c[m]['k_a']} vs {c[m]['k_b']} of {c[m]['n']} (p {ST.pval(c[m]['p'])})"
+                 for m, name in (("vs_empty", "Vs. Empty"), ("pair_sep", "pair separation"))]  # fmt: skip
+        print(f"[quickstart] oracle vs policy coordinate, {kind.lower()}, same interventions: " + "; ".join(parts))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -67,3 +67,22 @@ def test_stage_sets_go_to_their_stage(tmp_path, monkeypatch):
     assert quickstart._stage_config("zt", data, None, None).batch_size == 32
     assert quickstart._stage_config("zm", data, None, None).batch_size == 8  # the tiny config's, untouched
     assert quickstart._stage_config("b2", data, None, None).peak_lr == 2e-3
+
+
+def test_oracle_vs_policy_line_counts_the_same_interventions(tmp_path, capsys):
+    import numpy as np
+
+    from amc_jax.eval import records as R
+    from tests.eval.test_report import _steering
+
+    rng = np.random.default_rng(3)
+    oracle, policy = _steering(rng, 0.9), _steering(rng, 0.3)
+    R.write_records(tmp_path / "o", "steering", {"counts": {}}, oracle)
+    R.write_records(tmp_path / "p", "steering", {"counts": {}}, policy)
+    quickstart._oracle_vs_policy(tmp_path / "o", tmp_path / "p")
+    out = capsys.readouterr().out.splitlines()
+    single = [r for r in oracle if not r["dual"]]
+    ko = sum(r["vs_empty"] for r in single)
+    kp = sum(r["vs_empty"] for r in policy if not r["dual"])
+    assert f"single, same interventions: Vs. Empty {ko} vs {kp} of {len(single)}" in out[0]
+    assert out[1].startswith("[quickstart] oracle vs policy coordinate, dual") and "pair separation" in out[1]
