@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from pathlib import Path
 from typing import Any
 
@@ -109,7 +110,15 @@ def config_differences(cfg, stored: dict) -> dict[str, tuple[Any, Any]]:
     old = _flatten(_normalized(type(cfg), stored))
     new = _flatten(config_to_dict(cfg))
     keys = [k for k in dict.fromkeys([*old, *new]) if k not in RUN_NEUTRAL]
-    return {k: (old.get(k), new.get(k)) for k in keys if old.get(k) != new.get(k)}
+    return {k: (old.get(k), new.get(k)) for k in keys if not _same(old.get(k), new.get(k))}
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Equal, with floats equal to rounding: `lr / 10` and the literal it rounds to (3e-3 / 10 vs 3e-4) are one run."""
+    numbers = [isinstance(x, int | float) and not isinstance(x, bool) for x in (a, b)]
+    if all(numbers) and (isinstance(a, float) or isinstance(b, float)):
+        return math.isclose(float(a), float(b), rel_tol=1e-9, abs_tol=0.0)
+    return a == b
 
 
 def stored_config(workdir: Path) -> tuple[int, dict | None] | None:

@@ -13,6 +13,7 @@ import shutil
 import jax
 import pytest
 
+from amc_jax.config import config_to_dict
 from amc_jax.config import load_config
 from amc_jax.data import make_dataset
 from amc_jax.training import losses
@@ -91,3 +92,14 @@ def test_resume_under_another_config_is_refused_or_reported(tmp_path, caplog):
     ck = Checkpointer(moved / "checkpoints")
     assert ck.read_assets() is None
     ck.close()
+
+
+def test_a_float_equal_to_rounding_is_the_same_run():
+    """3e-3 / 10 (a config's min_lr = lr / 10) and the literal 3e-4 differ in the last bit; resuming is not a change."""
+    cfg = load_config("configs/b1.py:tiny", ["peak_lr=3e-3", "min_lr=0.00030000000000000003"])
+    stored = config_to_dict(load_config("configs/b1.py:tiny", ["peak_lr=3e-3", "min_lr=3e-4"]))
+    assert preflight.config_differences(cfg, stored) == {}
+    stored["min_lr"] = 3.1e-4
+    assert set(preflight.config_differences(cfg, stored)) == {"min_lr"}
+    stored["min_lr"], stored["batch_size"] = 3e-4, 9
+    assert set(preflight.config_differences(cfg, stored)) == {"batch_size"}  # ints stay exact
