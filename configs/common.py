@@ -39,6 +39,10 @@ _SMALL = {
     "small": {"zt": (32, 3000, 1e-4, 100, 50, 500), "zm": (32, 3000, 1e-4, 100, 50, 500),
               "b1": (32, 1000, 3e-4, 50, 50, 500), "b2": (32, 1000, 5e-5, 50, 50, 500)},
 }  # fmt: skip
+# Tiny z_M teacher weight (the authors' 0.05 elsewhere): on the quickstart's data the tiny d_M drifted from its frozen
+# z_T teacher under vision at 0.05 (held-out single-atom d_M 73% / 24% after 800 updates, the teacher 100% / 100%);
+# at 0.5: 79% / 47%, single-atom pair separation 69% against 58% on the same interventions (experiments/grounding).
+TINY_W_TEACHER = 0.5
 # z_T prompt feeds: (DataConfig.prompt_source, DataConfig.row_label_kinds). "label": the paper's (and the authors'
 # loader's) atomic prompt of each row's FK label, only on rows where an arm has an atomic label (single, dual, hold).
 ZT_PROMPTS = {"label": ("label", ATOMIC_LABEL_KINDS), "subtask": ("subtask", None)}
@@ -100,6 +104,8 @@ def make_config(stage: str, arg: str | None) -> TrainConfig:
             cfg, batch_size=batch, num_steps=steps, peak_lr=lr, min_lr=lr / 10, warmup_steps=warmup,
             log_interval=log, save_interval=save, xla_opt_level=0 if a.variant == "tiny" else None,
         )  # fmt: skip
+    if a.variant == "tiny" and stage == "zm":
+        cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, w_teacher=TINY_W_TEACHER))
     if a.steps:
         warmup = min(cfg.warmup_steps, max(a.steps // 10, 0))
         cfg = dataclasses.replace(

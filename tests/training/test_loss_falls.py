@@ -83,7 +83,9 @@ def _fresh_copy(tree, sharding):
 
 
 def _run_stage(stage: str, data_dir, init_from, mesh) -> dict:
-    cfg = load_config(f"{stage}.py:tiny,dataset={data_dir},steps={STEPS[stage]},batch={BATCH}")
+    # the ratios below were measured at the authors' z_M teacher weight (tiny's default is 0.5 since)
+    pin = ["loss.w_teacher=0.05"] if stage == "zm" else []
+    cfg = load_config(f"{stage}.py:tiny,dataset={data_dir},steps={STEPS[stage]},batch={BATCH}", pin)
     assert cfg.xla_opt_level == 0 and cfg.num_steps == STEPS[stage]
     model, init_params, shapes = build_model(cfg)
     mask = trainable_mask(shapes, stage)
