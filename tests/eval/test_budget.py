@@ -60,10 +60,10 @@ def test_planner_cli_reads_the_stage_configs(capsys):
     spec = importlib.util.spec_from_file_location("matched_budget", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    # tiny: z_T, z_M, B1 at batch 8 and B2 at batch 16 (configs/common.py)
+    # tiny: z_T at batch 32, z_M and B1 at 8, B2 at 16 (configs/common.py): 30 x (32 + 8 + 8 + 16) = 120 x 16
     assert mod.main(["--variant", "tiny", "--stage", "zt=30", "--stage", "zm=30", "--stage", "b1=30",
                      "--stage", "b2=30"]) == 0  # fmt: skip
-    assert capsys.readouterr().out.split() == ["120", "10"]
+    assert capsys.readouterr().out.split() == ["120", "16"]
     mod.main(["--variant", "tiny", "--stage", "zt=30", "--stage", "zm=30", "--set", "batch_size=4"])
     assert capsys.readouterr().out.split() == ["60", "4"]
     with pytest.raises(SystemExit, match="mean batch"):
