@@ -3,7 +3,7 @@
 #   VARIANT=A|B|C OUT=$OUT bash experiments/grounding/quickstart_gpu.sh     (after `source tools/device_env.sh`)
 # A: 3x the atomic episodes (72) + z_T at batch 32, lr 3e-3 (experiments/grounding: variant C of zt_sweep);
 # B: A + 3000 z_M updates instead of 800; C: B + 4000 z_M updates at batch 16.
-# Variants after A reuse A's dataset (the generator is deterministic; they wait for its norm stats).
+# A variant started beside A reuses A's dataset (the generator is deterministic; it waits for A's norm stats).
 set -uo pipefail
 V=${VARIANT:-A}
 LIMIT=${LIMIT:-540}
@@ -16,7 +16,7 @@ case $V in
   C) args+=(--set zm.num_steps=4000 --set zm.batch_size=16) ;;
   *) echo "unknown VARIANT $V" >&2; exit 2 ;;
 esac
-if [[ $V != A ]]; then
+if [[ $V != A && -d /tmp/qsA ]]; then  # variant A is generating (or has generated) the same dataset
   for _ in $(seq 1 300); do [[ -f /tmp/qsA/data/amc_norm_stats.json ]] && break; sleep 2; done
   ln -sfn /tmp/qsA/data "$W/data"
 fi
