@@ -1,7 +1,7 @@
 """The whole recipe on a laptop: `python -m amc_jax.quickstart [--workdir runs/quickstart] [--no-eval]`.
 
 Knobs for a larger run of the same pipeline (a GPU, or a longer CPU run): `--steps N` (updates per stage),
-`--atomic-episodes N` (training atomic episodes; default 24) and `--set [STAGE.]key=value` (a stage-config override,
+`--atomic-episodes N` (training atomic episodes; default 72) and `--set [STAGE.]key=value` (a stage-config override,
 `zt.batch_size=32`, `zm.peak_lr=1e-3`; without a stage prefix it applies to all four stages; unknown keys are
 refused before any work).
 
