@@ -40,7 +40,7 @@ from amc_jax.sim import vocab  # noqa: E402
 # Same counts as `--task all --episodes 6 --split both` (atomic 4x, OOD a quarter, at least 1 per family).
 # *_heldout: episodes of the training layout under their own seeds (split "heldout"), for the quickstart's grounding
 # diagnostic (training never reads them); the CLI's --heldout-episodes 1 (atomic 4x)
-QUICKSTART = {"atomic": 72, "task": 6, "atomic_ood": 6, "task_ood": 1, "atomic_heldout": 4, "task_heldout": 1}
+QUICKSTART = {"atomic": 72, "task": 6, "atomic_ood": 1, "task_ood": 1, "atomic_heldout": 4, "task_heldout": 1}
 
 
 SPLITS = ("train", "ood", "heldout")  # dataset splits, in the order they are written
@@ -207,16 +207,17 @@ def quickstart_dataset(
     out_dir: str | Path, *, workers: int = 2, seed: int = 0, image_size=(96, 96), overwrite: bool = True,
     progress_bar: bool = False, atomic_episodes: int | None = None,
 ) -> Path:  # fmt: skip
-    """The default small dataset: 72 atomic + 6 per task family (train), 6 atomic + 1 per family (OOD) and 4 atomic
-    + 1 per family held out (split "heldout", training layouts), 96x96. `atomic_episodes` replaces the 72.
+    """The default small dataset: 72 atomic + 6 per task family (train), 1 per family (OOD, atomic included: the
+    quickstart evaluates no OOD split) and 4 atomic + 1 per family held out (split "heldout", training layouts), 96x96.
+    `atomic_episodes` replaces the 72.
 
     72 atomic episodes are three cycles of the balanced schedule (`sim.tasks.atomic_schedule`: one cycle of 24 runs
     every atom of each arm once as a single and in duals), so z_T sees each atom from three start poses. With one
     cycle, z_T told the atoms apart by their episode's state path as well as by the prompt, and read a held-out
     episode by its state (experiments/grounding).
 
-    Same as `python -m amc_jax.sim.generate --task all --episodes 6 --split both --heldout-episodes 1 --workers 2
-    --out DIR`.
+    Same as `python -m amc_jax.sim.generate --task all --episodes 6 --atomic-episodes 72 --split both --ood-episodes 1
+    --heldout-episodes 1 --workers 2 --out DIR`.
     """
     from amc_jax.sim.tasks import available_families
 

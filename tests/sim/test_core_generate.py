@@ -155,14 +155,14 @@ def test_quickstart_is_the_documented_cli_command(monkeypatch):
 
     monkeypatch.setattr(gen, "generate", fake)
     gen.quickstart_dataset("unused")
-    gen.main(["--task", "all", "--episodes", "6", "--split", "both", "--heldout-episodes", "1", "--workers", "2",
-              "--out", "unused", "--quiet"])  # fmt: skip
+    gen.main(["--task", "all", "--episodes", "6", "--atomic-episodes", "72", "--split", "both", "--ood-episodes", "1",
+              "--heldout-episodes", "1", "--workers", "2", "--out", "unused", "--quiet"])  # fmt: skip
     quick, cli = calls
     assert quick == cli
     counts = {}
     for job in quick:
         counts[(job.family, job.split)] = counts.get((job.family, job.split), 0) + 1
-    assert counts[("atomic", "train")] == 24 and counts[("atomic", "ood")] == 6 and counts[("atomic", "heldout")] == 4
+    assert counts[("atomic", "train")] == 72 and counts[("atomic", "ood")] == 1 and counts[("atomic", "heldout")] == 4
     for fam in set(available_families()) - {"atomic"}:
         assert counts[(fam, "train")] == 6 and counts[(fam, "ood")] == 1 and counts[(fam, "heldout")] == 1
     assert all(job.image_size == (96, 96) for job in quick)
