@@ -96,9 +96,6 @@ def _norm_stats(data_dir: Path) -> Path:
     return out
 
 
-STAGE_SETS: dict[str, list[str]] = {}  # stage -> its --set overrides (main() fills it; one run per process)
-
-
 def split_sets(sets: list[str]) -> dict[str, list[str]]:
     """`[STAGE.]key=value` overrides -> {stage: ["key=value", ...]}; an unprefixed one goes to every stage."""
     out: dict[str, list[str]] = {s: [] for s in STAGES}
@@ -115,9 +112,10 @@ def split_sets(sets: list[str]) -> dict[str, list[str]]:
     return out
 
 
-def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | None):
+def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | None, sets: dict | None = None):
+    """The tiny stage config of the quickstart; `sets`: `split_sets` of the --set overrides."""
     arg = f"tiny,dataset={data_dir}" + (f",steps={steps}" if steps else "")
-    overrides = ["progress=true", *STAGE_SETS.get(stage, [])]
+    overrides = ["progress=true", *(sets or {}).get(stage, [])]
     if prev is not None:
         overrides.append(f"init_from={prev}")
     if stage == "zm":
@@ -187,7 +185,7 @@ def _imitation(cfg, params) -> dict:
     return res["summary"]
 
 
-def _grounding(workdir: Path, data_dir: Path, zt_start) -> None:
+def _grounding(workdir: Path, data_dir: Path, zt_start, sets: dict | None = None) -> None:
     """Nearest-code accuracy and angle on held-out single-atom rows against updates (`amc_jax.eval.grounding`):
     z_T's view (vision-free, atomic prompt) over the z_T checkpoints, z_M's (full observation, native prompt) over
     the z_M ones; printed after each stage's last checkpoint and drawn to WORKDIR/grounding_curves.png."""
@@ -198,7 +196,7 @@ def _grounding(workdir: Path, data_dir: Path, zt_start) -> None:
     t0 = time.time()
     curves = {}
     for view, stage, start in (("zt", "zt", zt_start), ("zm", "zm", None)):
-        cfg = _stage_config(stage, data_dir, None, None)
+        cfg = _stage_config(stage, data_dir, None, None, sets)
         model, _, _ = build_model(cfg)
         dcfg = grounding.view_data_config(cfg.data, view)
 
@@ -221,14 +219,14 @@ def _grounding(workdir: Path, data_dir: Path, zt_start) -> None:
     print(f"[quickstart] grounding curves: {png} ({time.time() - t0:.0f} s)")
 
 
-def _evaluate(workdir: Path, data_dir: Path) -> None:
+def _evaluate(workdir: Path, data_dir: Path, sets: dict | None = None) -> None:
     # A guarded local import: the quickstart still finishes (and says so) where the steering protocol is missing.
     try:
         from amc_jax.eval.steering import run_quick
     except ImportError as e:
         print(f"[quickstart] steering evaluation skipped: amc_jax.eval.steering is not available ({e})")
         return
-    cfg = _stage_config("zm", data_dir, None, None)
+    cfg = _stage_config("zm", data_dir, None, None, sets)
     params, _ = load_params(workdir / "zm")
     policy = _inference_policy(cfg, params)
     run_quick(policy, str(data_dir), str(workdir / "eval"))
@@ -273,10 +271,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--workers must be >= 1, got {args.workers}")
     if args.atomic_episodes is not None and args.atomic_episodes < 1:
         p.error(f"--atomic-episodes must be >= 1, got {args.atomic_episodes}")
-    STAGE_SETS.clear()
-    STAGE_SETS.update(split_sets(args.sets))
+    sets = split_sets(args.sets)
     for stage in STAGES:  # every override is checked before minutes of data generation (a ConfigError: exit 2)
-        load_config(f"{stage}.py:tiny", STAGE_SETS[stage])
+        load_config(f"{stage}.py:tiny", sets[stage])
 
     t_start = time.time()
     workdir = Path(args.workdir).absolute()
@@ -290,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
     first_init = None  # z_T's random init: what the codebook is compared against after each stage
     for stage in STAGES:
         t0 = time.time()
-        cfg = _stage_config(stage, data_dir, prev, args.steps)
+        cfg = _stage_config(stage, data_dir, prev, args.steps, sets)
         start = _start_params(cfg, prev)
         first_init = start if first_init is None else first_init
         t1 = time.time()
@@ -310,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
         if stage == "zm" and args.eval:
             _imitation(cfg, res.state.params)
     if args.eval:
-        _grounding(workdir, data_dir, first_init)
+        _grounding(workdir, data_dir, first_init, sets)
     print("\n[quickstart] done in %.0f s. Outputs:" % (time.time() - t_start))
     for stage, (res, dt, before, after) in results.items():
         plot = res.workdir / "loss_curves.png"
@@ -321,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
             f"loss curves {plot if plot.exists() else '-'}  ({dt:.0f} s)"
         )
     if args.eval:
-        _evaluate(workdir, data_dir)
+        _evaluate(workdir, data_dir, sets)
     print(f"[quickstart] total {time.time() - t_start:.0f} s")
     return 0
 

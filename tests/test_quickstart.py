@@ -57,16 +57,15 @@ def test_logged_losses_first_and_last(tmp_path):
     assert quickstart._logged_losses(tmp_path) == (0.9, 0.7)  # sorted by step; records without a loss skipped
 
 
-def test_stage_sets_go_to_their_stage(tmp_path, monkeypatch):
+def test_stage_sets_go_to_their_stage(tmp_path):
     split = quickstart.split_sets(["zt.batch_size=32", "peak_lr=2e-3", "zm.data.prompt_source=label"])
     assert split["zt"] == ["batch_size=32", "peak_lr=2e-3"]
     assert split["zm"] == ["peak_lr=2e-3", "data.prompt_source=label"]  # a dotted key that is not a stage name
     assert split["b1"] == split["b2"] == ["peak_lr=2e-3"]
-    monkeypatch.setattr(quickstart, "STAGE_SETS", split)
     data = tmp_path / "data"
-    assert quickstart._stage_config("zt", data, None, None).batch_size == 32
-    assert quickstart._stage_config("zm", data, None, None).batch_size == 8  # the tiny config's, untouched
-    assert quickstart._stage_config("b2", data, None, None).peak_lr == 2e-3
+    assert quickstart._stage_config("zt", data, None, None, split).batch_size == 32
+    assert quickstart._stage_config("zm", data, None, None, split).batch_size == 8  # the tiny config's, untouched
+    assert quickstart._stage_config("b2", data, None, None, split).peak_lr == 2e-3
 
 
 def test_oracle_vs_policy_line_counts_the_same_interventions(tmp_path, capsys):
