@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 from pathlib import Path
@@ -165,8 +166,10 @@ def run(
         res = imitation.run_on_source(policy, source, cfg=ecfg.imitation)
         md = imitation.write_outputs(res, out_dir, ecfg.imitation)
     else:
+        factory = functools.partial(_closed_loop_policy, checkpoint, dataset, ecfg, config_spec, use_force)
         res = closed_loop.run_closed_loop(policy, out_dir, ecfg.closed_loop,
-                                          subtask_source=closed_loop_subtask_source(ecfg), meta=meta)  # fmt: skip
+                                          subtask_factory=closed_loop_subtask_factory(ecfg), meta=meta,
+                                          dataset=dataset, policy_factory=factory)  # fmt: skip
         md = out_dir / "closed_loop.md"
     (out_dir / "eval_config.json").write_text(
         json.dumps(
@@ -183,11 +186,17 @@ def run(
     return res
 
 
-def closed_loop_subtask_source(ecfg: EvalConfig):
-    """The closed loop's subtask source of `closed_loop_oracle` (None: the expert schedule of each layout)."""
+def closed_loop_subtask_factory(ecfg: EvalConfig):
+    """The closed loop's per-trial subtask source factory of `closed_loop_oracle` (picklable, for worker processes):
+    the scripted planner on the live task state, or the expert schedule of each layout."""
     if ecfg.closed_loop_oracle not in ("task_state", "expert"):
         raise ValueError(f"closed_loop_oracle must be task_state|expert, got {ecfg.closed_loop_oracle!r}")
-    return closed_loop.task_state_oracle() if ecfg.closed_loop_oracle == "task_state" else None  # None: expert schedule
+    return closed_loop.task_state_factory if ecfg.closed_loop_oracle == "task_state" else closed_loop.expert_oracle
+
+
+def _closed_loop_policy(checkpoint, dataset, ecfg, config_spec, use_force):
+    """The policy of one closed-loop worker process (module level: picklable)."""
+    return load_policy(checkpoint, dataset, ecfg, config_spec=config_spec, use_force=use_force)[0]
 
 
 def _jsonable(x):

@@ -1,7 +1,12 @@
 """Closed-loop task progress in the built-in simulator (paper Table main; SPEC section 5).
 
 Tasks: fruit familiar (train-split layouts at held-out seeds), fruit OOD (ood split), Plug (4 points), Vase
-(5 points); `trials` per task (paper 50). One trial: reset the layout of (family, seed, split), then repeat
+(5 points); `trials` per task (paper 50). Layouts (`ClosedLoopConfig.layouts`): "heldout" draws layout seeds
+`seed_base + trial` that no demonstration used; "replay" takes the exact layouts (family, seed, split) of the first
+`trials` episodes of the task's family and split in a dataset's episode table (`replay_layouts`): a policy that fits
+its demonstrations must redo them there, so a replay that fails while the demonstrations succeed points at a
+train / deploy skew or an underfit policy, not at generalization. One trial: reset the layout of (family, seed,
+split), then repeat
   horizon start   prompt = subtask_source(env, obs, t); `RTCRunner.start` (VLM once) on the current observation;
   RTC updates     execute 10 actions, `RTCRunner.update(10)` with the newest wrench, ... up to offset 40, then the
                   last 10 actions; then a new horizon,
@@ -18,6 +23,9 @@ on the same layouts (same seeds) are in `amc_jax.eval.report`.
 Subtask sources: `expert_oracle` (the scripted expert's subtask schedule of the same layout, indexed by control
 step), `task_state_oracle` (the scripted planner reading the live task state at 1 Hz), or any callable
 (env, obs, t) -> subtask, e.g. `amc_jax.planner.planner_subtask_source(planner)`.
+
+Trials run in `workers` processes (spawned; each builds the policy once from the checkpoint through a picklable
+`policy_factory`) with a progress bar; a trial's record does not depend on the worker that ran it.
 
 Outputs: closed_loop.md, closed_loop.json (table), records.jsonl.gz (one record per trial), closed_loop.png.
 """
@@ -46,8 +54,9 @@ from amc_jax.planner.scripted import scripted_planner
 from amc_jax.sim.env import SimEnv
 from amc_jax.sim.scoring import MilestoneTracker
 
-__all__ = ["PRIMARY", "TASKS", "ClosedLoopConfig", "EpisodeRunner", "expert_oracle", "run_closed_loop", "run_episode",
-           "summarize", "task_state_oracle"]  # fmt: skip
+__all__ = ["LAYOUTS", "PRIMARY", "TASKS", "ClosedLoopConfig", "EpisodeRunner", "TrialSpec", "expert_oracle",
+           "replay_layouts", "run_closed_loop", "run_episode", "summarize", "task_state_factory", "task_state_oracle",
+           "trial_specs"]  # fmt: skip
 
 # table column -> (family, split)
 TASKS = {
@@ -62,6 +71,7 @@ TASKS = {
 PRIMARY = {"fruit": "final", "fruit_ood": "final", "plug": "milestone", "vase": "milestone"}
 
 SubtaskSource = Callable[[object, dict, int], str]
+LAYOUTS = ("heldout", "replay")
 
 
 @runtime_checkable
@@ -87,6 +97,12 @@ class ClosedLoopConfig:
     max_steps: int | None = None  # None: the task's own max_steps
     image_size: tuple[int, int] = (96, 96)
     noise_seed: int = 0
+    layouts: str = "heldout"  # "heldout": seeds seed_base + trial | "replay": the dataset's recorded layouts
+    # actions executed from each chunk before a new horizon (new VLM pass on the current observation); None: all H,
+    # with the RTC suffix updates every 10 (the paper's force loop). A force-free policy's RTC updates regenerate the
+    # same chunk (same z, noise and prefix), so without replanning it runs open loop for H steps.
+    replan_steps: int | None = None
+    workers: int = 1  # trial processes (> 1: spawned workers, each with its own policy)
 
     def __post_init__(self):
         bad = [t for t in self.tasks if t not in TASKS]
@@ -94,6 +110,14 @@ class ClosedLoopConfig:
             raise ValueError(f"unknown closed-loop tasks {bad}; known: {sorted(TASKS)}")
         if self.trials < 1:
             raise ValueError(f"trials must be >= 1, got {self.trials}")
+        if self.layouts not in LAYOUTS:
+            raise ValueError(f"closed_loop.layouts must be one of {LAYOUTS}, got {self.layouts!r}")
+        if self.workers < 1:
+            raise ValueError(f"closed_loop.workers must be >= 1, got {self.workers}")
+        if self.replan_steps is not None and self.replan_steps < 1:
+            raise ValueError(
+                f"closed_loop.replan_steps must be >= 1 (or None: the whole horizon), got {self.replan_steps}"
+            )
         object.__setattr__(self, "tasks", tuple(self.tasks))
         object.__setattr__(self, "image_size", tuple(self.image_size))
 
@@ -131,13 +155,20 @@ def task_state_oracle(*, period_steps: int = 30) -> SubtaskSource:
 
 
 def run_episode(runner: EpisodeRunner, env, subtask_source: SubtaskSource, rng, max_steps: int | None = None,
-                primary: str = "final") -> dict:  # fmt: skip
+                primary: str = "final", replan_steps: int | None = None) -> dict:  # fmt: skip
     """One closed-loop trial from env's current reset state: final and milestone points (scored after every control
-    step), steps, success, the prompts used; `progress` is the `primary` score ("final" | "milestone")."""
+    step), steps, success, the prompts used; `progress` is the `primary` score ("final" | "milestone").
+
+    replan_steps: actions executed from each chunk before the next horizon starts on a new observation (None: the
+    whole horizon H, with the RTC updates at the runner's offsets; k < H: the updates at offsets below k, then a new
+    VLM pass on the current images and state)."""
     if primary not in ("final", "milestone"):
         raise ValueError(f"primary score must be 'final' or 'milestone', got {primary!r}")
     h = runner.policy.horizon
-    offsets = runner.offsets
+    run = h if replan_steps is None else int(replan_steps)
+    if not 1 <= run <= h:
+        raise ValueError(f"replan_steps must be in [1, {h}], got {replan_steps}")
+    offsets = tuple(o for o in runner.offsets if o < run)
     limit = env.task.max_steps if max_steps is None else min(int(max_steps), env.task.max_steps)
     tracker = MilestoneTracker(env.task.family)
     tracker.update(env.model, env.data, env.layout)
@@ -150,7 +181,7 @@ def run_episode(runner: EpisodeRunner, env, subtask_source: SubtaskSource, rng, 
         prompts.append(prompt)
         chunk = runner.start(obs, prompt, hist, noise=runner.policy.noise(jax.random.fold_in(rng, k), 1))
         k += 1
-        bounds = list(offsets) + [h]
+        bounds = list(offsets) + [run]
         for j in range(len(offsets)):
             if j > 0:
                 chunk = runner.update(offsets[j], hist)
@@ -175,6 +206,80 @@ def run_episode(runner: EpisodeRunner, env, subtask_source: SubtaskSource, rng, 
     return out
 
 
+@dataclasses.dataclass(frozen=True)
+class TrialSpec:
+    """One trial: a task column, its trial number and the layout (family, seed, split) it resets to."""
+
+    task: str
+    trial: int
+    family: str
+    seed: int
+    split: str
+    episode_index: int | None = None  # replay: the recorded episode whose layout this is
+
+
+def replay_layouts(dataset, family: str, split: str, n: int) -> list[tuple[int, int]]:
+    """(episode index, layout seed) of the first n episodes of `family` and `split` in a dataset's episode table
+    (`amc_jax.lerobot.select_episodes`, the training pipeline's own selection); an error if it holds fewer."""
+    from amc_jax.lerobot import LeRobotDataset
+    from amc_jax.lerobot import select_episodes
+
+    ds = dataset if hasattr(dataset, "episode_meta") else LeRobotDataset(dataset)
+    eps = select_episodes(ds, splits=(split,), families=(family,))
+    if len(eps) < n:
+        raise ValueError(
+            f"closed_loop.layouts=replay needs {n} recorded {family!r} episodes of split {split!r}; "
+            f"{getattr(ds, 'root', 'the dataset')} has {len(eps)} (lower closed_loop.trials)"
+        )
+    out = []
+    for ep in eps[:n]:
+        meta = ds.episode_meta(ep)
+        if "seed" not in meta:
+            raise KeyError(f"episode {ep} meta has no 'seed': its layout cannot be replayed")
+        out.append((int(ep), int(meta["seed"])))
+    return out
+
+
+def trial_specs(cfg: ClosedLoopConfig, dataset=None) -> list[TrialSpec]:
+    """Every trial of `cfg`, in table order (task, then trial)."""
+    specs = []
+    for task in cfg.tasks:
+        family, split = TASKS[task]
+        if cfg.layouts == "replay":
+            if dataset is None:
+                raise ValueError("closed_loop.layouts=replay reads the recorded layouts: pass --dataset")
+            layouts = replay_layouts(dataset, family, split, cfg.trials)
+        else:
+            layouts = [(None, cfg.seed_base + t) for t in range(cfg.trials)]
+        specs += [TrialSpec(task, t, family, seed, split, ep) for t, (ep, seed) in enumerate(layouts)]
+    return specs
+
+
+def _run_trial(runner: EpisodeRunner, spec: TrialSpec, cfg: ClosedLoopConfig, src: SubtaskSource) -> dict:
+    # the noise of a trial depends on (task, trial) only, so a trial's record is the same in any worker
+    rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.noise_seed), cfg.tasks.index(spec.task)),
+                             spec.trial)  # fmt: skip
+    with SimEnv.make(spec.family, spec.seed, spec.split, image_size=cfg.image_size) as env:
+        r = run_episode(runner, env, src, rng, cfg.max_steps, primary=PRIMARY[spec.task], replan_steps=cfg.replan_steps)
+    rec = {"task": spec.task, "trial": spec.trial, "family": spec.family, "seed": spec.seed, "split": spec.split,
+           "primary": PRIMARY[spec.task], "layouts": cfg.layouts, **r}  # fmt: skip
+    if spec.episode_index is not None:
+        rec["episode_index"] = spec.episode_index
+    return rec
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(policy_factory: Callable[[], Any]) -> None:
+    _WORKER["runner"] = RTCRunner(policy_factory())
+
+
+def _worker_trial(job) -> dict:
+    spec, cfg, subtask_factory = job
+    return _run_trial(_WORKER["runner"], spec, cfg, subtask_factory(spec.family, spec.seed, spec.split))
+
+
 def run_closed_loop(
     policy,
     out_dir: str | os.PathLike,
@@ -184,26 +289,55 @@ def run_closed_loop(
     subtask_factory: Callable[[str, int, str], SubtaskSource] = expert_oracle,
     meta: dict | None = None,
     runner: EpisodeRunner | None = None,
+    dataset=None,
+    policy_factory: Callable[[], Any] | None = None,
+    progress: bool = True,
 ) -> dict:
     """All tasks x trials. subtask_source: one callable (env, obs, t) -> subtask shared by every trial (e.g. a
     planner source, which resets itself per episode); None: a fresh `subtask_factory(family, seed, split)` per trial
     (default: the expert oracle of that layout). meta: the policy's description for the records header (checkpoint,
     route, training budget; `amc_jax.eval.cli` fills it). runner: what drives the policy (default `RTCRunner(policy)`;
-    a served checkpoint: `amc_jax.serve.client.RemoteRunner`, with policy None)."""
-    runner = RTCRunner(policy) if runner is None else runner
+    a served checkpoint: `amc_jax.serve.client.RemoteRunner`, with policy None). dataset: the recorded episodes of
+    `layouts="replay"` (a path or a `LeRobotDataset`). policy_factory: a picklable zero-argument callable building the
+    policy in each worker process (`cfg.workers > 1`; `subtask_factory` must then be picklable too)."""
+    specs = trial_specs(cfg, dataset)
+    bar = _progress(len(specs), progress)
     trials: list[dict] = []
-    for task in cfg.tasks:
-        family, split = TASKS[task]
-        for trial in range(cfg.trials):
-            seed = cfg.seed_base + trial
-            src = subtask_source if subtask_source is not None else subtask_factory(family, seed, split)
-            rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(cfg.noise_seed), cfg.tasks.index(task)), trial)
-            with SimEnv.make(family, seed, split, image_size=cfg.image_size) as env:
-                r = run_episode(runner, env, src, rng, cfg.max_steps, primary=PRIMARY[task])
-            trials.append({"task": task, "trial": trial, "family": family, "seed": seed, "split": split,
-                           "primary": PRIMARY[task], **r})  # fmt: skip
+    if cfg.workers > 1:
+        if policy_factory is None or subtask_source is not None:
+            raise ValueError("closed_loop.workers > 1 needs a policy_factory and a per-trial subtask_factory")
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        jobs = [(s, cfg, subtask_factory) for s in specs]
+        with cf.ProcessPoolExecutor(min(cfg.workers, len(specs)), mp_context=mp.get_context("spawn"),
+                                    initializer=_worker_init, initargs=(policy_factory,)) as pool:  # fmt: skip
+            futures = [pool.submit(_worker_trial, j) for j in jobs]
+            for fut in cf.as_completed(futures):
+                trials.append(fut.result())
+                bar.update(1)
+        order = {(s.task, s.trial): i for i, s in enumerate(specs)}
+        trials.sort(key=lambda r: order[(r["task"], r["trial"])])
+    else:
+        runner = RTCRunner(policy) if runner is None else runner
+        for spec in specs:
+            src = subtask_source if subtask_source is not None else subtask_factory(spec.family, spec.seed, spec.split)
+            trials.append(_run_trial(runner, spec, cfg, src))
+            bar.update(1)
+    bar.close()
     header = {"config": dataclasses.asdict(cfg), "policy": dict(meta or {})}
     return write_outputs(header, trials, out_dir)
+
+
+def _progress(total: int, on: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc="closed-loop trials", unit="trial", disable=not on, dynamic_ncols=True)
+
+
+def task_state_factory(family: str, seed: int, split: str) -> SubtaskSource:
+    """A picklable per-trial factory of `task_state_oracle` (the scripted planner on the trial's own env)."""
+    return task_state_oracle()
 
 
 def summarize(trials: list[dict]) -> list[dict]:

@@ -22,7 +22,7 @@ from pathlib import Path
 import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
 from amc_jax.config import apply_overrides
 from amc_jax.eval.cli import EvalConfig
-from amc_jax.eval.cli import closed_loop_subtask_source
+from amc_jax.eval.cli import closed_loop_subtask_factory
 from amc_jax.eval.closed_loop import run_closed_loop
 from amc_jax.serve.client import RemoteRunner
 
@@ -34,7 +34,7 @@ def run(server: str, out: str | Path, ecfg: EvalConfig, *, stream_wrench: bool =
     out_dir.mkdir(parents=True, exist_ok=True)
     runner = RemoteRunner(server, stream_wrench=stream_wrench)
     try:
-        res = run_closed_loop(None, out_dir, ecfg.closed_loop, subtask_source=closed_loop_subtask_source(ecfg),
+        res = run_closed_loop(None, out_dir, ecfg.closed_loop, subtask_factory=closed_loop_subtask_factory(ecfg),
                               runner=runner)  # fmt: skip
     finally:
         runner.close()

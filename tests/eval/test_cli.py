@@ -69,7 +69,7 @@ def test_baseline_routes_dispatch(monkeypatch, tmp_path):
         ran.append(("steering", policy.route))
         (out_dir / "steering.md").write_text("table")
 
-    def fake_closed_loop(policy, out_dir, cfg, subtask_source=None, meta=None):
+    def fake_closed_loop(policy, out_dir, cfg, subtask_source=None, meta=None, **kw):
         ran.append(("closed_loop", policy.route))
         (out_dir / "closed_loop.md").write_text("table")
 
