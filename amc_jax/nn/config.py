@@ -113,6 +113,7 @@ class ModelConfig:
     amc_xattn_heads: int = 2
     amc_xattn_head_dim: int = 256
     amc_latent_dim: int = 512
+    state_token: bool = False  # a continuous state token (state_proj) ends the prefix (ModelOptions.state_token)
 
     def __post_init__(self):
         a, b = self.llm, self.expert
@@ -139,7 +140,7 @@ class ModelConfig:
 
     @property
     def prefix_len(self) -> int:
-        return self.num_cameras * self.tokens_per_image + self.max_token_len
+        return self.num_cameras * self.tokens_per_image + self.max_token_len + int(self.state_token)
 
     def replace(self, **kw) -> ModelConfig:
         return dataclasses.replace(self, **kw)
@@ -153,11 +154,21 @@ class ModelOptions:
     force_theta_max_deg: hard cap of z_exec = S(z_M, z_F; theta_max) (paper 45 deg); also the cap of the B2 hinge.
     force_channels: channels per 120 Hz force sample the force encoder reads, 6 (wrench) + the robot's state width;
         None: the variant's (6 + 16, the built-in robot). Set from the robot's layout by `training.dataset_fit`.
+    depth, num_heads, num_kv_heads, head_dim: the joint attention of both experts (None: the variant's). The tiny
+        variant reads its whole prefix through one 16-wide value head per layer; these widen that path for
+        experiments (`--set model.head_dim=64`) without touching the parameter names.
+    state_token: one continuous state token (`state_proj`, pi0's) appended to the prefix beside the discrete state
+        in the prompt: a model trained from scratch must otherwise parse the state from its digit tokens.
     """
 
     theta_max_deg: float = THETA_MAX_DEG
     force_theta_max_deg: float = THETA_MAX_DEG
     force_channels: int | None = None
+    depth: int | None = None
+    num_heads: int | None = None
+    num_kv_heads: int | None = None
+    head_dim: int | None = None
+    state_token: bool = False
 
     def __post_init__(self):
         for name in ("theta_max_deg", "force_theta_max_deg"):
@@ -167,6 +178,22 @@ class ModelOptions:
         c = self.force_channels
         if c is not None and not (isinstance(c, int) and not isinstance(c, bool) and c >= 6):
             raise ValueError(f"ModelOptions.force_channels must be None or an int >= 6 (6 wrench + state), got {c!r}")
+        for name in ("depth", "num_heads", "num_kv_heads", "head_dim"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ValueError(f"ModelOptions.{name} must be None or an int >= 1, got {v!r}")
+
+    def variant_overrides(self, base: ModelConfig) -> dict:
+        """`get_variant` overrides that apply the architecture fields to the variant `base` (empty by default)."""
+        arch = {k: getattr(self, k) for k in ("depth", "num_heads", "num_kv_heads", "head_dim")}
+        arch = {k: v for k, v in arch.items() if v is not None}
+        out = {}
+        if arch:
+            out["llm"] = dataclasses.replace(base.llm, **arch)
+            out["expert"] = dataclasses.replace(base.expert, **arch)
+        if self.state_token:
+            out["state_token"] = True
+        return out
 
     @property
     def theta_max(self) -> float:

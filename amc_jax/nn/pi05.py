@@ -128,6 +128,8 @@ class Pi05(nn.Module):
         self.action_out_proj = nn.Dense(c.action_dim, **kw)
         self.time_mlp_in = nn.Dense(d1, **kw)
         self.time_mlp_out = nn.Dense(d1, **kw)
+        if c.state_token:
+            self.state_proj = nn.Dense(c.llm.width, **kw)
 
     # ------------------------------------------------------------------ embeddings
     def embed_prefix(
@@ -165,6 +167,9 @@ class Pi05(nn.Module):
             masks.append(img_mask)
         tokens.append(self.PaliGemma.llm.embed(obs.tokenized_prompt))
         masks.append(jnp.asarray(obs.tokenized_prompt_mask, bool))
+        if c.state_token:  # after the text, so the text keeps its positions and cache layout
+            tokens.append(self.state_proj(jnp.asarray(obs.state, jnp.float32))[:, None].astype(c.dtype))
+            masks.append(jnp.ones((b, 1), bool))
         tokens = jnp.concatenate(tokens, axis=1)
         input_mask = jnp.concatenate(masks, axis=1)
         return tokens, input_mask, jnp.zeros((tokens.shape[1],), bool)

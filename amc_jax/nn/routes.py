@@ -249,7 +249,9 @@ def build_model(cfg) -> BuiltModel:
     max_token_len}.
     """
     route = get_route(cfg.route)
-    model = route.build(cfg.model_variant, options=getattr(cfg, "model", None))
+    options = getattr(cfg, "model", None)
+    arch = options.variant_overrides(get_variant(cfg.model_variant)) if options is not None else {}
+    model = route.build(cfg.model_variant, options=options, **arch)
     mc = model.config
     data = cfg.data
     if data.vision and tuple(data.image_size) != (mc.image_size, mc.image_size):

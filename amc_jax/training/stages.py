@@ -3,7 +3,8 @@
 Every parameter leaf, named by its "/"-joined path, belongs to exactly one group (the regexes are disjoint and
 `group_of` raises for a leaf no group claims):
 
-  vlm             PaliGemma/img/... and expert-0 params of PaliGemma/llm (no path component ending in "_1")
+  vlm             PaliGemma/img/... and expert-0 params of PaliGemma/llm (no path component ending in "_1"), and the
+                  optional continuous state token's state_proj (it feeds the prefix)
   action_expert   PaliGemma/llm params with a component ending in "_1" (openpi's expert-1 naming), and
                   action_in_proj, action_out_proj, time_mlp_in, time_mlp_out
   atomic          amc/... except the codebook (queries, heads, seeds, arm tokens) and the per-block
@@ -49,7 +50,7 @@ _EXPERT1 = r"(?:[^/]*/)*[^/]*_1(?:/.*)?"
 _PROJ = "(?:action_in_proj|action_out_proj|time_mlp_in|time_mlp_out)"
 
 GROUPS: dict[str, str] = {
-    "vlm": rf"PaliGemma/img/.*|{_LLM}(?!layers/amc_xattn/)(?!{_EXPERT1}$).*",
+    "vlm": rf"PaliGemma/img/.*|{_LLM}(?!layers/amc_xattn/)(?!{_EXPERT1}$).*|state_proj/.*",
     "action_expert": rf"{_LLM}(?!layers/amc_xattn/){_EXPERT1}|{_PROJ}/.*",
     "atomic": rf"amc/(?!codebook$).*|{_LLM}layers/amc_xattn/.*",
     "codebook": r"amc/codebook",
