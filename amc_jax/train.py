@@ -30,6 +30,7 @@ from amc_jax import entry
 from amc_jax.data import NormStats
 from amc_jax.data import make_dataset
 from amc_jax.data import source as source_lib
+from amc_jax.lerobot import fingerprint as fp_lib
 from amc_jax.nn.routes import build_model
 from amc_jax.nn.routes import get_route
 from amc_jax.paths import flatten
@@ -47,6 +48,7 @@ from amc_jax.training.loop import run_stage
 from amc_jax.training.model_view import LinenPolicy
 from amc_jax.training.stages import route_mask
 from amc_jax.training.train_config import TrainConfig
+from amc_jax.training.workdir_lock import workdir_lock
 from amc_jax.weights import restore_checkpoint
 
 __all__ = ["build_policy", "initialize_distributed", "main", "train"]
@@ -98,19 +100,39 @@ def _init_from(cfg: TrainConfig) -> tuple[dict | None, dict | None]:
     return unflatten(flat), prev_assets
 
 
-def _zm_teacher(cfg: TrainConfig, workdir: Path, policy, init_params, init_from, has_ckpt: bool):
+def _zm_teacher(cfg: TrainConfig, workdir: Path, policy, init_params, init_from, has_ckpt: bool,
+                fingerprint: dict | None = None):  # fmt: skip
     """The frozen z_T teacher table of a z_M run (`training.teacher`), or None where the loss computes it online.
 
     Computed once from the z_T parameters (`init_from`) before the first update and kept in the workdir, so a
-    resumed run reads the table of its own start rather than recomputing it from drifted parameters."""
+    resumed run reads the table of its own start rather than recomputing it from drifted parameters. A table made
+    from other data (dataset fingerprint) or, before the first save, from another z_T checkpoint is recomputed
+    with a one-line warning, never used."""
     if cfg.stage != "zm" or cfg.route != "amc" or cfg.loss.teacher != "zt" or cfg.data.fake:
         return None
     path = workdir / teacher_lib.FILENAME
+    source = None
     if path.is_file():
         table = teacher_lib.TeacherTable.load(path)
-        log.info("z_M teacher: %s (%d rows, from %s)", path, table.meta.get("rows", -1), table.meta.get("init_from"))
-        return table
-    if has_ckpt:
+        source = None if has_ckpt or not cfg.init_from else _teacher_source(cfg)
+        stale = teacher_lib.stale_reasons(table, fingerprint, source)
+        if stale is None:
+            fp_lib.warn_unrecorded(f"z_M teacher table {path}")
+        if not stale:
+            log.info(
+                "z_M teacher: %s (%d rows, from %s)", path, table.meta.get("rows", -1), table.meta.get("init_from")
+            )
+            return table
+        if not cfg.init_from:
+            why = "; ".join(stale)
+            raise ValueError(
+                f"{path} was made from other data ({why}) and there is no init_from (the z_T checkpoint) to "
+                "recompute it from; set init_from, or --set loss.teacher=online"
+            )
+        log.warning("z_M teacher %s is stale (%s): recomputing it from %s", path, "; ".join(stale), cfg.init_from)
+        if init_from is None:  # resuming: the z_T parameters were not loaded
+            init_from = _init_from(cfg)[0]
+    elif has_ckpt:
         raise FileNotFoundError(
             f"{path} is missing: this z_M run has checkpoints but no frozen z_T teacher table (it started before "
             "the teacher existed, or the file was deleted); resume with --set loss.teacher=online, or start afresh"
@@ -124,13 +146,32 @@ def _zm_teacher(cfg: TrainConfig, workdir: Path, policy, init_params, init_from,
         full = flatten(jax.jit(init_params)(jax.random.key(cfg.seed)))
         flat = {**full, **flat}
     n = source_lib.open_dataset(cfg.data.dataset).num_frames
+    meta = {**(source or _teacher_source(cfg)), fp_lib.FINGERPRINT_KEY: fingerprint}
     table = teacher_lib.compute_teacher(policy, unflatten(flat), cfg.data, num_frames=int(n),
                                         atomic_kinds=tuple(cfg.loss.atomic_kinds), batch_size=max(32, cfg.batch_size),
-                                        meta={"init_from": str(cfg.init_from)})  # fmt: skip
+                                        meta=meta)  # fmt: skip
     log.info("z_M teacher: frozen z_T directions of %d rows on their atomic prompts -> %s", table.meta["rows"], path)
     if jax.process_index() == 0:
         table.save(path)
     return table
+
+
+def _teacher_source(cfg: TrainConfig) -> dict:
+    """Which z_T checkpoint a teacher table comes from: the `init_from` path and its step."""
+    step, _ = ckpt_lib.load_assets(cfg.init_from)
+    return {"init_from": str(cfg.init_from), "init_from_step": int(step)}
+
+
+def _note_fine_tuning(init_from: str, prev_assets: dict, fingerprint: dict) -> None:
+    """One line when `init_from` was trained on other data (fine-tuning onto a new dataset is allowed)."""
+    recorded = prev_assets.get(fp_lib.FINGERPRINT_KEY)
+    if recorded is None:
+        fp_lib.warn_unrecorded(f"init_from {init_from}")
+        return
+    changes = fp_lib.differences(recorded, fingerprint)
+    if changes:
+        log.info("init_from %s was trained on other data (%s): fine-tuning onto this dataset", init_from,
+                 "; ".join(changes))  # fmt: skip
 
 
 def build_policy(cfg: TrainConfig, model) -> LinenPolicy:
@@ -149,8 +190,15 @@ def train(cfg: TrainConfig, workdir: str | Path, *, allow_config_change: bool = 
     workdir = Path(workdir)
     preflight.check_inputs(cfg)
     cfg = fit_to_dataset(cfg)  # the robot's state layout, no wrench stream -> force route off, fps warning
-    preflight.check_resume(cfg, workdir, allow_change=allow_config_change)
-    workdir.mkdir(parents=True, exist_ok=True)
+    # one process per workdir (a second is refused at once, naming the holder); released when train() returns
+    with workdir_lock(workdir, enabled=jax.process_index() == 0):
+        return _train_locked(cfg, workdir, allow_config_change)
+
+
+def _train_locked(cfg: TrainConfig, workdir: Path, allow_config_change: bool) -> StageResult:
+    # what the run trains on: checked against the checkpoint on resume, recorded in every artifact it writes
+    fingerprint = None if cfg.data.fake else fp_lib.dataset_fingerprint(cfg.data.dataset)
+    preflight.check_resume(cfg, workdir, allow_change=allow_config_change, fingerprint=fingerprint)
     if jax.process_index() == 0:
         config_lib.save_config(cfg, workdir)
     # the data opens (and is validated) before the model is built: a bad frame fails in seconds
@@ -182,11 +230,14 @@ def train(cfg: TrainConfig, workdir: str | Path, *, allow_config_change: bool = 
         "robot_model_sha256": _robot_hash(cfg.robot_xml),
         # the tokenizer travels with the checkpoint: serving needs nothing but the checkpoint directory
         "tokenizer": tokenizer_asset(cfg.data.tokenizer),
+        fp_lib.FINGERPRINT_KEY: fingerprint,
     }
     init_from, prev_assets = (None, None) if has_ckpt else _init_from(cfg)
+    if prev_assets is not None and fingerprint is not None:
+        _note_fine_tuning(cfg.init_from, prev_assets, fingerprint)
     assets = codebook_record.carry(assets, prev_assets)  # the first stage's random codebook travels on
     policy = build_policy(cfg, model)
-    table = _zm_teacher(cfg, workdir, policy, init_params, init_from, has_ckpt)
+    table = _zm_teacher(cfg, workdir, policy, init_params, init_from, has_ckpt, fingerprint)
     if table is not None:
         dataset = dataset.map(teacher_lib.attach(table))
     return run_stage(

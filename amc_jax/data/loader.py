@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import os
 from collections.abc import Callable
 from collections.abc import Sequence
@@ -47,6 +48,10 @@ from amc_jax.data import source as source_lib
 from amc_jax.data import spec as spec_lib
 from amc_jax.data import transforms as tf
 from amc_jax.data import validate
+from amc_jax.labels.sidecar import load_sidecar_meta
+from amc_jax.lerobot import fingerprint as fp_lib
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "FAKE_NULL_LEN",
@@ -207,6 +212,7 @@ def make_source(
     side = labels_dir(cfg)
     if side is not None:
         labels = labels_lib.load_labels(side, int(ds.num_frames))
+        check_labels_fingerprint(side, ds)
     width = np.asarray(ds.column(cfg.state_key)).shape[-1] if cfg.state_key in (ds.features or {}) else None
     layout = data_layout(cfg, int(width), stats) if width is not None else None
     needs = [
@@ -303,6 +309,8 @@ def make_dataset(
         stats = norm_stats if norm_stats is not None else norm_lib.NormStats.load(cfg.norm_stats_path)
         src = make_source(cfg, split=split, dataset=dataset, stats=stats)
         _check_stats(stats, cfg, src)
+        if norm_stats is None:  # the dataset's own stats file (a caller's stats, e.g. a checkpoint's, are its choice)
+            check_stats_fingerprint(stats, cfg.norm_stats_path, src.dataset)
         if train:  # training frames only: an evaluation split (OOD) may lie outside the training stats by design
             validate.check_stats_range(
                 src.dataset, stats, states=src.raw_states, actions=src.raw_actions, frames=src.frames,
@@ -360,6 +368,49 @@ def _worker_init(worker_index: int, worker_count: int) -> None:
 
 def _stack(examples: Sequence[dict]) -> dict:
     return jax.tree.map(lambda *xs: np.stack(xs), *examples)
+
+
+def dataset_fingerprint(ds) -> dict | None:
+    """The fingerprint (`amc_jax.lerobot.fingerprint`) of an opened dataset with a root on disk, else None."""
+    root = getattr(ds, "root", None)
+    if root is None or not os.path.isfile(os.path.join(root, "meta", "info.json")):
+        return None
+    return fp_lib.dataset_fingerprint(root)
+
+
+def check_labels_fingerprint(side: str, ds) -> None:
+    """Refuse a label sidecar written for other data (ValueError naming what changed); one written before
+    fingerprints is accepted with a warning (once)."""
+    if not os.path.isfile(os.path.join(side, "meta.json")):
+        return  # a bare labels.npz / parquet sidecar: no meta to record a fingerprint in
+    current = dataset_fingerprint(ds)
+    if current is None:
+        return
+    recorded = (load_sidecar_meta(side).get("dataset") or {}).get(fp_lib.FINGERPRINT_KEY)
+    if recorded is None:
+        fp_lib.warn_unrecorded(f"label sidecar {side}")
+        return
+    diff = fp_lib.differences(recorded, current)
+    if diff:
+        raise ValueError(
+            f"label sidecar {side} was written for other data than {ds.root} ({'; '.join(diff)}): rewrite it with "
+            f"`python -m amc_jax.labels --dataset {ds.root}`"
+        )
+
+
+def check_stats_fingerprint(stats: norm_lib.NormStats, path: str, ds) -> None:
+    """Warn (one line) when the dataset's norm stats were computed on other data; they are still used."""
+    current = dataset_fingerprint(ds)
+    if current is None:
+        return
+    recorded = stats.meta.get(fp_lib.FINGERPRINT_KEY)
+    if recorded is None:
+        fp_lib.warn_unrecorded(f"norm stats {path}")
+        return
+    diff = fp_lib.differences(recorded, current)
+    if diff:
+        fp_lib.warn_once(log, f"norm stats {path} were computed on other data than {ds.root} ({'; '.join(diff)}): "
+                         f"recompute them with `python tools/compute_norm_stats.py --dataset {ds.root}`")  # fmt: skip
 
 
 def _check_stats(stats: norm_lib.NormStats, cfg: DataConfig, src: source_lib.LeRobotSource) -> None:

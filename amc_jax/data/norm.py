@@ -42,6 +42,7 @@ from amc_jax.conventions import StateLayout
 from amc_jax.data import chunks
 from amc_jax.data import robot_layout
 from amc_jax.data import validate
+from amc_jax.lerobot import fingerprint as fp_lib
 from amc_jax.lerobot import select_episodes
 
 log = logging.getLogger(__name__)
@@ -385,6 +386,9 @@ def compute_norm_stats(
         robot_layout.LAYOUT_META_KEY: layout.to_dict(),
         "method": "exact" if max(n_frames, n_steps) * state_dim <= max_exact_values else "histogram",
     }
+    root = getattr(dataset, "root", None)
+    if root is not None and os.path.isfile(os.path.join(root, "meta", "info.json")):  # checked when training opens it
+        meta[fp_lib.FINGERPRINT_KEY] = fp_lib.dataset_fingerprint(root)
     return NormStats(stats=out, meta=meta)
 
 

@@ -35,6 +35,8 @@ from amc_jax.labels.labeler import shared_labeler
 from amc_jax.labels.sidecar import empty_fields
 from amc_jax.labels.sidecar import write_sidecar
 from amc_jax.lerobot import LeRobotDataset
+from amc_jax.lerobot.fingerprint import FINGERPRINT_KEY
+from amc_jax.lerobot.fingerprint import dataset_fingerprint
 
 __all__ = ["DatasetError", "label_dataset", "main", "read_states", "summary_table"]
 
@@ -235,7 +237,13 @@ def main(argv: list[str] | None = None) -> int:
             "arg": args.robot if args.robot == "builtin" else str(Path(args.robot).resolve()),
             "model": str(Path(args.model).resolve()) if args.model else None,
         },
-        "dataset": {"root": str(Path(args.dataset).resolve()), "fps": data.fps, "state_key": args.state_key},
+        "dataset": {
+            "root": str(Path(args.dataset).resolve()),
+            "fps": data.fps,
+            "state_key": args.state_key,
+            # the labels are refused on any other data (amc_jax.data.loader)
+            FINGERPRINT_KEY: dataset_fingerprint(args.dataset),
+        },  # fmt: skip
         "counts": stats,
     }
     write_sidecar(out, arrays, meta)

@@ -9,13 +9,26 @@ Atomicity: orbax writes each step into a temporary directory and renames it on c
 kill leaves a `*.orbax-checkpoint-tmp-*` directory that `all_steps()` / `latest_step()` ignore. Restoring checks the
 stored shapes and dtypes against the target first and names the first mismatching path; any other restore failure
 is re-raised with the checkpoint path.
+
+Integrity: once a step is committed (after orbax finalized it, so never for a half-written step), `MANIFEST`
+(`<step>/amc_checksums.json`, written atomically) records the size and sha256 of every file of the step. Resume,
+`load_params` (init_from, eval, serve, export) verify it first: a corrupt step names its first bad file in one line.
+Resume falls back to the newest good step and sets the corrupt newer ones aside (moved, not deleted, to
+`<checkpoints>.corrupt/<step>`: orbax would otherwise refuse to save those steps again); a step without a manifest
+(written before manifests, or killed between the commit and the manifest) is accepted with one warning. Cost: the
+manifest reads each file once at commit and once per load (sha256 on a thread per file, about 1 GB/s per core).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import errno
+import hashlib
+import json
+import logging
 import os
+import shutil
 from pathlib import Path
 
 import jax
@@ -27,9 +40,15 @@ from amc_jax.training.state import TrainState
 from amc_jax.typing import Params
 from amc_jax.typing import PyTree
 
-__all__ = ["CheckpointError", "Checkpointer", "load_assets", "load_params"]
+__all__ = ["CheckpointError", "Checkpointer", "MANIFEST", "load_assets", "load_params", "verify_step", "write_manifest"]
+
+log = logging.getLogger(__name__)
 
 ITEMS = ("params", "train_state", "data", "assets")
+MANIFEST = "amc_checksums.json"
+MANIFEST_VERSION = 1
+_verified: dict[tuple, str | None] = {}  # (step dir, file stats) -> problem or None: a step is hashed once per process
+_unverified_warned: set[str] = set()
 
 
 class CheckpointError(RuntimeError):
@@ -99,6 +118,76 @@ def check_compatible(stored: PyTree, target: PyTree, where: str) -> None:
             raise CheckpointError(f"{where}: {path!r} is stored as {s_dtype}, the model expects {t_dtype}")
 
 
+# ------------------------------------------------------------------ integrity
+def _step_files(step_dir: Path) -> list[Path]:
+    return sorted(p for p in step_dir.rglob("*") if p.is_file() and p.name != MANIFEST and ".tmp" not in p.name)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 22):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _hash_all(paths: list[Path]) -> list[str]:
+    with concurrent.futures.ThreadPoolExecutor(max_workers=min(8, os.cpu_count() or 1)) as ex:
+        return list(ex.map(_sha256, paths))
+
+
+def write_manifest(step_dir: str | os.PathLike) -> Path:
+    """Write `<step_dir>/MANIFEST`: size and sha256 of every file of a committed step (atomic: temp file, rename)."""
+    step_dir = Path(step_dir)
+    files = _step_files(step_dir)
+    digests = _hash_all(files)
+    entries = {str(p.relative_to(step_dir)): {"size": p.stat().st_size, "sha256": d} for p, d in zip(files, digests)}
+    out = step_dir / MANIFEST
+    tmp = step_dir / (MANIFEST + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump({"version": MANIFEST_VERSION, "algorithm": "sha256", "files": entries}, f, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, out)
+    return out
+
+
+def verify_step(step_dir: str | os.PathLike) -> str | None:
+    """None if every file of the step matches its manifest (or the step has none: warned once), else the first
+    problem in words, naming the file."""
+    step_dir = Path(step_dir)
+    man = step_dir / MANIFEST
+    if not man.is_file():
+        if str(step_dir) not in _unverified_warned:
+            _unverified_warned.add(str(step_dir))
+            log.warning("%s has no checksum manifest (written before manifests, or killed right after its commit): "
+                        "loaded unverified", step_dir)  # fmt: skip
+        return None
+    try:
+        entries = json.loads(man.read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return f"{man} is unreadable ({type(e).__name__}: {e})"
+    paths = [step_dir / rel for rel in entries]
+    missing = [p for p in paths if not p.is_file()]
+    if missing:
+        return f"{missing[0]} is missing"
+    key = (str(step_dir), tuple((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in [man, *paths]))
+    if key in _verified:
+        return _verified[key]
+    problem = None
+    for p, e in zip(paths, entries.values()):
+        if p.stat().st_size != e["size"]:
+            problem = f"{p} is {p.stat().st_size} bytes, its manifest says {e['size']}"
+            break
+    if problem is None:
+        for p, d, e in zip(paths, _hash_all(paths), entries.values()):
+            if d != e["sha256"]:
+                problem = f"{p} does not match its checksum (bit rot or an overwrite)"
+                break
+    _verified[key] = problem
+    return problem
+
+
 @dataclasses.dataclass
 class Checkpointer:
     """A CheckpointManager for one stage's work directory (`<workdir>/checkpoints`)."""
@@ -125,6 +214,50 @@ class Checkpointer:
 
     def all_steps(self) -> list[int]:
         return list(self.manager.all_steps())
+
+    def verify(self, step: int) -> str | None:
+        """`verify_step` of one committed step: None when intact, else the problem naming the file."""
+        return verify_step(self.directory / str(step))
+
+    def newest_good_step(self, *, set_aside: bool = False) -> int | None:
+        """The newest step whose files match their manifest (None when there is no step).
+
+        Newer corrupt steps are reported in one warning line each; with `set_aside` they are moved to
+        `<checkpoints>.corrupt/<step>` (kept for inspection) so that the run can save those steps again. Raises
+        CheckpointError when steps exist but none is intact."""
+        bad = []
+        for step in sorted(self.all_steps(), reverse=True):
+            problem = self.verify(step)
+            if problem is None:
+                break
+            bad.append((step, problem))
+        else:
+            if bad:
+                raise CheckpointError(
+                    f"every checkpoint in {self.directory} is corrupt (newest: step {bad[0][0]}: {bad[0][1]}); "
+                    "nothing to resume from: restore a copy, or move the directory away to start afresh"
+                )
+            return None
+        good = step
+        for step, problem in bad:
+            if set_aside:
+                dest = self._set_aside(step)
+                log.warning("checkpoint step %d is corrupt: %s; resuming from step %d instead (the bad step is kept "
+                            "in %s)", step, problem, good, dest)  # fmt: skip
+            else:
+                log.warning("checkpoint step %d is corrupt: %s; the newest good step is %d", step, problem, good)
+        if bad and set_aside:
+            self.manager.reload()
+        return good
+
+    def _set_aside(self, step: int) -> Path:
+        dest_root = self.directory.parent / (self.directory.name + ".corrupt")
+        dest_root.mkdir(parents=True, exist_ok=True)
+        dest, i = dest_root / str(step), 1
+        while dest.exists():
+            dest, i = dest_root / f"{step}.{i}", i + 1
+        shutil.move(str(self.directory / str(step)), str(dest))
+        return dest
 
     def read_assets(self, step: int | None = None) -> dict | None:
         """The JSON assets of a committed step (None if it has none), without touching the arrays."""
@@ -157,6 +290,8 @@ class Checkpointer:
         except Exception as e:  # noqa: BLE001 - re-raised with the path
             raise CheckpointError(f"saving step {step} in {self.directory} failed: {_short(e)}") from e
         self._pending = step if saved else None
+        if saved and not self.async_save:
+            self.wait()  # a synchronous save is committed: seal it now
         return saved
 
     def wait(self) -> None:
@@ -166,7 +301,13 @@ class Checkpointer:
             step = self._pending
             what = f"step {step}" if step is not None else "a checkpoint"
             raise CheckpointError(f"committing {what} in {self.directory} failed: {_short(e)}") from e
-        self._pending = None
+        step, self._pending = self._pending, None
+        if step is not None and jax.process_index() == 0 and (self.directory / str(step)).is_dir():
+            try:
+                write_manifest(self.directory / str(step))
+            except OSError as e:
+                raise CheckpointError(f"writing the checksum manifest of step {step} in {self.directory} failed: "
+                                      f"{_short(e)}") from e  # fmt: skip
 
     def close(self) -> None:
         self.wait()
@@ -188,6 +329,9 @@ class Checkpointer:
         if step is None:
             raise CheckpointError(f"no checkpoint in {self.directory}")
         where = self.directory / str(step)
+        problem = self.verify(step)
+        if problem is not None:
+            raise CheckpointError(f"checkpoint {where} is corrupt: {problem}")
         try:
             meta = self.manager.item_metadata(step)
         except Exception as e:  # noqa: BLE001 - re-raised with the path
@@ -253,7 +397,12 @@ def load_params(path: str | os.PathLike, step: int | None = None) -> tuple[Param
     mngr = ocp.CheckpointManager(path, item_handlers=handlers)
     step = mngr.latest_step() if step is None else step
     if step is None:
+        mngr.close()
         raise CheckpointError(f"no committed checkpoint in {path}")
+    problem = verify_step(path / str(step))
+    if problem is not None:
+        mngr.close()
+        raise CheckpointError(f"checkpoint {path / str(step)} is corrupt: {problem}")
     try:
         meta = mngr.item_metadata(step)
         tree = _metadata_tree(meta["params"])

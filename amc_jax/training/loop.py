@@ -203,7 +203,7 @@ def run_stage(
     rng = jax.random.key(loop.seed)
     init_rng, step_rng = jax.random.split(rng)
 
-    resumed_from = ckpt.latest_step()
+    resumed_from = ckpt.newest_good_step(set_aside=True)  # a corrupt newer step: one line, set aside, fall back
     if resumed_from is not None:
         like, sharding = abstract_train_state(
             init_params, tx, mesh, ema_decay=loop.ema_decay, min_fsdp_bytes=loop.min_fsdp_bytes

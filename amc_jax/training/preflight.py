@@ -8,7 +8,10 @@ missing norm stats), and the data config's image size and prompt length match th
 (the checkpoint's `config` asset, else `workdir/config.json`) is compared with `cfg`. A difference in a field that
 changes the run (batch, steps, schedule, model, data conventions, losses, seed ...) raises `ConfigChangeError` naming
 every difference, unless `allow_change`; the fields in `RUN_NEUTRAL` (logging, saving, performance, process layout,
-file locations) may change freely.
+file locations) may change freely. The dataset must be the one the run was trained on: the checkpoint's
+`dataset_fingerprint` asset (`amc_jax.lerobot.fingerprint`) against the dataset's now; a change (episodes, frames,
+content hash) raises `ConfigChangeError` naming it, with the same override. A checkpoint from before fingerprints is
+accepted with a warning. The stored step is the newest intact one (`Checkpointer.newest_good_step`).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from amc_jax.config import CONFIG_FILENAME
 from amc_jax.config import ConfigError
 from amc_jax.config import config_from_dict
 from amc_jax.config import config_to_dict
+from amc_jax.lerobot import fingerprint as fp_lib
 from amc_jax.training import checkpoints as ckpt_lib
 
 __all__ = ["ConfigChangeError", "RUN_NEUTRAL", "check_inputs", "check_resume", "config_differences"]
@@ -121,18 +125,26 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
-def stored_config(workdir: Path) -> tuple[int, dict | None] | None:
-    """(latest committed step, its config) of a work directory, or None when it holds no checkpoint."""
+def stored_assets(workdir: Path) -> tuple[int, dict | None] | None:
+    """(newest intact committed step, its assets or None) of a work directory, or None when it holds no checkpoint."""
     if not (Path(workdir) / "checkpoints").is_dir():
         return None
     ck = ckpt_lib.Checkpointer(Path(workdir) / "checkpoints", async_save=False)
     try:
-        step = ck.latest_step()
+        step = ck.newest_good_step()
         if step is None:
             return None
-        assets = ck.read_assets(step)
+        return step, ck.read_assets(step)
     finally:
         ck.close()
+
+
+def stored_config(workdir: Path, found: tuple[int, dict | None] | None = None) -> tuple[int, dict | None] | None:
+    """(latest committed step, its config) of a work directory, or None when it holds no checkpoint."""
+    found = stored_assets(workdir) if found is None else found
+    if found is None:
+        return None
+    step, assets = found
     if assets and isinstance(assets.get("config"), dict):
         return step, assets["config"]
     path = Path(workdir) / CONFIG_FILENAME
@@ -144,16 +156,47 @@ def stored_config(workdir: Path) -> tuple[int, dict | None] | None:
     return step, None
 
 
-def check_resume(cfg, workdir: str | Path, allow_change: bool = False) -> dict[str, tuple[Any, Any]]:
-    """Refuse (ConfigChangeError) to resume `workdir` under a config that changes the run; returns the differences
-    (empty when there is nothing to resume or nothing changed)."""
-    found = stored_config(Path(workdir))
-    if found is None or found[1] is None:
+def check_dataset(fingerprint: dict | None, workdir: str | Path, step: int, assets: dict | None,
+                  allow_change: bool = False) -> list[str]:  # fmt: skip
+    """Refuse (ConfigChangeError) to resume a run on a dataset other than its checkpoint's; returns the changes."""
+    if fingerprint is None or assets is None:
+        return []
+    recorded = assets.get(fp_lib.FINGERPRINT_KEY)
+    if recorded is None:
+        fp_lib.warn_unrecorded(f"checkpoint step {step} of {workdir}")
+        return []
+    changes = fp_lib.differences(recorded, fingerprint)
+    if not changes:
+        return []
+    what = "; ".join(changes)
+    if not allow_change:
+        raise ConfigChangeError(
+            f"{workdir} holds a run at step {step} trained on other data than data.dataset now ({what}): resuming "
+            "would continue on a changed dataset: pass --allow-config-change to continue on it, or choose another "
+            "--workdir"
+        )
+    log.warning("resuming %s at step %d on a changed dataset (--allow-config-change): %s", workdir, step, what)
+    return changes
+
+
+def check_resume(
+    cfg, workdir: str | Path, allow_change: bool = False, *, fingerprint: dict | None = None
+) -> dict[str, tuple[Any, Any]]:
+    """Refuse (ConfigChangeError) to resume `workdir` under a config that changes the run, or (given the dataset's
+    `fingerprint`) on other data; returns the differences (empty when there is nothing to resume or nothing changed;
+    a dataset change appears under the key "dataset")."""
+    assets = stored_assets(Path(workdir))
+    if assets is None:
         return {}
+    data_changes = check_dataset(fingerprint, workdir, assets[0], assets[1], allow_change)
+    found = stored_config(Path(workdir), assets)
+    if found is None or found[1] is None:
+        return {"dataset": (None, data_changes)} if data_changes else {}
     step, stored = found
     diff = config_differences(cfg, stored)
+    extra = {"dataset": (None, data_changes)} if data_changes else {}
     if not diff:
-        return {}
+        return extra
     items = [f"{k}: {old!r} -> {new!r}" for k, (old, new) in diff.items()]
     shown = "; ".join(items[:SHOWN]) + (f"; and {len(items) - SHOWN} more" if len(items) > SHOWN else "")
     if not allow_change:
@@ -162,4 +205,4 @@ def check_resume(cfg, workdir: str | Path, allow_change: bool = False) -> dict[s
             "the run: pass --allow-config-change to continue under the new config, or choose another --workdir"
         )
     log.warning("resuming %s at step %d under a changed config (--allow-config-change): %s", workdir, step, shown)
-    return diff
+    return {**diff, **extra}

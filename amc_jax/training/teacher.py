@@ -36,7 +36,7 @@ from amc_jax.data.loader import DataConfig
 from amc_jax.training.model_view import Policy
 from amc_jax.typing import Params
 
-__all__ = ["FILENAME", "TeacherTable", "attach", "compute_teacher", "teacher_data_config"]
+__all__ = ["FILENAME", "TeacherTable", "attach", "compute_teacher", "stale_reasons", "teacher_data_config"]
 
 FILENAME = "zt_teacher.npz"
 
@@ -145,6 +145,24 @@ def compute_teacher(
             "none (write labels with `python -m amc_jax.labels`, or set loss.teacher=online)"
         )
     return TeacherTable(d_table, valid_table, {**(meta or {}), "rows": done, "prompt_source": "label"})
+
+
+def stale_reasons(table: TeacherTable, fingerprint: dict | None, source: dict | None = None) -> list[str] | None:
+    """Why `table` must not be used by this run: [] to use it, None when it records no dataset fingerprint (made
+    before fingerprints: the caller accepts it with a warning).
+
+    `fingerprint`: the dataset's now (`amc_jax.lerobot.fingerprint`); `source`: {"init_from", "init_from_step"} of
+    the z_T checkpoint it would be computed from now (None on resume: a resumed run keeps the table of its start)."""
+    from amc_jax.lerobot import fingerprint as fp_lib
+
+    recorded = table.meta.get(fp_lib.FINGERPRINT_KEY)
+    if recorded is None:
+        return None
+    out = fp_lib.differences(recorded, fingerprint)
+    for key in source or {}:
+        if key in table.meta and table.meta[key] != source[key]:
+            out.append(f"{key} {table.meta[key]} -> {source[key]}")
+    return out
 
 
 def attach(table: TeacherTable) -> Callable[[dict], dict]:

@@ -34,6 +34,7 @@ from amc_jax.training import optim
 from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import run_stage
+from amc_jax.training.workdir_lock import workdir_lock
 
 FUTURE = 8  # B1 future samples the toy predicts
 DATA = DataConfig(fake=True, vision=False, image_size=(8, 8), max_token_len=8, action_horizon=8,
@@ -81,12 +82,14 @@ def main(argv=None) -> int:
                       seed=0, async_save=True, xla_opt_level=0)  # fmt: skip
     mask = {"w": True, "b": True, "ballast": True}
     data = iter(make_dataset(DATA, split="train", seed=0, global_batch=8))
-    res = run_stage(
-        loop, policy=ToyForcePolicy(), init_params=init_params(args.width), mask=mask,
-        loss_cfg=losses.LossConfig(stage="b1"), schedule=optim.ScheduleConfig(args.lr, args.lr / 10, 2, args.steps),
-        data_iter=data, workdir=args.workdir, mesh=shd.make_mesh(1, devices=jax.devices()[:1]),
-        progress=False, tensorboard=False, route="amc",
-    )  # fmt: skip
+    with workdir_lock(args.workdir):  # one process per workdir, as amc_jax.train holds it
+        res = run_stage(
+            loop, policy=ToyForcePolicy(), init_params=init_params(args.width), mask=mask,
+            loss_cfg=losses.LossConfig(stage="b1"),
+            schedule=optim.ScheduleConfig(args.lr, args.lr / 10, 2, args.steps),
+            data_iter=data, workdir=args.workdir, mesh=shd.make_mesh(1, devices=jax.devices()[:1]),
+            progress=False, tensorboard=False, route="amc",
+        )  # fmt: skip
     state = jax.device_get(res.state)
     leaves = {f"params/{k}": np.asarray(v) for k, v in flatten(state.params).items()}
     leaves.update({f"opt/{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state.opt_state))})
