@@ -26,6 +26,8 @@ __all__ = [
     "EXIT_INTERRUPTED",
     "EXIT_RUNTIME",
     "EXIT_USAGE",
+    "exit_on_startup_signals",
+    "startup_over",
     "TrainingInterrupted",
     "UsageError",
     "describe",
@@ -54,6 +56,44 @@ class TrainingInterrupted(Exception):
         if step == 0 and not saved:
             where = "no step had run; nothing to save"
         super().__init__(f"interrupted by {signame} at step {step}; {where}; rerun the same command to resume")
+
+
+_startup = {"over": False}
+
+
+def startup_over() -> None:
+    """The training loop calls this when it installs its own signal handlers (`exit_on_startup_signals`)."""
+    _startup["over"] = True
+
+
+def exit_on_startup_signals(prog: str) -> None:
+    """Until the training loop installs its own handlers (which save and exit 75), SIGTERM / SIGINT end the process
+    at once with exit 75 and one line saying that nothing was saved: before the loop nothing of the run's state
+    exists to save, and imports, the data open, the model build, the teacher table or a restore may take minutes,
+    longer than a scheduler's grace period. Call it first thing in an entry point (only in the main thread).
+
+    The handler writes with `os.write` and leaves with `os._exit` (no cleanup that could hang, e.g. on data
+    workers); files written before the loop are written atomically, so none is left half-written."""
+    import signal
+
+    def handle(signum, frame) -> None:
+        del frame
+        if _startup["over"]:  # the loop has run (its handler was installed): the default action, as before
+            signal.signal(signum, signal.SIG_DFL)
+            signal.raise_signal(signum)
+            return
+        name = signal.Signals(signum).name
+        msg = (
+            f"{prog}: interrupted by {name} during start-up, before the training loop: nothing was saved; rerun the "
+            "same command\n"
+        )
+        try:
+            os.write(2, msg.encode())
+        finally:
+            os._exit(EXIT_INTERRUPTED)
+
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, handle)
 
 
 def setup_logging(debug: bool = False) -> None:

@@ -14,6 +14,11 @@ expected failures print one line (`amc_jax.entry`; WORKSPACE.md "Reliability").
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # first of all: a SIGTERM during the imports below already ends with rc 75 and one line
+    from amc_jax import entry as _entry
+
+    _entry.exit_on_startup_signals("python -m amc_jax.train")
+
 import argparse
 import hashlib
 import logging

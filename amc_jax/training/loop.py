@@ -36,6 +36,7 @@ import numpy as np
 
 from amc_jax.data import to_global
 from amc_jax.entry import TrainingInterrupted
+from amc_jax.entry import startup_over
 from amc_jax.paths import flatten
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import codebook_record
@@ -78,6 +79,7 @@ class _StopSignals:
         self._old: dict = {}
 
     def __enter__(self) -> _StopSignals:
+        startup_over()  # from here a signal saves the step (entry.exit_on_startup_signals: before, nothing to save)
         if threading.current_thread() is threading.main_thread():
             for s in self.SIGNALS:
                 self._old[s] = signal.signal(s, self._handle)
