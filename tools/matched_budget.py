@@ -19,6 +19,7 @@ from amc_jax.eval.budget import Budget
 from amc_jax.eval.budget import BudgetError
 from amc_jax.eval.budget import matched_run
 from amc_jax.eval.budget import total
+from amc_jax.training.train_config import MODEL_VARIANTS
 
 STAGES = ("zt", "zm", "b1", "b2")
 
@@ -43,7 +44,7 @@ def _stage(text: str) -> tuple[str, int]:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--variant", required=True)
+    ap.add_argument("--variant", required=True, choices=MODEL_VARIANTS)  # a usage error (exit 2), not a traceback
     ap.add_argument("--dataset", default="")
     ap.add_argument("--stage", dest="stages", action="append", type=_stage, required=True, metavar="NAME=STEPS")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
@@ -63,4 +64,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from amc_jax import entry
+
+    sys.exit(entry.run(main, prog="tools/matched_budget.py"))

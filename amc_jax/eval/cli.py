@@ -19,10 +19,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from amc_jax.config import apply_overrides
+from amc_jax.data import validate
 from amc_jax.data.loader import make_source
 from amc_jax.eval import closed_loop
 from amc_jax.eval import force_ablation
@@ -120,6 +124,26 @@ def dataset_robot(dataset: str | None, robot: str | None = None) -> Robot | None
     return None
 
 
+def validate_dataset(dataset: str | os.PathLike) -> None:
+    """The open-time checks training applies (`amc_jax.data.validate`: finite, within the robot's joint limits), on
+    every frame of the dataset an evaluation reads; raises DataError naming episode, frame, channel and value."""
+    from amc_jax.lerobot import LeRobotDataset
+
+    ds = LeRobotDataset(dataset)
+    feats = ds.features or {}
+
+    def col(key):
+        return np.asarray(ds.column(key), np.float32) if key in feats else None
+
+    states = col("observation.state")
+    if states is None or states.ndim != 2:
+        return  # another robot's layout: its source checks it when it opens
+    actions = col("action")
+    wrench = col("observation.wrench")
+    validate.check_columns(ds, states=states, actions=actions if actions is not None and actions.ndim == 2 else None,
+                           wrench=wrench)  # fmt: skip
+
+
 def run(
     protocol: str,
     checkpoint: str,
@@ -132,6 +156,8 @@ def run(
     """Dispatch one protocol; returns its result dict (`robot`: see `dataset_robot`)."""
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; choose from {PROTOCOLS}")
+    if dataset is not None and protocol != "closed_loop":
+        validate_dataset(dataset)  # a bad frame fails here in one line, not deep in a protocol (e.g. KMeans)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     use_force = {"steering": False, "latent": False, "force": True, "closed_loop": ecfg.closed_loop_force,

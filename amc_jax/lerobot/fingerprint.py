@@ -90,7 +90,7 @@ def _episode_lengths(root: Path) -> np.ndarray:
         try:
             t = pq.read_table(f, columns=["episode_index", "dataset_from_index", "dataset_to_index"])
         except Exception as e:  # noqa: BLE001 - a corrupt or foreign file, named
-            raise DatasetFormatError(f"{f}: unreadable episode metadata ({e})") from e
+            raise DatasetFormatError(f"{f}: unreadable parquet file ({e})") from e
         index.append(t.column("episode_index").to_numpy())
         lengths.append(t.column("dataset_to_index").to_numpy() - t.column("dataset_from_index").to_numpy())
     order = np.argsort(np.concatenate(index), kind="stable")

@@ -287,6 +287,9 @@ def main(argv=None) -> int:
     elif args.split == "ood":
         n_train, n_ood = {}, (n_ood if args.ood_episodes is not None else dict(n_train))
     n_heldout = {f: args.heldout_episodes * (4 if args.task == "all" and f == "atomic" else 1) for f in fams}
+    if args.split != "ood" and not sum(n_train.values()):
+        p.error(f"--episodes {args.episodes} with --split {args.split} generates no training episodes (use --split ood "
+                "for an OOD-only dataset)")  # fmt: skip
     jobs = make_jobs(
         fams, n_train, n_ood, seed=args.seed, image_size=args.image_size, render=not args.no_images,
         max_attempts=args.max_attempts, keep_failures=args.keep_failures, heldout_episodes=n_heldout,

@@ -79,7 +79,14 @@ def check_inputs(cfg) -> None:
         p = getattr(cfg, key)
         if p and not _remote(p) and not Path(p).exists():
             raise FileNotFoundError(f"{key} {p} does not exist")
-    mc = get_variant(cfg.model_variant)
+    try:
+        mc = get_variant(cfg.model_variant)
+    except KeyError as e:  # a usage error (exit 2), named by its key
+        raise ConfigError(f"model_variant: {e.args[0]}") from None
+    import jax
+
+    if cfg.fsdp > 1 and not cfg.distributed and jax.device_count() % cfg.fsdp:
+        raise ConfigError(f"fsdp: {cfg.fsdp} does not divide the {jax.device_count()} devices ({jax.devices()[0]})")
     if d.vision and tuple(d.image_size) != (mc.image_size, mc.image_size):
         raise ConfigError(
             f"data.image_size {tuple(d.image_size)} differs from model {cfg.model_variant!r}'s "

@@ -176,6 +176,8 @@ CASES = [
     ("unknown key", "train", B1 + ["--set", "num_stepz=5"], 2, ["unknown config key 'num_stepz'", "num_steps"]),
     ("not an int", "train", B1 + ["--set", "num_steps=many"], 2, ["'num_steps'", "expected int"]),
     ("missing config file", "train", ["--config", "nope.py", "--workdir", "{wd}"], 2, ["'nope.py' not found"]),
+    ("unknown variant", "train", B1 + ["--set", "model_variant=huge"], 2, ["model_variant", "must be one of"]),
+    ("fsdp=3", "train", B1 + ["--set", "fsdp=3"], 2, ["fsdp", "does not divide"]),
     ("token length vs model", "train", B1 + ["--set", "data.max_token_len=100"], 2, ["max_token_len", "96"]),
     # -- train: inputs (exit 1), checked before the data is opened
     ("dataset missing", "train", B1 + ["--set", "data.fake=false", "--set", "data.dataset={tmp}/nope"], 1,
@@ -235,10 +237,13 @@ CASES = [
      2, None),
     ("eval: no checkpoint", "eval", ["--protocol", "steering", "--checkpoint", "{tmp}/none", "--dataset",
                                      "{data:good}", "--out", "{tmp}/ev"], 1, ["does not exist"]),
+    ("eval: nan state", "eval", ["--protocol", "steering", "--checkpoint", "{run}", "--dataset", "{data:nan_state}",
+                                 "--out", "{tmp}/ev"], 1, ["episode 1, frame 7", "not finite"]),
     ("eval: unknown key", "eval", ["--protocol", "steering", "--checkpoint", "x", "--dataset", "x", "--out",
                                    "{tmp}/ev", "--set", "stering.num_clusters=3"], 2, ["unknown config key"]),
     # -- sim.generate, quickstart, export, param_count
     ("generate: --episodes -1", "generate", ["--out", "{tmp}/g", "--episodes", "-1"], 2, None),
+    ("generate: --episodes 0", "generate", ["--out", "{tmp}/g", "--episodes", "0"], 2, None),
     ("generate: --image-size 3", "generate", ["--out", "{tmp}/g", "--image-size", "3"], 2, None),
     ("generate: out exists", "generate", ["--out", "{data:good}", "--task", "plug", "--episodes", "1", "--quiet",
                                           "--no-images"], 1, ["exists and is not empty"]),
@@ -249,6 +254,7 @@ CASES = [
     ("quickstart: --atomic-episodes 0", "quickstart", ["--workdir", "{tmp}/qs", "--atomic-episodes", "0"], 2, None),
     ("export: no checkpoint", "export_torch", ["--checkpoint", "{tmp}/none", "--out", "{tmp}/ex"], 1, ["none"]),
     ("param_count: bad variant", "param_count", ["--variant", "huge"], 2, None),
+    ("matched_budget: bad variant", "matched_budget", ["--variant", "huge", "--stage", "zt=250"], 2, None),
 ]  # fmt: skip
 
 
