@@ -9,7 +9,9 @@ and/or `openpi_params`. Writes `DIR/config.json`, `DIR/metrics.jsonl`, TensorBoa
 
 Before any data or model work the config's rules, the inputs and (on resume) the stored config are checked
 (`--allow-config-change` to resume under a different one); SIGTERM / SIGINT save the current step and exit 75;
-expected failures print one line (`amc_jax.entry`; WORKSPACE.md "Reliability").
+expected failures print one line (`amc_jax.entry`; WORKSPACE.md "Reliability"). A run holds the workdir lock
+(`training.workdir_lock`), records the dataset fingerprint (`amc_jax.lerobot.fingerprint`) in its checkpoints and
+teacher table and refuses to resume on other data; a signal before the loop exits 75 at once (nothing to save).
 """
 
 from __future__ import annotations
