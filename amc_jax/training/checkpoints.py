@@ -219,12 +219,12 @@ class Checkpointer:
         """`verify_step` of one committed step: None when intact, else the problem naming the file."""
         return verify_step(self.directory / str(step))
 
-    def newest_good_step(self, *, set_aside: bool = False) -> int | None:
+    def newest_good_step(self, *, set_aside: bool = False, report: bool = True) -> int | None:
         """The newest step whose files match their manifest (None when there is no step).
 
-        Newer corrupt steps are reported in one warning line each; with `set_aside` they are moved to
-        `<checkpoints>.corrupt/<step>` (kept for inspection) so that the run can save those steps again. Raises
-        CheckpointError when steps exist but none is intact."""
+        Newer corrupt steps are reported in one warning line each (unless not `report`); with `set_aside` they are
+        moved to `<checkpoints>.corrupt/<step>` (kept for inspection) so that the run can save those steps again.
+        Raises CheckpointError when steps exist but none is intact."""
         bad = []
         for step in sorted(self.all_steps(), reverse=True):
             problem = self.verify(step)
@@ -244,7 +244,7 @@ class Checkpointer:
                 dest = self._set_aside(step)
                 log.warning("checkpoint step %d is corrupt: %s; resuming from step %d instead (the bad step is kept "
                             "in %s)", step, problem, good, dest)  # fmt: skip
-            else:
+            elif report:
                 log.warning("checkpoint step %d is corrupt: %s; the newest good step is %d", step, problem, good)
         if bad and set_aside:
             self.manager.reload()

@@ -138,7 +138,7 @@ def stored_assets(workdir: Path) -> tuple[int, dict | None] | None:
         return None
     ck = ckpt_lib.Checkpointer(Path(workdir) / "checkpoints", async_save=False)
     try:
-        step = ck.newest_good_step()
+        step = ck.newest_good_step(report=False)  # the loop reports (and sets aside) a corrupt newer step
         if step is None:
             return None
         return step, ck.read_assets(step)

@@ -222,3 +222,28 @@ def test_a_teacher_table_of_an_older_z_t_checkpoint_is_recomputed_before_the_fir
         train_mod, "_teacher_source", lambda cfg: {"init_from": str(cfg.init_from), "init_from_step": 9}
     )
     assert teacher().meta["init_from_step"] == 9 and len(calls) == 2
+
+
+def test_the_train_cli_refuses_to_resume_on_a_regenerated_dataset(tiny_dataset, tmp_path, capsys):
+    """The issue's case through `python -m amc_jax.train`'s main: the check runs before any data or model work."""
+    from amc_jax import entry
+    from amc_jax.data.norm import STATS_FILENAME
+    from amc_jax.train import main
+
+    _toy_run(tmp_path / "wd", 2, {FINGERPRINT_KEY: dataset_fingerprint(tiny_dataset)})
+    regen = write_tiny_dataset(tmp_path / "regen", episodes=2)
+    shutil.copy(tiny_dataset / STATS_FILENAME, regen / STATS_FILENAME)
+    argv = ["--config", "configs/b1.py:tiny", "--workdir", str(tmp_path / "wd"), "--set", "data.fake=false",
+            "--set", f"data.dataset={regen}", "--set", "progress=false"]  # fmt: skip
+    root, pkg = logging.getLogger(), logging.getLogger("amc_jax")
+    saved = root.handlers[:], root.level, pkg.level
+    try:
+        assert entry.run(main, argv, prog="train") == 2
+    finally:  # entry.run's logging setup undone (pytest's handlers)
+        root.handlers[:] = saved[0]
+        root.setLevel(saved[1])
+        pkg.setLevel(saved[2])
+    err = capsys.readouterr().err
+    line = next(ln for ln in err.splitlines() if ": error: " in ln)
+    assert "trained on other data" in line and "episodes 3 -> 2" in line and "--allow-config-change" in line, line
+    assert not (tmp_path / "wd" / "config.json").exists()  # refused before anything was written
