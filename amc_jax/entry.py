@@ -26,6 +26,7 @@ __all__ = [
     "EXIT_INTERRUPTED",
     "EXIT_RUNTIME",
     "EXIT_USAGE",
+    "exit_interrupted_now",
     "exit_on_startup_signals",
     "startup_over",
     "TrainingInterrupted",
@@ -58,7 +59,7 @@ class TrainingInterrupted(Exception):
         super().__init__(f"interrupted by {signame} at step {step}; {where}; rerun the same command to resume")
 
 
-_startup = {"over": False}
+_startup: dict = {"over": False, "prog": None}
 
 
 def startup_over() -> None:
@@ -66,15 +67,29 @@ def startup_over() -> None:
     _startup["over"] = True
 
 
+def exit_interrupted_now(signame: str, when: str) -> None:
+    """Print `PROG: interrupted by SIG WHEN: nothing was saved; ...` and end the process at once with exit 75.
+
+    For a signal that arrives while nothing of the run exists to save (start-up, or the loop before its first step:
+    the first compile, the first batch). `os.write` / `os._exit`: no cleanup that could hang (e.g. on data workers
+    the same group signal killed); files written before the loop are written atomically, so none is half-written."""
+    prog = _startup["prog"] or os.path.basename(sys.argv[0] or "amc_jax")
+    msg = f"{prog}: interrupted by {signame} {when}: nothing was saved; rerun the same command\n"
+    try:
+        os.write(2, msg.encode())
+    finally:
+        os._exit(EXIT_INTERRUPTED)
+
+
 def exit_on_startup_signals(prog: str) -> None:
     """Until the training loop installs its own handlers (which save and exit 75), SIGTERM / SIGINT end the process
-    at once with exit 75 and one line saying that nothing was saved: before the loop nothing of the run's state
-    exists to save, and imports, the data open, the model build, the teacher table or a restore may take minutes,
-    longer than a scheduler's grace period. Call it first thing in an entry point (only in the main thread).
-
-    The handler writes with `os.write` and leaves with `os._exit` (no cleanup that could hang, e.g. on data
-    workers); files written before the loop are written atomically, so none is left half-written."""
+    at once with exit 75 and one line saying that nothing was saved (`exit_interrupted_now`): before the loop
+    nothing of the run's state exists to save, and imports, the data open, the model build, the teacher table or a
+    restore may take minutes, longer than a scheduler's grace period. Call it first thing in an entry point (only in
+    the main thread)."""
     import signal
+
+    _startup["prog"] = prog
 
     def handle(signum, frame) -> None:
         del frame
@@ -82,15 +97,7 @@ def exit_on_startup_signals(prog: str) -> None:
             signal.signal(signum, signal.SIG_DFL)
             signal.raise_signal(signum)
             return
-        name = signal.Signals(signum).name
-        msg = (
-            f"{prog}: interrupted by {name} during start-up, before the training loop: nothing was saved; rerun the "
-            "same command\n"
-        )
-        try:
-            os.write(2, msg.encode())
-        finally:
-            os._exit(EXIT_INTERRUPTED)
+        exit_interrupted_now(signal.Signals(signum).name, "during start-up, before the training loop")
 
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, handle)

@@ -36,6 +36,7 @@ import numpy as np
 
 from amc_jax.data import to_global
 from amc_jax.entry import TrainingInterrupted
+from amc_jax.entry import exit_interrupted_now
 from amc_jax.entry import startup_over
 from amc_jax.paths import flatten
 from amc_jax.training import checkpoints as ckpt_lib
@@ -77,6 +78,9 @@ class _StopSignals:
     def __init__(self):
         self.signum: int | None = None
         self._old: dict = {}
+        # until this process completes its first step there is nothing to save: a signal then (during the first
+        # compile, or waiting for the first batch from data workers the same group signal stopped) exits at once
+        self.nothing_to_save = jax.process_count() == 1
 
     def __enter__(self) -> _StopSignals:
         startup_over()  # from here a signal saves the step (entry.exit_on_startup_signals: before, nothing to save)
@@ -91,6 +95,8 @@ class _StopSignals:
             self._restore()
             signal.raise_signal(signum)
             return
+        if self.nothing_to_save:
+            exit_interrupted_now(signal.Signals(signum).name, "before the first training step")
         self.signum = signum
         log.warning("%s received: saving the current step, then exiting (send it again to stop without saving)",
                     self.name)  # fmt: skip
@@ -292,6 +298,7 @@ def run_stage(
                     raise RuntimeError(f"the data iterator ended after step {step} of {loop.num_steps}") from None
                 batch = _to_device(host_batch, mesh, data_sharding)
                 state, metrics = steps_fns[phase](state, batch, step_rng)
+                stop.nothing_to_save = False
                 step += 1
                 done += 1
                 logger.advance()

@@ -78,6 +78,7 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=1e-2)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    entry.exit_on_startup_signals("_toy_train.py")  # as amc_jax.train: a signal before the loop exits 75 at once
     loop = LoopConfig(num_steps=args.steps, batch_size=8, log_interval=4, save_interval=args.save_interval, keep=3,
                       seed=0, async_save=True, xla_opt_level=0)  # fmt: skip
     mask = {"w": True, "b": True, "ballast": True}

@@ -35,3 +35,51 @@ def test_a_signal_during_start_up_exits_75_saying_nothing_was_saved(tmp_path, su
         "was saved; rerun the same command"
     ], err[-3000:]
     assert not (wd / "checkpoints").is_dir() or not any((wd / "checkpoints").iterdir())
+
+
+def _wait_for_file(path, proc, timeout=300.0):
+    t0 = time.time()
+    while not path.is_file():
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.time() - t0 < timeout
+        time.sleep(0.02)
+
+
+def _group_signal_exits_75(proc, sig, when):
+    t0 = time.time()
+    os.killpg(proc.pid, sig)
+    _, err = proc.communicate(timeout=30)
+    assert time.time() - t0 < 10, err[-3000:]
+    assert proc.returncode == 75, err[-3000:]
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if "interrupted by" in ln]
+    assert len(lines) == 1 and f"interrupted by {sig.name} " in lines[0], err[-3000:]
+    assert lines[0].endswith("nothing was saved; rerun the same command") and any(w in lines[0] for w in when)
+    return lines[0]
+
+
+def test_the_toy_run_signalled_while_it_starts_exits_75(tmp_path, sub_env):
+    from .conftest import TOY
+
+    wd = tmp_path / "toy"
+    cmd = [sys.executable, str(TOY), "--workdir", str(wd), "--steps", "50"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=sub_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # fmt: skip
+    _wait_for_file(wd / ".amc_lock", proc)  # past the imports: building the state, compiling, or the first step
+    _group_signal_exits_75(proc, signal.SIGTERM, ("during start-up", "before the first training step"))
+    assert not (wd / "checkpoints").is_dir() or not any(p.name.isdigit() for p in (wd / "checkpoints").iterdir())
+
+
+@pytest.mark.slow
+def test_a_signal_during_the_first_compile_exits_within_seconds(tmp_path, sub_env):
+    """The issue's case: the first step's compile (minutes at paper scale) used to run to its end, and one step."""
+    wd = tmp_path / "b1"
+    cmd = [sys.executable, "-m", "amc_jax.train", "--config", "configs/b1.py:tiny", "--workdir", str(wd),
+           "--set", "progress=false", "--set", "tensorboard=false"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=REPO, env=sub_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # fmt: skip
+    _wait_for_file(wd / "metrics.jsonl", proc)  # the loop's logger is open: the first step compiles now
+    time.sleep(1.0)
+    line = _group_signal_exits_75(proc, signal.SIGTERM, ("before the first training step",))
+    assert line.startswith("python -m amc_jax.train: interrupted by SIGTERM before the first training step")
+    assert not (wd / "metrics.jsonl").read_text().strip()  # no step had run
