@@ -14,11 +14,12 @@ teacher table, checkpoints) so that nothing is used against other data.
 Derived files inside the dataset root (`amc_labels/`, `amc_norm_stats.json`, `meta/stats.json`) are not part of it,
 so writing them does not change the fingerprint.
 
-Cost: the episode counts come from the episode index (one parquet column read). The content hash reads every byte of
+Cost: the episode counts come from the episode index (three parquet columns). The content hash reads every byte of
 the parquet and metadata files once (sha256, about 1 GB/s on one core: a million frames of state, action and wrench
-columns are ~0.5 GB, about half a second) and only 2 MiB of each video, so it grows with the numeric data, not with
-the pixels. The result is cached per process by (path, size, mtime) of every file, so the several readers of one run
-(preflight, norm stats, labels, teacher) hash the data once.
+columns are ~0.5 GB, about half a second) and only 2 MiB of each mp4, so with video cameras it grows with the numeric
+data, not with the pixels; images stored as PNG cells inside the parquet files are hashed in full (~1 s per GB). The
+result is cached per process by (path, size, mtime) of every file, so the several readers of one run (preflight,
+norm stats, labels, teacher) hash the data once.
 
 `differences(old, new)` names what changed ("episodes 12 -> 10", "frames 1388 -> 1259", "content hash a1.. -> 3f..");
 `warn_unrecorded(what)` logs, once per process and artifact, that an artifact from before fingerprints is accepted.
