@@ -36,6 +36,8 @@ import numpy as np
 
 from amc_jax.data import to_global
 from amc_jax.entry import TrainingInterrupted
+from amc_jax.entry import exit_interrupted_now
+from amc_jax.entry import startup_over
 from amc_jax.paths import flatten
 from amc_jax.training import checkpoints as ckpt_lib
 from amc_jax.training import codebook_record
@@ -76,8 +78,12 @@ class _StopSignals:
     def __init__(self):
         self.signum: int | None = None
         self._old: dict = {}
+        # until this process completes its first step there is nothing to save: a signal then (during the first
+        # compile, or waiting for the first batch from data workers the same group signal stopped) exits at once
+        self.nothing_to_save = jax.process_count() == 1
 
     def __enter__(self) -> _StopSignals:
+        startup_over()  # from here a signal saves the step (entry.exit_on_startup_signals: before, nothing to save)
         if threading.current_thread() is threading.main_thread():
             for s in self.SIGNALS:
                 self._old[s] = signal.signal(s, self._handle)
@@ -89,6 +95,8 @@ class _StopSignals:
             self._restore()
             signal.raise_signal(signum)
             return
+        if self.nothing_to_save:
+            exit_interrupted_now(signal.Signals(signum).name, "before the first training step")
         self.signum = signum
         log.warning("%s received: saving the current step, then exiting (send it again to stop without saving)",
                     self.name)  # fmt: skip
@@ -203,7 +211,7 @@ def run_stage(
     rng = jax.random.key(loop.seed)
     init_rng, step_rng = jax.random.split(rng)
 
-    resumed_from = ckpt.latest_step()
+    resumed_from = ckpt.newest_good_step(set_aside=True)  # a corrupt newer step: one line, set aside, fall back
     if resumed_from is not None:
         like, sharding = abstract_train_state(
             init_params, tx, mesh, ema_decay=loop.ema_decay, min_fsdp_bytes=loop.min_fsdp_bytes
@@ -290,6 +298,7 @@ def run_stage(
                     raise RuntimeError(f"the data iterator ended after step {step} of {loop.num_steps}") from None
                 batch = _to_device(host_batch, mesh, data_sharding)
                 state, metrics = steps_fns[phase](state, batch, step_rng)
+                stop.nothing_to_save = False
                 step += 1
                 done += 1
                 logger.advance()

@@ -34,6 +34,7 @@ from amc_jax.training import optim
 from amc_jax.training import sharding as shd
 from amc_jax.training.loop import LoopConfig
 from amc_jax.training.loop import run_stage
+from amc_jax.training.workdir_lock import workdir_lock
 
 FUTURE = 8  # B1 future samples the toy predicts
 DATA = DataConfig(fake=True, vision=False, image_size=(8, 8), max_token_len=8, action_horizon=8,
@@ -77,16 +78,19 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=1e-2)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    entry.exit_on_startup_signals("_toy_train.py")  # as amc_jax.train: a signal before the loop exits 75 at once
     loop = LoopConfig(num_steps=args.steps, batch_size=8, log_interval=4, save_interval=args.save_interval, keep=3,
                       seed=0, async_save=True, xla_opt_level=0)  # fmt: skip
     mask = {"w": True, "b": True, "ballast": True}
     data = iter(make_dataset(DATA, split="train", seed=0, global_batch=8))
-    res = run_stage(
-        loop, policy=ToyForcePolicy(), init_params=init_params(args.width), mask=mask,
-        loss_cfg=losses.LossConfig(stage="b1"), schedule=optim.ScheduleConfig(args.lr, args.lr / 10, 2, args.steps),
-        data_iter=data, workdir=args.workdir, mesh=shd.make_mesh(1, devices=jax.devices()[:1]),
-        progress=False, tensorboard=False, route="amc",
-    )  # fmt: skip
+    with workdir_lock(args.workdir):  # one process per workdir, as amc_jax.train holds it
+        res = run_stage(
+            loop, policy=ToyForcePolicy(), init_params=init_params(args.width), mask=mask,
+            loss_cfg=losses.LossConfig(stage="b1"),
+            schedule=optim.ScheduleConfig(args.lr, args.lr / 10, 2, args.steps),
+            data_iter=data, workdir=args.workdir, mesh=shd.make_mesh(1, devices=jax.devices()[:1]),
+            progress=False, tensorboard=False, route="amc",
+        )  # fmt: skip
     state = jax.device_get(res.state)
     leaves = {f"params/{k}": np.asarray(v) for k, v in flatten(state.params).items()}
     leaves.update({f"opt/{i}": np.asarray(x) for i, x in enumerate(jax.tree.leaves(state.opt_state))})
