@@ -405,10 +405,6 @@ def summarize(records: Sequence[dict]) -> list[dict]:
     return ST.type_rows(records)
 
 
-def markdown_table(rows: Sequence[dict], title: str = "Matched horizon-50 atomic steering (%)") -> str:
-    return ST.markdown_rows(rows, title)
-
-
 def plot_paths(paths: Sequence[dict], out_png: str | os.PathLike) -> None:
     """Per example: translation paths in two projections (x-y, x-z, mm) and the signed rotation trajectories (deg)."""
     import matplotlib

@@ -23,7 +23,6 @@ This module imports numpy only (shapes are handled without allocating, for the p
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Mapping
 from typing import Any
@@ -356,7 +355,3 @@ def invert(tensors: Mapping[str, np.ndarray], plan_: Mapping[str, dict], rules: 
         stack = [np.stack([pieces[(i, pt)] for pt in parts]) if rule["split"] else pieces[(i, None)] for i in layers]
         out[path] = np.stack(stack) if rule["stacked"] else stack[0]
     return out
-
-
-def rules_json(rules: list[Rule] | None = None) -> str:
-    return json.dumps(RULES if rules is None else rules, indent=1)

@@ -214,15 +214,3 @@ class ArmIK:
             q = np.clip(q + dq, lo, hi)
         self.last_error = best[2]
         return best[1]
-
-
-def cartesian_path(ik: ArmIK, arm: str, q0: np.ndarray, poses) -> np.ndarray:
-    """Joint targets (n, 7) tracking a list of (pos, R or None) poses, warm-starting each solve at the previous one."""
-    q = np.asarray(q0, dtype=np.float64)
-    out = []
-    for p, R in poses:
-        q = ik.solve(arm, p, R, q)
-        out.append(q)
-    if not out:
-        return np.zeros((0, len(q)))
-    return np.stack(out)

@@ -42,7 +42,6 @@ ACTION_DIM = conventions.ACTION_DIM  # the pi0.5 action interface; the first 16 
 TIMESTEP = 1.0 / 480.0
 CONTROL_HZ = conventions.CONTROL_HZ
 WRENCH_HZ = conventions.WRENCH_HZ
-SUBSTEPS = 16  # physics steps per 30 Hz control step
 WRENCH_PER_STEP = conventions.SAMPLES_PER_FRAME  # 4 wrench samples per control step
 
 TCP_OFFSET = 0.20  # m along link7's local z (SPEC section 1)

@@ -91,10 +91,6 @@ def policy_budget(
     return budget_from_shapes(policy_param_shapes(model), model_config.variant)
 
 
-def all_budgets(variants=("paper", "small", "tiny")) -> dict[str, Budget]:
-    return {v: policy_budget(v) for v in variants}
-
-
 if __name__ == "__main__":
     import sys
 

@@ -173,11 +173,6 @@ def _flat(tree) -> dict[str, object]:
     return flatten(tree)
 
 
-def group_tree(tree):
-    """Same structure as `tree`, each leaf replaced by its group name."""
-    return unflatten({k: group_of(k) for k in _flat(tree)})
-
-
 def trainable_mask(params_or_shapes, stage: str | StageConfig):
     """Pytree of bool: True for leaves trained in `stage`, False for frozen ones (arrays or ShapeDtypeStructs)."""
     st = get_stage(stage)

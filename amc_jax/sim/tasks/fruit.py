@@ -65,12 +65,6 @@ def _mat(q) -> np.ndarray:
     return R.reshape(3, 3)
 
 
-def rot_angle(Ra, Rb) -> float:
-    """Geodesic angle (rad) between two rotations."""
-    c = (np.trace(np.asarray(Ra).T @ np.asarray(Rb)) - 1.0) / 2.0
-    return float(math.acos(float(np.clip(c, -1.0, 1.0))))
-
-
 def choose_grip(motion: "Motion", arm: str, p, u) -> np.ndarray:
     """Of the two equivalent top-down grips along +u / -u at position p, the one IK reaches best from the
     commanded joints (a rotation the short way round can run joint 7 into its limit; the other way then works),
