@@ -43,6 +43,7 @@ __all__ = [
     "SAMPLES_PER_FRAME",
     "SLOT_OF_CAMERA",
     "SLOW_SAMPLES",
+    "STAGES",
     "STATE_ARM_ORDER",
     "STATE_DIM",
     "THETA_MAX_DEG",
@@ -51,6 +52,8 @@ __all__ = [
     "LabelKind",
     "StateLayout",
     "arm_index",
+    "fast_window_valid",
+    "has_state_channels",
 ]
 
 # ------------------------------------------------------------------------------------------------ timing
@@ -66,6 +69,26 @@ SLOW_SAMPLES = 120  # newest samples up to the anchor frame -> 30 slow tokens
 FAST_SAMPLES = 40  # newest post-anchor samples at an RTC offset -> 10 fast tokens
 FUTURE_SAMPLES = 200  # B1: future samples the force predictor forecasts
 RTC_OFFSETS = (0, 10, 20, 30, 40)  # actions executed since the anchor when z_exec is recomputed
+
+
+def fast_window_valid(rtc_offset, fast_samples: int = FAST_SAMPLES, samples_per_frame: int = SAMPLES_PER_FRAME, xp=np):
+    """Which entries of the end-aligned fast window exist at RTC offset i: the last min(4 i, fast_samples).
+
+    `rtc_offset` of shape (...) gives a bool mask (..., fast_samples); `xp` is the array module (numpy, or
+    `jax.numpy` inside a traced function). The one statement of the rule: the loader, the model's zero histories
+    and the server all call it."""
+    n = xp.minimum(samples_per_frame * xp.asarray(rtc_offset, xp.int32), fast_samples)
+    return xp.arange(fast_samples) >= (fast_samples - n)[..., None]
+
+
+def has_state_channels(channels: int) -> bool:
+    """Whether a force sample of `channels` carries the robot's state after its WRENCH_DIM wrench channels."""
+    return channels > WRENCH_DIM
+
+
+# ---------------------------------------------------------------------------------------------- stages
+
+STAGES = ("zt", "zm", "b1", "b2")  # the training stages in order (SPEC section 3; `amc_jax.training.stages`)
 
 # ---------------------------------------------------------------------------------------------- bounds
 

@@ -36,6 +36,7 @@ import jax
 
 from amc_jax.config import ConfigError
 from amc_jax.config import load_config
+from amc_jax.conventions import STAGES
 from amc_jax.data import NormStats
 from amc_jax.data import compute_norm_stats
 from amc_jax.data import make_dataset
@@ -58,7 +59,6 @@ from amc_jax.training.checkpoints import load_params
 from amc_jax.training.metrics import read_jsonl
 from amc_jax.training.model_view import LinenPolicy
 
-STAGES = ("zt", "zm", "b1", "b2")
 EVAL_BATCH = 16  # examples in the fixed evaluation batch
 EVAL_SEED = 1234  # its shuffle and its flow noise / time
 FAST = {"xla_backend_optimization_level": 0}

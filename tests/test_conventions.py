@@ -7,7 +7,10 @@ modules that consume the constants.
 
 from __future__ import annotations
 
+import ast
 import json
+import pathlib
+import re
 
 import numpy as np
 import pytest
@@ -114,3 +117,54 @@ def test_windows_and_offsets_are_the_ones_every_room_uses():
     valid = np.asarray(fast_valid_mask(np.asarray(C.RTC_OFFSETS)))
     np.testing.assert_array_equal(valid.sum(-1), [0, 40, 40, 40, 40])
     np.testing.assert_array_equal(np.asarray(fast_valid_mask(np.array([3])))[0], np.arange(40) >= 28)
+
+
+def test_fast_window_rule_is_one_function_every_consumer_calls():
+    """Brute force: sample j of the end-aligned W window exists at offset i iff j >= W - min(4 i, W)."""
+    import jax.numpy as jnp
+
+    from amc_jax.data.loader import FakeSource
+
+    for w in (40, 12):
+        for i in (0, 1, 3, 9, 10, 40):
+            want = np.array([j >= w - min(4 * i, w) for j in range(w)])
+            np.testing.assert_array_equal(C.fast_window_valid(i, w), want)
+            np.testing.assert_array_equal(np.asarray(C.fast_window_valid(jnp.asarray(i), w, xp=jnp)), want)
+            np.testing.assert_array_equal(np.asarray(fast_valid_mask(np.array([i]), w))[0], want)
+    assert C.fast_window_valid(np.array([[0, 10]]), 40).shape == (1, 2, 40)
+    # the loader's fake rows follow the same rule
+    src = FakeSource(DataConfig(fake=True))
+    for k in range(4):
+        row = src[k]
+        np.testing.assert_array_equal(row["fast_valid"][0], C.fast_window_valid(int(row["rtc_offset"]), 40))
+
+
+def test_rates_stages_and_wrench_width_are_written_once():
+    """No module outside conventions.py assigns a rate or the stage tuple, or compares a channel count with 6."""
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    found = []
+    for path in [*(root / "amc_jax").rglob("*.py"), *(root / "tools").glob("*.py")]:
+        if path.name == "conventions.py":
+            continue
+        text = path.read_text()
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.Assign) and isinstance(node.value, (ast.Constant, ast.Tuple)):
+                names = [t.id for t in node.targets if isinstance(t, ast.Name)]
+                value = ast.literal_eval(node.value) if _literal(node.value) else None
+                if any(n in ("CONTROL_HZ", "WRENCH_HZ") for n in names) and isinstance(value, int):
+                    found.append(f"{path.name}: {names} = {value}")
+                if value == ("zt", "zm", "b1", "b2"):
+                    found.append(f"{path.name}: {names} = the stage names")
+        for m in re.finditer(r"channels > 6\b|shape\[-1\] > 6\b", text):
+            found.append(f"{path.name}: {m.group()}")
+    known = {"policy.py: channels > 6", "policy.py: shape[-1] > 6"}  # eval/policy.py: the runtime-layer branch
+    assert [f for f in found if f not in known] == []
+
+
+def _literal(node) -> bool:
+    try:
+        ast.literal_eval(node)
+    except ValueError:
+        return False
+    return True

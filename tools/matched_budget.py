@@ -15,12 +15,11 @@ import argparse
 import sys
 
 from amc_jax.config import load_config
+from amc_jax.conventions import STAGES
 from amc_jax.eval.budget import Budget
 from amc_jax.eval.budget import BudgetError
 from amc_jax.eval.budget import matched_run
 from amc_jax.eval.budget import total
-
-STAGES = ("zt", "zm", "b1", "b2")
 
 
 def stage_budgets(variant: str, dataset: str, stages: list[tuple[str, int]], overrides: list[str]) -> list[Budget]:

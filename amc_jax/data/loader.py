@@ -39,6 +39,8 @@ from amc_jax.conventions import NUM_LABEL_KINDS
 from amc_jax.conventions import RTC_OFFSETS
 from amc_jax.conventions import SAMPLES_PER_FRAME
 from amc_jax.conventions import WRENCH_DIM
+from amc_jax.conventions import fast_window_valid
+from amc_jax.conventions import has_state_channels
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
 from amc_jax.data import norm as norm_lib
@@ -235,7 +237,7 @@ def make_source(
         action_dim=cfg.action_dim,
         labels=labels,
         wrench_key=cfg.wrench_key,
-        wrench_with_state=cfg.wrench_channels > 6,
+        wrench_with_state=has_state_channels(cfg.wrench_channels),
         rtc_offsets=cfg.rtc_offsets,
         future_samples=cfg.future_samples,
         state_key=cfg.state_key,
@@ -423,8 +425,7 @@ class FakeSource:
         out["label_weights"] = (w / w.sum(-1, keepdims=True) * (out["label_kind"] > 0)[:, None]).astype(np.float32)
         off = self.offsets[int(rng.integers(len(self.offsets)))]
         out["rtc_offset"] = np.int32(off)
-        w = out["fast_valid"].shape[-1]  # the newest min(4 i, W) samples exist at offset i (nn.force.fast_valid_mask)
-        fv = np.arange(w) >= w - min(SAMPLES_PER_FRAME * off, w)
+        fv = fast_window_valid(off, out["fast_valid"].shape[-1])  # the newest min(4 i, W) samples exist at offset i
         out["fast_valid"] = np.broadcast_to(fv, out["fast_valid"].shape).copy()
         out["frame_index"] = np.int32(i % (1 << 31))
         if self.prompt_dropout > 0 and rng.random() < self.prompt_dropout:  # last draw: p = 0 stays bit-identical

@@ -41,7 +41,9 @@ from amc_jax.conventions import FAST_SAMPLES
 from amc_jax.conventions import RTC_OFFSETS
 from amc_jax.conventions import SLOW_SAMPLES
 from amc_jax.conventions import STATE_DIM
+from amc_jax.conventions import WRENCH_DIM
 from amc_jax.conventions import StateLayout
+from amc_jax.conventions import has_state_channels
 from amc_jax.data import chunks
 from amc_jax.data import image as image_lib
 from amc_jax.data import spec as spec_lib
@@ -148,9 +150,9 @@ class Normalize:
                 continue
             x, v = require(out, win), require(out, val)
             if self.normalize_wrench:
-                w = normalize(x[..., :6], s["wrench"])
+                w = normalize(x[..., :WRENCH_DIM], s["wrench"])
                 parts = [w]
-                if x.shape[-1] > 6:
+                if has_state_channels(x.shape[-1]):
                     parts.append(normalize(x[..., 6:], s["state"]))
                 x = np.concatenate(parts, axis=-1)
             out[win] = np.where(v[..., None], x, 0.0).astype(np.float32)

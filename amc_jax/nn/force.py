@@ -53,6 +53,7 @@ from amc_jax.conventions import SLOW_SAMPLES
 from amc_jax.conventions import STATE_DIM
 from amc_jax.conventions import THETA_MAX_DEG
 from amc_jax.conventions import WRENCH_DIM
+from amc_jax.conventions import fast_window_valid
 from amc_jax.ops.sphere import spherical_update
 
 _HI = jax.lax.Precision.HIGHEST
@@ -133,8 +134,7 @@ def fast_valid_mask(
     rtc_offset: Int[ArrayLike, " B"], fast_samples: int = FAST_SAMPLES, samples_per_action: int = SAMPLES_PER_FRAME
 ) -> Bool[Array, "B W"]:
     """Which entries of the end-aligned fast window exist at RTC offset i: the last min(4 i, fast_samples)."""
-    n = jnp.minimum(samples_per_action * jnp.asarray(rtc_offset, jnp.int32), fast_samples)
-    return jnp.arange(fast_samples)[None, :] >= (fast_samples - n)[:, None]
+    return fast_window_valid(rtc_offset, fast_samples, samples_per_action, xp=jnp)
 
 
 def phase_embedding(offset: Real[ArrayLike, " B"], dim: int, max_offset: int = 50) -> Float[Array, "B Z"]:

@@ -39,6 +39,7 @@ from jaxtyping import ArrayLike
 from jaxtyping import Bool
 from jaxtyping import Float
 
+from amc_jax.conventions import WRENCH_DIM
 from amc_jax.nn.config import ModelConfig  # also resolves the inherited `config` field at run time
 from amc_jax.nn.config import get_variant
 from amc_jax.nn.pi05 import ImageMode
@@ -55,9 +56,9 @@ def current_wrench(wrench_slow: Float[ArrayLike, "B 2 W C"]) -> Float[Array, "B 
     """The force token's input: the newest 120 Hz sample of the slow window, wrench channels [fx fy fz tx ty tz] of
     both arms flattened [right, left] (the training batch and `InferencePolicy.force_inputs` layout, normalized)."""
     w = jnp.asarray(wrench_slow)
-    if w.ndim != 4 or w.shape[1] != 2 or w.shape[-1] < 6:
+    if w.ndim != 4 or w.shape[1] != 2 or w.shape[-1] < WRENCH_DIM:
         raise ValueError(f"current_wrench: wrench_slow must be (B, 2, W, C >= 6), got {w.shape}")
-    return w[:, :, -1, :6].reshape(w.shape[0], 12).astype(jnp.float32)
+    return w[:, :, -1, :WRENCH_DIM].reshape(w.shape[0], 2 * WRENCH_DIM).astype(jnp.float32)
 
 
 def top1_route(logits: Float[Array, "... E"]) -> tuple[Float[Array, "... E"], Float[Array, "..."]]:

@@ -34,6 +34,7 @@ from jaxtyping import ArrayLike
 from jaxtyping import Float
 from jaxtyping import Int
 
+from amc_jax.conventions import STAGES
 from amc_jax.nn.config import ModelOptions
 from amc_jax.nn.config import get_variant
 from amc_jax.nn.forcevla import ForceVLA
@@ -187,7 +188,7 @@ ROUTES: dict[str, Route] = {
             init_policy_params,
             policy_param_shapes,
             groups=_ALL_GROUPS,
-            stages=("zt", "zm", "b1", "b2"),
+            stages=STAGES,
             amc_objectives=True,
             latent=True,
             encode=_encode_amc,

@@ -31,6 +31,7 @@ from typing import runtime_checkable
 
 import numpy as np
 
+from amc_jax.conventions import CONTROL_HZ
 from amc_jax.sim import vocab as sim_vocab
 
 JSONScalar = str | int | float | bool | None
@@ -378,7 +379,7 @@ class Planner:
 # ---------------------------------------------------------------------------------------------------------
 # Closed-loop hook
 
-CONTROL_HZ = 30  # motor-policy control rate (amc_jax.sim.scene.CONTROL_HZ); the planner runs at 1 Hz of env time
+# the motor policy's control rate is conventions.CONTROL_HZ; the planner runs at 1 Hz of env time
 PLANNER_PERIOD_STEPS = CONTROL_HZ
 
 

@@ -36,6 +36,10 @@ from typing import runtime_checkable
 
 import numpy as np
 
+from amc_jax.conventions import CONTROL_HZ
+from amc_jax.conventions import WRENCH_HZ
+from amc_jax.conventions import fast_window_valid
+from amc_jax.conventions import has_state_channels
 from amc_jax.data import robot_layout
 from amc_jax.data.chunks import SAMPLES_PER_FRAME
 from amc_jax.data.norm import NormStats
@@ -48,8 +52,6 @@ from amc_jax.eval.policy import observation_batch
 
 __all__ = ["Backend", "HostSpec", "RequestError", "Session", "CONTROL_HZ", "WRENCH_HZ"]
 
-CONTROL_HZ = 30
-WRENCH_HZ = 120
 PROMPT_KEY = "prompt"
 MAX_WRENCH_SAMPLES = 4096  # per message: ~34 s of 120 Hz samples, far above any horizon
 
@@ -391,12 +393,12 @@ class Session:
         if not sp.use_force:
             return None
         if anchor is None:  # no wrench at all: the zero history of `InferencePolicy.infer` without force windows
-            valid = np.arange(sp.fast_samples) >= sp.fast_samples - min(SAMPLES_PER_FRAME * offset, sp.fast_samples)
+            valid = fast_window_valid(offset, sp.fast_samples)
             return (np.zeros((1, 2, sp.slow_samples, sp.channels), np.float32),
                     np.zeros((1, 2, sp.fast_samples, sp.channels), np.float32),
                     np.broadcast_to(valid, (1, 2, sp.fast_samples)).copy())  # fmt: skip
         win = self.history.windows(self._anchor_index(anchor), offset, sp.slow_samples, sp.fast_samples,
-                                   sp.channels > 6)  # fmt: skip
+                                   has_state_channels(sp.channels))  # fmt: skip
         return force_arrays([win], self.stats, normalize_wrench=sp.normalize_wrench, slow_samples=sp.slow_samples,
                             fast_samples=sp.fast_samples, channels=sp.channels)  # fmt: skip
 

@@ -42,7 +42,9 @@ from amc_jax.config import Retired
 from amc_jax.conventions import ATOMIC_LABEL_KINDS
 from amc_jax.conventions import FREE_ANGLE_DEG
 from amc_jax.conventions import SAMPLES_PER_FRAME
+from amc_jax.conventions import STAGES
 from amc_jax.conventions import STATE_DIM
+from amc_jax.conventions import THETA_MAX_DEG
 from amc_jax.conventions import WRENCH_DIM
 from amc_jax.conventions import LabelKind
 from amc_jax.conventions import StateLayout
@@ -50,6 +52,7 @@ from amc_jax.nn.routes import get_route
 from amc_jax.ops.flow import interpolate
 from amc_jax.ops.flow import sample_time
 from amc_jax.ops.flow import velocity_target
+from amc_jax.ops.losses import TAU
 from amc_jax.ops.losses import cf_hinge
 from amc_jax.ops.losses import mixture_target
 from amc_jax.ops.losses import two_way_loss
@@ -76,7 +79,6 @@ __all__ = [
     "zt_loss",
 ]
 
-STAGES = ("zt", "zm", "b1", "b2")
 TEACHERS = ("zt", "online")  # LossConfig.teacher: where the z_M teacher d_T comes from
 
 
@@ -92,7 +94,7 @@ class LossConfig:
     """
 
     stage: str = "zm"
-    tau: float = 0.10  # codebook temperature, eq. (twoway)
+    tau: float = TAU  # codebook temperature, eq. (twoway)
     w_two_way: float = 0.10
     w_top2: float = 0.10
     w_teacher: float = 0.05  # z_M: cosine alignment of d_M to sg(d_T) (authors' code)
@@ -121,7 +123,7 @@ class LossConfig:
     RETIRED_FIELDS = {
         "cap_angle_deg": Retired(
             "the hinge's cap is the model's bound: set model.theta_max_deg (z_M) / model.force_theta_max_deg (B2)",
-            same_as=45.0,
+            same_as=THETA_MAX_DEG,
         ),
         "arm_channels": Retired(
             "the arm joint channels come from amc_jax.conventions.StateLayout (set loss.state_dim)",
