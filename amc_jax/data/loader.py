@@ -35,6 +35,7 @@ from amc_jax import config_rules
 from amc_jax import tokenizer as tok_lib
 from amc_jax.conventions import ACTION_DIM
 from amc_jax.conventions import ATOMIC_LABEL_KINDS
+from amc_jax.conventions import LABEL_KIND_NAMES
 from amc_jax.conventions import NUM_LABEL_KINDS
 from amc_jax.conventions import RTC_OFFSETS
 from amc_jax.conventions import SAMPLES_PER_FRAME
@@ -253,6 +254,20 @@ def make_source(
     return src
 
 
+def labelled_rows_note(src: source_lib.LeRobotSource) -> str:
+    """What the rows of a label-filtered source are, for an error about having too few of them ('' unfiltered)."""
+    kinds = getattr(src, "row_label_kinds", None)
+    if kinds is None:
+        return ""
+    names = ", ".join(LABEL_KIND_NAMES[k] for k in kinds)
+    return (
+        f": these are the rows where an arm has an FK label kind in data.row_label_kinds={tuple(kinds)} ({names}), "
+        f"{len(src)} of the split's {src.rows_before_label_filter} frames; the data holds too little atomic motion "
+        "for this stage (see the label counts `python -m amc_jax.labels` prints; record atomic episodes, or lower "
+        "batch_size)"
+    )
+
+
 def _default_tokenizer(cfg: DataConfig) -> Callable:
     """A picklable factory of PaligemmaTokenizer(cfg.tokenizer or the simulation model, cfg.max_token_len)."""
     path = cfg.tokenizer if cfg.tokenizer is not None else tok_lib.SIM_MODEL_PATH
@@ -338,7 +353,10 @@ def make_dataset(
             layout=src.layout,
         )
     if len(ds) < per_host and drop_remainder:
-        raise ValueError(f"shard {shard_index} has {len(ds)} samples, fewer than one batch of {per_host}")
+        raise ValueError(
+            f"shard {shard_index} has {len(ds)} samples, fewer than one batch of {per_host}"
+            + ("" if cfg.fake else labelled_rows_note(src))
+        )
     ds = ds.shuffle(seed=seed)
     ds = ds.repeat(epochs)
     if not cfg.fake:

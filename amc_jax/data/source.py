@@ -222,6 +222,7 @@ class LeRobotSource:
         self._starts = np.concatenate(starts).astype(np.int64)
         self._stops = np.concatenate(stops).astype(np.int64)
         self.row_label_kinds = None if row_label_kinds is None else tuple(int(k) for k in row_label_kinds)
+        self.rows_before_label_filter = len(self._frames)  # anchor frames of the split before `row_label_kinds`
         if self.row_label_kinds is not None:
             self._keep_labeled_rows(labels, splits, families)
         self._task_text = {ep: self._episode_task(ep) for ep in self.episodes}
@@ -252,7 +253,8 @@ class LeRobotSource:
         if not keep.any():
             raise ValueError(
                 f"no frame of the episodes with split in {splits} and family in {families} has an arm label kind in "
-                f"{self.row_label_kinds} (kinds: 0 none, 1 single, 2 dual, 3 drop, 4 hold)"
+                f"{self.row_label_kinds} (kinds: 0 none, 1 single, 2 dual, 3 drop, 4 hold): the FK labels found no "
+                "atomic motion in this data (see the label counts `python -m amc_jax.labels` prints)"
             )
         for name in ("_frames", "_eps", "_starts", "_stops"):
             setattr(self, name, getattr(self, name)[keep])

@@ -60,6 +60,7 @@ __all__ = [
     "cluster_states",
     "endpoint_displacements",
     "mode_prompt",
+    "NothingMeasuredError",
     "run_quick",
     "run_steering",
     "select_states",
@@ -70,6 +71,36 @@ __all__ = [
 ]
 
 LAYOUT = StateLayout.builtin()
+
+
+class NothingMeasuredError(ValueError):
+    """The protocol found nothing to measure (no supported mode, no intervention): a CLI exits 1 saying what is
+    missing instead of writing a table of zeros with p = 1."""
+
+
+def _label_census(kind: np.ndarray, atoms: np.ndarray) -> str:
+    n_single, n_dual = (int((np.asarray(kind) == k).sum()) for k in (LabelKind.SINGLE, LabelKind.DUAL))
+    return f"{len(kind)} source frames, arm labels: {n_single} single, {n_dual} dual"
+
+
+def check_measurable(kind: np.ndarray, atoms: np.ndarray, counts: dict, cfg: SteeringConfig) -> None:
+    """Raise `NothingMeasuredError` when the run made no intervention, naming what the data lacks."""
+    if counts["interventions"] > 0:
+        return
+    census = _label_census(kind, atoms)
+    if counts["pairs"] == 0:
+        raise NothingMeasuredError(
+            f"steering measured nothing: 0 interventions, since no (cluster, arm, mode) has min_support="
+            f"{cfg.min_support} single or dual FK labels ({census}, {cfg.num_clusters} clusters). The protocol "
+            "steers the atomic motions the labels find in the data: record atomic motion (see the counts "
+            "`python -m amc_jax.labels` prints), or lower --set steering.min_support / steering.num_clusters"
+        )
+    raise NothingMeasuredError(
+        f"steering measured nothing: 0 interventions ({counts['pairs']} supported modes but no selected state in "
+        f"their clusters; {census}): raise --set steering.states_per_cluster or steering.max_states"
+    )
+
+
 JOINT_DIMS = LAYOUT.arm_joint_dims  # [q_L, q_R] of the state (grippers excluded)
 
 
@@ -533,6 +564,7 @@ def run_on_dataset(policy, dataset, out_dir, cfg: SteeringConfig = SteeringConfi
         noise_shape=(policy.horizon, policy.action_dim),
         frame_meta=frame_meta(ds, frames),
     )
+    check_measurable(kind, atoms, result["counts"], cfg)
     write_outputs(result, out_dir, cfg, meta)
     return result
 

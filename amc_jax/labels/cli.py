@@ -242,4 +242,28 @@ def main(argv: list[str] | None = None) -> int:
     n = len(arrays["label_kind"])
     print(f"wrote {n} frames of labels to {out}")
     print(summary_table(stats, n))
+    for line in no_atomic_motion_warnings(stats, n):
+        print(line, file=sys.stderr)
     return 0
+
+
+def no_atomic_motion_warnings(stats: dict, n: int) -> list[str]:
+    """Warnings for data in which the FK labeler found no atomic motion: no single label on any arm, or none at all.
+
+    z_T trains only on rows with an atomic label (single, dual, hold) and the steering protocol intervenes on single
+    and dual modes: such data gives those stages little or nothing."""
+    single = sum(s["kinds"]["single"] for s in stats.values())
+    atomic = sum(s["kinds"][k] for s in stats.values() for k in ("single", "dual", "hold"))
+    out = []
+    if atomic == 0:
+        out.append(
+            f"warning: none of the {n} frames has an atomic label (single, dual or hold) on any arm: the data shows "
+            "no atomic motion the labeler recognizes, so z_T has no rows to train on (record atomic episodes, or "
+            "check --robot / the spec's TCP and the label gate's --set thresholds)"
+        )
+    elif single == 0:
+        out.append(
+            f"warning: none of the {n} frames has a single-atom label on any arm ({atomic} dual / hold): the "
+            "data shows no single atomic motion, so z_T sees atoms only in pairs (or holds) and the steering protocol can measure dual modes at most"
+        )
+    return out

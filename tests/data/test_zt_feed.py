@@ -132,3 +132,40 @@ def test_label_prompt_names_a_dual_in_atom_order():
         lab = {"label_kind": np.array([2, 1]), "label_atoms": np.array([order, [back, -1]])}
         assert label_prompt(lab) == episode_prompt({"right": sorted(order), "left": [back]})
         assert label_prompt(lab) == mode_prompt(0, sorted(order)) + " and " + mode_prompt(1, [back])
+
+
+def test_too_few_labelled_rows_says_they_are_the_labelled_rows(dataset):
+    """z_T on data with little atomic motion: the 'fewer than one batch' error names the label filter."""
+    from amc_jax.data.labels import ArrayLabels
+    from amc_jax.data.loader import labelled_rows_note
+    from amc_jax.data.source import LeRobotSource
+    from tests.data.conftest import random_labels
+
+    arrays = random_labels(dataset.num_frames, seed=3)
+    kind = np.zeros_like(arrays["label_kind"])
+    kind[:3, 0] = 1
+    src = LeRobotSource(dataset, labels=ArrayLabels({**arrays, "label_kind": kind}), row_label_kinds=ATOMIC_KINDS)
+    note = labelled_rows_note(src)
+    assert len(src) == 3 and f"3 of the split's {len(LeRobotSource(dataset))} frames" in note
+    assert "data.row_label_kinds=(1, 2, 4) (single, dual, hold)" in note and "atomic motion" in note
+    assert labelled_rows_note(LeRobotSource(dataset)) == ""  # an unfiltered source: nothing to add
+    with pytest.raises(ValueError, match="no atomic motion"):
+        LeRobotSource(dataset, labels=ArrayLabels({**arrays, "label_kind": 0 * kind}), row_label_kinds=ATOMIC_KINDS)
+
+
+def test_make_dataset_error_on_too_few_labelled_rows(dataset, tokenizer, monkeypatch):
+    from amc_jax.data import DataConfig
+    from amc_jax.data import loader
+    from amc_jax.data import norm
+    from amc_jax.data.labels import ArrayLabels
+    from tests.data.conftest import random_labels
+
+    arrays = random_labels(dataset.num_frames, seed=3)
+    kind = np.zeros_like(arrays["label_kind"])
+    kind[:3, 0] = 1
+    monkeypatch.setattr(loader.labels_lib, "load_labels", lambda side, n: ArrayLabels({**arrays, "label_kind": kind}))
+    cfg = DataConfig(dataset="/nonexistent", labels="/side", image_size=(16, 16), max_token_len=48, read_threads=1,
+                     read_buffer=2, row_label_kinds=ATOMIC_KINDS)  # fmt: skip
+    with pytest.raises(ValueError, match=r"fewer than one batch of 8: these are the rows where an arm has an FK label"):
+        make_dataset(cfg, dataset=dataset, norm_stats=norm.compute_norm_stats(dataset), tokenizer=tokenizer, seed=0,
+                     global_batch=8, shard_index=0, shard_count=1)  # fmt: skip

@@ -307,3 +307,29 @@ def test_oracle_steering_on_the_tiny_model(tiny, robot, tmp_path):
     assert "Oracle coordinate" in md
     with pytest.raises(ValueError, match="steering.coordinate"):
         st.SteeringConfig(coordinate="orcale")
+
+
+def test_no_atomic_labels_is_an_error_naming_what_is_missing(tmp_path):
+    """Data with no atomic motion: the protocol raises (the CLI exits 1) instead of a table of 0 interventions."""
+    import types
+
+    from amc_jax.entry import run
+    from tests.data.conftest import MemoryDataset
+
+    ds = MemoryDataset([20, 15], ["train", "train"], ["plug", "plug"])
+    n = ds.num_frames
+    policy = types.SimpleNamespace(horizon=50, action_dim=32)  # never sampled: nothing is measurable
+    none = {"label_kind": np.zeros((n, 2), np.int32), "label_atoms": np.full((n, 2, 2), -1, np.int32)}
+    cfg = st.SteeringConfig(num_clusters=2, states_per_cluster=1, min_support=5)
+    with pytest.raises(st.NothingMeasuredError, match=r"0 interventions.*0 single, 0 dual.*min_support"):
+        st.run_on_dataset(policy, ds, tmp_path / "out", cfg, labels=none)
+    assert not (tmp_path / "out" / "steering.md").exists()  # no table of zeros with p = 1
+    few = {**none, "label_kind": none["label_kind"].copy(), "label_atoms": none["label_atoms"].copy()}
+    few["label_kind"][:3, 0], few["label_atoms"][:3, 0, 0] = 1, 4  # 3 single labels < min_support
+    with pytest.raises(st.NothingMeasuredError, match="3 single"):
+        st.run_on_dataset(policy, ds, tmp_path / "out", cfg, labels=few)
+
+    def main(argv):
+        st.run_on_dataset(policy, ds, tmp_path / "out", cfg, labels=none)
+
+    assert run(main, [], prog="eval") == 1  # a runtime failure, not a usage error and not success

@@ -252,3 +252,25 @@ def test_single_arm_robot_fills_its_slot_only(tmp_path):
             assert z["label_kind"][t, 1] == ref["kind"]
     assert z["displacement"][0, 1, 5] == pytest.approx(0.4 * 29 / 30, abs=1e-4)  # yaw about base z
     assert load_sidecar_meta(root)["counts"].keys() == {"left"}
+
+
+def test_no_single_label_warns(tmp_path, capsys):
+    """A dataset whose arms never move on their own gets 0 single labels: the CLI says so (and still writes)."""
+    from amc_jax.labels.cli import no_atomic_motion_warnings
+    from amc_jax.lerobot import EpisodeData
+    from amc_jax.lerobot import write_dataset
+
+    s = _episode_states(0, 60)
+    s[:, 8 + 6] = READY[6]  # no motion at all: every horizon holds
+    root = tmp_path / "still"
+    write_dataset(root, [EpisodeData(frames={"observation.state": s, "action": np.zeros((60, 32), np.float32)},
+                                     task="stand still")], fps=30)  # fmt: skip
+    assert main(["--dataset", str(root), "--batch", "16", "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: none of the 60 frames has a single-atom label" in err
+    assert (root / "amc_labels").is_dir()
+    kinds = {"none": 10, "single": 0, "dual": 0, "drop": 0, "hold": 0}
+    (line,) = no_atomic_motion_warnings({"right": {"kinds": kinds}}, 10)
+    assert "has an atomic label" in line and "z_T has no rows" in line
+    kinds["single"] = 1
+    assert no_atomic_motion_warnings({"right": {"kinds": kinds}}, 10) == []
