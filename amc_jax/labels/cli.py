@@ -264,6 +264,7 @@ def no_atomic_motion_warnings(stats: dict, n: int) -> list[str]:
     elif single == 0:
         out.append(
             f"warning: none of the {n} frames has a single-atom label on any arm ({atomic} dual / hold): the "
-            "data shows no single atomic motion, so z_T sees atoms only in pairs (or holds) and the steering protocol can measure dual modes at most"
+            "data shows no single atomic motion, so z_T sees atoms only in pairs (or holds) and the steering "
+            "protocol can measure dual modes at most"
         )
     return out
