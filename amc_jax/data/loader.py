@@ -84,7 +84,9 @@ class DataConfig:
     action_dim: int = ACTION_DIM
     max_token_len: int = 200
     # Sequence fields accept lists (JSON / --set) and are stored as tuples by __post_init__.
-    camera_map: Sequence[Sequence[str | None]] = source_lib.DEFAULT_CAMERA_MAP  # (slot, camera or None) pairs
+    # model slot -> dataset camera: {slot: camera or None} or (slot, camera) pairs; None or a slot left out: absent
+    # (`source.camera_map_pairs`); a camera named must exist in the dataset
+    camera_map: dict[str, str | None] | Sequence[Sequence[str | None]] = source_lib.DEFAULT_CAMERA_MAP
     image_size: Sequence[int] = (224, 224)
     vision: bool = True  # False: vision-free z_T mode, no images read or yielded
     augment: bool = True  # only ever applied to the training split
@@ -121,9 +123,7 @@ class DataConfig:
         for name in ("families", "splits"):
             if isinstance(getattr(self, name), str):
                 object.__setattr__(self, name, (getattr(self, name),))
-        object.__setattr__(
-            self, "camera_map", tuple((str(a), None if b is None else str(b)) for a, b in self.camera_map)
-        )
+        object.__setattr__(self, "camera_map", source_lib.camera_map_pairs(self.camera_map))
         config_rules.check(self)  # numeric rules, naming the key (amc_jax/config_rules.py)
         chunks.check_action_mode(self.action_mode)
         if self.prompt_source not in source_lib.PROMPT_SOURCES:

@@ -58,7 +58,7 @@ from amc_jax.data import validate
 from amc_jax.lerobot import LeRobotDataset
 from amc_jax.lerobot import select_episodes
 
-__all__ = ["DEFAULT_CAMERA_MAP", "PROMPT_SOURCES", "LeRobotSource", "open_dataset"]
+__all__ = ["DEFAULT_CAMERA_MAP", "PROMPT_SOURCES", "LeRobotSource", "camera_map_pairs", "open_dataset"]
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +67,31 @@ WRIST_SLOTS = tuple(s for s in CAMERA_SLOTS if s != SLOT_OF_CAMERA["base"])
 DEFAULT_CAMERA_MAP = tuple((slot, f"observation.images.{view}") for view, slot in SLOT_OF_CAMERA.items())
 PROMPT_SOURCES = ("subtask", "task", "label")
 DEFAULT_WRENCH_KEY = "observation.wrench"
+
+
+def camera_map_pairs(camera_map) -> tuple[tuple[str, str | None], ...]:
+    """The camera map as (slot, dataset camera or None) pairs, from either form it is written in.
+
+    A mapping `{slot: camera}` (the form error messages print; on the command line
+    `--set "data.camera_map={'base_0_rgb': 'observation.images.top', 'left_wrist_0_rgb': None}"`) or a sequence of
+    (slot, camera) pairs (`[["base_0_rgb", "observation.images.top"]]`). A slot is a model slot (`base_0_rgb`,
+    `left_wrist_0_rgb`, `right_wrist_0_rgb`) or its view (`base`, `left_wrist`, `right_wrist`); the camera is a
+    dataset image feature (or a reader alias), or None: declared absent (zero image, mask False). A slot the map
+    leaves out is absent too; a camera the map names must exist in the dataset."""
+    if isinstance(camera_map, str):
+        raise ValueError(
+            f"camera_map must be a mapping {{slot: camera or None}} or (slot, camera) pairs, got the string "
+            f"{camera_map!r} (quote the whole --set argument so the shell keeps the braces and quotes)"
+        )
+    items = camera_map.items() if isinstance(camera_map, Mapping) else camera_map
+    out = []
+    for item in items:
+        if isinstance(item, str) or len(item) != 2:
+            raise ValueError(f"camera_map: expected (slot, camera) pairs, got the entry {item!r}")
+        slot, key = item
+        slot = SLOT_OF_CAMERA.get(str(slot), str(slot))
+        out.append((slot, None if key is None or str(key).lower() == "none" else str(key)))
+    return tuple(out)
 
 
 def open_dataset(root, *, image_keys=None):
@@ -82,6 +107,19 @@ def _feature_shape(features: Mapping, key: str):
     return None if shape is None else tuple(int(s) for s in shape)
 
 
+def _camera_error(cameras: dict, absent: dict, avail: Sequence[str]) -> str:
+    """The unmapped-camera error, with a map to pass that uses the dataset's own cameras (or declares absence)."""
+    used = {k for k in cameras.values() if k is not None and k not in absent.values()}
+    spare = [k for k in avail if k not in used]
+    suggest = {s: (k if s not in absent else (spare.pop(0) if spare else None)) for s, k in cameras.items()}
+    return (
+        f"cameras {absent} are not in the dataset (its image features: {list(avail)}): map each model slot to one of "
+        f"them or declare it absent with None (zero image, mask False), e.g. "
+        f'--set "data.camera_map={suggest}" (WORKSPACE "Dataset": the camera map); a slot the map leaves out is '
+        "absent"
+    )
+
+
 class LeRobotSource:
     """Random-access source over the anchor frames of the selected episodes (grain RandomAccessDataSource)."""
 
@@ -91,7 +129,7 @@ class LeRobotSource:
         *,
         splits: Sequence[str] | None = ("train",),
         families: Sequence[str] | None = None,
-        camera_map: Sequence[tuple[str, str | None]] = DEFAULT_CAMERA_MAP,
+        camera_map: Mapping[str, str | None] | Sequence[Sequence[str | None]] = DEFAULT_CAMERA_MAP,
         with_images: bool = True,
         prompt_source: str = "subtask",
         action_mode: str = "delta",
@@ -182,7 +220,7 @@ class LeRobotSource:
                                state_key=state_key, action_key=action_key, wrench_key=wrench_key)  # fmt: skip
 
         self.cameras: dict[str, str | None] = {}
-        for slot, key in camera_map:
+        for slot, key in camera_map_pairs(camera_map):
             if slot not in CAMERA_SLOTS:
                 raise KeyError(f"camera_map: unknown slot {slot!r}; slots are {CAMERA_SLOTS}")
             self.cameras[slot] = key
@@ -193,12 +231,10 @@ class LeRobotSource:
             aliases = set(getattr(dataset, "image_keys", None) or ())  # the reader may rename cameras
             absent = {s: k for s, k in self.cameras.items() if k is not None and k not in set(features) | aliases}
             if absent:
-                avail = sorted(k for k, f in features.items() if isinstance(f, Mapping) and f.get("dtype") == "video")
-                log.warning(
-                    "cameras %s not in the dataset (image features: %s): zero images, mask False", absent, avail
-                )
-                for s in absent:
-                    self.cameras[s] = None
+                avail = [
+                    k for k, f in features.items() if isinstance(f, Mapping) and f.get("dtype") in ("video", "image")
+                ]
+                raise ValueError(_camera_error(self.cameras, absent, avail or sorted(aliases)))
 
         n = int(dataset.num_frames)
         if len(self._states) != n or len(self._actions) != n:

@@ -72,7 +72,9 @@ def test_prompt_read_lazily_without_subtask_table(dataset):
 
 def test_missing_cameras_and_vision_off():
     ds = MemoryDataset([20], ["train"], ["fruit"], image_keys=("observation.images.base",))
-    src = LeRobotSource(ds)
+    with pytest.raises(ValueError, match="not in the dataset"):  # the default map names two cameras it lacks
+        LeRobotSource(ds)
+    src = LeRobotSource(ds, camera_map={"base": "observation.images.base", "left_wrist": None, "right_wrist": None})
     x = src[3]
     assert set(x["image"]) == {"base_0_rgb"}
     assert x["image_mask"] == {"base_0_rgb": True, "left_wrist_0_rgb": False, "right_wrist_0_rgb": False}
@@ -196,3 +198,29 @@ def test_label_prompts(dataset):
     src = LeRobotSource(dataset, labels=labels_lib.ArrayLabels(arrays), prompt_source="label")
     assert src[20]["prompt"] == "move the right arm up"
     assert src[21]["prompt"] == LeRobotSource(dataset)[21]["prompt"]  # unlabeled: the subtask text
+
+
+def test_unmapped_camera_is_an_error_whose_printed_map_set_accepts():
+    """Cameras named otherwise (`top`, `wrist_left`): an error (not zero images) that prints a map in the form
+    `--set data.camera_map=` accepts; pasting it trains on the dataset's own cameras."""
+    import re
+
+    from amc_jax.config import apply_overrides
+    from amc_jax.data import DataConfig
+
+    ds = MemoryDataset([20], ["train"], ["fruit"], image_keys=("observation.images.top", "observation.images.wrist_left"))
+    with pytest.raises(ValueError, match="not in the dataset") as e:
+        LeRobotSource(ds)
+    msg = str(e.value)
+    assert "observation.images.top" in msg and "None" in msg
+    value = re.search(r'--set "data\.camera_map=(\{.*?\})"', msg).group(1)
+    cfg = apply_overrides(DataConfig(dataset="x"), [f"camera_map={value}"])
+    assert cfg.camera_map == (("base_0_rgb", "observation.images.top"),
+                              ("left_wrist_0_rgb", "observation.images.wrist_left"), ("right_wrist_0_rgb", None))  # fmt: skip
+    x = LeRobotSource(ds, camera_map=cfg.camera_map)[2]
+    assert x["image_mask"] == {"base_0_rgb": True, "left_wrist_0_rgb": True, "right_wrist_0_rgb": False}
+    # the pairs form and view names as slots are accepted too; a camera the map names must exist
+    pairs = apply_overrides(DataConfig(dataset="x"), ['camera_map=[["base", "observation.images.top"]]'])
+    assert pairs.camera_map == (("base_0_rgb", "observation.images.top"),)
+    with pytest.raises(ValueError, match="wrist_right"):
+        LeRobotSource(ds, camera_map={"right_wrist": "observation.images.wrist_right"})
