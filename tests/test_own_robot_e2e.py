@@ -42,6 +42,9 @@ def _trajectory(layout, moving: int, rate: float):
     return s
 
 
+CAMERAS = "data.camera_map={'base': 'observation.images.base'}"  # one camera; the wrist slots are absent
+
+
 def _write_dataset(root: Path, layout, robot_type: str, moves: list[tuple[int, float]], wrench: bool = False) -> None:
     from amc_jax.lerobot import EpisodeData
     from amc_jax.lerobot import write_dataset
@@ -99,7 +102,7 @@ def _pipeline(tmp_path: Path, name: str, robot_type: str, moves, caplog, wrench:
             == 0
         )
     assert train.main(["--config", f"configs/zm.py:tiny,dataset={data},steps=2,batch=8", "--workdir", str(zm), *common,
-                       "--set", f"init_from={zt}"]) == 0  # fmt: skip
+                       "--set", f"init_from={zt}", "--set", CAMERAS]) == 0  # fmt: skip
     _, assets = ck.load_params(zm)
     b1_assets = None
     if wrench:  # the force route on this robot: B1 from z_M, its force samples 6 wrench + the robot's state

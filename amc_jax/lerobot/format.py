@@ -19,8 +19,9 @@ Layout written (and expected on read), as LeRobot v3.0 defines it:
 
 AMC features (WORKSPACE "Dataset"): observation.state (16), action (32), observation.images.{base,left_wrist,
 right_wrist}, observation.wrench (4, 2, 6) = four 120 Hz samples per 30 Hz frame, arm axis [right, left],
-task_index, subtask_index. A dataset from a user may lack some of them: `LeRobotDataset.missing_amc_features()`
-says which, and `image_keys={"base": "observation.images.top", ...}` renames cameras.
+task_index, subtask_index (another robot: its own state width, actions padded to 32). A dataset from a user may lack
+some of them: `LeRobotDataset.missing_amc_features()` says which, marking the optional ones, and
+`image_keys={"base": "observation.images.top", ...}` renames cameras.
 
 `writer.py` writes this layout, `reader.py` reads it (and selects episodes), `video.py` holds the mp4 side. The
 package imports nothing else from amc_jax, so every room may read or write datasets through it.
@@ -52,7 +53,8 @@ INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_in
 VISUAL_DTYPES = ("image", "video")
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 
-# What the AMC training pipeline reads (WORKSPACE "Dataset").
+# What the AMC training pipeline reads (WORKSPACE "Dataset"), in the built-in robot's shapes; another robot's state and
+# action widths are its own (`LeRobotDataset.missing_amc_features` judges a dataset by its own state width).
 AMC_FEATURES = {
     "observation.state": (16,),
     "action": (32,),
@@ -61,6 +63,16 @@ AMC_FEATURES = {
     "observation.images.right_wrist": None,
     "observation.wrench": (4, 2, 6),
     "subtask_index": (1,),
+}
+MAX_ACTION_DIM = 32  # the pi0.5 action interface: the state's columns, padded up to this width
+# Features the pipeline reads when present and does without otherwise: what it does without each.
+_CAMERA_OPTIONAL = "map another camera to the slot with data.camera_map, or declare it absent (None)"
+AMC_OPTIONAL = {
+    "observation.images.base": _CAMERA_OPTIONAL,
+    "observation.images.left_wrist": _CAMERA_OPTIONAL,
+    "observation.images.right_wrist": _CAMERA_OPTIONAL,
+    "observation.wrench": "without it z_T and z_M train with the force route off; B1 and B2 need it",
+    "subtask_index": "without it a frame's prompt is its episode task",
 }
 AMC_CAMERAS = {
     "base": "observation.images.base",

@@ -30,7 +30,9 @@ from PIL import Image
 
 from amc_jax.lerobot.format import AMC_CAMERAS
 from amc_jax.lerobot.format import AMC_FEATURES
+from amc_jax.lerobot.format import AMC_OPTIONAL
 from amc_jax.lerobot.format import INFO_PATH
+from amc_jax.lerobot.format import MAX_ACTION_DIM
 from amc_jax.lerobot.format import STATS_PATH
 from amc_jax.lerobot.format import SUBTASKS_PATH
 from amc_jax.lerobot.format import TASKS_PATH
@@ -231,20 +233,44 @@ class LeRobotDataset:
     def camera_keys(self) -> list[str]:
         return list(self.image_keys)
 
-    def missing_amc_features(self) -> list[str]:
-        """AMC features (WORKSPACE "Dataset") that this dataset lacks or stores with another shape."""
+    def missing_amc_features(self, *, optional: bool = True) -> list[str]:
+        """AMC features (WORKSPACE "Dataset") that this dataset lacks or stores with a shape the pipeline cannot read,
+        judged against the dataset's own state width (any robot's, not the built-in 16).
+
+        Required: `observation.state` (S,) of any width S and `action` (A,) with S <= A <= 32 (the state's columns,
+        padded); an entry names the key, with the shape found and expected where it is the shape that is wrong.
+        Optional, entries marked "KEY (optional: what happens without it)": each camera, `observation.wrench` (a wrong
+        shape is not optional) and `subtask_index`. optional=False lists the required entries only."""
         out = []
+
+        def shape_of(key):
+            spec = self.features.get(key)
+            return None if spec is None else tuple(int(s) for s in spec.get("shape") or ())
+
+        state, action = shape_of("observation.state"), shape_of("action")
+        if state is None:
+            out.append("observation.state")
+        elif len(state) != 1 or state[0] < 1:
+            out.append(f"observation.state (shape {state}, expected (S,): one value per state column)")
+        if action is None:
+            out.append("action")
+        else:
+            s = state[0] if state is not None and len(state) == 1 else None
+            lo = s if s is not None and s <= MAX_ACTION_DIM else 1
+            if len(action) != 1 or not lo <= action[0] <= MAX_ACTION_DIM:
+                want = f"(A,) with {s if s is not None else 'S'} <= A <= {MAX_ACTION_DIM}"
+                out.append(f"action (shape {action}, expected {want}: the state's columns, padded)")
+        wrench = shape_of("observation.wrench")
+        if wrench is not None and wrench != AMC_FEATURES["observation.wrench"]:
+            out.append(f"observation.wrench (shape {wrench}, expected {AMC_FEATURES['observation.wrench']})")
+        if not optional:
+            return out
         for alias, key in AMC_CAMERAS.items():
             if alias not in self.image_keys and key not in self.image_keys.values():
-                out.append(key)
-        for key, shape in AMC_FEATURES.items():
-            if key.startswith("observation.images."):
-                continue
-            spec = self.features.get(key)
-            if spec is None:
-                out.append(key)
-            elif tuple(spec["shape"]) != shape:
-                out.append(f"{key} (shape {tuple(spec['shape'])}, expected {shape})")
+                out.append(f"{key} (optional: {AMC_OPTIONAL[key]})")
+        for key in ("observation.wrench", "subtask_index"):
+            if key not in self.features:
+                out.append(f"{key} (optional: {AMC_OPTIONAL[key]})")
         return out
 
     def episode_bounds(self, ep: int) -> tuple[int, int]:

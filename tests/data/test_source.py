@@ -208,15 +208,17 @@ def test_unmapped_camera_is_an_error_whose_printed_map_set_accepts():
     from amc_jax.config import apply_overrides
     from amc_jax.data import DataConfig
 
-    ds = MemoryDataset([20], ["train"], ["fruit"], image_keys=("observation.images.top", "observation.images.wrist_left"))
+    ds = MemoryDataset(
+        [20], ["train"], ["fruit"], image_keys=("observation.images.top", "observation.images.wrist_left")
+    )
     with pytest.raises(ValueError, match="not in the dataset") as e:
         LeRobotSource(ds)
     msg = str(e.value)
     assert "observation.images.top" in msg and "None" in msg
     value = re.search(r'--set "data\.camera_map=(\{.*?\})"', msg).group(1)
     cfg = apply_overrides(DataConfig(dataset="x"), [f"camera_map={value}"])
-    assert cfg.camera_map == (("base_0_rgb", "observation.images.top"),
-                              ("left_wrist_0_rgb", "observation.images.wrist_left"), ("right_wrist_0_rgb", None))  # fmt: skip
+    top, wrist = "observation.images.top", "observation.images.wrist_left"
+    assert cfg.camera_map == (("base_0_rgb", top), ("left_wrist_0_rgb", wrist), ("right_wrist_0_rgb", None))
     x = LeRobotSource(ds, camera_map=cfg.camera_map)[2]
     assert x["image_mask"] == {"base_0_rgb": True, "left_wrist_0_rgb": True, "right_wrist_0_rgb": False}
     # the pairs form and view names as slots are accepted too; a camera the map names must exist

@@ -134,7 +134,11 @@ def test_png_roundtrip_is_exact_and_layout_is_v3(tmp_path):
     np.testing.assert_array_equal(ds.images("observation.images.left_wrist", idx), allimg[idx])
     fr = ds.frame(5)
     assert fr["observation.images.base"].dtype == np.uint8 and fr["observation.images.base"].shape == (H, W, 3)
-    assert ds.missing_amc_features() == ["observation.images.right_wrist"]
+    assert ds.missing_amc_features() == [
+        "observation.images.right_wrist (optional: map another camera to the slot with data.camera_map, or declare it "
+        "absent (None))"
+    ]
+    assert ds.missing_amc_features(optional=False) == []
     # shape-(1,) features are scalars per frame (LeRobot convention); texts are lists indexed by their index
     assert ds.column("subtask_index").shape == (ds.num_frames,) and ds.column("task_index").shape == (ds.num_frames,)
     assert ds.tasks == ["task 0", "task 1", "task 2"]
@@ -224,7 +228,8 @@ def test_user_dataset_other_cameras_no_wrench_no_subtasks(tmp_path):
     )
     root = write_dataset(tmp_path / "user", eps, image_mode="video", video_codec="libx264", robot_type="so100")
     ds = LeRobotDataset(root)
-    missing = ds.missing_amc_features()
+    missing = [m.split(" (optional")[0] for m in ds.missing_amc_features()]
+    assert all("(optional: " in m for m in ds.missing_amc_features()) and ds.missing_amc_features(optional=False) == []
     assert "observation.wrench" in missing and "subtask_index" in missing
     assert {"observation.images.base", "observation.images.left_wrist", "observation.images.right_wrist"} <= set(
         missing
@@ -238,8 +243,8 @@ def test_user_dataset_other_cameras_no_wrench_no_subtasks(tmp_path):
     )
     assert mapped.camera_keys == ["base", "right_wrist"]
     assert mapped.frame(1, keys=["base"])["base"].shape == (H, W, 3)
-    assert "observation.images.base" not in mapped.missing_amc_features()
-    assert "observation.images.left_wrist" in mapped.missing_amc_features()
+    missing = [m.split(" (optional")[0] for m in mapped.missing_amc_features()]
+    assert "observation.images.base" not in missing and "observation.images.left_wrist" in missing
     with pytest.raises(KeyError, match="not image/video features"):
         LeRobotDataset(root, image_keys=["observation.images.base"])
 
@@ -318,3 +323,28 @@ def test_writer_rejects_bad_episodes(tmp_path):
     odd = EpisodeData(frames={"observation.images.base": np.zeros((3, 9, 10, 3), np.uint8)}, task="x")
     with pytest.raises(ValueError, match="even height and width"):
         DatasetWriter(tmp_path / "d", image_mode="video").add_episode(odd)
+
+
+def test_missing_features_judged_by_the_datasets_own_state_width(tmp_path):
+    """A LeRobot-written 14-D robot (state 14, action 14, no wrench, no subtasks): nothing required is missing, and
+    the optional features it lacks are marked so; widths the pipeline cannot read are named with the expected shape."""
+    rng = np.random.default_rng(0)
+
+    def eps(state_w, action_w):
+        s, a = rng.normal(size=(6, state_w)), rng.normal(size=(6, action_w))
+        return [
+            EpisodeData(frames={"observation.state": s.astype(np.float32), "action": a.astype(np.float32)}, task="t")
+        ]
+
+    ds = LeRobotDataset(write_dataset(tmp_path / "a14", eps(14, 14)))
+    missing = ds.missing_amc_features()
+    assert ds.missing_amc_features(optional=False) == [] and not any("expected (16,)" in m for m in missing)
+    assert {m.split(" (optional: ")[0] for m in missing} == {
+        "observation.images.base", "observation.images.left_wrist", "observation.images.right_wrist",
+        "observation.wrench", "subtask_index",
+    }  # fmt: skip
+    assert all("(optional: " in m for m in missing)
+    bad = LeRobotDataset(write_dataset(tmp_path / "bad", eps(14, 10)))
+    assert bad.missing_amc_features(optional=False) == [
+        "action (shape (10,), expected (A,) with 14 <= A <= 32: the state's columns, padded)"
+    ]
