@@ -54,8 +54,11 @@ def main(argv=None, *, dataset=None) -> str:
 
     width = int(dataset.column(args.state_key).shape[-1])
     side = os.path.join(args.dataset, "amc_labels")
-    layout = robot_layout.resolve_layout(width, robot=args.robot, labels_dir=side if os.path.isdir(side) else None,
-                                         where=f"dataset {args.dataset}")  # fmt: skip
+    side = side if os.path.isdir(side) else None
+    layout = robot_layout.resolve_layout(width, robot=args.robot, labels_dir=side, where=f"dataset {args.dataset}")
+    from amc_jax.data import validate
+
+    limits = validate.limits_of_robot(robot_layout.resolve_robot(args.robot, side))
     t0 = time.time()
     stats = norm.compute_norm_stats(
         dataset,
@@ -70,6 +73,7 @@ def main(argv=None, *, dataset=None) -> str:
         bins=args.bins,
         progress=not args.no_progress,
         layout=layout,
+        limits=limits,
     )
     stats.meta["dataset"] = os.path.abspath(args.dataset)
     out = args.out or os.path.join(args.dataset, norm.STATS_FILENAME)

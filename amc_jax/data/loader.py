@@ -245,6 +245,7 @@ def make_source(
         action_key=cfg.action_key,
         row_label_kinds=cfg.row_label_kinds,
         layout=layout,
+        limits=validate.limits_of_robot(robot_layout.resolve_robot(cfg.robot, side)),
     )
     if src.wrench_key is not None and src.wrench_channels != cfg.wrench_channels:
         raise ValueError(
@@ -323,7 +324,7 @@ def make_dataset(
         if train:  # training frames only: an evaluation split (OOD) may lie outside the training stats by design
             validate.check_stats_range(
                 src.dataset, stats, states=src.raw_states, actions=src.raw_actions, frames=src.frames,
-                state_key=cfg.state_key, action_key=cfg.action_key,
+                state_key=cfg.state_key, action_key=cfg.action_key, limits=src.limits,
             )  # fmt: skip
         n = (len(src) // shard_count) * shard_count  # equal length on every host keeps the hosts in lockstep
         if n == 0:

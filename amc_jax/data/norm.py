@@ -298,6 +298,7 @@ def compute_norm_stats(
     bins: int = 20_000,
     progress: bool = False,
     layout: StateLayout | None = None,
+    limits: validate.StateLimits | None = None,
 ) -> NormStats:
     """Stats of state / actions / wrench over the episodes of `splits` (training split only by default), picked by
     `amc_jax.lerobot.select_episodes` as the data source picks them.
@@ -308,7 +309,8 @@ def compute_norm_stats(
 
     `layout`: the robot spec's state layout (`amc_jax.data.robot_layout`; None: the built-in robot's at width 16, else
     the width guess with a warning); it decides which columns are delta-encoded and is recorded in the meta. A
-    dataset without the `wrench_key` feature gets no wrench stats (its force route is off).
+    dataset without the `wrench_key` feature gets no wrench stats (its force route is off). `limits`: your robot's
+    joint limits (`validate.limits_of_robot`), checked on the state and the action targets.
     """
     chunks.check_action_mode(action_mode)
     episodes = select_episodes(dataset, splits=splits, families=families)
@@ -327,8 +329,10 @@ def compute_norm_stats(
         layout = robot_layout.resolve_layout(state_dim, where=where)
     if layout.state_dim != state_dim:
         raise ValueError(f"{where}: {state_key!r} is {state_dim} wide, the robot layout has {layout.state_dim} columns")
-    validate.check_columns(dataset, states=states, actions=actions_all, state_key=state_key, action_key=action_key)
-    actions_all = layout.actions_to_state_order(actions_all)[:, :state_dim]
+    actions_all = layout.actions_to_state_order(actions_all)
+    validate.check_columns(dataset, states=states, actions=actions_all, state_key=state_key, action_key=action_key,
+                           limits=limits)  # fmt: skip
+    actions_all = actions_all[:, :state_dim]
     bounds = [dataset.episode_bounds(ep) for ep in episodes]
     n_frames = int(sum(b - a for a, b in bounds))
     delta_mask = layout.delta_mask() if action_mode == "delta" else None

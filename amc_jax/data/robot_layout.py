@@ -11,6 +11,9 @@ and action vectors) comes from the robot spec (`amc_jax.kinematics.RobotSpec.lay
 
 A layout whose width differs from the dataset's state is an error naming `state_columns`.
 
+The robot's joint limits (`resolve_robot`: the spec's model) come from `robot` given, else the label sidecar's
+`--robot SPEC --model M`; the data checks (`amc_jax.data.validate`) hold every joint column to them.
+
 Frame rate: the recipes are written for 30 Hz (`conventions.CONTROL_HZ`). The rule is: horizons, RTC offsets and
 windows are counted in FRAMES (the model's 50-step horizon, offsets 0..40), and the label gate's speeds are per
 SECOND (its block scores use the dataset's fps, `amc_jax.labels`). So at fps f the horizon covers 50 / f seconds;
@@ -32,7 +35,15 @@ from amc_jax.conventions import CONTROL_HZ
 from amc_jax.conventions import STATE_DIM
 from amc_jax.conventions import StateLayout
 
-__all__ = ["NoWrenchError", "check_fps", "dataset_info", "layout_from_stats", "resolve_layout", "spec_layout"]
+__all__ = [
+    "NoWrenchError",
+    "check_fps",
+    "dataset_info",
+    "layout_from_stats",
+    "resolve_layout",
+    "resolve_robot",
+    "spec_layout",
+]
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +71,38 @@ def spec_layout(robot: str) -> StateLayout:
     if robot == "builtin":
         return builtin_spec().layout()
     return load_spec_and_model(robot)[0].layout()
+
+
+def resolve_robot(robot: str | None = None, labels_dir: str | os.PathLike | None = None):
+    """(Robot, what it is) whose joint limits bound the dataset's state, or None where no model can be had.
+
+    `robot` given: "builtin" or a spec file that names its model (`"model": "path.xml"`); else the label sidecar's
+    robot (`python -m amc_jax.labels --robot SPEC --model M` records both paths), except the built-in one, which
+    `validate` already knows by the dataset's `robot_type`. A model that cannot be loaded gives None (logged): the
+    check is then the norm stats' range rule."""
+    from amc_jax.kinematics import Robot
+
+    arg, model, origin = robot, None, f"robot {robot!r}"
+    if arg is None and labels_dir is not None and (Path(labels_dir) / "meta.json").is_file():
+        try:
+            meta = json.loads((Path(labels_dir) / "meta.json").read_text()).get("robot") or {}
+        except (OSError, ValueError):
+            return None
+        arg, model, origin = meta.get("arg"), meta.get("model"), f"the label sidecar's robot {meta.get('arg')!r}"
+        if arg in (None, "builtin") and model is None:
+            return None
+    if arg is None:
+        return None
+    try:
+        if arg != "builtin" and model is None:
+            from amc_jax.kinematics.spec import load_spec_and_model
+
+            if load_spec_and_model(arg)[1] is None:  # a spec without its model: layout only
+                return None
+        return Robot.from_spec_arg(arg, model=model), origin
+    except (OSError, ValueError) as e:
+        log.info("%s: no joint limits (%s)", origin, e)
+        return None
 
 
 def _sidecar_layout(labels_dir: str | os.PathLike | None) -> StateLayout | None:

@@ -146,6 +146,7 @@ class LeRobotSource:
         action_key: str = "action",
         row_label_kinds: Sequence[int] | None = None,
         layout: StateLayout | None = None,
+        limits: validate.StateLimits | None = None,
     ):
         chunks.check_action_mode(action_mode)
         if prompt_source not in PROMPT_SOURCES:
@@ -216,8 +217,9 @@ class LeRobotSource:
                     f"{wrench_key!r}: expected shape (N, {SAMPLES_PER_FRAME}, 2, {WRENCH_DIM}), found {w.shape}"
                 )
             self._wrench = w
-        validate.check_columns(dataset, states=self._states, actions=actions, wrench=self._wrench,
-                               state_key=state_key, action_key=action_key, wrench_key=wrench_key)  # fmt: skip
+        self.limits = validate.check_columns(dataset, states=self._states, actions=actions, wrench=self._wrench,
+                                             state_key=state_key, action_key=action_key, wrench_key=wrench_key,
+                                             limits=limits)  # fmt: skip
 
         self.cameras: dict[str, str | None] = {}
         for slot, key in camera_map_pairs(camera_map):

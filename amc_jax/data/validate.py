@@ -8,6 +8,8 @@ all break the rule:
 - state and action joint channels must lie within the robot's joint limits (+ `JOINT_MARGIN` rad) and grippers in
   [0, 1] (+ `GRIPPER_MARGIN`) when the dataset names a robot this project knows (info.json `robot_type`
   "amc_dual_arm": the built-in robot, whose limits are read from its MJCF);
+- or, for your own robot, within its model's joint ranges (`limits_of_robot`; the robot from `data.robot` / `--robot`
+  or the label sidecar's `--robot SPEC --model M`, `robot_layout.resolve_robot`);
 - otherwise, once norm stats are known (`check_stats_range`, called by the loader): within `RANGE_FACTOR` quantile
   ranges around [q01, q99] of the state stats (raw action targets share the state layout).
 
@@ -29,6 +31,7 @@ __all__ = [
     "check_stats_range",
     "check_values",
     "check_wrench",
+    "limits_of_robot",
     "robot_limits",
 ]
 
@@ -71,6 +74,15 @@ def _builtin_limits() -> StateLimits:
         if gs is not None:
             lo[gs], hi[gs], names[gs.start] = -GRIPPER_MARGIN, 1.0 + GRIPPER_MARGIN, f"{arm_name}_gripper"
     return StateLimits(lo, hi, tuple(names), "the joint limits of robot amc_dual_arm")
+
+
+def limits_of_robot(resolved) -> StateLimits | None:
+    """The state limits of a `robot_layout.resolve_robot` result (Robot, what it is); None passes through."""
+    if resolved is None:
+        return None
+    robot, what = resolved
+    lo, hi, names = robot.state_limits(JOINT_MARGIN, GRIPPER_MARGIN)
+    return StateLimits(lo, hi, names, f"the joint limits of {what} (+{JOINT_MARGIN} rad; grippers [0, 1])")
 
 
 def robot_limits(dataset, state_dim: int) -> StateLimits | None:
@@ -162,11 +174,15 @@ def check_columns(
     state_key: str = "observation.state",
     action_key: str = "action",
     wrench_key: str | None = "observation.wrench",
+    limits: StateLimits | None = None,
 ) -> StateLimits | None:
-    """Open-time checks of the raw columns (see the module docstring); returns the robot limits applied, if any."""
+    """Open-time checks of the raw columns (see the module docstring); returns the robot limits applied, if any.
+
+    `limits`: your robot's (`limits_of_robot`), used when its width is the state's; else the dataset's named robot.
+    `actions` are in the state's column order."""
     where, locate = _where(dataset), _locator(dataset)
     d = states.shape[1]
-    limits = robot_limits(dataset, d)
+    limits = limits if limits is not None and len(limits.lo) == d else robot_limits(dataset, d)
     kw = {} if limits is None else {"lo": limits.lo, "hi": limits.hi, "range_text": limits.source}
     names = limits.names if limits is not None else None
     check_values(states, state_key, where=where, locate=locate, names=names, **kw)
@@ -186,12 +202,13 @@ def check_wrench(dataset, wrench: np.ndarray, key: str = "observation.wrench") -
 
 def check_stats_range(dataset, stats, *, states: np.ndarray, actions: np.ndarray | None = None,
                       frames: np.ndarray | None = None, state_key: str = "observation.state",
-                      action_key: str = "action") -> None:  # fmt: skip
+                      action_key: str = "action", limits: StateLimits | None = None) -> None:  # fmt: skip
     """Without known robot limits: states and action targets of the training `frames` (global indices; default all)
     within RANGE_FACTOR quantile ranges of the state stats' [q01, q99] (a unit-free bound that catches 1e6-rad
     joints and a gripper of 50, not long tails)."""
     d = states.shape[1]
-    if robot_limits(dataset, d) is not None or "state" not in stats or stats["state"].dim != d:
+    known = (limits is not None and len(limits.lo) == d) or robot_limits(dataset, d) is not None
+    if known or "state" not in stats or stats["state"].dim != d:
         return
     s = stats["state"]
     q01, q99 = np.asarray(s.q01, np.float64), np.asarray(s.q99, np.float64)

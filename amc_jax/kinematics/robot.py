@@ -283,6 +283,27 @@ class Robot:
     def arm_joint_slices(self) -> dict[str, slice]:
         return self.spec.arm_joint_slices()
 
+    def state_limits(
+        self, joint_margin: float = 0.0, gripper_margin: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+        """Per state column (the spec's layout): [lo, hi] and a name. A joint column gets its model joint's range
+        widened by `joint_margin` (unlimited joint: +-inf), a gripper column [0, 1] widened by `gripper_margin`, a
+        column the robot does not use +-inf."""
+        m, lay = self.model, self.layout
+        lo, hi = np.full(lay.state_dim, -np.inf), np.full(lay.state_dim, np.inf)
+        names = [f"column {i} (unused)" for i in range(lay.state_dim)]
+        for role in lay.arms:
+            arm = next(a for a in self.spec.arms if a.role == role)
+            for i, joint in zip(lay.joint_dims(role), arm.joints):
+                j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)
+                if m.jnt_limited[j]:
+                    lo[i], hi[i] = m.jnt_range[j][0] - joint_margin, m.jnt_range[j][1] + joint_margin
+                names[i] = joint
+            if lay.has_gripper(role):
+                g = lay.gripper_dim(role)
+                lo[g], hi[g], names[g] = -gripper_margin, 1.0 + gripper_margin, arm.gripper_column
+        return lo, hi, tuple(names)
+
     def qpos_from_state(self, state: Float[ArrayLike, "... S"], qpos0=None) -> Float[Array, "... Q"]:
         """Model qpos from a state vector in the spec's column layout (`self.layout`); other joints keep `qpos0`
         (default model qpos0), columns the layout does not use are ignored.

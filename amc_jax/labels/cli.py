@@ -107,6 +107,32 @@ def read_states(root: str | Path, state_key: str = "observation.state") -> State
     return StateData(states, ep, fr, index, ep_start, ep_stop, float(info["fps"]))
 
 
+JOINT_MARGIN = 0.05  # rad beyond a joint limit still accepted (as `amc_jax.data.validate`)
+GRIPPER_MARGIN = 0.05
+
+
+def check_limits(data: StateData, robot: Robot, root) -> None:
+    """Every state within the robot's joint limits (+ JOINT_MARGIN rad; grippers [0, 1] + GRIPPER_MARGIN): FK of a
+    state the robot cannot reach labels nonsense, so the first offending frame is named."""
+    lo, hi, names = robot.state_limits(JOINT_MARGIN, GRIPPER_MARGIN)
+    if len(lo) != data.states.shape[1]:
+        return  # the width mismatch is reported by the labeler, naming state_columns
+    bad = (data.states < lo) | (data.states > hi)
+    rows = np.flatnonzero(bad.any(axis=1))
+    if not len(rows):
+        return
+    f = int(rows[0])
+    c = int(np.flatnonzero(bad[f])[0])
+    lo0, hi0, _ = robot.state_limits()
+    raise DatasetError(
+        f"{root}: observation.state at episode {int(data.episode_index[f])}, frame {int(data.frame_index[f])} (global "
+        f"frame {f}): column {c} ({names[c]}) = {float(data.states[f, c]):.4g} is outside the robot's limits "
+        f"[{lo0[c]:.4g}, {hi0[c]:.4g}] (+{JOINT_MARGIN} rad, grippers "
+        f"+{GRIPPER_MARGIN}; {len(rows)} frames in all): is this the robot's spec / model, and are the state columns "
+        "in its units (rad, m; gripper 0 closed .. 1 open)?"
+    )
+
+
 def _horizons(data: StateData, rows: np.ndarray, horizon: int) -> tuple[np.ndarray, np.ndarray]:
     """(len(rows), H + 1, D) state horizons (padded with the episode's last frame) and valid step counts."""
     last = data.ep_stop[rows] - 1
@@ -218,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
             )
         if args.batch <= 0:
             raise DatasetError(f"--batch must be positive, got {args.batch}")
+        check_limits(data, robot, args.dataset)
         arrays = label_dataset(data, robot, cfg, batch=args.batch, progress=not args.no_progress)
     except (DatasetError, SpecError, ConfigError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -202,13 +202,13 @@ THREE_DOF_XML = """
     <body name="base" pos="0.1 0.2 0.3" euler="0 0 0.5">
       <geom type="box" size="0.05 0.05 0.05"/>
       <body name="l1" pos="0 0 0.1">
-        <joint name="a1" axis="0 0 1" range="-3 3"/>
+        <joint name="a1" axis="0 0 1" range="-170 170"/>
         <geom type="capsule" fromto="0 0 0 0 0 0.2" size="0.03"/>
         <body name="l2" pos="0 0 0.2">
-          <joint name="a2" axis="0 1 0" range="-3 3"/>
+          <joint name="a2" axis="0 1 0" range="-170 170"/>
           <geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.03"/>
           <body name="l3" pos="0.3 0 0">
-            <joint name="a3" axis="0 1 0" range="-3 3"/>
+            <joint name="a3" axis="0 1 0" range="-170 170"/>
             <geom type="capsule" fromto="0 0 0 0.2 0 0" size="0.03"/>
           </body>
         </body>
@@ -274,3 +274,51 @@ def test_no_single_label_warns(tmp_path, capsys):
     assert "has an atomic label" in line and "z_T has no rows" in line
     kinds["single"] = 1
     assert no_atomic_motion_warnings({"right": {"kinds": kinds}}, 10) == []
+
+
+def test_states_outside_your_robots_limits_are_reported(tmp_path, capsys):
+    """Your own robot (spec + model): a joint past its range or a gripper below 0 is an error naming the frame, in
+    the labels CLI, the norm stats and the data source (3.0 rad on a joint limited to 1.26, a gripper at -0.9)."""
+    import shutil
+
+    from amc_jax.data import compute_norm_stats
+    from amc_jax.data import make_source
+    from amc_jax.data import robot_layout
+    from amc_jax.data import validate
+    from amc_jax.data.loader import DataConfig
+    from amc_jax.kinematics import RobotSpec
+    from amc_jax.lerobot import EpisodeData
+    from amc_jax.lerobot import LeRobotDataset
+    from amc_jax.lerobot import write_dataset
+    from tests.kinematics.third_party import spec_path
+    from tests.kinematics.third_party import write_model
+
+    spec, model = spec_path("aloha"), write_model(tmp_path, "aloha")
+    layout = RobotSpec.from_file(spec).layout()
+    s = np.zeros((40, layout.state_dim), np.float32)
+    for arm in layout.arms:
+        s[:, layout.gripper_dim(arm)] = 0.5
+    root = tmp_path / "ds"
+    write_dataset(root, [EpisodeData(frames={"observation.state": s, "action": s.copy()}, task="t")], fps=30)
+    assert main(["--dataset", str(root), "--robot", str(spec), "--model", str(model), "--no-progress"]) == 0
+    side = root / "amc_labels"
+
+    shoulder = layout.joint_dims(layout.arms[0])[1]
+    for col, value, what in ((shoulder, 3.0, "shoulder"), (layout.gripper_dim(layout.arms[1]), -0.9, "gripper")):
+        bad_root = tmp_path / f"bad_{what}"
+        b = s.copy()
+        b[25:, col] = value
+        write_dataset(bad_root, [EpisodeData(frames={"observation.state": b, "action": b.copy()}, task="t")], fps=30)
+        capsys.readouterr()
+        assert main(["--dataset", str(bad_root), "--robot", str(spec), "--model", str(model), "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert "episode 0, frame 25" in err and f"column {col}" in err and what in err and "outside the robot" in err
+        shutil.copytree(side, bad_root / "amc_labels")  # the sidecar of the good data names the robot and model
+        ds = LeRobotDataset(bad_root)
+        limits = validate.limits_of_robot(robot_layout.resolve_robot(None, bad_root / "amc_labels"))
+        assert limits is not None and what in limits.names[col]
+        with pytest.raises(validate.DataError, match=f"episode 0, frame 25.*{what}"):
+            compute_norm_stats(ds, layout=layout, limits=limits, action_horizon=8)
+        cfg = DataConfig(dataset=str(bad_root), vision=False, labels="auto", wrench_key=None, wrench_channels=20)
+        with pytest.raises(validate.DataError, match=f"episode 0, frame 25.*{what}"):
+            make_source(cfg, dataset=ds)
