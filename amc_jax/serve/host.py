@@ -133,6 +133,7 @@ class HostSpec:
             "control_hz": CONTROL_HZ,
             "wrench_hz": WRENCH_HZ,
             "samples_per_frame": SAMPLES_PER_FRAME,
+            "rtc_update_offsets": list(self.rtc_offsets[1:]),  # what an RTC update may send; 0 is the chunk
             "rtc_offsets": list(self.rtc_offsets),
             "cameras": [k for k, _ in self.cameras],
             "camera_slots": dict(self.cameras),
@@ -205,8 +206,14 @@ class Session:
         off = int(off)
         if off != 0:
             kind, allowed = "update", common | {"rtc_offset"}
-        elif PROMPT_KEY in msg or "rtc_offset" in msg or any(k in msg for k in cam_keys):
+        elif PROMPT_KEY in msg or any(k in msg for k in cam_keys):
             kind, allowed = "chunk", common | {PROMPT_KEY, "rtc_offset", "noise", *cam_keys}
+        elif "rtc_offset" in msg:  # {"rtc_offset": 0} alone: offset 0 is the horizon's own chunk, not an update
+            raise RequestError(
+                f"rtc_offset 0 is the chunk request itself (the horizon's first sampling, metadata 'rtc_offsets'): "
+                f"send '{PROMPT_KEY}', '{sp.state_key}' and the cameras {cam_keys} for a new horizon; an RTC update "
+                f"takes rtc_offset in {list(sp.rtc_offsets[1:])} (metadata 'rtc_update_offsets')"
+            )
         elif sp.wrench_key in msg:
             kind, allowed = "wrench", common
         else:
@@ -226,6 +233,12 @@ class Session:
             raise RequestError(f"unknown fields {extra}{hint}; allowed: {sorted(allowed)}")
         req = _Request(kind=kind, offset=off)
         req.reset = bool(msg.get("reset", False))
+        if kind == "update" and self._cycle is None and not req.reset:
+            raise RequestError(
+                f"RTC update (rtc_offset={off}) before any chunk request in this session: request a chunk first "
+                f"('{PROMPT_KEY}', '{sp.state_key}', cameras {cam_keys}), then update it at rtc_offset "
+                f"{list(sp.rtc_offsets[1:])}"
+            )
         if sp.state_key in msg:
             s = _float_array(sp.state_key, msg[sp.state_key], f"({sp.state_dim},)")
             if s.shape != (sp.state_dim,):

@@ -23,6 +23,12 @@ _SCALAR_TAG = (b"__npgeneric__", "__npgeneric__")
 _REFUSED_KINDS = "OVcMm"  # object / void / complex / datetime: not plain numbers
 
 
+_FORMAT_ERRORS = {  # msgpack exceptions raised without a message
+    "FormatError": "a byte that starts no msgpack value (e.g. 0xc1, reserved)",
+    "StackError": "nested too deeply",
+}
+
+
 class WireError(ValueError):
     """A message that is not valid msgpack or holds a malformed array."""
 
@@ -84,4 +90,9 @@ def decode(data: bytes | str):
     except WireError:
         raise
     except Exception as e:  # noqa: BLE001 - msgpack raises several types (ExtraData, FormatError, ValueError, ...)
-        raise WireError(f"malformed msgpack message: {type(e).__name__}: {e}") from None
+        detail = str(e) or _FORMAT_ERRORS.get(type(e).__name__, "not decodable")
+        head = data[:16].hex(" ")
+        raise WireError(
+            f"malformed msgpack message ({len(data)} bytes, starting {head or '(empty)'}): {type(e).__name__}: "
+            f"{detail} (send one msgpack map per binary frame, e.g. openpi_client.msgpack_numpy.packb)"
+        ) from None

@@ -235,3 +235,22 @@ def test_chunk_and_updates_match_the_in_process_windows(amc):
                             slow_samples=120, fast_samples=40, channels=22)  # fmt: skip
         for u, v in zip(call[2], want):
             np.testing.assert_array_equal(u, v)
+
+
+def test_rtc_update_before_a_chunk_and_offset_zero_say_what_to_send(amc):
+    """An RTC update before any chunk is told to request a chunk first (not that the state is missing); offset 0
+    alone is explained as the chunk request; the metadata lists the offsets an update may send."""
+    s, stub = session(amc)
+    w = np.zeros((40, 2, 6), np.float32)
+    with pytest.raises(RequestError, match="before any chunk request in this session: request a chunk first"):
+        s.handle({"rtc_offset": 10, "observation.wrench": w})
+    with pytest.raises(RequestError, match="request a chunk first"):
+        s.handle({"rtc_offset": 10})
+    for msg in ({"rtc_offset": 0}, {"rtc_offset": 0, "observation.wrench": w[:4]}):
+        with pytest.raises(RequestError, match=r"rtc_offset 0 is the chunk request itself.*\[10, 20, 30, 40\]"):
+            s.handle(msg)
+    assert not stub.calls and s._cycle is None
+    md = s.spec.metadata()
+    assert md["rtc_offsets"] == [0, 10, 20, 30, 40] and md["rtc_update_offsets"] == [10, 20, 30, 40]
+    o = sim_like_obs(np.random.default_rng(2))
+    assert s.handle({**o, "rtc_offset": 0})["rtc_offset"] == 0  # offset 0 with the chunk fields: a chunk

@@ -191,3 +191,5 @@ def test_closed_loop_through_the_socket_equals_in_process(server, amc_checkpoint
     for name in ("served", "served_streaming"):
         assert runs[name][0] == table and runs[name][1] == trials, name
         np.testing.assert_array_equal(runs[name][2], acts)
+        latency = json.loads((tmp_path / name / "eval_config.json").read_text())["latency"]
+        assert latency["chunk"]["round_trip"]["n"] >= 1 and latency["update"]["round_trip"]["n"] >= 1

@@ -74,3 +74,12 @@ def test_malformed_messages():
         wire.decode("hello")
     with pytest.raises(TypeError, match="cannot send"):
         wire.encode({"x": object()})
+
+
+def test_malformed_message_reply_has_a_detail():
+    """msgpack's FormatError carries no message: the reply still says what was wrong (issue 30)."""
+    with pytest.raises(wire.WireError) as e:
+        wire.decode(b"\xc1\x00")
+    text = str(e.value)
+    assert "FormatError: a byte that starts no msgpack value" in text and "2 bytes, starting c1 00" in text
+    assert not text.rstrip().endswith(":")
