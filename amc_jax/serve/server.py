@@ -9,6 +9,11 @@ no reply; if it fails, its error comes with the next reply (`deferred_errors`, o
 A message over `max_message_mb` closes that connection with code 1009 (message too big; the limit is named in the
 close reason) before it is read into memory. `GET /healthz` answers 200.
 
+SIGTERM (what Docker, Kubernetes and systemd send) drains: the server stops accepting connections, finishes the
+requests in flight (up to `drain_timeout_s`), refuses any request that arrives meanwhile with a text reply, closes
+every connection with code 1001 (going away) and returns, so the process exits 0. SIGINT does the same through
+KeyboardInterrupt's cancellation, without waiting for requests in flight.
+
 Compute runs on one worker thread (requests of all clients queue there; the event loop keeps answering pings and
 new connections); a client that disconnects while its chunk is computed is dropped after the computation.
 """
@@ -21,6 +26,7 @@ import dataclasses
 import http
 import itertools
 import logging
+import signal
 import time
 import traceback
 
@@ -56,6 +62,7 @@ class ServeConfig:
     max_image_side: int = 4096
     export_dir: str | None = None  # torch: where the export is written (None: a temporary directory)
     warmup: bool = True  # compile (one chunk + one RTC update) before accepting clients
+    drain_timeout_s: float = 30.0  # SIGTERM: how long requests in flight may take to finish before the close
 
     def __post_init__(self):
         if self.backend not in BACKENDS:
@@ -142,6 +149,9 @@ class PolicyServer:
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="amc-serve")
         self._ids = itertools.count()
         self.metadata = {**spec.metadata(), "backend": backend.name, "num_steps": scfg.num_steps}
+        self.draining = False  # SIGTERM received: in-flight requests finish, new ones are refused
+        self._busy = 0  # requests between receipt and reply
+        self._stop: asyncio.Event | None = None
 
     def _health(self, connection, request):
         if request.path == "/healthz":
@@ -160,44 +170,91 @@ class PolicyServer:
             async for message in ws:
                 t0 = time.perf_counter()
                 msg = None
-                try:
-                    msg = wire.decode(message)
-                    reply = await loop.run_in_executor(self._executor, session.handle, msg)
-                except Exception as e:  # noqa: BLE001 - bad requests, and server bugs: report, keep serving
-                    if isinstance(e, (wire.WireError, RequestError)):
-                        log.info("session %d: bad request: %s", sid, e)
-                        text = f"amc_jax.serve: bad request: {e}"
-                    else:
-                        log.error("session %d: internal error\n%s", sid, traceback.format_exc())
-                        text = f"amc_jax.serve: internal error: {type(e).__name__}: {e}"
-                    if isinstance(msg, dict) and msg.get("ack", True) is False:
-                        deferred.append(text)  # no reply to this one: a text frame now would desync the client
-                        continue
-                    if deferred:
-                        text += f" (and {len(deferred)} unacknowledged messages failed: {deferred})"
-                        deferred = []
-                    await ws.send(text)
+                if self.draining:  # SIGTERM: the requests in flight finish, no new one starts
+                    await ws.send("amc_jax.serve: shutting down (SIGTERM): request refused; reconnect to a new server")
                     continue
-                if "actions" not in reply and isinstance(msg, dict) and msg.get("ack", True) is False:
-                    continue  # a wrench message sent without acknowledgement
-                if deferred:
-                    reply["deferred_errors"], deferred = deferred, []
-                if "server_timing" in reply:
-                    reply["server_timing"]["prev_total_ms"] = prev_total
-                await ws.send(wire.encode(reply))
-                prev_total = 1e3 * (time.perf_counter() - t0)
+                self._busy += 1
+                try:
+                    try:
+                        msg = wire.decode(message)
+                        reply = await loop.run_in_executor(self._executor, session.handle, msg)
+                    except Exception as e:  # noqa: BLE001 - bad requests, and server bugs: report, keep serving
+                        if isinstance(e, (wire.WireError, RequestError)):
+                            log.info("session %d: bad request: %s", sid, e)
+                            text = f"amc_jax.serve: bad request: {e}"
+                        else:
+                            log.error("session %d: internal error\n%s", sid, traceback.format_exc())
+                            text = f"amc_jax.serve: internal error: {type(e).__name__}: {e}"
+                        if isinstance(msg, dict) and msg.get("ack", True) is False:
+                            deferred.append(text)  # no reply to this one: a text frame now would desync the client
+                            continue
+                        if deferred:
+                            text += f" (and {len(deferred)} unacknowledged messages failed: {deferred})"
+                            deferred = []
+                        await ws.send(text)
+                        continue
+                    if "actions" not in reply and isinstance(msg, dict) and msg.get("ack", True) is False:
+                        continue  # a wrench message sent without acknowledgement
+                    if deferred:
+                        reply["deferred_errors"], deferred = deferred, []
+                    if "server_timing" in reply:
+                        reply["server_timing"]["prev_total_ms"] = prev_total
+                    await ws.send(wire.encode(reply))
+                    prev_total = 1e3 * (time.perf_counter() - t0)
+                finally:
+                    self._busy -= 1
         except ConnectionClosed as e:
             log.info("session %d: connection closed (%s)", sid, e)
         finally:
             log.info("session %d: ended after %d horizons", sid, session.horizons)
 
+    def request_stop(self) -> None:
+        """What SIGTERM does: begin the drain (`serve_forever` then closes every connection with 1001 and returns)."""
+        if self._stop is not None and not self._stop.is_set():
+            log.info("SIGTERM: finishing %d request(s) in flight, then closing every connection (1001)", self._busy)
+            self._stop.set()
+
+    async def _drain(self) -> None:
+        self.draining = True
+        deadline = time.monotonic() + self.cfg.drain_timeout_s
+        while self._busy and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        if self._busy:
+            log.warning("SIGTERM: %d request(s) still running after %.0f s; closing anyway", self._busy,
+                        self.cfg.drain_timeout_s)  # fmt: skip
+
     async def serve_forever(self, host: str, port: int, ready=None) -> None:
-        async with serve(self.handler, host, port, compression=None, max_size=int(self.cfg.max_message_mb * 2**20),
-                         process_request=self._health) as server:  # fmt: skip
-            bound = server.sockets[0].getsockname()[:2] if server.sockets else (host, port)
-            if ready is not None:
-                ready(bound)
-            await server.serve_forever()
+        """Serve until SIGTERM (or `request_stop`): then drain, close every connection with 1001 and return."""
+        loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        previous = signal.getsignal(signal.SIGTERM)
+        try:
+            loop.add_signal_handler(signal.SIGTERM, self.request_stop)
+            handled = True
+        except (NotImplementedError, RuntimeError, ValueError):  # not the main thread / no signals on this loop
+            handled = False
+        try:
+            async with serve(
+                self.handler,
+                host,
+                port,
+                compression=None,
+                max_size=int(self.cfg.max_message_mb * 2**20),
+                process_request=self._health,
+            ) as server:
+                bound = server.sockets[0].getsockname()[:2] if server.sockets else (host, port)
+                if ready is not None:
+                    ready(bound)
+                await self._stop.wait()
+                server.server.close()  # the listener: no new connections while the requests in flight finish
+                await self._drain()
+                server.close(close_connections=True)  # every connection: 1001 going away
+                await server.wait_closed()
+            log.info("stopped (SIGTERM): every connection closed")
+        finally:
+            if handled:
+                loop.remove_signal_handler(signal.SIGTERM)
+                signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
 
 def run(checkpoint: str, scfg: ServeConfig) -> None:
