@@ -7,7 +7,8 @@ served request, for
   * an ALOHA-like bimanual robot: two 6-DoF ViperX-like arms facing each other (per-arm base frames), 14-D state,
     mirrored fingers, no wrench stream.
 
-Both use the committed example specs (`examples/robots/`) and MJCF models built in `tests/kinematics/third_party.py`.
+Both use the committed example specs (`examples/robots/`) and MJCF models written by
+`tools/example_robot_models.py` (via `tests/kinematics/third_party.py`).
 The README section "Using your own robot and data" is these commands. Tiny model, 2 updates per stage.
 """
 

@@ -157,3 +157,25 @@ def test_unknown_base_body_of_an_arm(tmp_path):
     spec = RobotSpec.from_dict(d)
     with pytest.raises(SpecError, match="base_body 'table' of arm 'panda' is not in the model"):
         Robot.from_file(write_model(tmp_path, "panda"), spec)
+
+
+def test_example_models_generator_writes_a_model_for_every_example_spec(tmp_path, capsys):
+    """`python tools/example_robot_models.py --out DIR` (the README's way to get the example specs' models): one
+    model per example spec, each loading with its spec, joint limits included."""
+    import importlib.util
+
+    from amc_jax.kinematics import Robot
+    from amc_jax.kinematics import RobotSpec
+    from tests.kinematics.third_party import REPO
+
+    spec = importlib.util.spec_from_file_location("erm", REPO / "tools" / "example_robot_models.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    assert tool.main(["--out", str(tmp_path)]) == 0
+    shipped = {p.stem for p in (REPO / "examples" / "robots").glob("*.json")} - {"builtin"}
+    assert shipped == set(tool.NAMES) and "wrote" in capsys.readouterr().out
+    for name in tool.NAMES:
+        robot = Robot.from_file(tmp_path / f"{name}.xml", RobotSpec.from_file(spec_path(name)))
+        lo, hi, _ = robot.state_limits()
+        assert np.isfinite(lo[list(robot.layout.joint_dims(robot.layout.arms[0]))]).all()
+    assert "tools/example_robot_models.py" in (REPO / "README.md").read_text()
