@@ -7,7 +7,8 @@ served request, for
   * an ALOHA-like bimanual robot: two 6-DoF ViperX-like arms facing each other (per-arm base frames), 14-D state,
     mirrored fingers, no wrench stream.
 
-Both use the committed example specs (`examples/robots/`) and MJCF models built in `tests/kinematics/third_party.py`.
+Both use the committed example specs (`examples/robots/`) and MJCF models written by
+`tools/example_robot_models.py` (via `tests/kinematics/third_party.py`).
 The README section "Using your own robot and data" is these commands. Tiny model, 2 updates per stage.
 """
 
@@ -40,6 +41,9 @@ def _trajectory(layout, moving: int, rate: float):
     ramp = np.clip(np.arange(T) - 20, 0, None) * rate
     s[:, moving] += ramp.astype(np.float32)
     return s
+
+
+CAMERAS = "data.camera_map={'base': 'observation.images.base'}"  # one camera; the wrist slots are absent
 
 
 def _write_dataset(root: Path, layout, robot_type: str, moves: list[tuple[int, float]], wrench: bool = False) -> None:
@@ -99,7 +103,7 @@ def _pipeline(tmp_path: Path, name: str, robot_type: str, moves, caplog, wrench:
             == 0
         )
     assert train.main(["--config", f"configs/zm.py:tiny,dataset={data},steps=2,batch=8", "--workdir", str(zm), *common,
-                       "--set", f"init_from={zt}"]) == 0  # fmt: skip
+                       "--set", f"init_from={zt}", "--set", CAMERAS]) == 0  # fmt: skip
     _, assets = ck.load_params(zm)
     b1_assets = None
     if wrench:  # the force route on this robot: B1 from z_M, its force samples 6 wrench + the robot's state

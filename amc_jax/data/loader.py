@@ -36,10 +36,13 @@ from amc_jax import config_rules
 from amc_jax import tokenizer as tok_lib
 from amc_jax.conventions import ACTION_DIM
 from amc_jax.conventions import ATOMIC_LABEL_KINDS
+from amc_jax.conventions import LABEL_KIND_NAMES
 from amc_jax.conventions import NUM_LABEL_KINDS
 from amc_jax.conventions import RTC_OFFSETS
 from amc_jax.conventions import SAMPLES_PER_FRAME
 from amc_jax.conventions import WRENCH_DIM
+from amc_jax.conventions import fast_window_valid
+from amc_jax.conventions import has_state_channels
 from amc_jax.data import chunks
 from amc_jax.data import labels as labels_lib
 from amc_jax.data import norm as norm_lib
@@ -86,7 +89,9 @@ class DataConfig:
     action_dim: int = ACTION_DIM
     max_token_len: int = 200
     # Sequence fields accept lists (JSON / --set) and are stored as tuples by __post_init__.
-    camera_map: Sequence[Sequence[str | None]] = source_lib.DEFAULT_CAMERA_MAP  # (slot, camera or None) pairs
+    # model slot -> dataset camera: {slot: camera or None} or (slot, camera) pairs; None or a slot left out: absent
+    # (`source.camera_map_pairs`); a camera named must exist in the dataset
+    camera_map: dict[str, str | None] | Sequence[Sequence[str | None]] = source_lib.DEFAULT_CAMERA_MAP
     image_size: Sequence[int] = (224, 224)
     vision: bool = True  # False: vision-free z_T mode, no images read or yielded
     augment: bool = True  # only ever applied to the training split
@@ -123,9 +128,7 @@ class DataConfig:
         for name in ("families", "splits"):
             if isinstance(getattr(self, name), str):
                 object.__setattr__(self, name, (getattr(self, name),))
-        object.__setattr__(
-            self, "camera_map", tuple((str(a), None if b is None else str(b)) for a, b in self.camera_map)
-        )
+        object.__setattr__(self, "camera_map", source_lib.camera_map_pairs(self.camera_map))
         config_rules.check(self)  # numeric rules, naming the key (amc_jax/config_rules.py)
         chunks.check_action_mode(self.action_mode)
         if self.prompt_source not in source_lib.PROMPT_SOURCES:
@@ -241,13 +244,14 @@ def make_source(
         action_dim=cfg.action_dim,
         labels=labels,
         wrench_key=cfg.wrench_key,
-        wrench_with_state=cfg.wrench_channels > 6,
+        wrench_with_state=has_state_channels(cfg.wrench_channels),
         rtc_offsets=cfg.rtc_offsets,
         future_samples=cfg.future_samples,
         state_key=cfg.state_key,
         action_key=cfg.action_key,
         row_label_kinds=cfg.row_label_kinds,
         layout=layout,
+        limits=validate.limits_of_robot(robot_layout.resolve_robot(cfg.robot, side)),
     )
     if src.wrench_key is not None and src.wrench_channels != cfg.wrench_channels:
         raise ValueError(
@@ -255,6 +259,20 @@ def make_source(
             f"(6 wrench + {src.state_dim} state, or 6 without state)"
         )
     return src
+
+
+def labelled_rows_note(src: source_lib.LeRobotSource) -> str:
+    """What the rows of a label-filtered source are, for an error about having too few of them ('' unfiltered)."""
+    kinds = getattr(src, "row_label_kinds", None)
+    if kinds is None:
+        return ""
+    names = ", ".join(LABEL_KIND_NAMES[k] for k in kinds)
+    return (
+        f": these are the rows where an arm has an FK label kind in data.row_label_kinds={tuple(kinds)} ({names}), "
+        f"{len(src)} of the split's {src.rows_before_label_filter} frames; the data holds too little atomic motion "
+        "for this stage (see the label counts `python -m amc_jax.labels` prints; record atomic episodes, or lower "
+        "batch_size)"
+    )
 
 
 def _default_tokenizer(cfg: DataConfig) -> Callable:
@@ -314,7 +332,7 @@ def make_dataset(
         if train:  # training frames only: an evaluation split (OOD) may lie outside the training stats by design
             validate.check_stats_range(
                 src.dataset, stats, states=src.raw_states, actions=src.raw_actions, frames=src.frames,
-                state_key=cfg.state_key, action_key=cfg.action_key,
+                state_key=cfg.state_key, action_key=cfg.action_key, limits=src.limits,
             )  # fmt: skip
         n = (len(src) // shard_count) * shard_count  # equal length on every host keeps the hosts in lockstep
         if n == 0:
@@ -344,7 +362,10 @@ def make_dataset(
             layout=src.layout,
         )
     if len(ds) < per_host and drop_remainder:
-        raise ValueError(f"shard {shard_index} has {len(ds)} samples, fewer than one batch of {per_host}")
+        raise ValueError(
+            f"shard {shard_index} has {len(ds)} samples, fewer than one batch of {per_host}"
+            + ("" if cfg.fake else labelled_rows_note(src))
+        )
     ds = ds.shuffle(seed=seed)
     ds = ds.repeat(epochs)
     if not cfg.fake:
@@ -474,8 +495,7 @@ class FakeSource:
         out["label_weights"] = (w / w.sum(-1, keepdims=True) * (out["label_kind"] > 0)[:, None]).astype(np.float32)
         off = self.offsets[int(rng.integers(len(self.offsets)))]
         out["rtc_offset"] = np.int32(off)
-        w = out["fast_valid"].shape[-1]  # the newest min(4 i, W) samples exist at offset i (nn.force.fast_valid_mask)
-        fv = np.arange(w) >= w - min(SAMPLES_PER_FRAME * off, w)
+        fv = fast_window_valid(off, out["fast_valid"].shape[-1])  # the newest min(4 i, W) samples exist at offset i
         out["fast_valid"] = np.broadcast_to(fv, out["fast_valid"].shape).copy()
         out["frame_index"] = np.int32(i % (1 << 31))
         if self.prompt_dropout > 0 and rng.random() < self.prompt_dropout:  # last draw: p = 0 stays bit-identical
