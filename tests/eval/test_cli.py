@@ -36,6 +36,7 @@ def test_dispatch_force_flags(monkeypatch, tmp_path):
         raise Stop
 
     monkeypatch.setattr(cli, "load_policy", fake_load)
+    monkeypatch.setattr(cli, "validate_dataset", lambda dataset: None)  # "data" is a name here, not a dataset
     for proto, want in (("steering", False), ("latent", False), ("force", True), ("closed_loop", True),
                         ("imitation", False)):  # fmt: skip
         with pytest.raises(Stop):
@@ -64,6 +65,7 @@ def test_baseline_routes_dispatch(monkeypatch, tmp_path):
 
     ran = []
     monkeypatch.setattr(cli, "load_policy", lambda *a, **k: (Stub(), None))
+    monkeypatch.setattr(cli, "validate_dataset", lambda dataset: None)
 
     def fake_steering(policy, dataset, out_dir, cfg, meta=None):
         ran.append(("steering", policy.route))
@@ -111,6 +113,7 @@ def test_imitation_dispatch(monkeypatch, tmp_path):
 
     data = types.SimpleNamespace(name="data-config")
     monkeypatch.setattr(cli, "load_policy", lambda *a, **k: ("policy", types.SimpleNamespace(data=data)))
+    monkeypatch.setattr(cli, "validate_dataset", lambda dataset: None)
     monkeypatch.setattr(cli, "make_source", lambda cfg, split: ("source", cfg, split))  # cli's own name
     rec = {"frames": np.array([3]), "step_pred_mm": np.array([[2.0, 0.0]]), "step_demo_mm": np.array([[1.0, 0.0]]),
            "rms_mm": np.array([[4.0, 1.0]]), "demo_path_mm": np.array([[50.0, 0.0]]), "noise_corr": 0.05}  # fmt: skip
