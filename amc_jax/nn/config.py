@@ -28,7 +28,10 @@ PALIGEMMA_VOCAB_SIZE = 257_152
 # Size of the committed SentencePiece model amc_jax/assets/amc_sp.model (tests check the two agree).
 SIM_VOCAB_SIZE = 512
 
-RematPolicy = Literal["nothing_saveable", "dots_saveable", "none"]
+RematPolicy = Literal["nothing_saveable", "dots_saveable", "save_attention", "none"]
+# What each layer keeps for the backward pass (`amc_jax.nn.siglip.remat_policy`): nothing (recompute the layer,
+# openpi's default), every matmul output, or only the attention outputs (`checkpoint_name(..., "attn_out")`).
+REMAT_POLICIES = ("nothing_saveable", "dots_saveable", "save_attention", "none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +127,7 @@ class ModelConfig:
                 )
         if len(self.camera_names) != self.num_cameras:
             raise ValueError(f"ModelConfig: {len(self.camera_names)} camera names for num_cameras={self.num_cameras}")
-        if self.remat_policy not in ("nothing_saveable", "dots_saveable", "none"):
+        if self.remat_policy not in REMAT_POLICIES:
             raise ValueError(f"ModelConfig: unknown remat_policy {self.remat_policy!r}")
         if self.dtype not in ("bfloat16", "float32", "float16") or self.param_dtype not in ("bfloat16", "float32"):
             raise ValueError(f"ModelConfig: unsupported dtype {self.dtype!r} / param_dtype {self.param_dtype!r}")
@@ -153,11 +156,15 @@ class ModelOptions:
     force_theta_max_deg: hard cap of z_exec = S(z_M, z_F; theta_max) (paper 45 deg); also the cap of the B2 hinge.
     force_channels: channels per 120 Hz force sample the force encoder reads, 6 (wrench) + the robot's state width;
         None: the variant's (6 + 16, the built-in robot). Set from the robot's layout by `training.dataset_fit`.
+    remat_policy: what each layer keeps for the backward pass (`REMAT_POLICIES`; `--set
+        model.remat_policy=dots_saveable`); None: the variant's (nothing_saveable). Memory / speed only: the
+        values are the same (run-neutral on resume).
     """
 
     theta_max_deg: float = THETA_MAX_DEG
     force_theta_max_deg: float = THETA_MAX_DEG
     force_channels: int | None = None
+    remat_policy: str | None = None
 
     def __post_init__(self):
         for name in ("theta_max_deg", "force_theta_max_deg"):
@@ -167,6 +174,10 @@ class ModelOptions:
         c = self.force_channels
         if c is not None and not (isinstance(c, int) and not isinstance(c, bool) and c >= 6):
             raise ValueError(f"ModelOptions.force_channels must be None or an int >= 6 (6 wrench + state), got {c!r}")
+        if self.remat_policy is not None and self.remat_policy not in REMAT_POLICIES:
+            raise ValueError(
+                f"ModelOptions.remat_policy must be None or one of {REMAT_POLICIES}, got {self.remat_policy!r}"
+            )
 
     @property
     def theta_max(self) -> float:

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from amc_jax.nn.config import GemmaConfig
 from amc_jax.nn.posemb import apply_rope
@@ -58,7 +59,12 @@ class Einsum(nn.Module):
 
 
 class RMSNorm(nn.Module):
-    """RMSNorm (1 + scale), eps 1e-6, variance in float32; AdaRMS when `cond` is given (then returns a gate)."""
+    """RMSNorm (1 + scale), eps 1e-6, variance in float32; AdaRMS when `cond` is given (then returns a gate).
+
+    cond: (B, S, D) per token, (B, D) per example, or a tuple (table (B, K, D), index (B, S) int): K distinct
+    conditions (e.g. the two flow times of an RTC chunk, t and 0), modulated K times and gathered per token; the
+    modulation is row-wise, so this equals the per-token condition `table[b, index[b, s]]` (`nn.fast_infer`).
+    """
 
     param_dtype: str = "float32"
 
@@ -70,13 +76,20 @@ class RMSNorm(nn.Module):
         if cond is None:
             scale = self.param("scale", nn.initializers.zeros, (x.shape[-1],), self.param_dtype)
             return (normed * (1 + scale.astype(jnp.float32))).astype(dtype), None
-        if cond.ndim == 2:  # one condition per example -> broadcast over tokens
+        index = None
+        if isinstance(cond, tuple):  # (table (B, K, D), index (B, S)): K distinct conditions, one per token
+            cond, index = cond
+            if cond.ndim != 3 or index.shape != x.shape[:2]:
+                raise ValueError(f"AdaRMS table {cond.shape} / index {index.shape} do not match tokens {x.shape}")
+        elif cond.ndim == 2:  # one condition per example -> broadcast over tokens
             cond = cond[:, None, :]
-        if cond.ndim != 3 or cond.shape[0] != x.shape[0] or cond.shape[1] not in (1, x.shape[1]):
+        if cond.ndim != 3 or cond.shape[0] != x.shape[0] or (index is None and cond.shape[1] not in (1, x.shape[1])):
             raise ValueError(f"AdaRMS condition {cond.shape} does not match tokens {x.shape} (want (B, S, D))")
         modulation = nn.Dense(
             3 * x.shape[-1], kernel_init=nn.initializers.zeros, dtype=dtype, param_dtype=self.param_dtype
         )(cond.astype(dtype))
+        if index is not None:  # K modulations (not one per token), gathered per token
+            modulation = jnp.take_along_axis(modulation, index[..., None].astype(jnp.int32), axis=1)
         scale, shift, gate = jnp.split(modulation.astype(jnp.float32), 3, axis=-1)
         out = normed * (1 + scale) + shift
         return out.astype(dtype), gate.astype(dtype)
@@ -137,7 +150,8 @@ class Attention(nn.Module):
             proj = Einsum(
                 (n, hd, cfg.width), _fan_in_init((-3, -2), -1), self.param_dtype, name=_name("attn_vec_einsum", i)
             )
-            outs.append(proj("BTNH,NHD->BTD", enc[:, start:end]))
+            # named for the save_attention remat policy (nn.siglip.remat_policy)
+            outs.append(checkpoint_name(proj("BTNH,NHD->BTD", enc[:, start:end]), "attn_out"))
             start = end
         return outs, (k, v)
 

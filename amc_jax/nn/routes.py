@@ -162,19 +162,24 @@ class Route:
             )
 
 
+def _remat(options: ModelOptions | None, overrides: dict) -> dict:
+    """`options.remat_policy` (every route) as a variant override, unless the caller overrides it itself."""
+    if options is not None and getattr(options, "remat_policy", None) is not None:
+        overrides = {"remat_policy": options.remat_policy, **overrides}
+    return overrides
+
+
 def _build_amc(variant: str, options: ModelOptions | None = None, **overrides) -> AMCPolicy:
-    return model_from_config(get_variant(variant, **overrides), options=options)
+    return model_from_config(get_variant(variant, **_remat(options, overrides)), options=options)
 
 
-# The baselines have no spherical update: the theta_max bounds of `options` do not apply to them.
+# The baselines have no spherical update: the theta_max bounds of `options` do not apply to them (its remat does).
 def _build_plain(variant: str, options: ModelOptions | None = None, **overrides) -> PlainPolicy:
-    del options
-    return PlainPolicy(get_variant(variant, amc_xattn=False, **overrides))
+    return PlainPolicy(get_variant(variant, amc_xattn=False, **_remat(options, overrides)))
 
 
 def _build_forcevla(variant: str, options: ModelOptions | None = None, **overrides) -> ForceVLA:
-    del options
-    return forcevla_from_variant(variant, force_dim=FORCEVLA_FORCE_DIM, **overrides)
+    return forcevla_from_variant(variant, force_dim=FORCEVLA_FORCE_DIM, **_remat(options, overrides))
 
 
 ROUTES: dict[str, Route] = {

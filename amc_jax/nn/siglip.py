@@ -21,15 +21,22 @@ from amc_jax.nn.config import SiglipConfig
 
 
 def remat_policy(name: str):
-    """Map a config remat name to a jax checkpoint policy (None = no remat)."""
+    """Map a config remat name (`nn.config.REMAT_POLICIES`) to a jax checkpoint policy (None = no remat).
+
+    save_attention keeps the values named "attn_out" (each expert's attention output after its output projection,
+    `nn.gemma.Attention`) and recomputes the rest; in SigLIP (no names) it acts as nothing_saveable.
+    """
     if name == "none":
         return None
     policies = {
         "nothing_saveable": jax.checkpoint_policies.nothing_saveable,
         "dots_saveable": jax.checkpoint_policies.dots_saveable,
+        "save_attention": jax.checkpoint_policies.save_only_these_names("attn_out"),
     }
     if name not in policies:
-        raise ValueError(f"unknown remat policy {name!r}; expected nothing_saveable, dots_saveable or none")
+        raise ValueError(
+            f"unknown remat policy {name!r}; expected nothing_saveable, dots_saveable, save_attention or none"
+        )
     return policies[name]
 
 

@@ -37,6 +37,7 @@ RUN_NEUTRAL = frozenset(
         "process_id", "init_from", "openpi_params", "robot_xml",  # init_* are not read on resume
         "data.dataset", "data.norm_stats", "data.labels", "data.tokenizer",  # locations (the dataset may move)
         "data.num_workers", "data.worker_buffer_size", "data.read_threads", "data.read_buffer",
+        "model.remat_policy",  # what the backward pass recomputes: memory and speed, not values
     }
 )  # fmt: skip
 SHOWN = 8  # differences spelled out in the error

@@ -1,0 +1,205 @@
+"""Inference fast paths of PlainPolicy / AMCPolicy on the SAME parameters (issue 29); the module methods stay the
+reference (`encode`, `velocity`, `denoise`), and `tests/nn/test_fast_infer.py` holds these paths to them.
+
+What differs from the reference, each a switch of `FastOptions`:
+  * layers: "scan" runs the stacked layer axis with `jax.lax.scan`, "loop" is a Python loop over the slices
+    `params[...][l]` (XLA sees every layer unrolled, the parameter layout is unchanged: checkpoints load as they are).
+  * kv_dtype: the prefix KV cache is stored in this dtype (bfloat16 by default; None keeps the compute dtype).
+  * shared_time: the AdaRMS condition is modulated once per distinct flow time instead of once per token. Every
+    suffix token shares the step's time t, except the RTC-held prefix steps, which carry t = 0; so each step
+    modulates a table of two conditions [c(t), c(0)] and gathers a row per token (`nn.gemma.RMSNorm`'s tuple
+    condition). The modulation is row-wise, so the values equal the per-token reference.
+  * the arm tokens of z (AMC cross-attention keys) are computed once per chunk, not once per Euler step.
+
+`prefix_pass` is the VLM pass (vision + prefix + AMC queries), `denoise` the RTC-clamped Euler loop on a cached
+prefix (the one integrator, `ops.flow.euler_integrate`); the eval floor's `amc_jax.eval.fast` composes them with the
+force correction and the un-normalization into one compiled call per chunk and per RTC offset. ForceVLA (its fusion
+token) is not covered: it keeps the reference path.
+
+Axis legend: B batch, S prefix tokens, H action horizon, A action dim, D width, L layers, K kv heads, Hd head dim,
+Z latent width.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from amc_jax.nn.amc import NUM_QUERIES
+from amc_jax.nn.amc import query_attention_mask
+from amc_jax.nn.gemma import Block
+from amc_jax.nn.gemma import RMSNorm
+from amc_jax.nn.masks import make_attn_mask
+from amc_jax.nn.masks import suffix_attn_mask
+from amc_jax.nn.pi05 import Pi05
+from amc_jax.nn.policy import AMCPolicy
+from amc_jax.nn.policy import PlainPolicy
+from amc_jax.nn.policy import PlainPrefix
+from amc_jax.nn.policy import Prefix
+from amc_jax.nn.posemb import posemb_sincos
+from amc_jax.ops.flow import euler_integrate
+from amc_jax.ops.flow import rtc_clamp_mask
+
+__all__ = ["FastOptions", "check_supported", "denoise", "prefix_pass", "run_layers"]
+
+LayerMode = Literal["scan", "loop"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FastOptions:
+    """The fast path's switches (module docstring); `FastOptions(layers="scan", kv_dtype=None, shared_time=False)`
+    is the reference computation through the functional code."""
+
+    layers: LayerMode = "loop"
+    kv_dtype: str | None = "bfloat16"
+    shared_time: bool = True
+
+    def __post_init__(self):
+        if self.layers not in ("scan", "loop"):
+            raise ValueError(f"FastOptions.layers must be 'scan' or 'loop', got {self.layers!r}")
+        if self.kv_dtype not in (None, "bfloat16", "float32", "float16"):
+            raise ValueError(f"FastOptions.kv_dtype must be None, bfloat16, float32 or float16, got {self.kv_dtype!r}")
+
+
+def check_supported(model) -> None:
+    """The fast path covers the plain backbone and AMCPolicy (not ForceVLA's fused prefix)."""
+    if not isinstance(model, AMCPolicy | PlainPolicy):
+        raise TypeError(f"the fast inference path covers AMCPolicy and PlainPolicy, not {type(model).__name__}")
+
+
+def _block(model: Pi05) -> Block:
+    c = model.config
+    return Block((c.llm, c.expert), c.param_dtype, c.amc_xattn, c.amc_xattn_heads, c.amc_xattn_head_dim)
+
+
+def run_layers(model: Pi05, params, xs, kv_cache, positions, mask, adarms, xattn_cond=None, upd=None, *, layers="loop"):
+    """The Gemma mixture's layer stack on `params` (the full tree), without the final norms.
+
+    xs: [expert-0 tokens or None, expert-1 tokens or None]; kv_cache None or (K, V) each (L, B, S, K, Hd).
+    Returns (xs, (K, V) each (L, B, S_cache + S_present, K, Hd)).
+    """
+    block = _block(model)
+    stacked = params["PaliGemma"]["llm"]["layers"]
+    depth = model.config.llm.depth
+
+    def one(p, xs, kv):
+        return block.apply({"params": p}, xs, kv, positions, mask, adarms, xattn_cond, upd)
+
+    if layers == "scan":
+
+        def body(xs, inp):
+            p, kv = inp
+            return one(p, xs, kv)
+
+        return jax.lax.scan(body, xs, (stacked, kv_cache))
+    if layers != "loop":
+        raise ValueError(f"layers must be 'scan' or 'loop', got {layers!r}")
+    ks, vs = [], []
+    for i in range(depth):
+        p = jax.tree.map(lambda a, i=i: a[i], stacked)
+        kv = None if kv_cache is None else (kv_cache[0][i], kv_cache[1][i])
+        xs, (k, v) = one(p, xs, kv)
+        ks.append(k)
+        vs.append(v)
+    return xs, (jnp.stack(ks), jnp.stack(vs))
+
+
+def _final_norm(model: Pi05, params, x, cond, expert: int):
+    name = "final_norm" if expert == 0 else f"final_norm_{expert}"
+    return RMSNorm(model.config.param_dtype).apply({"params": params["PaliGemma"]["llm"][name]}, x, cond)[0]
+
+
+def prefix_pass(model: Pi05, params, obs, *, images: str = "full", opts: FastOptions = FastOptions()):
+    """The VLM pass of `model.encode` (AMCPolicy: prefix + the four queries; PlainPolicy: prefix), the KV cache in
+    `opts.kv_dtype`. Returns the model's own prefix type (`Prefix` / `PlainPrefix`)."""
+    check_supported(model)
+    v = {"params": params}
+    p_tok, p_mask, p_ar = model.apply(v, obs, images=images, method="embed_prefix")
+    b, s = p_mask.shape
+    if isinstance(model, AMCPolicy):
+        q_tok = model.apply(v, method=lambda m: m.amc.query_tokens(b, p_tok.dtype))
+        tokens = jnp.concatenate([p_tok, q_tok], axis=1)
+        attn = query_attention_mask(p_mask, model.amc_config.query_mask)
+        input_mask = jnp.concatenate([p_mask, jnp.ones((b, NUM_QUERIES), bool)], axis=1)
+    else:
+        tokens, input_mask = p_tok, p_mask
+        attn = make_attn_mask(p_mask, p_ar)
+    positions = jnp.cumsum(input_mask.astype(jnp.int32), axis=1) - 1
+    xs, (k, v_) = run_layers(
+        model, params, [tokens.astype(model.config.dtype), None], None, positions, attn, [None, None],
+        layers=opts.layers,
+    )  # fmt: skip
+    k, v_ = k[:, :, :s], v_[:, :, :s]
+    if opts.kv_dtype is not None:
+        k, v_ = k.astype(opts.kv_dtype), v_.astype(opts.kv_dtype)
+    if isinstance(model, AMCPolicy):
+        hidden = _final_norm(model, params, xs[0][:, s:], None, 0)
+        return Prefix(kv_cache=(k, v_), prefix_mask=p_mask, query_hidden=hidden)
+    return PlainPrefix(kv_cache=(k, v_), prefix_mask=p_mask)
+
+
+def _suffix_embed(m: Pi05, x, times):
+    """Action tokens (B, H, D) and the AdaRMS conditions of the given flow times (B, K) -> (B, K, D)."""
+    tokens = m.action_in_proj(x.astype(jnp.float32))
+    emb = posemb_sincos(times, m.config.expert.width, min_period=4e-3, max_period=4.0)
+    return tokens, nn.swish(m.time_mlp_out(nn.swish(m.time_mlp_in(emb))))
+
+
+def velocity(model: Pi05, params, prefix, x, t, arm_tokens, upd, *, opts: FastOptions = FastOptions()):
+    """v_t (B, H, A) of the action expert over the cached prefix (`AMCPolicy.velocity` / `PlainPolicy.velocity`).
+
+    t: per-token flow time (B, H); with `opts.shared_time` the tokens are taken to carry at most two times, the
+    step's (their row maximum) and 0 (RTC-held), which is what `euler_integrate` feeds.
+    arm_tokens: the AMC cross-attention condition (B, 2, Z') or None; upd: its update mask (B, H) or None.
+    """
+    c = model.config
+    b, h, _ = x.shape
+    v = {"params": params}
+    if opts.shared_time:
+        t_now = jnp.max(t, axis=1)
+        tokens, table = model.apply(v, x, jnp.stack([t_now, jnp.zeros_like(t_now)], axis=1), method=_suffix_embed)
+        cond = (table.astype(c.dtype), (t != t_now[:, None]).astype(jnp.int32))
+    else:
+        tokens, cond = model.apply(v, x, t, method=_suffix_embed)
+    smask = jnp.ones((b, h), bool)
+    sar = jnp.zeros((h,), bool).at[0].set(True)
+    mask = suffix_attn_mask(prefix.prefix_mask, smask, sar)
+    positions = jnp.sum(prefix.prefix_mask, axis=1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
+    xs, _ = run_layers(
+        model, params, [None, tokens.astype(c.dtype)], prefix.kv_cache, positions, mask, [None, cond], arm_tokens,
+        upd, layers=opts.layers,
+    )  # fmt: skip
+    out = _final_norm(model, params, xs[1], cond, 1)
+    return model.apply(v, out[:, -h:].astype(jnp.float32), method=lambda m, y: m.action_out_proj(y))
+
+
+def denoise(model: Pi05, params, prefix, z, noise, *, num_steps: int = 10, rtc_prefix=None, rtc_offset=None,
+            opts: FastOptions = FastOptions()):  # fmt: skip
+    """`Pi05.denoise` on the fast velocity: Euler from t = 1 to 0, steps h < rtc_offset clamped to rtc_prefix.
+
+    With a latent z the cross-attention update mask is 1 - the RTC clamp, as the reference; its arm tokens are
+    computed once here instead of once per step.
+    """
+    check_supported(model)
+    b, h, _ = noise.shape
+    if rtc_prefix is not None and rtc_offset is None:
+        raise ValueError("denoise: rtc_prefix needs rtc_offset")
+    if rtc_prefix is None:
+        rtc_offset = None
+    hold = jnp.zeros((b, h), bool) if rtc_prefix is None else rtc_clamp_mask(rtc_offset, b, h)
+    if z is None:
+        arm, upd = None, None
+    else:
+        if not isinstance(model, AMCPolicy):
+            raise ValueError(f"{type(model).__name__} has no latent route: z must be None")
+        arm = model.apply({"params": params}, jnp.asarray(z, jnp.float32), method=lambda m, z: m.amc.arm_tokens(z))
+        upd = 1.0 - hold.astype(jnp.float32)
+
+    def velocity_fn(x, t):
+        return velocity(model, params, prefix, x, t, arm, upd, opts=opts)
+
+    return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=rtc_offset)

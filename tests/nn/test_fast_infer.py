@@ -1,0 +1,126 @@
+"""The inference fast paths (`amc_jax.nn.fast_infer`) equal the module methods (the reference) on the tiny variant
+with random weights: the VLM pass (scan and loop layers, the KV cache in float32 and bfloat16) and the RTC-clamped
+Euler loop with the shared-time AdaRMS (two modulations per step), at offset 0 and inside a chunk."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from amc_jax.nn import fast_infer
+from amc_jax.nn import get_variant
+from amc_jax.nn.fast_infer import FastOptions
+from amc_jax.nn.pi05 import Observation
+from amc_jax.nn.pi05 import param_shapes
+from amc_jax.nn.policy import PlainPolicy
+from amc_jax.nn.policy import model_from_config
+from amc_jax.nn.policy import policy_param_shapes
+from amc_jax.typing import unchecked
+from tests.nn.conftest import random_params
+
+B, STEPS = 2, 3
+FAST = {"xla_backend_optimization_level": 0}
+jit = functools.partial(jax.jit, compiler_options=FAST)
+EXACT = FastOptions(layers="loop", kv_dtype=None, shared_time=True)
+BF16 = FastOptions(layers="loop", kv_dtype="bfloat16", shared_time=True)
+
+
+def _obs(cfg):
+    rs = np.random.RandomState(0)
+    s = cfg.image_size
+    imgs = {n: jnp.asarray(rs.uniform(-1, 1, (B, s, s, 3)), jnp.float32) for n in cfg.camera_names}
+    masks = {n: jnp.array([True, i != 1]) for i, n in enumerate(cfg.camera_names)}  # one missing camera
+    toks = jnp.asarray(rs.randint(1, cfg.vocab_size, (B, cfg.max_token_len)), jnp.int32)
+    tmask = jnp.arange(cfg.max_token_len)[None] < jnp.array([[20], [33]])
+    return Observation(imgs, masks, jnp.zeros((B, cfg.action_dim)), toks, tmask)
+
+
+@pytest.fixture(scope="module")
+def amc():
+    model = model_from_config(get_variant("tiny"))
+    return model, random_params(policy_param_shapes(model))
+
+
+@pytest.fixture(scope="module")
+def plain():
+    model = PlainPolicy(get_variant("tiny", amc_xattn=False))
+    return model, random_params(param_shapes(model))
+
+
+def _close(a, b, atol, rtol=0.0):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x, np.float32), np.asarray(y, np.float32), atol=atol, rtol=rtol)
+
+
+def _bf16_close(a, b, rel=3e-2):
+    """bf16 tolerance: the error relative to the reference's scale (bf16 carries 8 mantissa bits)."""
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    assert np.max(np.abs(a - b)) <= rel * max(1.0, float(np.max(np.abs(b)))), np.max(np.abs(a - b))
+
+
+@pytest.mark.parametrize("layers", ["scan", "loop"])
+def test_prefix_pass_equals_encode(amc, layers):
+    model, params = amc
+    obs = _obs(model.config)
+    ref = jit(lambda p, o: model.apply({"params": p}, o, method="encode"))(params, obs)
+    ours = jit(lambda p, o: fast_infer.prefix_pass(model, p, o, opts=FastOptions(layers=layers, kv_dtype=None)))(
+        params, obs
+    )
+    _close(ours, ref, atol=1e-5)
+    bf = jit(lambda p, o: fast_infer.prefix_pass(model, p, o, opts=FastOptions(layers=layers)))(params, obs)
+    assert bf.kv_cache[0].dtype == jnp.bfloat16
+    for x, y in zip(bf.kv_cache, ref.kv_cache):
+        _bf16_close(x, y, rel=1e-2)
+
+
+def _denoise_pair(model, params, z_fn, opts):
+    obs = _obs(model.config)
+    noise = jax.random.normal(jax.random.key(1), (B, model.config.action_horizon, model.config.action_dim))
+    rp = jax.random.normal(jax.random.key(2), noise.shape)
+
+    @jit
+    def ref(p, off):
+        pre = model.apply({"params": p}, obs, method="encode")
+        z = z_fn(p, pre)
+        return model.apply({"params": p}, pre, z, noise, num_steps=STEPS, rtc_prefix=rp, rtc_offset=off,
+                           method="denoise")  # fmt: skip
+
+    @jit
+    def fast(p, off):
+        pre = fast_infer.prefix_pass(model, p, obs, opts=opts)
+        z = z_fn(p, pre)
+        return fast_infer.denoise(model, p, pre, z, noise, num_steps=STEPS, rtc_prefix=rp, rtc_offset=off, opts=opts)
+
+    for off in (0, 20):
+        o = jnp.full((B,), off, jnp.int32)
+        yield off, np.asarray(fast(params, o)), np.asarray(ref(params, o)), np.asarray(rp)
+
+
+def test_denoise_amc_equals_reference(amc):
+    model, params = amc
+
+    def z_fn(p, pre):
+        return model.apply({"params": p}, pre, method="coordinates").z_M
+
+    for off, ours, ref, rp in _denoise_pair(model, params, z_fn, EXACT):
+        assert np.abs(ref).max() > 0.1  # a non-trivial chunk
+        np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"offset {off}")
+        np.testing.assert_array_equal(ours[:, :off], rp[:, :off])  # the committed steps, bit-identical
+    for _off, ours, ref, _ in _denoise_pair(model, params, z_fn, BF16):
+        _bf16_close(ours, ref)
+
+
+def test_denoise_plain_equals_reference_scan_and_per_token(plain):
+    model, params = plain
+    for opts in (FastOptions(layers="scan", kv_dtype=None, shared_time=False), EXACT):
+        for off, ours, ref, _ in _denoise_pair(model, params, lambda p, pre: None, opts):
+            np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"{opts} offset {off}")
+
+
+def test_unsupported_and_bad_options():
+    with unchecked(), pytest.raises(ValueError, match="layers"):
+        FastOptions(layers="unroll")
+    with pytest.raises(TypeError, match="covers"):
+        fast_infer.check_supported(object())
