@@ -313,6 +313,25 @@ class InferencePolicy:
         self.force_fn = jit(lambda p, z, s, f, v, off: _force(model, p, z, s, f, v, off)) if rd.latent else None
         self.refuse_fn = jit(lambda p, pre, w: _refuse(model, p, pre, w)) if rd.force_token else None
 
+    # ---- the opt-in fast path (issue 29; amc_jax.eval.fast): one compiled call per chunk / per RTC update
+    def fast(self, **options):
+        """A `FastPolicy` on this policy (`nn.fast_infer.FastOptions` fields: layers="loop"|"scan", kv_dtype,
+        shared_time), built once per option set; this policy's own path stays the reference."""
+        from amc_jax.eval.fast import FastPolicy
+        from amc_jax.nn.fast_infer import FastOptions
+
+        cache = self.__dict__.setdefault("_fast", {})
+        key = tuple(sorted(options.items()))
+        if key not in cache:
+            cache[key] = FastPolicy(self, FastOptions(**options))
+        return cache[key]
+
+    def fast_runner(self, **options):
+        """A `FastRTCRunner` (RTCRunner's start / update on the fast path) over `self.fast(**options)`."""
+        from amc_jax.eval.fast import FastRTCRunner
+
+        return FastRTCRunner(self.fast(**options))
+
     def require_amc(self, what: str) -> None:
         """Raise a clear error when `what` needs z_M / the AMC force route and this policy is a baseline."""
         if not get_route(self.route).latent:

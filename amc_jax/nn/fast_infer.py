@@ -26,6 +26,7 @@ import dataclasses
 from typing import Literal
 
 import flax.linen as nn
+import flax.struct
 import jax
 import jax.numpy as jnp
 
@@ -44,7 +45,7 @@ from amc_jax.nn.posemb import posemb_sincos
 from amc_jax.ops.flow import euler_integrate
 from amc_jax.ops.flow import rtc_clamp_mask
 
-__all__ = ["FastOptions", "check_supported", "denoise", "prefix_pass", "run_layers"]
+__all__ = ["FastOptions", "Unnorm", "check_supported", "chunk", "denoise", "prefix_pass", "rtc_update", "run_layers"]
 
 LayerMode = Literal["scan", "loop"]
 
@@ -203,3 +204,71 @@ def denoise(model: Pi05, params, prefix, z, noise, *, num_steps: int = 10, rtc_p
         return velocity(model, params, prefix, x, t, arm, upd, opts=opts)
 
     return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=rtc_offset)
+
+
+# ------------------------------------------------------------------------------------------- whole calls
+@flax.struct.dataclass
+class Unnorm:
+    """The affine inverse of the quantile normalization plus the delta inverse, as device arrays (one compiled call
+    ends in robot space): out[..., :d] = (x + 1) / 2 * scale + q01 + delta * state, d = state width.
+
+    q01, scale (d,) float32 with scale = q99 - q01 + eps (`amc_jax.data.norm.unnormalize`); delta (d,) float32 0/1
+    (1 on the delta-encoded arm joints; zeros: absolute actions). `amc_jax.eval.fast` builds it from norm stats.
+    """
+
+    q01: jax.Array
+    scale: jax.Array
+    delta: jax.Array
+
+    @classmethod
+    def identity(cls, d: int, delta: bool = False) -> Unnorm:
+        """scale 2, q01 -1: out = x (+ state on every dim with delta); for benchmarks on random weights."""
+        f = jnp.full((d,), 1.0 if delta else 0.0, jnp.float32)
+        return cls(-jnp.ones((d,), jnp.float32), jnp.full((d,), 2.0, jnp.float32), f)
+
+    def apply(self, x, raw_state):
+        """(B, H, A) model space, raw padded states (B, >= d) -> (B, H, d) absolute targets."""
+        d = self.q01.shape[0]
+        head = (x[..., :d].astype(jnp.float32) + 1.0) / 2.0 * self.scale + self.q01
+        return head + (self.delta * raw_state[..., :d].astype(jnp.float32))[:, None, :]
+
+
+def _z_exec(model, params, z_m, force, offset):
+    """z used by the action expert: None (plain), z_M (no force inputs), or z_exec = S(z_M, z_F) at `offset`."""
+    if z_m is None or force is None:
+        return z_m
+    return model.apply(
+        {"params": params}, z_m, force.wrench_slow, force.wrench_fast, force.fast_valid, offset, method="force_correct"
+    )[1]
+
+
+def chunk(model: Pi05, params, obs, noise, raw_state, unnorm: Unnorm, force=None, *, num_steps: int = 10,
+          images: str = "full", opts: FastOptions = FastOptions()):  # fmt: skip
+    """One whole action chunk at RTC offset 0: vision + prefix (KV cache in `opts.kv_dtype`) + z_M (AMC) + the
+    force correction (when `force`, a `ForceInputs`, is given) + `num_steps` Euler steps + un-normalization.
+
+    Jit it as one call (`amc_jax.eval.fast`, `tools/bench_backbone.py --mode chunk`). Returns (targets (B, H, d),
+    model-space chunk (B, H, A), prefix, z_M or None): the RTC fast loop reuses prefix and z_M.
+    """
+    prefix = prefix_pass(model, params, obs, images=images, opts=opts)
+    z_m = None
+    if isinstance(model, AMCPolicy):
+        z_m = model.apply({"params": params}, prefix, method="coordinates").z_M
+    b = noise.shape[0]
+    off = jnp.zeros((b,), jnp.int32)
+    z = _z_exec(model, params, z_m, force, off)
+    x = denoise(model, params, prefix, z, noise, num_steps=num_steps, opts=opts)
+    return unnorm.apply(x, raw_state), x, prefix, z_m
+
+
+def rtc_update(model: Pi05, params, prefix, z_m, force, offset, noise, committed, raw_state, unnorm: Unnorm, *,
+               num_steps: int = 10, opts: FastOptions = FastOptions()):  # fmt: skip
+    """The force fast loop at RTC offset i: z_exec = S(z_M, z_F) from the FIXED nominal z_M and the newest wrench
+    windows (`force`; None: z_M), then the suffix h >= i regenerated on the cached prefix from the cycle's noise,
+    h < i held bit-identical to `committed`, then un-normalization. One compiled call per update (the offset is
+    traced: one compile serves every offset). Returns (targets (B, H, d), model-space chunk (B, H, A), z used)."""
+    offset = jnp.broadcast_to(jnp.asarray(offset, jnp.int32), (noise.shape[0],))
+    z = _z_exec(model, params, z_m, force, offset)
+    x = denoise(model, params, prefix, z, noise, num_steps=num_steps, rtc_prefix=committed, rtc_offset=offset,
+                opts=opts)  # fmt: skip
+    return unnorm.apply(x, raw_state), x, z
