@@ -33,7 +33,9 @@ def cfg():
 def test_the_bound_is_recorded_in_the_config(cfg):
     assert cfg.model == ModelOptions(theta_max_deg=30.0, force_theta_max_deg=25.0)
     saved = json.loads(json.dumps(config_to_dict(cfg)))  # the checkpoint's config asset
-    assert saved["model"] == {"theta_max_deg": 30.0, "force_theta_max_deg": 25.0, "force_channels": None}
+    assert saved["model"] == {
+        "theta_max_deg": 30.0, "force_theta_max_deg": 25.0, "force_channels": None, "remat_policy": None
+    }  # fmt: skip
     assert config_from_dict(TrainConfig, saved).model == cfg.model
     old = {k: v for k, v in saved.items() if k != "model"}  # a config written before the section existed
     assert config_from_dict(TrainConfig, old).model == ModelOptions()
@@ -99,3 +101,11 @@ def test_removed_dead_fields():
         amc_mod.AMCConfig(tau=0.1)
     with pytest.raises(TypeError):
         force_mod.ForceConfig(free_angle=0.3)
+
+
+def test_the_remat_policy_is_a_model_option():
+    cfg = load_config("zm.py:tiny", ["model.remat_policy=save_attention"])
+    model, _, _ = build_model(cfg)
+    assert model.config.remat_policy == "save_attention"
+    with pytest.raises(ConfigError, match="remat_policy"):
+        load_config("zm.py:tiny", ["model.remat_policy=everything"])
