@@ -12,6 +12,18 @@ configurations per call, random joint positions within the limits. Rows:
 Times are medians over `repeats` calls after one warm-up call (compile time reported separately), with
 `block_until_ready`. "configs/s" counts FK configurations, "horizons/s" labeled horizons.
 
+End to end (`--e2e`, issue 29): FK labels at corpus scale through the labels CLI. A synthetic state-only dataset of
+`--frames` frames (episodes of `--episode-len` frames, joint sweeps around a ready pose: moving and holding
+stretches) is written with `amc_jax.lerobot.DatasetWriter`, then `amc_jax.labels.cli.main` labels it, its parts
+timed in place: parquet read (`read_states`), FK + gate (`label_dataset`, the labeler's batches and host copies),
+sidecar write (`write_sidecar`); beside them MJX FK alone over the same batches (FK vs gate split):
+
+    python tools/bench_fk.py --e2e --warm                                        # CPU: 3,000 frames
+    python tools/bench_fk.py --e2e --warm --frames 3070000 --label-batch 16384   # the paper's corpus, on the GPU
+
+The cold run includes the labeler's compile (as a fresh `python -m amc_jax.labels` does); --warm repeats the CLI in
+the same process (compiled), so the difference is the compile.
+
 Runs unchanged on a CUDA machine (Python 3.12, jax 0.11) given the `mujoco` and `mujoco-mjx` wheels; on such a
 machine MJX runs on both the GPU and the host CPU. Prints a markdown table.
 """
@@ -93,7 +105,16 @@ def main(argv=None) -> int:
     ap.add_argument("--robot", default="builtin", help="'builtin' or a robot spec file")
     ap.add_argument("--platforms", default="auto", help="comma list of jax platforms (cpu,gpu) or auto")
     ap.add_argument("--c-repeats", type=int, default=3, help="repeats of the (slow) C loop")
+    ap.add_argument("--e2e", action="store_true", help="end to end through the labels CLI (module docstring)")
+    ap.add_argument("--frames", type=int, default=3000, help="--e2e: frames of the synthetic dataset")
+    ap.add_argument("--episode-len", type=int, default=300, help="--e2e: frames per episode")
+    ap.add_argument("--label-batch", type=int, default=256, help="--e2e: the labels CLI's --batch")
+    ap.add_argument("--workdir", default=None, help="--e2e: where the dataset goes (default: a temp dir, removed)")
+    ap.add_argument("--keep", action="store_true", help="--e2e: keep the temp dataset")
+    ap.add_argument("--warm", action="store_true", help="--e2e: run the CLI a second time (labeler compiled)")
     args = ap.parse_args(argv)
+    if args.e2e:
+        return e2e(args)
 
     n_blocks = 5 if args.horizon % 5 == 0 else 1
     cfg = LabelConfig(horizon=args.horizon, n_blocks=n_blocks)
@@ -143,6 +164,123 @@ def _bench_platform(plat: str, args, cfg: LabelConfig, qpos: np.ndarray, n_cfg: 
         first, med = _median_time(lambda: jax.block_until_ready(labeler(x)), args.repeats)
         out.append((f"MJX FK + gate ({plat})", dev.device_kind, first - med, med, n_cfg / med, args.batch / med))
     return out
+
+
+# ---------------------------------------------------------------------------------------------- end to end
+READY = np.array([0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785], np.float32)  # one arm's ready pose
+
+
+def synthetic_states(n: int, rng) -> np.ndarray:
+    """(n, 16) built-in-robot states [q_L, g_L, q_R, g_R]: per arm a slow sweep of random joints (0.3 rad/s) that
+    alternates with holds, grippers open; within the joint limits."""
+    t = np.arange(n, dtype=np.float32) / 30.0
+    s = np.zeros((n, 16), np.float32)
+    for a, (j0, g) in enumerate(((0, 7), (8, 15))):
+        q = np.tile(READY, (n, 1))
+        for j in rng.choice(7, size=2, replace=False):
+            phase = rng.uniform(0, 2 * np.pi)
+            q[:, j] += 0.3 * np.sin(0.5 * t + phase + a) / 0.5 * (np.sin(0.2 * t + phase) > 0)
+        s[:, j0 : j0 + 7] = q
+        s[:, g] = 1.0
+    return s
+
+
+def write_synthetic(root: Path, frames: int, episode_len: int, seed: int = 0) -> int:
+    """A state-only LeRobot dataset of `frames` frames; returns the number of episodes."""
+    from amc_jax.lerobot import DatasetWriter
+    from amc_jax.lerobot import EpisodeData
+
+    rng = np.random.default_rng(seed)
+    n_ep = 0
+    with DatasetWriter(root, fps=30, image_mode="png", overwrite=True) as w:
+        left = frames
+        while left > 0:
+            n = min(episode_len, left)
+            w.add_episode(EpisodeData(frames={"observation.state": synthetic_states(n, rng)}, task="sweep"))
+            left -= n
+            n_ep += 1
+    return n_ep
+
+
+def e2e(args) -> int:
+    import contextlib
+    import io
+    import shutil
+    import tempfile
+
+    from amc_jax.labels import cli
+
+    work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="bench_fk_"))
+    root = work / "synthetic"
+    t0 = time.perf_counter()
+    n_ep = write_synthetic(root, args.frames, args.episode_len)
+    t_write = time.perf_counter() - t0
+    runs = ["cold (compile included)"] + (["warm (same process)"] if args.warm else [])
+    parts: dict[str, dict[str, float]] = {r: {} for r in runs}
+    totals: dict[str, float] = {}
+    cur = [runs[0]]
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            t = time.perf_counter()
+            out = fn(*a, **k)
+            d = parts[cur[0]]
+            d[name] = d.get(name, 0.0) + time.perf_counter() - t
+            return out
+
+        return wrapper
+
+    orig = {k: getattr(cli, k) for k in ("read_states", "label_dataset", "write_sidecar")}
+    cli.read_states = timed("parquet read (read_states)", orig["read_states"])
+    cli.label_dataset = timed("FK + gate (label_dataset)", orig["label_dataset"])
+    cli.write_sidecar = timed("sidecar write (write_sidecar)", orig["write_sidecar"])
+    argv = ["--dataset", str(root), "--robot", "builtin", "--batch", str(args.label_batch), "--no-progress"]
+    try:
+        for r in runs:
+            cur[0] = r
+            t0 = time.perf_counter()
+            with contextlib.redirect_stdout(io.StringIO()):
+                rc = cli.main(argv)
+            totals[r] = time.perf_counter() - t0
+            if rc != 0:
+                raise RuntimeError(f"labels CLI exited {rc}")
+    finally:
+        for k, f in orig.items():
+            setattr(cli, k, f)
+    # FK alone over the same horizons and batches (the labeler's FK share; the gate is the rest)
+    data = cli.read_states(root)
+    robot = Robot.builtin()
+    fk = jax.jit(robot.fk)
+    b, h = args.label_batch, LabelConfig().horizon
+    rows = np.arange(min(b, args.frames))
+    x, _ = cli._horizons(data, rows, h)
+    x = np.concatenate([x, np.broadcast_to(x[:1], (b - len(rows),) + x.shape[1:])]) if len(rows) < b else x
+    qd = jax.device_put(robot.qpos_from_state(x))
+    jax.block_until_ready(fk(qd))
+    n_batches = -(-args.frames // b)
+    t0 = time.perf_counter()
+    for _ in range(n_batches):
+        jax.block_until_ready(fk(qd))
+    fk_s = time.perf_counter() - t0
+    dev = jax.devices()[0]
+    print(f"\n# python tools/bench_fk.py {' '.join(sys.argv[1:])}")
+    print(
+        f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} | device {dev.platform}:{dev.device_kind} | jax "
+        f"{jax.__version__} | mujoco {mujoco.__version__} | {os.cpu_count()} CPUs\n"
+    )
+    print(f"{args.frames:,} frames in {n_ep} episodes; label batch {b}; dataset write {t_write:.2f} s (not counted)\n")
+    print("| part | " + " | ".join(f"{r}: s | frames/s" for r in runs) + " |")
+    print("|---|" + "---:|---:|" * len(runs))
+    for name in parts[runs[0]]:
+        cells = [f"{parts[r][name]:.3f} | {args.frames / parts[r][name]:,.0f}" for r in runs]
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    fk_cells = " | ".join(f"{fk_s:.3f} | {args.frames / fk_s:,.0f}" for _ in runs)
+    print(f"| of which MJX FK alone ({n_batches} batches, compiled) | {fk_cells} |")
+    cells = [f"**{totals[r]:.3f}** | {args.frames / totals[r]:,.0f}" for r in runs]
+    print("| **labels CLI end to end** | " + " | ".join(cells) + " |")
+    if not args.workdir and not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
 
 
 def _has(plat: str) -> bool:
