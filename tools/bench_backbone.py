@@ -353,18 +353,21 @@ def _copies(x, n: int) -> list:
     return out
 
 
-def _time_donated(fn, make_args, *, warmup: int, runs: int) -> list[float]:
-    """Per-call times of fn(*args) with fresh donated buffers each call (made before the clock starts)."""
+def _time_cases(cases: dict, *, warmup: int, runs: int) -> dict[str, dict]:
+    """{name: (fn, make_args)} timed interleaved (one call of each case per round), so a shared, loaded machine
+    slows every case alike; make_args() runs before the clock (fresh buffers for donated arguments)."""
     for _ in range(warmup):
-        jax.block_until_ready(fn(*make_args()))
-    out = []
+        for fn, make in cases.values():
+            jax.block_until_ready(fn(*make()))
+    times: dict[str, list[float]] = {k: [] for k in cases}
     for _ in range(runs):
-        args = make_args()
-        jax.block_until_ready(args)
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        out.append(time.perf_counter() - t0)
-    return out
+        for name, (fn, make) in cases.items():
+            args = make()
+            jax.block_until_ready(args)
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[name].append(time.perf_counter() - t0)
+    return {k: summarize(v) for k, v in times.items()}
 
 
 def bench_chunk(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: int, param_dtype: str,
@@ -379,22 +382,14 @@ def bench_chunk(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: 
     t0 = time.perf_counter()
     compiled = fn.lower(params, obs, noise, raw, force).compile()
     compile_s = time.perf_counter() - t0
-    total = _time_donated(compiled, lambda: (params, obs, _copies(noise, 1)[0], raw, force), warmup=warmup, runs=runs)
     pre_fn = jax.jit(lambda p, o: fast_infer.prefix_pass(model, p, o, opts=opts))
     prefix = pre_fn(params, obs)
-    pre = _time(pre_fn, params, obs, warmup=warmup, runs=runs)
     z = jnp.zeros((b, 2, cfg.amc_latent_dim), jnp.float32).at[..., 0].set(1.0)
     den_fn = jax.jit(lambda p, pr, z, n: fast_infer.denoise(model, p, pr, z, n, num_steps=num_steps, opts=opts))
-    den = _time(den_fn, params, prefix, z, noise, warmup=warmup, runs=runs)
-    res = {
-        "mode": "chunk",
-        "batch": b,
-        "num_steps": num_steps,
-        "options": dataclasses.asdict(opts),
-        "compile_s": compile_s,
-        "one_call": summarize(total),
-        "prefix_pass": summarize(pre),
-        "denoise_loop": summarize(den),
+    cases = {
+        "one_call": (compiled, lambda: (params, obs, _copies(noise, 1)[0], raw, force)),
+        "prefix_pass": (pre_fn, lambda: (params, obs)),
+        "denoise_loop": (den_fn, lambda: (params, prefix, z, noise)),
     }
     if reference:  # InferencePolicy's path: encode (+ z_M), force_correct, sample: three calls
         from amc_jax.nn.routes import get_route
@@ -414,8 +409,15 @@ def bench_chunk(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: 
             pr, z_m = enc(p, o)
             return smp(p, pr, frc(p, z_m, f), n)
 
-        res["reference_3_calls"] = summarize(_time(ref, params, obs, noise, force, warmup=warmup, runs=runs))
-    return res
+        cases["reference_3_calls"] = (ref, lambda: (params, obs, noise, force))
+    return {
+        "mode": "chunk",
+        "batch": b,
+        "num_steps": num_steps,
+        "options": dataclasses.asdict(opts),
+        "compile_s": compile_s,
+        **_time_cases(cases, warmup=warmup, runs=runs),
+    }
 
 
 def bench_rtc(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: int, param_dtype: str,
@@ -441,24 +443,16 @@ def bench_rtc(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: in
     def args():
         return (params, prefix, z_m, force, offsets[next(k) % 4], noise, _copies(committed, 1)[0], raw)
 
-    total = _time_donated(compiled, args, warmup=warmup, runs=runs)
     frc = jax.jit(lambda p, z, f, off: fast_infer._z_exec(model, p, z, f, off))
-    f_t = _time(frc, params, z_m, force, offsets[1], warmup=warmup, runs=runs)
     den_fn = jax.jit(
         lambda p, pr, z, n, c, off: fast_infer.denoise(
             model, p, pr, z, n, num_steps=num_steps, rtc_prefix=c, rtc_offset=off, opts=opts
         )
     )
-    den = _time(den_fn, params, prefix, z_m, noise, committed, offsets[1], warmup=warmup, runs=runs)
-    res = {
-        "mode": "rtc",
-        "batch": b,
-        "num_steps": num_steps,
-        "options": dataclasses.asdict(opts),
-        "compile_s": compile_s,
-        "one_call": summarize(total),
-        "force_correct": summarize(f_t),
-        "suffix_denoise": summarize(den),
+    cases = {
+        "one_call": (compiled, args),
+        "force_correct": (frc, lambda: (params, z_m, force, offsets[1])),
+        "suffix_denoise": (den_fn, lambda: (params, prefix, z_m, noise, committed, offsets[1])),
     }
     if reference:  # RTCRunner.update's device work: force_fn, then sample_fn (two calls; reference prefix)
         from amc_jax.nn.routes import get_route
@@ -475,10 +469,15 @@ def bench_rtc(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: in
         def ref(p, pr, zm, f, off, n, c):
             return smp(p, pr, frc_ref(p, zm, f, off), n, c, off)
 
-        res["reference_2_calls"] = summarize(
-            _time(ref, params, ref_prefix, z_m, force, offsets[1], noise, committed, warmup=warmup, runs=runs)
-        )
-    return res
+        cases["reference_2_calls"] = (ref, lambda: (params, ref_prefix, z_m, force, offsets[1], noise, committed))
+    return {
+        "mode": "rtc",
+        "batch": b,
+        "num_steps": num_steps,
+        "options": dataclasses.asdict(opts),
+        "compile_s": compile_s,
+        **_time_cases(cases, warmup=warmup, runs=runs),
+    }
 
 
 def _free():
