@@ -21,7 +21,7 @@ A batch that runs out of memory ends the search (--train-batches auto doubles fr
 XLA's cost_analysis counts a loop body once (scanned layers, the Euler while loop), so its FLOPs are only
 comparable to the analytic count with --no-scan (train); the inference figure is per loop body regardless.
 
-chunk / rtc: the fast path (`amc_jax.nn.fast_infer`, options --layers, --kv-dtype, --no-shared-time) and the
+chunk / rtc: the fast path (`amc_jax.nn.fast_infer`, options --layers, --kv-dtype, --no-shared-time, --no-hoist) and the
 reference path timed in the same process; every figure is a median and p90 over --runs calls. The header line names
 the exact command, device kind, JAX version and date; MFU uses the dense bf16 peak of the device kind (H100 / H200:
 989 TFLOP/s), n/a on a CPU unless --peak is given.
@@ -513,6 +513,7 @@ def main(argv=None) -> None:
     ap.add_argument("--kv-dtype", default="bfloat16", choices=["bfloat16", "float32", "none"],
                     help="chunk / rtc: the prefix KV cache dtype (none: the compute dtype)")  # fmt: skip
     ap.add_argument("--no-shared-time", action="store_true", help="chunk / rtc: AdaRMS modulated per token")
+    ap.add_argument("--no-hoist", action="store_true", help="chunk / rtc: modulate in every step (not hoisted)")
     ap.add_argument("--no-reference", action="store_true", help="chunk / rtc: skip timing the reference path")
     ap.add_argument("--amc-xattn", action="store_true")
     ap.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
@@ -560,7 +561,7 @@ def main(argv=None) -> None:
     results = []
     opts = FastOptions(
         layers=args.layers, kv_dtype=None if args.kv_dtype == "none" else args.kv_dtype,
-        shared_time=not args.no_shared_time,
+        shared_time=not args.no_shared_time, hoist_adarms=not args.no_hoist,
     )  # fmt: skip
     fast_kw = dict(num_steps=args.num_steps, warmup=args.warmup, runs=args.runs, param_dtype=args.infer_param_dtype,
                    opts=opts, reference=not args.no_reference)  # fmt: skip

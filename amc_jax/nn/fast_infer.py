@@ -9,6 +9,10 @@ What differs from the reference, each a switch of `FastOptions`:
     suffix token shares the step's time t, except the RTC-held prefix steps, which carry t = 0; so each step
     modulates a table of two conditions [c(t), c(0)] and gathers a row per token (`nn.gemma.RMSNorm`'s tuple
     condition). The modulation is row-wise, so the values equal the per-token reference.
+  * hoist_adarms (with shared_time and a static step count): the step times t_i = 1 - i / n are known before the
+    loop, so every norm's modulations of every step are computed up front in one batched matmul per norm kind
+    (`nn.gemma.Modulation`), and a step only gathers them: the AdaRMS weights are read once per chunk, not per step,
+    and a step launches no modulation matmul.
   * the arm tokens of z (AMC cross-attention keys) are computed once per chunk, not once per Euler step.
 
 `prefix_pass` is the VLM pass (vision + prefix + AMC queries), `denoise` the RTC-clamped Euler loop on a cached
@@ -33,6 +37,7 @@ import jax.numpy as jnp
 from amc_jax.nn.amc import NUM_QUERIES
 from amc_jax.nn.amc import query_attention_mask
 from amc_jax.nn.gemma import Block
+from amc_jax.nn.gemma import Modulation
 from amc_jax.nn.gemma import RMSNorm
 from amc_jax.nn.masks import make_attn_mask
 from amc_jax.nn.masks import suffix_attn_mask
@@ -58,6 +63,7 @@ class FastOptions:
     layers: LayerMode = "loop"
     kv_dtype: str | None = "bfloat16"
     shared_time: bool = True
+    hoist_adarms: bool = True  # with shared_time and a Python-int step count: every step's modulations up front
 
     def __post_init__(self):
         if self.layers not in ("scan", "loop"):
@@ -77,33 +83,38 @@ def _block(model: Pi05) -> Block:
     return Block((c.llm, c.expert), c.param_dtype, c.amc_xattn, c.amc_xattn_heads, c.amc_xattn_head_dim)
 
 
-def run_layers(model: Pi05, params, xs, kv_cache, positions, mask, adarms, xattn_cond=None, upd=None, *, layers="loop"):
+def run_layers(model: Pi05, params, xs, kv_cache, positions, mask, adarms, xattn_cond=None, upd=None, *, layers="loop",
+               layer_tables=None):  # fmt: skip
     """The Gemma mixture's layer stack on `params` (the full tree), without the final norms.
 
     xs: [expert-0 tokens or None, expert-1 tokens or None]; kv_cache None or (K, V) each (L, B, S, K, Hd).
+    layer_tables: precomputed expert-1 modulations {norm name: (L, B, K, 3 D)} (with adarms[1] = the token index
+    (B, S)): each layer gets its slice as a `Modulation`.
     Returns (xs, (K, V) each (L, B, S_cache + S_present, K, Hd)).
     """
     block = _block(model)
     stacked = params["PaliGemma"]["llm"]["layers"]
     depth = model.config.llm.depth
 
-    def one(p, xs, kv):
-        return block.apply({"params": p}, xs, kv, positions, mask, adarms, xattn_cond, upd)
+    def one(p, xs, kv, tables):
+        ada = adarms if tables is None else [adarms[0], Modulation(tables, adarms[1])]
+        return block.apply({"params": p}, xs, kv, positions, mask, ada, xattn_cond, upd)
 
     if layers == "scan":
 
         def body(xs, inp):
-            p, kv = inp
-            return one(p, xs, kv)
+            p, kv, tables = inp
+            return one(p, xs, kv, tables)
 
-        return jax.lax.scan(body, xs, (stacked, kv_cache))
+        return jax.lax.scan(body, xs, (stacked, kv_cache, layer_tables))
     if layers != "loop":
         raise ValueError(f"layers must be 'scan' or 'loop', got {layers!r}")
     ks, vs = [], []
     for i in range(depth):
         p = jax.tree.map(lambda a, i=i: a[i], stacked)
         kv = None if kv_cache is None else (kv_cache[0][i], kv_cache[1][i])
-        xs, (k, v) = one(p, xs, kv)
+        tables = None if layer_tables is None else jax.tree.map(lambda a, i=i: a[i], layer_tables)
+        xs, (k, v) = one(p, xs, kv, tables)
         ks.append(k)
         vs.append(v)
     return xs, (jnp.stack(ks), jnp.stack(vs))
@@ -111,7 +122,35 @@ def run_layers(model: Pi05, params, xs, kv_cache, positions, mask, adarms, xattn
 
 def _final_norm(model: Pi05, params, x, cond, expert: int):
     name = "final_norm" if expert == 0 else f"final_norm_{expert}"
-    return RMSNorm(model.config.param_dtype).apply({"params": params["PaliGemma"]["llm"][name]}, x, cond)[0]
+    norm = RMSNorm(model.config.param_dtype, name=name)
+    return norm.apply({"params": params["PaliGemma"]["llm"][name]}, x, cond)[0]
+
+
+ADA_NORMS = ("pre_attention_norm_1", "pre_ffw_norm_1")  # the action expert's AdaRMS norms in each layer
+
+
+def _time_cond(m: Pi05, times):
+    emb = posemb_sincos(times, m.config.expert.width, min_period=4e-3, max_period=4.0)
+    return nn.swish(m.time_mlp_out(nn.swish(m.time_mlp_in(emb))))
+
+
+def step_modulations(model: Pi05, params, num_steps: int, batch: int):
+    """Every Euler step's AdaRMS modulations for the two times a step's tokens carry, [t_i, 0], t_i = 1 - i / n
+    (as `euler_integrate` computes them): ({norm: (L, n, B, 2, 3 D)}, final (n, B, 2, 3 D)); one batched matmul
+    per norm kind instead of one per norm per step."""
+    c = model.config
+    t = 1.0 - jnp.arange(num_steps, dtype=jnp.float32) * (1.0 / num_steps)
+    times = jnp.stack([t, jnp.zeros_like(t)], axis=-1)[:, None, :].repeat(batch, axis=1)  # (n, B, 2)
+    cond = model.apply({"params": params}, times, method=_time_cond).astype(c.dtype)  # (n, B, 2, D)
+    dense = nn.Dense(3 * c.expert.width, dtype=c.dtype, param_dtype=c.param_dtype)
+
+    def mod(p, x):
+        return dense.apply({"params": p}, x)
+
+    stacked = params["PaliGemma"]["llm"]["layers"]
+    tables = {k: jax.vmap(mod, in_axes=(0, None))(stacked[k]["Dense_0"], cond) for k in ADA_NORMS}
+    final = mod(params["PaliGemma"]["llm"]["final_norm_1"]["Dense_0"], cond)
+    return tables, final
 
 
 def prefix_pass(model: Pi05, params, obs, *, images: str = "full", opts: FastOptions = FastOptions()):
@@ -143,38 +182,42 @@ def prefix_pass(model: Pi05, params, obs, *, images: str = "full", opts: FastOpt
     return PlainPrefix(kv_cache=(k, v_), prefix_mask=p_mask)
 
 
-def _suffix_embed(m: Pi05, x, times):
-    """Action tokens (B, H, D) and the AdaRMS conditions of the given flow times (B, K) -> (B, K, D)."""
-    tokens = m.action_in_proj(x.astype(jnp.float32))
-    emb = posemb_sincos(times, m.config.expert.width, min_period=4e-3, max_period=4.0)
-    return tokens, nn.swish(m.time_mlp_out(nn.swish(m.time_mlp_in(emb))))
-
-
-def velocity(model: Pi05, params, prefix, x, t, arm_tokens, upd, *, opts: FastOptions = FastOptions()):
+def velocity(model: Pi05, params, prefix, x, t, arm_tokens, upd, *, opts: FastOptions = FastOptions(), mods=None):
     """v_t (B, H, A) of the action expert over the cached prefix (`AMCPolicy.velocity` / `PlainPolicy.velocity`).
 
     t: per-token flow time (B, H); with `opts.shared_time` the tokens are taken to carry at most two times, the
     step's (their row maximum) and 0 (RTC-held), which is what `euler_integrate` feeds.
     arm_tokens: the AMC cross-attention condition (B, 2, Z') or None; upd: its update mask (B, H) or None.
+    mods: (`step_modulations(...)`, num_steps): the hoisted modulations, looked up by the step i = (1 - t) n.
     """
     c = model.config
     b, h, _ = x.shape
     v = {"params": params}
+    tokens = model.apply(v, x.astype(jnp.float32), method=lambda m, y: m.action_in_proj(y))
+    tables = None
     if opts.shared_time:
         t_now = jnp.max(t, axis=1)
-        tokens, table = model.apply(v, x, jnp.stack([t_now, jnp.zeros_like(t_now)], axis=1), method=_suffix_embed)
-        cond = (table.astype(c.dtype), (t != t_now[:, None]).astype(jnp.int32))
+        index = (t != t_now[:, None]).astype(jnp.int32)
+        if mods is not None:
+            (layer_tables, final), n = mods
+            i = jnp.clip(jnp.round((1.0 - t_now[0]) * n).astype(jnp.int32), 0, n - 1)
+            tables = jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, axis=1, keepdims=False), layer_tables)
+            cond = index
+            final_cond = Modulation({"final_norm_1": jax.lax.dynamic_index_in_dim(final, i, 0, False)}, index)
+        else:
+            table = model.apply(v, jnp.stack([t_now, jnp.zeros_like(t_now)], axis=1), method=_time_cond)
+            cond = final_cond = (table.astype(c.dtype), index)
     else:
-        tokens, cond = model.apply(v, x, t, method=_suffix_embed)
+        cond = final_cond = model.apply(v, t, method=_time_cond)
     smask = jnp.ones((b, h), bool)
     sar = jnp.zeros((h,), bool).at[0].set(True)
     mask = suffix_attn_mask(prefix.prefix_mask, smask, sar)
     positions = jnp.sum(prefix.prefix_mask, axis=1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
     xs, _ = run_layers(
         model, params, [None, tokens.astype(c.dtype)], prefix.kv_cache, positions, mask, [None, cond], arm_tokens,
-        upd, layers=opts.layers,
+        upd, layers=opts.layers, layer_tables=tables,
     )  # fmt: skip
-    out = _final_norm(model, params, xs[1], cond, 1)
+    out = _final_norm(model, params, xs[1], final_cond, 1)
     return model.apply(v, out[:, -h:].astype(jnp.float32), method=lambda m, y: m.action_out_proj(y))
 
 
@@ -200,8 +243,12 @@ def denoise(model: Pi05, params, prefix, z, noise, *, num_steps: int = 10, rtc_p
         arm = model.apply({"params": params}, jnp.asarray(z, jnp.float32), method=lambda m, z: m.amc.arm_tokens(z))
         upd = 1.0 - hold.astype(jnp.float32)
 
+    mods = None
+    if opts.shared_time and opts.hoist_adarms and isinstance(num_steps, int):
+        mods = (step_modulations(model, params, num_steps, b), num_steps)
+
     def velocity_fn(x, t):
-        return velocity(model, params, prefix, x, t, arm, upd, opts=opts)
+        return velocity(model, params, prefix, x, t, arm, upd, opts=opts, mods=mods)
 
     return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=rtc_offset)
 

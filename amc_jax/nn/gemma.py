@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import flax.linen as nn
+import flax.struct
 import jax
 import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
@@ -58,6 +59,16 @@ class Einsum(nn.Module):
         return jnp.einsum(eqn, x, w.astype(x.dtype))
 
 
+@flax.struct.dataclass
+class Modulation:
+    """Precomputed AdaRMS modulations (the inference fast path, `nn.fast_infer`): tables {norm name: (B, K, 3 D)},
+    the outputs of each norm's `Dense_0` for K distinct conditions, and index (B, S): the row of each token. An
+    `RMSNorm` given one gathers its own table (by its name) instead of running its Dense."""
+
+    tables: dict
+    index: jax.Array
+
+
 class RMSNorm(nn.Module):
     """RMSNorm (1 + scale), eps 1e-6, variance in float32; AdaRMS when `cond` is given (then returns a gate).
 
@@ -76,6 +87,10 @@ class RMSNorm(nn.Module):
         if cond is None:
             scale = self.param("scale", nn.initializers.zeros, (x.shape[-1],), self.param_dtype)
             return (normed * (1 + scale.astype(jnp.float32))).astype(dtype), None
+        if isinstance(cond, Modulation):  # precomputed: no Dense here (its parameters stay unread)
+            modulation = jnp.take_along_axis(cond.tables[self.name], cond.index[..., None].astype(jnp.int32), axis=1)
+            scale, shift, gate = jnp.split(modulation.astype(jnp.float32), 3, axis=-1)
+            return (normed * (1 + scale) + shift).astype(dtype), gate.astype(dtype)
         index = None
         if isinstance(cond, tuple):  # (table (B, K, D), index (B, S)): K distinct conditions, one per token
             cond, index = cond

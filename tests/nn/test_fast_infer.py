@@ -1,6 +1,7 @@
 """The inference fast paths (`amc_jax.nn.fast_infer`) equal the module methods (the reference) on the tiny variant
 with random weights: the VLM pass (scan and loop layers, the KV cache in float32 and bfloat16) and the RTC-clamped
-Euler loop with the shared-time AdaRMS (two modulations per step), at offset 0 and inside a chunk."""
+Euler loop with the shared-time AdaRMS (two modulations per norm and step, or every step's hoisted before the loop),
+at offset 0 and inside a chunk."""
 
 import functools
 
@@ -114,7 +115,12 @@ def test_denoise_amc_equals_reference(amc):
 
 def test_denoise_plain_equals_reference_scan_and_per_token(plain):
     model, params = plain
-    for opts in (FastOptions(layers="scan", kv_dtype=None, shared_time=False), EXACT):
+    for opts in (
+        FastOptions(layers="scan", kv_dtype=None, shared_time=False),
+        FastOptions(layers="scan", kv_dtype=None, hoist_adarms=True),  # hoisted tables through the layer scan
+        FastOptions(layers="loop", kv_dtype=None, hoist_adarms=False),  # two modulations per norm per step
+        EXACT,
+    ):
         for off, ours, ref, _ in _denoise_pair(model, params, lambda p, pre: None, opts):
             np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"{opts} offset {off}")
 
