@@ -45,3 +45,34 @@ def test_option_reaches_every_route():
     assert "save_attention" in REMAT_POLICIES
     with unchecked(), pytest.raises(ValueError, match="remat_policy"):
         ModelOptions(remat_policy="everything")
+
+
+def test_save_attention_keeps_the_attention_outputs():
+    """Beyond nothing_saveable, save_attention keeps exactly the two experts' attention outputs, stacked per layer."""
+    import collections
+    import contextlib
+    import io
+
+    import jax.ad_checkpoint
+
+    cfg = get_variant("tiny")
+    params = random_params(param_shapes(Pi05(cfg)))
+    obs = fake_observation(cfg, 1)
+    actions = jnp.zeros((1, cfg.action_horizon, cfg.action_dim))
+    saved = {}
+    for policy in ("nothing_saveable", "save_attention"):
+        model = Pi05(cfg.replace(remat_policy=policy))
+
+        def loss(p, model=model):
+            return jnp.mean(model.apply({"params": p}, jax.random.key(0), obs, actions, method="compute_loss"))
+
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            jax.ad_checkpoint.print_saved_residuals(loss, params)
+        saved[policy] = collections.Counter(line.split(" from ")[0] for line in buf.getvalue().splitlines())
+    extra = saved["save_attention"] - saved["nothing_saveable"]
+    s0 = cfg.prefix_len
+    depth, d0, d1, h = cfg.llm.depth, cfg.llm.width, cfg.expert.width, cfg.action_horizon
+    assert sorted(extra) == sorted(
+        [f"f32[{depth},1,{s0},{d0}] output of scan", f"f32[{depth},1,{h},{d1}] output of scan"]
+    )
