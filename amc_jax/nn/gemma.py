@@ -69,6 +69,18 @@ class Modulation:
     index: jax.Array
 
 
+def _rows(table, index):
+    """table (B, K, F), index (B, S) int -> (B, S, F) = table[b, index[b, s]]. For a few rows (the fast path's K = 2)
+    a chain of selects, which fuses into the norm's elementwise math (a gather would be a kernel of its own)."""
+    k = table.shape[1]
+    if k > 4:
+        return jnp.take_along_axis(table, index[..., None].astype(jnp.int32), axis=1)
+    out = table[:, :1]
+    for j in range(1, k):
+        out = jnp.where((index == j)[..., None], table[:, j : j + 1], out)
+    return jnp.broadcast_to(out, (*index.shape, table.shape[-1]))
+
+
 class RMSNorm(nn.Module):
     """RMSNorm (1 + scale), eps 1e-6, variance in float32; AdaRMS when `cond` is given (then returns a gate).
 
@@ -88,7 +100,7 @@ class RMSNorm(nn.Module):
             scale = self.param("scale", nn.initializers.zeros, (x.shape[-1],), self.param_dtype)
             return (normed * (1 + scale.astype(jnp.float32))).astype(dtype), None
         if isinstance(cond, Modulation):  # precomputed: no Dense here (its parameters stay unread)
-            modulation = jnp.take_along_axis(cond.tables[self.name], cond.index[..., None].astype(jnp.int32), axis=1)
+            modulation = _rows(cond.tables[self.name], cond.index)
             scale, shift, gate = jnp.split(modulation.astype(jnp.float32), 3, axis=-1)
             return (normed * (1 + scale) + shift).astype(dtype), gate.astype(dtype)
         index = None
@@ -104,7 +116,7 @@ class RMSNorm(nn.Module):
             3 * x.shape[-1], kernel_init=nn.initializers.zeros, dtype=dtype, param_dtype=self.param_dtype
         )(cond.astype(dtype))
         if index is not None:  # K modulations (not one per token), gathered per token
-            modulation = jnp.take_along_axis(modulation, index[..., None].astype(jnp.int32), axis=1)
+            modulation = _rows(modulation, index)
         scale, shift, gate = jnp.split(modulation.astype(jnp.float32), 3, axis=-1)
         out = normed * (1 + scale) + shift
         return out.astype(dtype), gate.astype(dtype)
