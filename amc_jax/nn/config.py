@@ -28,7 +28,10 @@ PALIGEMMA_VOCAB_SIZE = 257_152
 # Size of the committed SentencePiece model amc_jax/assets/amc_sp.model (tests check the two agree).
 SIM_VOCAB_SIZE = 512
 
-RematPolicy = Literal["nothing_saveable", "dots_saveable", "none"]
+RematPolicy = Literal["nothing_saveable", "dots_saveable", "save_attention", "none"]
+# What each layer keeps for the backward pass (`amc_jax.nn.siglip.remat_policy`): nothing (recompute the layer,
+# openpi's default), every matmul output, or only the attention outputs (`checkpoint_name(..., "attn_out")`).
+REMAT_POLICIES = ("nothing_saveable", "dots_saveable", "save_attention", "none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,7 +128,7 @@ class ModelConfig:
                 )
         if len(self.camera_names) != self.num_cameras:
             raise ValueError(f"ModelConfig: {len(self.camera_names)} camera names for num_cameras={self.num_cameras}")
-        if self.remat_policy not in ("nothing_saveable", "dots_saveable", "none"):
+        if self.remat_policy not in REMAT_POLICIES:
             raise ValueError(f"ModelConfig: unknown remat_policy {self.remat_policy!r}")
         if self.dtype not in ("bfloat16", "float32", "float16") or self.param_dtype not in ("bfloat16", "float32"):
             raise ValueError(f"ModelConfig: unsupported dtype {self.dtype!r} / param_dtype {self.param_dtype!r}")
@@ -154,6 +157,9 @@ class ModelOptions:
     force_theta_max_deg: hard cap of z_exec = S(z_M, z_F; theta_max) (paper 45 deg); also the cap of the B2 hinge.
     force_channels: channels per 120 Hz force sample the force encoder reads, 6 (wrench) + the robot's state width;
         None: the variant's (6 + 16, the built-in robot). Set from the robot's layout by `training.dataset_fit`.
+    remat_policy: what each layer keeps for the backward pass (`REMAT_POLICIES`; `--set
+        model.remat_policy=dots_saveable`); None: the variant's (nothing_saveable). Memory / speed only: the
+        values are the same (run-neutral on resume).
     depth, num_heads, num_kv_heads, head_dim: the joint attention of both experts (None: the variant's). The tiny
         variant reads its whole prefix through one 16-wide value head per layer; these widen that path for
         experiments (`--set model.head_dim=64`) without touching the parameter names.
@@ -164,6 +170,7 @@ class ModelOptions:
     theta_max_deg: float = THETA_MAX_DEG
     force_theta_max_deg: float = THETA_MAX_DEG
     force_channels: int | None = None
+    remat_policy: str | None = None
     depth: int | None = None
     num_heads: int | None = None
     num_kv_heads: int | None = None
@@ -178,13 +185,18 @@ class ModelOptions:
         c = self.force_channels
         if c is not None and not (isinstance(c, int) and not isinstance(c, bool) and c >= 6):
             raise ValueError(f"ModelOptions.force_channels must be None or an int >= 6 (6 wrench + state), got {c!r}")
+        if self.remat_policy is not None and self.remat_policy not in REMAT_POLICIES:
+            raise ValueError(
+                f"ModelOptions.remat_policy must be None or one of {REMAT_POLICIES}, got {self.remat_policy!r}"
+            )
         for name in ("depth", "num_heads", "num_kv_heads", "head_dim"):
             v = getattr(self, name)
             if v is not None and not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
                 raise ValueError(f"ModelOptions.{name} must be None or an int >= 1, got {v!r}")
 
     def variant_overrides(self, base: ModelConfig) -> dict:
-        """`get_variant` overrides that apply the architecture fields to the variant `base` (empty by default)."""
+        """`get_variant` overrides that apply the remat policy and the architecture fields to the variant `base`
+        (empty by default); `routes.build_model` passes them to every route's builder."""
         arch = {k: getattr(self, k) for k in ("depth", "num_heads", "num_kv_heads", "head_dim")}
         arch = {k: v for k, v in arch.items() if v is not None}
         out = {}
@@ -193,6 +205,8 @@ class ModelOptions:
             out["expert"] = dataclasses.replace(base.expert, **arch)
         if self.state_token:
             out["state_token"] = True
+        if self.remat_policy is not None:
+            out["remat_policy"] = self.remat_policy
         return out
 
     @property

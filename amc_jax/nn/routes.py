@@ -167,7 +167,8 @@ def _build_amc(variant: str, options: ModelOptions | None = None, **overrides) -
     return model_from_config(get_variant(variant, **overrides), options=options)
 
 
-# The baselines have no spherical update: the theta_max bounds of `options` do not apply to them.
+# The baselines have no spherical update: the theta_max bounds of `options` do not apply to them (its remat and
+# architecture fields do: `build_model` passes them as variant overrides).
 def _build_plain(variant: str, options: ModelOptions | None = None, **overrides) -> PlainPolicy:
     del options
     return PlainPolicy(get_variant(variant, amc_xattn=False, **overrides))
