@@ -196,7 +196,7 @@ class ModelOptions:
 
     def variant_overrides(self, base: ModelConfig) -> dict:
         """`get_variant` overrides that apply the remat policy and the architecture fields to the variant `base`
-        (empty by default); `routes.build_model` passes them to every route's builder."""
+        (empty by default); every route's builder (`amc_jax.nn.routes`) applies them."""
         arch = {k: getattr(self, k) for k in ("depth", "num_heads", "num_kv_heads", "head_dim")}
         arch = {k: v for k, v in arch.items() if v is not None}
         out = {}

@@ -163,19 +163,26 @@ class Route:
             )
 
 
+def _option_overrides(variant: str, options: ModelOptions | None, overrides: dict) -> dict:
+    """The run's `ModelOptions` (remat policy, attention width / depth, state token) as variant overrides, under the
+    caller's own overrides; every route's builder applies them."""
+    if options is None:
+        return overrides
+    return {**options.variant_overrides(get_variant(variant)), **overrides}
+
+
 def _build_amc(variant: str, options: ModelOptions | None = None, **overrides) -> AMCPolicy:
-    return model_from_config(get_variant(variant, **overrides), options=options)
+    return model_from_config(get_variant(variant, **_option_overrides(variant, options, overrides)), options=options)
 
 
 # The baselines have no spherical update: the theta_max bounds of `options` do not apply to them (its remat and
-# architecture fields do: `build_model` passes them as variant overrides).
+# architecture fields do).
 def _build_plain(variant: str, options: ModelOptions | None = None, **overrides) -> PlainPolicy:
-    del options
-    return PlainPolicy(get_variant(variant, amc_xattn=False, **overrides))
+    return PlainPolicy(get_variant(variant, amc_xattn=False, **_option_overrides(variant, options, overrides)))
 
 
 def _build_forcevla(variant: str, options: ModelOptions | None = None, **overrides) -> ForceVLA:
-    del options
+    overrides = _option_overrides(variant, options, overrides)
     return forcevla_from_variant(variant, force_dim=FORCEVLA_FORCE_DIM, **overrides)
 
 
@@ -251,9 +258,7 @@ def build_model(cfg) -> BuiltModel:
     max_token_len}.
     """
     route = get_route(cfg.route)
-    options = getattr(cfg, "model", None)
-    arch = options.variant_overrides(get_variant(cfg.model_variant)) if options is not None else {}
-    model = route.build(cfg.model_variant, options=options, **arch)
+    model = route.build(cfg.model_variant, options=getattr(cfg, "model", None))
     mc = model.config
     data = cfg.data
     if data.vision and tuple(data.image_size) != (mc.image_size, mc.image_size):

@@ -34,7 +34,8 @@ def test_the_bound_is_recorded_in_the_config(cfg):
     assert cfg.model == ModelOptions(theta_max_deg=30.0, force_theta_max_deg=25.0)
     saved = json.loads(json.dumps(config_to_dict(cfg)))  # the checkpoint's config asset
     assert saved["model"] == {
-        "theta_max_deg": 30.0, "force_theta_max_deg": 25.0, "force_channels": None, "remat_policy": None
+        "theta_max_deg": 30.0, "force_theta_max_deg": 25.0, "force_channels": None, "remat_policy": None,
+        "depth": None, "num_heads": None, "num_kv_heads": None, "head_dim": None, "state_token": False,
     }  # fmt: skip
     assert config_from_dict(TrainConfig, saved).model == cfg.model
     old = {k: v for k, v in saved.items() if k != "model"}  # a config written before the section existed
@@ -109,3 +110,20 @@ def test_the_remat_policy_is_a_model_option():
     assert model.config.remat_policy == "save_attention"
     with pytest.raises(ConfigError, match="remat_policy"):
         load_config("zm.py:tiny", ["model.remat_policy=everything"])
+
+
+def test_architecture_options_reach_every_route():
+    """--set model.head_dim / depth / state_token rebuild the joint attention of both experts on every route, and the
+    state token adds one prefix token and its state_proj parameters (in the vlm group)."""
+    from amc_jax.nn.routes import ROUTES
+    from amc_jax.nn.routes import get_route
+    from amc_jax.training.stages import group_of
+
+    opts = ModelOptions(head_dim=32, depth=3, state_token=True)
+    for name in ROUTES:
+        c = get_route(name).build("tiny", options=opts).config
+        assert (c.llm.head_dim, c.expert.head_dim, c.llm.depth, c.expert.depth) == (32, 32, 3, 3), name
+        assert c.state_token and c.prefix_len == get_route(name).build("tiny").config.prefix_len + 1
+    assert group_of("state_proj/kernel") == "vlm"
+    with pytest.raises(ValueError, match="head_dim"):
+        ModelOptions(head_dim=0)
