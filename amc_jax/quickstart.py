@@ -30,6 +30,7 @@ import time
 from pathlib import Path
 
 import amc_jax._env  # noqa: F401  (the CPU XLA flag must be set before jax is first imported, below)
+from amc_jax import _env
 
 # isort: split
 import jax
@@ -265,6 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         help="stage-config override, e.g. zt.batch_size=32 (no STAGE prefix: every stage); repeatable",
     )  # fmt: skip
     args = p.parse_args(argv)
+    _env.enable_compilation_cache()
     if args.steps is not None and args.steps < 1:
         p.error(f"--steps must be >= 1, got {args.steps}")  # before minutes of data generation
     if args.workers < 1:

@@ -18,9 +18,11 @@ import argparse
 import hashlib
 import logging
 import sys
+import time
 from pathlib import Path
 
 import amc_jax._env  # noqa: F401  (the CPU XLA flag must be set before jax is first imported, below)
+from amc_jax import _env
 
 # isort: split
 import jax
@@ -124,10 +126,13 @@ def _zm_teacher(cfg: TrainConfig, workdir: Path, policy, init_params, init_from,
         full = flatten(jax.jit(init_params)(jax.random.key(cfg.seed)))
         flat = {**full, **flat}
     n = source_lib.open_dataset(cfg.data.dataset).num_frames
+    t0 = time.perf_counter()
+    batch = max(teacher_lib.BATCH_SIZE, cfg.batch_size)
     table = teacher_lib.compute_teacher(policy, unflatten(flat), cfg.data, num_frames=int(n),
-                                        atomic_kinds=tuple(cfg.loss.atomic_kinds), batch_size=max(32, cfg.batch_size),
+                                        atomic_kinds=tuple(cfg.loss.atomic_kinds), batch_size=batch,
                                         meta={"init_from": str(cfg.init_from)})  # fmt: skip
-    log.info("z_M teacher: frozen z_T directions of %d rows on their atomic prompts -> %s", table.meta["rows"], path)
+    log.info("z_M teacher: frozen z_T directions of %d rows on their atomic prompts in %.1f s (batch %d) -> %s",
+             table.meta["rows"], time.perf_counter() - t0, batch, path)  # fmt: skip
     if jax.process_index() == 0:
         table.save(path)
     return table
@@ -229,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         help="resume a run under a config that differs in run-changing fields (batch, steps, schedule, model)",
     )
     args = parser.parse_args(argv)
+    _env.enable_compilation_cache()
     cfg = config_lib.config_from_args(args)
     if not isinstance(cfg, TrainConfig):
         parser.error(f"{args.config} does not build a TrainConfig (got {type(cfg).__name__})")
@@ -236,8 +242,18 @@ def main(argv: list[str] | None = None) -> int:
         initialize_distributed(cfg)
     log.info("stage %s, route %s, model %s, %d devices (%s)", cfg.stage, cfg.route, cfg.model_variant,
              jax.device_count(), jax.devices()[0])  # fmt: skip
+    t0 = time.perf_counter()
     res = train(cfg, args.workdir, allow_config_change=args.allow_config_change)
     print(f"stage {cfg.stage}: step {res.step}; checkpoints in {res.checkpoint_dir}; loss curves: {res.plot}")
+    if res.first_step_s is not None:  # issue 28: where a run's time goes (set-up and compile vs training)
+        rate = (
+            ""
+            if res.steps_per_s is None
+            else (f"; then {res.steps_per_s:.2f} steps/s = {res.steps_per_s * cfg.batch_size:.1f} samples/s")
+        )
+        setup = res.loop_started - t0  # data, model, init_from, teacher table
+        print(f"stage {cfg.stage}: first step after {setup + res.first_step_s:.1f} s (set-up {setup:.1f} s, then "
+              f"{res.first_step_s:.1f} s to the first step's result, compile included){rate}")  # fmt: skip
     return 0
 
 

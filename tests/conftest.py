@@ -15,6 +15,9 @@ os.environ["XLA_FLAGS"] = _flags.strip()
 from amc_jax import _env  # noqa: E402,F401  (adds the MJX CPU flag where this jaxlib knows it)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# no persistent compilation cache in tests (entry points turn it on; it would write to the user's ~/.cache),
+# also for the CLIs the tests start as subprocesses
+os.environ[_env.CACHE_ENV] = "off"
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 import pytest  # noqa: E402

@@ -22,6 +22,7 @@ import json
 import sys
 from pathlib import Path
 
+from amc_jax import _env
 from amc_jax.config import apply_overrides
 from amc_jax.data.loader import make_source
 from amc_jax.eval import closed_loop
@@ -216,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _env.enable_compilation_cache()
     if args.dataset is None and args.protocol != "closed_loop":
         parser.error(f"--dataset is required for protocol {args.protocol!r}")
     ecfg = apply_overrides(EvalConfig(), args.overrides)

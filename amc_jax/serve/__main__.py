@@ -11,6 +11,7 @@ import logging
 import sys
 
 import amc_jax._env  # noqa: F401  (CPU XLA flag before jax is imported)
+from amc_jax import _env
 from amc_jax.config import apply_overrides
 from amc_jax.serve.server import BACKENDS
 from amc_jax.serve.server import ServeConfig
@@ -26,6 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="ServeConfig override (repeatable)")  # fmt: skip
     args = p.parse_args(argv)
+    _env.enable_compilation_cache()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", force=True)
     cfg = apply_overrides(ServeConfig(), args.overrides)
     flags = {k: v for k, v in (("port", args.port), ("host", args.host), ("backend", args.backend)) if v is not None}

@@ -17,7 +17,12 @@ Nothing lost, nothing poisoned:
   checked once (a resumed checkpoint needs no check: its first step would raise the flag).
 
 z_M sub-phases: from step `cf_from` the final-continuation objective (with L_cf) is used, from `stabilize_from` the
-final-stabilization one; each phase is its own jitted function (compiled on first use).
+final-stabilization one. The phase is a traced function of the step inside the one jitted step (`StageStep.cf_from`),
+so a phase switch compiles nothing (issue 28: it used to stall 35 s on the GPU); the L_cf metrics are logged from
+`cf_from` on.
+
+Timing: the loop logs the time to the first step (compile included) and, at the end, the steady rate of the steps
+after it (steps/s and samples/s); `StageResult.first_step_s` / `steps_per_s` carry them.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import logging
 import os
 import signal
 import threading
+import time
 from collections.abc import Callable
 from collections.abc import Iterator
 from pathlib import Path
@@ -158,6 +164,9 @@ class StageResult:
     step: int
     plot: Path | None
     resumed_from: int | None
+    first_step_s: float | None = None  # wall time from the loop's start to the first step's result (compile included)
+    steps_per_s: float | None = None  # steady rate of the steps after the first one (None: fewer than 2 steps)
+    loop_started: float | None = None  # time.perf_counter() when run_stage started (first_step_s counts from it)
 
 
 def phase_at(step: int, loop: LoopConfig) -> losses.Phase:
@@ -192,6 +201,7 @@ def run_stage(
     position is checkpointed. `stop_after` (tests) returns after that many updates in this call without the final
     save, as if the process had been killed. `route` selects the objective family (`losses.stage_loss`).
     """
+    t_start = time.perf_counter()
     workdir = Path(workdir)
     mesh = shd.make_mesh(loop.fsdp) if mesh is None else mesh
     if loop.batch_size % mesh.size:
@@ -231,7 +241,10 @@ def run_stage(
         ckpt.close()
         return StageResult(state, workdir, ckpt.directory, start, None, resumed_from)
 
-    steps_fns: dict[losses.Phase, Callable] = {}
+    stage_step = StageStep(
+        loss=loss_cfg, mask=mask, lr_fn=lr_fn, route=route, cf_from=loop.cf_from, stabilize_from=loop.stabilize_from
+    )
+    step_fn = jit_train_step(policy, stage_step, mesh, sharding, compiler_options=loop.compiler_options)
     logger = MetricsLogger(
         workdir, loop.num_steps, start_step=start, batch_size=loop.batch_size, tensorboard=tensorboard,
         progress=progress, desc=f"{loss_cfg.stage}",
@@ -242,6 +255,7 @@ def run_stage(
     last_saved = resumed_from
     window: list[dict] = []  # device metrics since the last log: the logged value is their mean (one batch is noise)
     completed = False
+    timing: dict[str, float] = {}  # t_first: the first step's result is ready; t_last: the last synced step's
 
     def check_window() -> None:
         """Fetch the window's metrics (a sync the caller makes anyway) and stop on the first non-finite step."""
@@ -279,17 +293,21 @@ def run_stage(
                 if stop.signum is not None and jax.process_count() == 1:
                     raise interrupt(stop)
                 phase = phase_at(step, loop)
-                if phase not in steps_fns:
-                    cfg = StageStep(loss=loss_cfg, mask=mask, lr_fn=lr_fn, phase=phase, route=route)
-                    steps_fns[phase] = jit_train_step(
-                        policy, cfg, mesh, sharding, compiler_options=loop.compiler_options
-                    )
+                if step > start and phase != phase_at(step - 1, loop):
+                    log.info("step %d: z_M phase %s (same compiled step)", step, _phase_name(phase))
                 try:
                     host_batch = next(data_iter)
                 except StopIteration:
                     raise RuntimeError(f"the data iterator ended after step {step} of {loop.num_steps}") from None
                 batch = _to_device(host_batch, mesh, data_sharding)
-                state, metrics = steps_fns[phase](state, batch, step_rng)
+                state, metrics = step_fn(state, batch, step_rng)
+                if not phase.counterfactual:  # the traced phase reports L_cf as 0 before the final continuation
+                    metrics = {k: v for k, v in metrics.items() if k not in losses.CF_METRICS}
+                if not timing:
+                    jax.block_until_ready(metrics["loss"])
+                    timing["t_first"] = time.perf_counter()
+                    log.info("%s: first step (step %d) after %.1f s, compile included", loss_cfg.stage, step + 1,
+                             timing["t_first"] - t_start)  # fmt: skip
                 step += 1
                 done += 1
                 logger.advance()
@@ -297,6 +315,7 @@ def run_stage(
                 at_log = step % loop.log_interval == 0 or step == loop.num_steps
                 if at_log:
                     check_window()
+                    timing["t_last"], timing["n_last"] = time.perf_counter(), step
                     host = _window_mean([{k: v for k, v in m.items() if k != NONFINITE} for m in window])
                     window = []
                     logger.log(step, host)
@@ -313,7 +332,29 @@ def run_stage(
         completed = True
     finally:
         _close(logger, ckpt, ok=completed, plot=stop_after is None)
-    return StageResult(state, workdir, ckpt.directory, step, logger.plot, resumed_from)
+    first_s, rate = _timing(timing, t_start, start, loop.batch_size, loss_cfg.stage)
+    return StageResult(state, workdir, ckpt.directory, step, logger.plot, resumed_from, first_s, rate, t_start)
+
+
+def _phase_name(phase: losses.Phase) -> str:
+    if phase.stabilize:
+        return "final stabilization"
+    return "final continuation (L_cf)" if phase.counterfactual else "main"
+
+
+def _timing(timing: dict, t_start: float, start: int, batch: int, stage: str) -> tuple[float | None, float | None]:
+    """(time to the first step, steady steps/s after it), logged; the rate counts the steps up to the last log sync
+    (their results were fetched there), so it is wall time of finished work, saves included."""
+    if "t_first" not in timing:
+        return None, None
+    first = timing["t_first"] - t_start
+    n = timing.get("n_last", start + 1) - (start + 1)
+    if n < 1:
+        return first, None
+    rate = n / max(timing["t_last"] - timing["t_first"], 1e-9)
+    log.info("%s: first step after %.1f s (compile included), then %.2f steps/s = %.1f samples/s over %d steps",
+             stage, first, rate, rate * batch, n)  # fmt: skip
+    return first, rate
 
 
 def _close(logger: MetricsLogger, ckpt: ckpt_lib.Checkpointer, *, ok: bool, plot: bool) -> None:

@@ -61,6 +61,7 @@ from amc_jax.typing import Params
 from amc_jax.typing import PRNGKey
 
 __all__ = [
+    "CF_METRICS",
     "STAGES",
     "LossConfig",
     "Phase",
@@ -162,10 +163,31 @@ class LossConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Phase:
-    """Sub-phase of z_M: `counterfactual` adds L_cf (final continuation); `stabilize` substitutes sg teachers."""
+    """Sub-phase of z_M: `counterfactual` adds L_cf (final continuation); `stabilize` substitutes sg teachers.
 
-    counterfactual: bool = False
-    stabilize: bool = False
+    Each flag is a Python bool (the branch is chosen while tracing: one program per phase) or a traced bool scalar
+    (`training.step` derives it from the step: one program serves every phase, the branches are `lax.cond`s, and the
+    L_cf metrics are reported, as 0, before the final continuation too). Both give the same loss."""
+
+    counterfactual: bool | Bool[Array, ""] = False
+    stabilize: bool | Bool[Array, ""] = False
+
+    @property
+    def is_off(self) -> bool:
+        """True when both flags are statically off (the default phase; a traced flag is never off)."""
+        return all(isinstance(f, bool) and not f for f in (self.counterfactual, self.stabilize))
+
+
+CF_METRICS = ("cf", "cf_gap")  # the final continuation's metrics (reported as 0 before it under a traced phase)
+
+
+def _branch(flag, on, off):
+    """`on()` where `flag` holds, else `off()`: chosen while tracing for a Python bool, a `lax.cond` (only the taken
+    branch runs) for a traced one; `off`'s results are cast to `on`'s dtypes so that both branches agree."""
+    if isinstance(flag, bool):
+        return on() if flag else off()
+    like = jax.eval_shape(on)
+    return jax.lax.cond(flag, on, lambda: jax.tree.map(lambda x, s: jnp.asarray(x, s.dtype), off(), like))
 
 
 # ---------------------------------------------------------------------------------------------- loss terms
@@ -355,21 +377,24 @@ def zm_loss(
     present = jnp.broadcast_to(jnp.asarray(cfg.arms_present), kind.shape)  # an absent arm has no z_M to bound
     l_cone = _row_mean_sum_arms(free_cone_hinge(coords.z_M, d_m, cfg.free_angle, policy.theta_max), present)
 
-    base_d = d_m
-    if phase.stabilize:
+    def stabilized():
         u_p = jax.lax.stop_gradient(mixture_target(codebook[None], weights))
-        base_d = jnp.where(taught[..., None], d_t, jnp.where(drop[..., None], u_p, d_m))
-        z = policy.coordinates(params, prefix, d_override=base_d).z_M
-    else:
-        z = coords.z_M
+        base = jnp.where(taught[..., None], d_t, jnp.where(drop[..., None], u_p, d_m))
+        return base, policy.coordinates(params, prefix, d_override=base).z_M
+
+    base_d, z = _branch(phase.stabilize, stabilized, lambda: (d_m, coords.z_M))
     err = _sq_err(policy.velocity(params, prefix, x_t, time, z), target)
     l_flow = masked_mean(err, fmask)
     loss = l_flow + cfg.w_teacher * l_teacher + cfg.w_top5 * l_top5 + cfg.w_cone * l_cone
     metrics = {"flow": l_flow, "teacher_cos": l_teacher, "top5": l_top5, "cone": l_cone}
 
-    if phase.counterfactual:
-        l_cf, gap = counterfactual_loss(
-            policy, params, prefix, x_t, time, target, err, fmask, base_d, codebook, weights, atomic, k_arm, cfg
+    if phase.counterfactual is not False:  # True, or traced: L_cf (0 where the traced flag is off)
+        l_cf, gap = _branch(
+            phase.counterfactual,
+            lambda: counterfactual_loss(
+                policy, params, prefix, x_t, time, target, err, fmask, base_d, codebook, weights, atomic, k_arm, cfg
+            ),
+            lambda: (jnp.zeros(()), jnp.zeros(())),
         )
         loss = loss + cfg.w_cf * l_cf
         metrics.update(cf=l_cf, cf_gap=gap)
@@ -494,7 +519,7 @@ def stage_loss(
     r = get_route(route)  # raises for an unknown route, listing the known ones
     if not r.amc_objectives:
         route = r.name
-        if phase != Phase():
+        if not phase.is_off:
             raise ValueError(f"route {route!r} has no z_M sub-phases, got {phase}")
         return flow_loss(policy, params, batch, rng, cfg)
     if cfg.stage == "zt":

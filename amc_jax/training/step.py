@@ -6,6 +6,10 @@ leaves only (the frozen ones enter as constants, so no gradient memory is spent 
 returns metrics: loss and each term, gradient / parameter / update global norms (trainable leaves), the
 learning rate of this step and the `nonfinite` flag (a non-finite loss, gradient norm or parameter norm). The rng is
 folded with the step, so a resumed run draws the same noise as an uninterrupted one.
+
+z_M sub-phases (issue 28): with `StageStep.cf_from` / `stabilize_from` the phase is computed from the traced step
+(`state.step >= cf_from`), so one compiled program serves the whole stage (the branches are `lax.cond`s); a static
+`StageStep.phase` alone still selects the branch while tracing (one program per phase).
 """
 
 from __future__ import annotations
@@ -40,6 +44,19 @@ class StageStep:
     lr_fn: Callable[[jax.Array], jax.Array] = dataclasses.field(compare=False, default=lambda step: jnp.zeros(()))
     phase: losses.Phase = losses.Phase()
     route: str = "amc"  # TrainConfig.route: "amc" objectives, or the plain flow loss of the baselines
+    cf_from: int | None = None  # z_M: first step of the final continuation (traced: same program before and after)
+    stabilize_from: int | None = None  # z_M: first step of the final stabilization (traced)
+
+    def phase_at(self, step: jax.Array) -> losses.Phase:
+        """The sub-phase of `step`: the static `phase`, or-ed with the traced step thresholds that are set."""
+
+        def flag(static: bool, start: int | None):
+            return static if start is None else jnp.logical_or(static, step >= start)
+
+        return losses.Phase(
+            counterfactual=flag(self.phase.counterfactual, self.cf_from),
+            stabilize=flag(self.phase.stabilize, self.stabilize_from),
+        )
 
 
 def _split(params, mask):
@@ -55,6 +72,7 @@ def train_step(
 ) -> tuple[TrainState, dict]:
     """One optimizer update of the stage objective (pure; jit it with `jit_train_step`)."""
     rng = jax.random.fold_in(rng, state.step)
+    phase = stage_cfg.phase_at(state.step)
     leaves, mleaves, treedef = _split(state.params, stage_cfg.mask)
     trainable = [x for x, m in zip(leaves, mleaves) if m]
 
@@ -63,9 +81,7 @@ def train_step(
         return jax.tree.unflatten(treedef, [next(it) if m else x for x, m in zip(leaves, mleaves)])
 
     def loss_fn(train_leaves):
-        return losses.stage_loss(
-            model, merge(train_leaves), batch, rng, stage_cfg.loss, stage_cfg.phase, stage_cfg.route
-        )
+        return losses.stage_loss(model, merge(train_leaves), batch, rng, stage_cfg.loss, phase, stage_cfg.route)
 
     (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable)
     git = iter(grads)

@@ -7,9 +7,10 @@ with the student (nothing trains the vision-free path during z_M) and asks it ab
 
 `compute_teacher` runs the z_T parameters once over every training frame with an atomic arm label: the vision-free
 pipeline of z_T (`teacher_data_config`: prompt from the label, no images, no augmentation), one jitted
-`coordinates(encode(vision=False)).d` per batch. The result is a per-frame table (the sidecar `zt_teacher.npz` in
-the z_M workdir, written atomically once and read back on resume), and `attach` adds each batch's rows to it by
-`frame_index`:
+`coordinates(encode(vision=False)).d` per batch of `BATCH_SIZE` rows (one compile: the last batch is padded), each
+batch dispatched before the previous one's result is fetched. The result is a per-frame table (the sidecar
+`zt_teacher.npz` in the z_M workdir, written atomically once and read back on resume), and `attach` adds each batch's
+rows to it by `frame_index`:
 
     teacher_d      (B, 2, Z)  float32   d_T per arm (unit), zeros where invalid
     teacher_valid  (B, 2)     bool      the arm's FK label kind is atomic (single, dual, hold)
@@ -39,6 +40,7 @@ from amc_jax.typing import Params
 __all__ = ["FILENAME", "TeacherTable", "attach", "compute_teacher", "teacher_data_config"]
 
 FILENAME = "zt_teacher.npz"
+BATCH_SIZE = 256  # rows per jitted call (issue 28: 32 made 400 calls of 12,803 rows on the GPU, 45 s)
 
 
 class TeacherTable:
@@ -103,6 +105,19 @@ def _pad(batch: dict, n: int) -> dict:
     return jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[:1], n - b, axis=0)]), batch)
 
 
+def _one_ahead(batches, call: Callable):
+    """(call(batch), batch) per batch, the next call dispatched before the previous result is handed on (jax runs it
+    asynchronously), so the host builds and pads batch i + 1 while the device computes batch i."""
+    prev = None
+    for batch in batches:
+        cur = (call(batch), batch)
+        if prev is not None:
+            yield prev
+        prev = cur
+    if prev is not None:
+        yield prev
+
+
 def compute_teacher(
     policy: Policy,
     params: Params,
@@ -110,7 +125,7 @@ def compute_teacher(
     *,
     num_frames: int,
     atomic_kinds: tuple[int, ...],
-    batch_size: int = 32,
+    batch_size: int = BATCH_SIZE,
     meta: dict | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> TeacherTable:
@@ -126,9 +141,9 @@ def compute_teacher(
     d_table, valid_table = None, np.zeros((num_frames, 2), bool)
     kinds = np.asarray(atomic_kinds)
     done = 0
-    for batch in ds:
+    for out, batch in _one_ahead(ds, lambda x: fn(params, _pad(x, batch_size))):
         b = len(batch["frame_index"])
-        d = np.asarray(jax.device_get(fn(params, _pad(batch, batch_size))), np.float32)[:b]
+        d = np.asarray(jax.device_get(out), np.float32)[:b]
         if d_table is None:
             d_table = np.zeros((num_frames,) + d.shape[1:], np.float32)
         frames = np.asarray(batch["frame_index"], np.int64)

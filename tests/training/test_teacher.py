@@ -35,6 +35,41 @@ def test_table_roundtrip_and_attach(tmp_path):
         teacher_lib.TeacherTable(np.zeros((5, 2)), np.zeros((5, 2), bool))
 
 
+def test_table_is_one_compiled_batch_shape_padded_at_the_end(monkeypatch):
+    """Batches of `batch_size` rows (the last one short, padded): one trace of the direction function for the whole
+    table, and each row's direction equals that row computed alone (padding and dispatch-ahead change nothing)."""
+    import jax
+
+    from . import helpers as h
+
+    batches = []
+    for i, n in enumerate((4, 4, 3)):  # 11 rows, the last batch short
+        b = h.make_batch(i, n)
+        b["frame_index"] = np.arange(4 * i, 4 * i + n, dtype=np.int32)
+        batches.append(b)
+    monkeypatch.setattr(teacher_lib, "make_dataset", lambda *a, **k: iter(batches))
+    policy, params = h.make_policy(), h.init_params(jax.random.key(0))
+    traces = []
+
+    class Counting:  # the Policy view, counting how often the jitted function traces encode
+        def encode(self, *a, **k):
+            traces.append(1)
+            return policy.encode(*a, **k)
+
+        def __getattr__(self, name):
+            return getattr(policy, name)
+
+    table = teacher_lib.compute_teacher(Counting(), params, teacher_lib.DataConfig(dataset="unused"), num_frames=11,
+                                        atomic_kinds=(1, 2, 4), batch_size=4)  # fmt: skip
+    assert len(traces) == 1 and table.meta["rows"] == 11
+    for b in batches:
+        for i in range(len(b["frame_index"])):
+            row = jax.tree.map(lambda x, i=i: x[i : i + 1], b)
+            d = np.asarray(policy.coordinates(params, policy.encode(params, row, vision=False)).d)[0]
+            np.testing.assert_allclose(table.d[b["frame_index"][i]], d, rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(table.valid[b["frame_index"]], np.isin(b["label_kind"], (1, 2, 4)))
+
+
 @pytest.mark.slow
 def test_zm_teacher_is_frozen_zt_on_atomic_prompts(tmp_path):
     import jax

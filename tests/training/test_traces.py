@@ -1,5 +1,6 @@
-"""The jitted train step compiles once per stage phase: the step count, the rng, the lr schedule position and new
-batches of the same shapes never retrace it (chex.assert_max_traces around `step.train_step`).
+"""The jitted train step compiles once per stage, z_M's sub-phases included: the step count, the rng, the lr schedule
+position, a phase switch and new batches of the same shapes never retrace it (chex.assert_max_traces around
+`step.train_step`); the traced phase gives the loss and gradients of the per-phase (static) programs.
 
 The loop (`run_stage`) runs the stand-in policy of helpers.py over fake batches, so the test is fast; the real tiny
 AMCPolicy gets the same guard in test_loss_falls.py, around every stage of its chain on simulated data.
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import chex
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -81,15 +83,38 @@ def test_zt_step_compiles_once_across_steps_and_a_resume(tmp_path, count_traces)
 
 
 @pytest.mark.slow
-def test_zm_compiles_once_per_sub_phase(tmp_path, count_traces):
-    """z_M's final continuation and stabilization are separate jitted functions: 3 compiles for 3 phases of
-    several steps each."""
-    count_traces(3)
+def test_zm_compiles_once_across_its_sub_phases(tmp_path, count_traces):
+    """z_M's main phase, final continuation and stabilization are one jitted function (issue 28: a phase switch
+    compiled a second program): 1 compile for 3 phases of several steps each; the timing is reported."""
+    count_traces(1)
     res = _run(tmp_path, "zm", 8, [h.make_batch(i) for i in range(8)], cf_from=3, stabilize_from=6)
     assert res.step == 8
     recs = read_jsonl(tmp_path / "metrics.jsonl")
-    assert "cf" not in recs[2] and "cf" in recs[3]  # the phases did switch
+    assert "cf" not in recs[2] and "cf" in recs[3]  # the phases did switch (L_cf logged from cf_from on)
     assert len({r["lr"] for r in recs}) == 8
+    assert res.first_step_s > 0 and res.steps_per_s > 0
+
+
+@pytest.mark.parametrize("cf, stabilize", [(False, False), (True, False), (False, True), (True, True)])
+def test_traced_phase_gives_the_static_phase_loss_and_gradients(cf, stabilize):
+    """On a fixed batch, the one program with the phase as a traced value computes the loss, every metric and the
+    gradients of the per-phase program it replaces (L_cf reported as 0 where the final continuation is off)."""
+    policy, params, batch = h.make_policy(), h.init_params(jax.random.key(0)), h.make_batch(0, 8)
+    cfg, rng = losses.LossConfig(stage="zm"), jax.random.key(5)
+
+    def loss(p, b, phase):
+        return losses.zm_loss(policy, p, b, rng, cfg, phase)
+
+    static = jax.jit(jax.value_and_grad(lambda p, b: loss(p, b, losses.Phase(cf, stabilize)), has_aux=True))
+    traced = jax.jit(jax.value_and_grad(lambda p, b, c, s: loss(p, b, losses.Phase(c, s)), has_aux=True))
+    (l_s, m_s), g_s = static(params, batch)
+    (l_t, m_t), g_t = traced(params, batch, jnp.asarray(cf), jnp.asarray(stabilize))
+    np.testing.assert_allclose(float(l_t), float(l_s), rtol=1e-6, atol=1e-7)
+    for k, v in m_s.items():
+        np.testing.assert_allclose(float(m_t[k]), float(v), rtol=1e-6, atol=1e-7, err_msg=k)
+    if not cf:
+        assert set(m_t) - set(m_s) == set(losses.CF_METRICS) and float(m_t["cf"]) == 0.0
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7), g_t, g_s)
 
 
 def test_a_changed_batch_dtype_is_caught(tmp_path, count_traces):
