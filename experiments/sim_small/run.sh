@@ -22,10 +22,26 @@
 # Knobs: VARIANT EPISODES HELDOUT STEPS (STEPS_ZT STEPS_ZM STEPS_B1 STEPS_B2 per stage) TRAIN_SET="k=v ..." (every
 # training run, both sides) WORKERS DATA_WORKERS TRIALS CLUSTERS LATENT_PER_KIND MECH_PER_DOMAIN FORCE_EXAMPLES
 # CL_MAX_STEPS (closed-loop trial length cap, for smoke runs);
-# BASELINES="pi05 rss la4vla forcevla"; time limits in seconds: BUDGET (whole run), LIMIT_GEN, LIMIT_LABELS,
+# BASELINES="pi05 rss la4vla forcevla"; time limits in seconds: BUDGET (this call), LIMIT_GEN, LIMIT_LABELS,
 # LIMIT_TRAIN (per STEPS x z_M-batch of samples; longer baseline runs get proportionally more), LIMIT_EVAL, LIMIT_CL;
 # REUSE_DATA=1 keeps $WORKDIR/data. Results land in $RESULTS (default $WORKDIR/results), packed into
-# $OUT/results.tgz on exit; TIER (+ MACHINE, NOTE) files them with collect.py at the end.
+# $OUT/results.tgz after every phase and on exit; TIER (+ MACHINE, NOTE) files them with collect.py at the end.
+#
+# Resumable, as a chain of calls (issue 28): the same command, called again, continues where the last call stopped.
+# - A phase that succeeded writes a done-marker ($WORKDIR/.done/NAME, holding its command line); a later call with
+#   the same command line skips it. A phase that failed is marked NAME.failed and skipped too (RETRY=1 reruns it).
+#   Regenerating the dataset (the generate phase runs) deletes every marker and training workdir first: nothing
+#   trained on an earlier dataset is resumed.
+# - BUDGET is this call's wall clock (e.g. 540 for a 10-minute device call). A training phase (resumable: it
+#   continues from its newest checkpoint) starts while MIN_TRAIN seconds are left and gets the rest as its limit; any
+#   other phase starts only if its whole limit fits. MARGIN seconds are kept for the save and the packing. The first
+#   phase that does not fit stops the call: no later phase starts, and the script exits 75 (rerun to continue).
+# - Each phase runs in its own session (setsid) under `timeout --foreground`: at its limit only the phase's main
+#   process gets SIGTERM (training saves the current step and exits 75), never its compile subprocesses (ptxas);
+#   GRACE seconds later it is killed. SIGTERM / SIGINT to this script are forwarded the same way to the running
+#   phase; the script waits for it, packs the results and exits 143.
+# Exit status: 0 everything done, 75 stopped by the budget or a phase's limit (rerun to continue), 1 a stage failed,
+# 143 terminated.
 set -uo pipefail
 VARIANT=${VARIANT:-small}
 PIPELINE=${PIPELINE:-amc}
@@ -45,49 +61,106 @@ CLUSTERS=${CLUSTERS:-40}
 OUT=${OUT:-/tmp/amc_out}
 W=${WORKDIR:-/tmp/amc_sim_$VARIANT}
 D=$W/data
+DONE=$W/.done
 PY=${PYTHON:-python3}
-mkdir -p "$OUT" "$W"
+mkdir -p "$OUT" "$W" "$DONE"
 RES=${RESULTS:-$W/results}
 mkdir -p "$RES"
-pack() { tar czf "$OUT/results.tgz" -C "$RES" . 2>/dev/null; cp "$RES/run.log" "$OUT/run.log" 2>/dev/null; }
-trap pack EXIT
-trap 'pack; exit 143' TERM INT
 BUDGET=${BUDGET:-100000}
+MARGIN=${MARGIN:-30}
+MIN_TRAIN=${MIN_TRAIN:-60}
+GRACE=${GRACE:-120}
+STOP=0      # 1: no further phase starts in this call (budget, a phase's limit, a signal)
+TERMED=0    # 1: this script got SIGTERM / SIGINT
+CHILD=""    # pid of the running phase (its session leader: timeout)
 export PYTHONUNBUFFERED=1
+# the persistent compilation cache (amc_jax._env) beside the checkpoints: warm calls reuse every compiled program
+export AMC_JAX_CACHE=${AMC_JAX_CACHE:-$W/xla_cache}
+pack() { tar czf "$OUT/results.tgz" -C "$RES" . 2>/dev/null; cp "$RES/run.log" "$OUT/run.log" 2>/dev/null; }
 log() { echo "[run.sh $(date +%H:%M:%S)] $*" | tee -a "$RES/run.log"; }
-phase() {  # phase NAME LIMIT cmd...
+on_signal() {  # forward to the running phase only (not its process group: its compilers finish), then stop
+  TERMED=1 STOP=1
+  log "$1 received: stopping${CHILD:+ (forwarding SIGTERM to pid $CHILD, waiting for it)}"
+  [[ -n $CHILD ]] && kill -TERM "$CHILD" 2>/dev/null
+}
+trap 'on_signal SIGTERM' TERM
+trap 'on_signal SIGINT' INT
+trap pack EXIT
+phase() {  # phase NAME LIMIT cmd... (TRAIN=1 in the environment of the call: resumable, may start with less time)
   local name=$1 limit=$2; shift 2
-  local t0=$SECONDS left=$((BUDGET - SECONDS - 10))
+  local sig marker=$DONE/$name
+  sig=$(printf '%q ' "$@")
+  if [[ -f $marker && $(cat "$marker") == "$sig" ]]; then log "skip $name: done in an earlier call"; return 0; fi
+  if [[ -f $marker.failed && $(cat "$marker.failed") == "$sig" && ${RETRY:-0} != 1 ]]; then
+    log "skip $name: failed in an earlier call (RETRY=1 reruns it; log: $RES/$name.log)"; return 1
+  fi
+  (( STOP )) && return 75
+  local t0=$SECONDS left=$((BUDGET - SECONDS - MARGIN)) need=$limit
+  (( ${TRAIN:-0} )) && need=$MIN_TRAIN
+  if (( left < need )); then
+    log "stop before $name: ${left}s left of this call's budget, it needs ${need}s; rerun to continue"
+    STOP=1; return 75
+  fi
   (( left < limit )) && limit=$left
-  if (( limit <= 5 )); then log "skip $name: budget spent"; return 124; fi
+  if (( ${FRESH:-0} )); then  # a new dataset: nothing trained or evaluated on the old one may be resumed or skipped
+    log "$name runs: deleting the done-markers and the training workdirs of earlier calls"
+    rm -rf "$DONE" "$W/.plan" && mkdir -p "$DONE"
+    for d in "$W"/*/; do [[ -d $d/checkpoints ]] && rm -rf "$d"; done
+  fi
   log "start $name (limit ${limit}s)"
-  timeout "$limit" "$@" > "$RES/$name.log" 2>&1
+  rm -f "$marker" "$marker.failed"
+  # own session: a signal to this script's process group does not reach the phase's compilers
+  setsid timeout --foreground --preserve-status -k "$GRACE" "$limit" "$@" > "$RES/$name.log" 2>&1 < /dev/null &
+  CHILD=$!
+  wait "$CHILD"
   local rc=$?
+  while kill -0 "$CHILD" 2>/dev/null; do wait "$CHILD"; rc=$?; done  # a trapped signal interrupts wait
+  CHILD=""
   log "end $name rc=$rc in $((SECONDS - t0))s"
   tail -n 3 "$RES/$name.log" | sed 's/^/    /' | tee -a "$RES/run.log"
+  if (( rc == 0 )); then
+    echo "$sig" > "$marker"
+  elif (( TERMED || rc == 75 || rc == 124 || rc == 137 || rc == 143 )); then
+    log "$name stopped before it finished (rc=$rc): a rerun resumes it"; STOP=1; rc=75
+  else
+    echo "$sig" > "$marker.failed"
+  fi
+  pack
   return $rc
+}
+finish() {  # exit status of a call that stopped early (75: rerun to continue) or failed
+  local rc=${1:-1}
+  (( TERMED )) && rc=143
+  (( STOP && rc != 143 )) && rc=75
+  log "call ends (rc=$rc)"; pack; exit "$rc"
 }
 log "run.sh PIPELINE=$PIPELINE VARIANT=$VARIANT EPISODES=$EPISODES HELDOUT=$HELDOUT STEPS=$STEPS_ZT/$STEPS_ZM/$STEPS_B1/$STEPS_B2 TRAIN_SET=${TRAIN_SET[*]:-} TRIALS=$TRIALS CLUSTERS=$CLUSTERS"
 
 if [[ ${REUSE_DATA:-0} == 1 && -f $D/amc_norm_stats.json ]]; then
   log "reusing the dataset in $D (REUSE_DATA=1)"
 else
-phase generate "${LIMIT_GEN:-150}" $PY -m amc_jax.sim.generate --task all --episodes "$EPISODES" --split both \
-  --ood-episodes "$(( (EPISODES + 3) / 4 ))" --heldout-episodes "$HELDOUT" --out "$D" --workers "$WORKERS" \
-  --image-mode png --overwrite --quiet || exit 1
-phase labels "${LIMIT_LABELS:-90}" $PY -m amc_jax.labels --dataset "$D" --robot builtin --no-progress || exit 1
-phase norm "${LIMIT_NORM:-60}" $PY tools/compute_norm_stats.py --dataset "$D" || exit 1
+FRESH=1 phase generate "${LIMIT_GEN:-150}" $PY -m amc_jax.sim.generate --task all --episodes "$EPISODES" \
+  --split both --ood-episodes "$(( (EPISODES + 3) / 4 ))" --heldout-episodes "$HELDOUT" --out "$D" \
+  --workers "$WORKERS" --image-mode png --overwrite --quiet || finish $?
+phase labels "${LIMIT_LABELS:-90}" $PY -m amc_jax.labels --dataset "$D" --robot builtin --no-progress || finish $?
+phase norm "${LIMIT_NORM:-60}" $PY tools/compute_norm_stats.py --dataset "$D" || finish $?
 fi
 
-plan() {  # plan zt=N zm=N ... -> "STEPS BATCH" matched to those AMC stages
-  local args=()
+plan() {  # plan zt=N zm=N ... -> "STEPS BATCH" matched to those AMC stages (kept in $W/.plan for later calls)
+  local args=() key
   for s in "$@"; do args+=(--stage "$s"); done
-  $PY tools/matched_budget.py --variant "$VARIANT" --dataset "$D" "${args[@]}" "${SETS[@]}" --explain 2>>"$RES/run.log"
+  key=$W/.plan/$(printf '%q ' "$VARIANT" "${args[@]}" "${SETS[@]}" | md5sum | cut -c1-16)
+  if [[ ! -s $key ]]; then
+    mkdir -p "$W/.plan"
+    $PY tools/matched_budget.py --variant "$VARIANT" --dataset "$D" "${args[@]}" "${SETS[@]}" --explain \
+      2>>"$RES/run.log" > "$key.tmp" && mv "$key.tmp" "$key" || { rm -f "$key.tmp"; return 1; }
+  fi
+  cat "$key"
 }
 # each AMC stage's batch (its config with TRAIN_SET applied)
 read -r _ BATCH_ZT < <(plan "zt=$STEPS_ZT") && read -r _ BATCH_ZM < <(plan "zm=$STEPS_ZM") \
   && read -r _ BATCH_B1 < <(plan "b1=$STEPS_B1") && read -r _ BATCH_B2 < <(plan "b2=$STEPS_B2") \
-  || { log "cannot read the stage configs"; exit 1; }
+  || { log "cannot read the stage configs"; finish 1; }
 UNIT=$(( STEPS_ZM * BATCH_ZM ))  # samples of one z_M stage: LIMIT_TRAIN is for this many
 train() {  # train NAME CONFIG INIT ARGS: ARGS = the config argument without variant / dataset: steps=N,batch=B
   local name=$1 config=$2 init=() args=$4
@@ -96,9 +169,9 @@ train() {  # train NAME CONFIG INIT ARGS: ARGS = the config argument without var
   steps=$(sed -n 's/.*steps=\([0-9]*\).*/\1/p' <<< "$args")
   batch=$(sed -n 's/.*batch=\([0-9]*\).*/\1/p' <<< "$args")
   local limit=$(( ${LIMIT_TRAIN:-110} * ( steps * batch + UNIT - 1 ) / UNIT ))
-  phase "train_$name" "$limit" $PY -m amc_jax.train --config "configs/$config:$args,variant=$VARIANT,dataset=$D" \
-    --workdir "$W/$name" "${init[@]}" --set progress=false --set data.num_workers="${DATA_WORKERS:-6}" \
-    "${SETS[@]}" || return 1
+  TRAIN=1 phase "train_$name" "$limit" $PY -m amc_jax.train \
+    --config "configs/$config:$args,variant=$VARIANT,dataset=$D" --workdir "$W/$name" "${init[@]}" \
+    --set progress=false --set data.num_workers="${DATA_WORKERS:-6}" "${SETS[@]}" || return $?
   cp "$W/$name/loss_curves.png" "$RES/loss_$name.png" 2>/dev/null
   return 0
 }
@@ -117,8 +190,8 @@ fruit=(--set "closed_loop.tasks=[fruit,fruit_ood]" "${cl[@]}")
 contact=(--set "closed_loop.tasks=[plug,vase]" "${cl[@]}")
 
 if [[ $PIPELINE == amc || $PIPELINE == all ]]; then
-  train zt zt.py "" "steps=$STEPS_ZT,batch=$BATCH_ZT" || exit 1
-  train zm zm.py zt "steps=$STEPS_ZM,batch=$BATCH_ZM" || exit 1
+  train zt zt.py "" "steps=$STEPS_ZT,batch=$BATCH_ZT" || finish $?
+  train zm zm.py zt "steps=$STEPS_ZM,batch=$BATCH_ZM" || finish $?
   evaluate steering zm steering "${steer[@]}"
   # the same interventions with the requested mode's code as the coordinate: execution without grounding (issue 16)
   evaluate steering zm steering_oracle "${steer[@]}" --set steering.coordinate=oracle
@@ -126,8 +199,9 @@ if [[ $PIPELINE == amc || $PIPELINE == all ]]; then
     --set mechanism_per_domain="${MECH_PER_DOMAIN:-32}"
   # AMC (force-free): the z_M checkpoint, the paper's force-free recipe, on all four tasks
   evaluate closed_loop zm closed_loop_amc "${all4[@]}" --set closed_loop_force=false
-  train b1 b1.py zm "steps=$STEPS_B1,batch=$BATCH_B1" || exit 1
-  train b2 b2.py b1 "steps=$STEPS_B2,batch=$BATCH_B2" || exit 1
+  (( STOP )) && finish 75  # B1 starts only after z_M's evaluations are done or skipped for good
+  train b1 b1.py zm "steps=$STEPS_B1,batch=$BATCH_B1" || finish $?
+  train b2 b2.py b1 "steps=$STEPS_B2,batch=$BATCH_B2" || finish $?
   evaluate force b2 force --set force_examples="${FORCE_EXAMPLES:-50}"
   evaluate closed_loop b2 closed_loop_force "${contact[@]}"
   evaluate closed_loop b2 closed_loop_force_off "${contact[@]}" --set closed_loop_force=false  # ablation row
@@ -135,9 +209,9 @@ fi
 
 if [[ $PIPELINE == baselines || $PIPELINE == all ]]; then
   want() { [[ " $BASELINES " == *" $1 "* ]]; }
-  read -r S_ZM BT_ZM < <(plan "zt=$STEPS_ZT" "zm=$STEPS_ZM") || exit 1           # vs z_M
-  read -r S_CONT BT_CONT < <(plan "b1=$STEPS_B1" "b2=$STEPS_B2") || exit 1           # continuation by B1 + B2
-  read -r S_B2 BT_B2 < <(plan "zt=$STEPS_ZT" "zm=$STEPS_ZM" "b1=$STEPS_B1" "b2=$STEPS_B2") || exit 1  # vs B2
+  read -r S_ZM BT_ZM < <(plan "zt=$STEPS_ZT" "zm=$STEPS_ZM") || finish 1           # vs z_M
+  read -r S_CONT BT_CONT < <(plan "b1=$STEPS_B1" "b2=$STEPS_B2") || finish 1           # continuation by B1 + B2
+  read -r S_B2 BT_B2 < <(plan "zt=$STEPS_ZT" "zm=$STEPS_ZM" "b1=$STEPS_B1" "b2=$STEPS_B2") || finish 1  # vs B2
   log "matched budgets: z_T + z_M = $S_ZM x $BT_ZM, B1 + B2 = $S_CONT x $BT_CONT, z_T + z_M + B1 + B2 = $S_B2 x $BT_B2 (steps x batch)"
   if want pi05 && train pi05 baseline_pi05.py "" "steps=$S_ZM,batch=$BT_ZM"; then
     evaluate steering pi05 steering_pi05 "${steer[@]}"
@@ -161,6 +235,7 @@ if [[ $PIPELINE == baselines || $PIPELINE == all ]]; then
   fi
 fi
 
+(( TERMED )) && finish 143
 # the budget every trained checkpoint actually got (step x batch along init_from), beside the run log
 $PY - "$W" "$RES/pipeline_budgets.json" <<'EOF' 2>>"$RES/run.log"
 import json, sys
@@ -177,7 +252,8 @@ for d in sorted(p for p in w.iterdir() if (p / "checkpoints").is_dir()):
 prev = json.loads(out.read_text()) if out.is_file() else {}
 out.write_text(json.dumps({**prev, **got}, indent=1) + "\n")
 EOF
-log "done"
+(( STOP )) && finish 75
+log "done: every phase of PIPELINE=$PIPELINE has finished"
 if [[ -n ${TIER:-} ]]; then
   $PY experiments/sim_small/collect.py "$RES" --tier "$TIER" --machine "${MACHINE:-unspecified machine}" \
     --note "${NOTE:-}" | tee -a "$RES/run.log"
