@@ -63,8 +63,12 @@ def enable_compilation_cache() -> str | None:
     if not current:
         os.makedirs(path, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    for name, value in (("jax_persistent_cache_min_compile_time_secs", 0.0),
+                        ("jax_persistent_cache_min_entry_size_bytes", 0)):  # fmt: skip
+        try:
+            jax.config.update(name, value)
+        except AttributeError:  # a jax without the option: the cache still works, with that option's default
+            pass
     return path
 
 

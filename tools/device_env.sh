@@ -12,7 +12,8 @@ ldconfig
 export PYTHONPATH=$PWD:/tmp/site PYTHON=python3 PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 # several processes (training, grain workers, evaluation) may share the card: take memory as needed
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
-export JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache
+# the persistent compilation cache of every entry point (amc_jax._env.enable_compilation_cache; run.sh keeps this)
+export AMC_JAX_CACHE=${AMC_JAX_CACHE:-/tmp/jax_cache}
 egl_vendor=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
 [[ -f $egl_vendor ]] && export __EGL_VENDOR_LIBRARY_FILENAMES=$egl_vendor
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
