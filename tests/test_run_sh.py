@@ -60,7 +60,8 @@ def test_a_chain_of_short_calls_finishes_every_phase_once(env):
     evals = [c for c in calls if "amc_jax.eval" in c]
     assert len(evals) == len(set(evals)) == 7  # each evaluation once, none repeated after it succeeded
     log = (Path(env["WORKDIR"]) / "results" / "run.log").read_text()
-    assert "skip generate: done in an earlier call" in log and "rerun to continue" in log
+    assert "skip generate: done in an earlier call" in log
+    assert "a rerun resumes it" in log or "rerun to continue" in log  # cut at its limit, or stopped before a phase
     assert _call(env, BUDGET="4").returncode == 0  # all done: the next call only skips
 
 
