@@ -30,8 +30,8 @@
 # Resumable, as a chain of calls (issue 28): the same command, called again, continues where the last call stopped.
 # - A phase that succeeded writes a done-marker ($WORKDIR/.done/NAME, holding its command line); a later call with
 #   the same command line skips it. A phase that failed is marked NAME.failed and skipped too (RETRY=1 reruns it).
-#   Regenerating the dataset (the generate phase runs) deletes every marker and training workdir first: nothing
-#   trained on an earlier dataset is resumed.
+#   Regenerating the dataset (the generate phase runs) deletes every marker, training workdir and result first:
+#   nothing trained or evaluated on an earlier dataset is resumed or packed.
 # - BUDGET is this call's wall clock (e.g. 540 for a 10-minute device call). A training phase (resumable: it
 #   continues from its newest checkpoint) starts while MIN_TRAIN seconds are left and gets the rest as its limit; any
 #   other phase starts only if its whole limit fits. MARGIN seconds are kept for the save and the packing. The first
@@ -103,14 +103,16 @@ phase() {  # phase NAME LIMIT cmd... (TRAIN=1 in the environment of the call: re
   fi
   (( left < limit )) && limit=$left
   if (( ${FRESH:-0} )); then  # a new dataset: nothing trained or evaluated on the old one may be resumed or skipped
-    log "$name runs: deleting the done-markers and the training workdirs of earlier calls"
+    log "$name runs: deleting the done-markers, training workdirs and results of earlier calls"
     rm -rf "$DONE" "$W/.plan" && mkdir -p "$DONE"
     for d in "$W"/*/; do [[ -d $d/checkpoints ]] && rm -rf "$d"; done
+    find "$RES" -mindepth 1 ! -name run.log -exec rm -rf {} +
   fi
   log "start $name (limit ${limit}s)"
   rm -f "$marker" "$marker.failed"
+  echo "=== $(date -u +%FT%TZ) start (limit ${limit}s)" >> "$RES/$name.log"  # a resumed phase appends to its log
   # own session: a signal to this script's process group does not reach the phase's compilers
-  setsid timeout --foreground --preserve-status -k "$GRACE" "$limit" "$@" > "$RES/$name.log" 2>&1 < /dev/null &
+  setsid timeout --foreground --preserve-status -k "$GRACE" "$limit" "$@" >> "$RES/$name.log" 2>&1 < /dev/null &
   CHILD=$!
   wait "$CHILD"
   local rc=$?
