@@ -4,6 +4,9 @@ tracing, lowering to MLIR, backend (XLA) compilation, and the persistent cache's
 
     python tools/compile_profile.py --config configs/zm.py:steps=20,variant=tiny,dataset=DIR --workdir DIR \\
       --set init_from=ZT --set progress=false        # figures: experiments/performance/compile.md
+
+Run it with `PYTHONPATH=.` from the repository root when another checkout is installed (a script's own folder, not
+the working directory, is first on sys.path).
 """
 
 from __future__ import annotations
