@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from amc_jax import _env
 from amc_jax.config import apply_overrides
 from amc_jax.data import validate
 from amc_jax.data.loader import make_source
@@ -251,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _env.enable_compilation_cache()
     if args.dataset is None and args.protocol != "closed_loop":
         parser.error(f"--dataset is required for protocol {args.protocol!r}")
     ecfg = apply_overrides(EvalConfig(), args.overrides)
