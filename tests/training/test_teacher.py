@@ -87,7 +87,9 @@ def test_zm_teacher_is_frozen_zt_on_atomic_prompts(tmp_path):
               "stabilize_from_frac=null", "log_interval=1"]  # fmt: skip
     zt = load_config(f"configs/zt.py:tiny,dataset={root},steps=4", [*common, "save_interval=4"])
     train(zt, tmp_path / "zt")
-    zm_over = [*common, "save_interval=2", f"init_from={tmp_path / 'zt'}", "peak_lr=3e-3"]
+    # the dataset has no cameras: z_M's full observation declares every slot absent (zero images, mask False)
+    no_cams = "data.camera_map={'base_0_rgb': None, 'left_wrist_0_rgb': None, 'right_wrist_0_rgb': None}"
+    zm_over = [*common, "save_interval=2", f"init_from={tmp_path / 'zt'}", "peak_lr=3e-3", no_cams]
     zm = load_config(f"configs/zm.py:tiny,dataset={root},steps=2", zm_over)
     train(zm, tmp_path / "zm")
     path = tmp_path / "zm" / teacher_lib.FILENAME
