@@ -12,9 +12,10 @@ refused before any work).
    (training episodes, no augmentation, fixed flow noise and time) before and after the stage, so that a falling
    loss is visible through the batch-to-batch noise of the logged losses (batch 8-32),
 4. with `--eval` (default on): after z_M the imitation line (`amc_jax.eval.imitation`: TCP step predicted vs
-   demonstrated, TCP RMS, chunk-to-noise correlation), after training the grounding diagnostic on the held-out
-   split (`amc_jax.eval.grounding`: nearest-code accuracy of z_T's and z_M's directions on single-atom rows, hold
-   apart, against updates, drawn to WORKDIR/grounding_curves.png), and at the end the atomic steering table via
+   demonstrated, TCP RMS, chunk-to-noise correlation) and the closed-loop line (fruit, force route off: the recorded
+   layout of one training episode and two held-out layout seeds, progress per trial), after training the grounding
+   diagnostic on the held-out split (`amc_jax.eval.grounding`: nearest-code accuracy of z_T's and z_M's directions on
+   single-atom rows, hold apart, against updates, drawn to WORKDIR/grounding_curves.png), and at the end the atomic steering table via
    `amc_jax.eval.steering.run_quick`, then the same interventions with the oracle coordinate (the requested mode's
    code as the prompted arm's z: execution without grounding); it prints where the checkpoints and plots are.
 
@@ -186,6 +187,28 @@ def _imitation(cfg, params) -> dict:
     return res["summary"]
 
 
+def _closed_loop(workdir: Path, data_dir: Path, cfg, params) -> None:
+    """Closed-loop fruit trials of the z_M policy (force route off): the recorded layout of one training episode
+    (replay: can it redo what it was trained on?) and two held-out layout seeds; one progress figure per trial."""
+    from amc_jax.eval import closed_loop as cl
+    from amc_jax.eval.policy import InferenceConfig
+
+    t0 = time.time()
+    model, _, _ = build_model(cfg)
+    stats = NormStats.load(cfg.data.norm_stats_path)
+    policy = InferencePolicy(model, params, stats, _default_tokenizer(cfg.data)(), InferenceConfig(use_force=False),
+                             compiler_options=FAST)  # fmt: skip
+    parts = []
+    for layouts, trials in (("replay", 1), ("heldout", 2)):
+        ccfg = cl.ClosedLoopConfig(tasks=("fruit",), trials=trials, layouts=layouts)
+        res = cl.run_closed_loop(policy, workdir / f"closed_loop_{layouts}", ccfg, progress=False,
+                                 subtask_factory=cl.task_state_factory, dataset=str(data_dir))  # fmt: skip
+        per = ", ".join(f"{100 * r['progress']:.0f}%" for r in res["trials"]["fruit"])
+        parts.append(f"{layouts} {per}")
+    print(f"[quickstart] zm closed loop, fruit, progress per trial: {'; '.join(parts)} "
+          f"(records in {workdir}/closed_loop_*; {time.time() - t0:.0f} s)")  # fmt: skip
+
+
 def _grounding(workdir: Path, data_dir: Path, zt_start, sets: dict | None = None) -> None:
     """Nearest-code accuracy and angle on held-out single-atom rows against updates (`amc_jax.eval.grounding`):
     z_T's view (vision-free, atomic prompt) over the z_T checkpoints, z_M's (full observation, native prompt) over
@@ -308,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[quickstart] {stage}: {line}")
         if stage == "zm" and args.eval:
             _imitation(cfg, res.state.params)
+            _closed_loop(workdir, data_dir, cfg, res.state.params)
     if args.eval:
         _grounding(workdir, data_dir, first_init, sets)
     print("\n[quickstart] done in %.0f s. Outputs:" % (time.time() - t_start))
