@@ -61,6 +61,8 @@ CLOSED_LOOP_RUNS = [
     ("ForceVLA", "closed_loop_forcevla", "ForceVLA", AMC_FORCE),
     (AMC_FORCE, "closed_loop_force", "AMC + Force", None),
     ("AMC + Force, route disabled (ablation)", "closed_loop_force_off", None, AMC_FORCE),
+    # a diagnostic, not a method: the z_M checkpoint on the recorded layouts of its own fruit training episodes
+    ("AMC (z_M), replay of training layouts (diagnostic)", "closed_loop_replay", None, None),
 ]
 TABLES = {  # table folder -> the run folders it files
     "steering": tuple(STEERING_RUNS.values()),

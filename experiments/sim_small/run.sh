@@ -20,7 +20,7 @@
 # Latent and force read the held-out split (HELDOUT episodes per task family, atomic 4x), which training never reads.
 #
 # Knobs: VARIANT EPISODES HELDOUT STEPS (STEPS_ZT STEPS_ZM STEPS_B1 STEPS_B2 per stage) TRAIN_SET="k=v ..." (every
-# training run, both sides) WORKERS DATA_WORKERS TRIALS CLUSTERS LATENT_PER_KIND MECH_PER_DOMAIN FORCE_EXAMPLES
+# training run, both sides) WORKERS DATA_WORKERS TRIALS CL_WORKERS CLUSTERS LATENT_PER_KIND MECH_PER_DOMAIN FORCE_EXAMPLES
 # CL_MAX_STEPS (closed-loop trial length cap, for smoke runs);
 # BASELINES="pi05 rss la4vla forcevla"; time limits in seconds: BUDGET (this call), LIMIT_GEN, LIMIT_LABELS,
 # LIMIT_TRAIN (per STEPS x z_M-batch of samples; longer baseline runs get proportionally more), LIMIT_EVAL, LIMIT_CL;
@@ -185,7 +185,8 @@ evaluate() {  # evaluate PROTOCOL NAME OUTDIR [--set ...]
     --out "$RES/$out" "$@"
 }
 steer=(--set steering.num_clusters="$CLUSTERS")
-cl=(--set closed_loop.trials="$TRIALS")
+# closed-loop trials run in CL_WORKERS processes (each builds its own policy; a trial's record does not depend on it)
+cl=(--set closed_loop.trials="$TRIALS" --set closed_loop.workers="${CL_WORKERS:-1}")
 [[ -n ${CL_MAX_STEPS:-} ]] && cl+=(--set closed_loop.max_steps="$CL_MAX_STEPS")  # smoke runs: shorter trials
 all4=("${cl[@]}")
 fruit=(--set "closed_loop.tasks=[fruit,fruit_ood]" "${cl[@]}")
@@ -201,6 +202,9 @@ if [[ $PIPELINE == amc || $PIPELINE == all ]]; then
     --set mechanism_per_domain="${MECH_PER_DOMAIN:-32}"
   # AMC (force-free): the z_M checkpoint, the paper's force-free recipe, on all four tasks
   evaluate closed_loop zm closed_loop_amc "${all4[@]}" --set closed_loop_force=false
+  # replay of the recorded fruit training layouts (issue 26): a policy that fits its demonstrations must redo them
+  evaluate closed_loop zm closed_loop_replay --set "closed_loop.tasks=[fruit]" --set closed_loop.layouts=replay \
+    --set closed_loop.trials="$EPISODES" --set closed_loop.workers="${CL_WORKERS:-1}" --set closed_loop_force=false
   (( STOP )) && finish 75  # B1 starts only after z_M's evaluations are done or skipped for good
   train b1 b1.py zm "steps=$STEPS_B1,batch=$BATCH_B1" || finish $?
   train b2 b2.py b1 "steps=$STEPS_B2,batch=$BATCH_B2" || finish $?
