@@ -150,3 +150,19 @@ def test_run_episode_executes_each_chunk_from_its_anchor(episode):
     # the update at offset i comes after i actions of its horizon were executed
     assert all(steps == anchor + off for anchor, off, steps in runner.updates)
     assert r["progress"] == pytest.approx(meta["progress"]) and r["success"]
+
+
+def test_replay_trials_take_the_recorded_layouts(episode):
+    root, ds, _ = episode
+    meta = ds.episode_meta(0)
+    specs = cl.trial_specs(cl.ClosedLoopConfig(tasks=("fruit",), trials=1, layouts="replay"), dataset=str(root))
+    assert [(s.family, s.seed, s.split, s.episode_index) for s in specs] == [("fruit", meta["seed"], "train", 0)]
+    held = cl.trial_specs(cl.ClosedLoopConfig(tasks=("fruit",), trials=2))
+    assert [s.seed for s in held] == [1_000_000, 1_000_001] and all(s.episode_index is None for s in held)
+    with pytest.raises(ValueError, match="needs 2 recorded 'fruit' episodes"):
+        cl.trial_specs(cl.ClosedLoopConfig(tasks=("fruit",), trials=2, layouts="replay"), dataset=str(root))
+    with pytest.raises(ValueError, match="pass --dataset"):
+        cl.trial_specs(cl.ClosedLoopConfig(tasks=("fruit",), trials=1, layouts="replay"))
+    for bad in ({"layouts": "train"}, {"workers": 0}, {"replan_steps": 0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            cl.ClosedLoopConfig(**bad)
