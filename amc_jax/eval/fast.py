@@ -21,6 +21,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from amc_jax.conventions import has_state_channels
 from amc_jax.data.norm import EPS
 from amc_jax.eval.policy import InferencePolicy
 from amc_jax.eval.policy import WrenchHistory
@@ -125,7 +126,7 @@ class FastRTCRunner:
             return None
         if history is None:
             raise ValueError("the force route is on: pass the WrenchHistory (or set InferenceConfig.use_force=False)")
-        return [history.windows(anchor, offset, p.slow_samples, p.fast_samples, p.channels > 6)]
+        return [history.windows(anchor, offset, p.slow_samples, p.fast_samples, has_state_channels(p.channels))]
 
     def start(self, obs_dict: dict, prompt: str, history: WrenchHistory | None = None, *, noise=None, rng=None):
         p = self.policy

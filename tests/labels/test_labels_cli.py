@@ -290,6 +290,7 @@ def test_states_outside_your_robots_limits_are_reported(tmp_path, capsys):
     from amc_jax.lerobot import EpisodeData
     from amc_jax.lerobot import LeRobotDataset
     from amc_jax.lerobot import write_dataset
+    from amc_jax.lerobot.fingerprint import FINGERPRINT_KEY
     from tests.kinematics.third_party import spec_path
     from tests.kinematics.third_party import write_model
 
@@ -314,6 +315,9 @@ def test_states_outside_your_robots_limits_are_reported(tmp_path, capsys):
         err = capsys.readouterr().err
         assert "episode 0, frame 25" in err and f"column {col}" in err and what in err and "outside the robot" in err
         shutil.copytree(side, bad_root / "amc_labels")  # the sidecar of the good data names the robot and model
+        meta_file = bad_root / "amc_labels" / "meta.json"  # as a sidecar written before fingerprints: accepted
+        meta_file.write_text(json.dumps({k: v for k, v in json.loads(meta_file.read_text()).items()
+                                         if k != FINGERPRINT_KEY}))  # fmt: skip
         ds = LeRobotDataset(bad_root)
         limits = validate.limits_of_robot(robot_layout.resolve_robot(None, bad_root / "amc_labels"))
         assert limits is not None and what in limits.names[col]

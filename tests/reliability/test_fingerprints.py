@@ -209,7 +209,7 @@ def test_a_teacher_table_of_other_data_is_recomputed_with_one_warning(zm_setup, 
     with caplog.at_level(logging.WARNING, logger="amc_jax"):
         table = teacher(has_ckpt=True, init_from=None, fingerprint=None)  # resume on the regenerated dataset
     assert len(calls) == 2 and table.meta[FINGERPRINT_KEY] == dataset_fingerprint(root)
-    warn = [r.getMessage() for r in caplog.records if "teacher" in r.getMessage()]
+    warn = [r.getMessage() for r in caplog.records if "teacher" in r.getMessage() and r.levelno >= logging.WARNING]
     assert len(warn) == 1 and "stale" in warn[0] and "episodes 2 -> 3" in warn[0] and "recomputing" in warn[0]
 
 

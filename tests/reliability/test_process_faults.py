@@ -25,7 +25,8 @@ from .conftest import run_py
 
 pytestmark = pytest.mark.slow
 
-STEPS = 60  # long enough that a signal sent after one more logged record lands before the end on a loaded machine
+STEPS = 400  # long enough that a signal sent 0.2 s after one more logged record lands before the end (60 did not on
+# an idle machine once the toy's step compiled once for the whole run)
 
 
 def committed(workdir: Path) -> list[int]:
