@@ -81,12 +81,20 @@ def exit_interrupted_now(signame: str, when: str) -> None:
         os._exit(EXIT_INTERRUPTED)
 
 
-def exit_on_startup_signals(prog: str) -> None:
+STARTUP = "during start-up, before the training loop"
+
+
+def exit_on_startup_signals(prog: str, when: str = STARTUP) -> None:
     """Until the training loop installs its own handlers (which save and exit 75), SIGTERM / SIGINT end the process
-    at once with exit 75 and one line saying that nothing was saved (`exit_interrupted_now`): before the loop
-    nothing of the run's state exists to save, and imports, the data open, the model build, the teacher table or a
-    restore may take minutes, longer than a scheduler's grace period. Call it first thing in an entry point (only in
-    the main thread)."""
+    at once with exit 75 and one line saying that nothing was saved (`exit_interrupted_now`, `PROG: interrupted by
+    SIG WHEN: ...`): before the loop nothing of the run's state exists to save, and imports, the data open, the model
+    build, the teacher table or a restore may take minutes, longer than a scheduler's grace period. Call it first
+    thing in an entry point (only in the main thread).
+
+    An entry point without a training loop (eval, labels) never calls `startup_over`, so the handler stays in charge
+    to the end: a signal at any point exits 75 with the one line (the label sidecar is written by rename; an eval
+    report being written at that instant may be left partial, and the rerun rewrites it). `serve` calls
+    `startup_over` when it starts serving (its own SIGTERM drain takes over; Ctrl-C is KeyboardInterrupt again)."""
     import signal
 
     _startup["prog"] = prog
@@ -97,7 +105,7 @@ def exit_on_startup_signals(prog: str) -> None:
             signal.signal(signum, signal.SIG_DFL)
             signal.raise_signal(signum)
             return
-        exit_interrupted_now(signal.Signals(signum).name, "during start-up, before the training loop")
+        exit_interrupted_now(signal.Signals(signum).name, when)
 
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, handle)

@@ -25,6 +25,11 @@ Every step is skipped when its output already exists, so an interrupted quicksta
 
 from __future__ import annotations
 
+if __name__ == "__main__":  # first of all: a SIGTERM during the imports below already ends with rc 75 and one line
+    from amc_jax import entry as _entry
+
+    _entry.exit_on_startup_signals("python -m amc_jax.quickstart")
+
 import argparse
 import sys
 import time

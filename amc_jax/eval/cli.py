@@ -263,4 +263,5 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":  # pragma: no cover
     from amc_jax import entry
 
+    entry.exit_on_startup_signals("python -m amc_jax.eval", when="before it finished")
     sys.exit(entry.run(main, prog="python -m amc_jax.eval"))

@@ -6,7 +6,12 @@ wire protocol; everything it needs comes from the checkpoint's assets. `--set` o
 --set optional_cameras=[observation.images.left_wrist]`. Message fields: `amc_jax/serve/__init__.py`, the README.
 """
 
-import argparse
+if __name__ == "__main__":  # first of all: a SIGTERM during the imports, the build or the warm-up ends with rc 75
+    from amc_jax import entry as _entry
+
+    _entry.exit_on_startup_signals("python -m amc_jax.serve", when="during start-up, before serving")
+
+import argparse  # noqa: E402
 import logging
 import sys
 

@@ -33,6 +33,7 @@ import traceback
 from websockets.asyncio.server import serve
 from websockets.exceptions import ConnectionClosed
 
+from amc_jax import entry
 from amc_jax.serve import wire
 from amc_jax.serve.host import HostSpec
 from amc_jax.serve.host import RequestError
@@ -227,10 +228,15 @@ class PolicyServer:
         """Serve until SIGTERM (or `request_stop`): then drain, close every connection with 1001 and return."""
         loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        previous = signal.getsignal(signal.SIGTERM)
+        previous, previous_int = signal.getsignal(signal.SIGTERM), None
         try:
             loop.add_signal_handler(signal.SIGTERM, self.request_stop)
             handled = True
+            # the start-up handler (entry.exit_on_startup_signals: exit 75 at once) gives way: SIGTERM drains, Ctrl-C
+            # is a KeyboardInterrupt again (python -m amc_jax.serve ends with rc 0)
+            entry.startup_over()
+            if signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+                previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
         except (NotImplementedError, RuntimeError, ValueError):  # not the main thread / no signals on this loop
             handled = False
         try:
@@ -255,6 +261,8 @@ class PolicyServer:
             if handled:
                 loop.remove_signal_handler(signal.SIGTERM)
                 signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+                if previous_int is not None:
+                    signal.signal(signal.SIGINT, previous_int)
 
 
 def run(checkpoint: str, scfg: ServeConfig) -> None:
