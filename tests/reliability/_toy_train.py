@@ -5,7 +5,7 @@ the orbax Checkpointer with async saves, the grain iterator over fake batches (i
 the CLI plumbing (`amc_jax.entry.run`). Only the network is a toy (one linear force predictor), so no process spends
 its life tracing the tiny pi0.5 model.
 
-    python tests/reliability/_toy_train.py --workdir DIR [--steps 24] [--width 16] [--out final.npz]
+    python tests/reliability/_toy_train.py --workdir DIR [--steps 24] [--width 16] [--out final.npz] [--num-workers 1]
 
 On success it writes the final parameters, optimizer state and data-iterator state to `--out` (default
 DIR/final.npz), for bitwise comparison between runs.
@@ -77,12 +77,14 @@ def main(argv=None) -> int:
     p.add_argument("--width", type=int, default=1, help="ballast rows of 1024 floats (checkpoint size)")
     p.add_argument("--lr", type=float, default=1e-2)
     p.add_argument("--out", default=None)
+    p.add_argument("--num-workers", type=int, default=0, help="grain worker processes (data.num_workers)")
     args = p.parse_args(argv)
     entry.exit_on_startup_signals("_toy_train.py")  # as amc_jax.train: a signal before the loop exits 75 at once
     loop = LoopConfig(num_steps=args.steps, batch_size=8, log_interval=4, save_interval=args.save_interval, keep=3,
                       seed=0, async_save=True, xla_opt_level=0)  # fmt: skip
     mask = {"w": True, "b": True, "ballast": True}
-    data = iter(make_dataset(DATA, split="train", seed=0, global_batch=8))
+    dcfg = dataclasses.replace(DATA, num_workers=args.num_workers)
+    data = iter(make_dataset(dcfg, split="train", seed=0, global_batch=8))
     with workdir_lock(args.workdir):  # one process per workdir, as amc_jax.train holds it
         res = run_stage(
             loop, policy=ToyForcePolicy(), init_params=init_params(args.width), mask=mask,

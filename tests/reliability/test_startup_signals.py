@@ -83,3 +83,35 @@ def test_a_signal_during_the_first_compile_exits_within_seconds(tmp_path, sub_en
     line = _group_signal_exits_75(proc, signal.SIGTERM, ("before the first training step",))
     assert line.startswith("python -m amc_jax.train: interrupted by SIGTERM before the first training step")
     assert not (wd / "metrics.jsonl").read_text().strip()  # no step had run
+
+
+@pytest.mark.parametrize("when", ["start-up", "after the first step"])
+def test_a_group_signal_with_data_workers_does_not_hang(tmp_path, sub_env, when):
+    """Issue 31.5: with `data.num_workers > 0` a group SIGTERM hung runs in grain's prefetch queue (the workers got
+    it too). At start-up the handler leaves by `os._exit` (nothing to join); after the first step the loop saves the
+    current step from batches already prefetched and exits 75 (the workers are not joined either)."""
+    from .conftest import TOY
+
+    wd = tmp_path / "toy"
+    cmd = [sys.executable, str(TOY), "--workdir", str(wd), "--steps", "100000", "--save-interval", "1000",
+           "--num-workers", "1"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=REPO, env=sub_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # fmt: skip
+    if when == "start-up":
+        _wait_for_file(wd / ".amc_lock", proc)
+        _group_signal_exits_75(proc, signal.SIGTERM, ("during start-up", "before the first training step"))
+        return
+    metrics = wd / "metrics.jsonl"
+    _wait_for_file(metrics, proc)
+    t0 = time.time()
+    while not metrics.read_text().strip():  # a step was logged: the loop's handler saves from here
+        assert proc.poll() is None and time.time() - t0 < 300, proc.communicate()[1][-3000:]
+        time.sleep(0.02)
+    t0 = time.time()
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert time.time() - t0 < 10, err[-3000:]
+    assert proc.returncode == 75, err[-3000:]
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if "interrupted by" in ln]
+    assert len(lines) == 1 and "interrupted by SIGTERM at step" in lines[0] and "; saved step" in lines[0], err
