@@ -145,6 +145,11 @@ class LossConfig:
             raise ValueError(f"zt_condition must be 'd' or 'z', got {self.zt_condition!r}")
         if self.tau <= 0:
             raise ValueError(f"tau must be > 0, got {self.tau}")
+        kinds = {int(k): k.name.lower() for k in LabelKind}
+        bad = [k for k in self.atomic_kinds if not isinstance(k, int) or k not in kinds]
+        if bad:  # a code no label carries would silently turn the atomic losses off
+            valid = ", ".join(f"{c} {n}" for c, n in kinds.items())
+            raise ValueError(f"atomic_kinds holds {bad}, not label kind codes ({valid})")
         if self.arm_joints is not None:
             object.__setattr__(self, "arm_joints", tuple(tuple(int(i) for i in js) for js in self.arm_joints))
         _ = self.layout  # validates the columns

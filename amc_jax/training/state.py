@@ -5,7 +5,8 @@ into shardings, and `jax.jit(init, out_shardings=...)` materializes every leaf d
 parameter tree (`init_from`: the previous stage's params, or openpi params loaded by `amc_jax.weights`) replaces the
 matching leaves inside the same jit, so replaced random inits are dead code; every loaded leaf must match the
 model's shape (a mismatch names the path and both shapes), loaded leaves are cast to the model's dtype, and paths
-the model does not have are reported as an error unless `allow_unused=True`.
+the model does not have are reported as an error (naming the checkpoint's likely origin: another route or
+variant) unless `allow_unused=True` (a Python-API option; the command line has no way to ignore them).
 """
 
 from __future__ import annotations
@@ -46,7 +47,8 @@ def _check_partial(shapes: dict, loaded: dict, allow_unused: bool, source: str) 
     if unused and not allow_unused:
         raise ValueError(
             f"{source}: {len(unused)} parameter(s) not in the model, e.g. {unused[:5]} "
-            "(pass allow_unused=True to ignore them)"
+            "(they come from another model: is init_from / openpi_params a checkpoint of this route and "
+            "model_variant?)"
         )
     used = {}
     for path, x in loaded.items():

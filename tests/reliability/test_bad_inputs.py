@@ -173,6 +173,8 @@ CASES = [
     ("prompt_dropout=2", "train", B1 + ["--set", "data.prompt_dropout=2"], 2, ["'data.prompt_dropout'"]),
     ("optim.b2=1", "train", B1 + ["--set", "optim.b2=1"], 2, ["'optim.b2'"]),
     ("loss.tau=0", "train", B1 + ["--set", "loss.tau=0"], 2, ["'loss.tau'"]),
+    ("loss.atomic_kinds=9", "train", B1 + ["--set", "loss.atomic_kinds=9"], 2,
+     ["'loss.atomic_kinds'", "not label kind codes", "1 single"]),
     ("unknown key", "train", B1 + ["--set", "num_stepz=5"], 2, ["unknown config key 'num_stepz'", "num_steps"]),
     ("not an int", "train", B1 + ["--set", "num_steps=many"], 2, ["'num_steps'", "expected int"]),
     ("missing config file", "train", ["--config", "nope.py", "--workdir", "{wd}"], 2, ["'nope.py' not found"]),
@@ -315,3 +317,16 @@ def test_the_real_entry_points_print_one_line(tmp_path, sub_env, data):
     assert not (tmp_path / "wd").exists()  # nothing was written
     r = run_py(["tools/compute_norm_stats.py", "--dataset", data["nan_state"], "--out", tmp_path / "s.json"], sub_env)
     assert r.returncode == 1 and "episode 1, frame 7" in error_line(r.stderr)
+
+
+def test_unused_init_from_params_name_what_a_user_can_change():
+    """Issue 31.6: the error suggested `allow_unused=True`, which the command line cannot set."""
+    from amc_jax.training.state import _check_partial
+
+    shapes = {"a": np.zeros(2)}
+    with pytest.raises(ValueError) as e:
+        _check_partial(shapes, {"a": np.zeros(2), "b/c": np.zeros(1)}, False, "init_from")
+    msg = str(e.value)
+    assert "allow_unused" not in msg
+    assert msg.startswith("init_from: 1 parameter(s) not in the model, e.g. ['b/c']")
+    assert "init_from / openpi_params" in msg and "model_variant" in msg
