@@ -188,6 +188,41 @@ def verify_step(step_dir: str | os.PathLike) -> str | None:
     return problem
 
 
+class _HeldLibraryErrors(logging.Filter):
+    """While a save is in flight, other libraries' ERROR records (orbax logs through absl from its background commit
+    thread and from `wait_until_finished`; asyncio) are held, not printed: a failed commit is re-raised in the main
+    thread as one CheckpointError, which the command reports in one line (a full disk used to add 2-4 absl ERROR
+    lines and an asyncio traceback). When the commit succeeds, or with --debug (amc_jax at DEBUG), they are printed
+    after all. On the root logger's handlers, where every library's records end up (`entry.setup_logging`)."""
+
+    def __init__(self):
+        super().__init__()
+        self.records: list[logging.LogRecord] = []
+        self.handlers: list[logging.Handler] = []
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno >= logging.ERROR and not record.name.startswith("amc_jax"):
+            if not any(r is record for r in self.records):  # one record reaches every root handler
+                self.records.append(record)
+            return False
+        return True
+
+    def hold(self) -> None:
+        if not self.handlers:
+            self.handlers = list(logging.getLogger().handlers)
+            for h in self.handlers:
+                h.addFilter(self)
+
+    def release(self, failed: bool) -> None:
+        for h in self.handlers:
+            h.removeFilter(self)
+        self.handlers, records, self.records = [], self.records, []
+        if failed and not logging.getLogger("amc_jax").isEnabledFor(logging.DEBUG):
+            return  # the failure is reported by the CheckpointError
+        for r in records:
+            logging.getLogger(r.name).handle(r)
+
+
 @dataclasses.dataclass
 class Checkpointer:
     """A CheckpointManager for one stage's work directory (`<workdir>/checkpoints`)."""
@@ -199,6 +234,7 @@ class Checkpointer:
 
     def __post_init__(self):
         self._pending: int | None = None  # the step whose async commit is in flight
+        self._held = _HeldLibraryErrors()  # library error logs of the save in flight
         self.directory = Path(self.directory).absolute()
         opts = ocp.CheckpointManagerOptions(
             max_to_keep=self.max_to_keep,
@@ -285,11 +321,15 @@ class Checkpointer:
         # The previous step's background commit is waited for first (orbax would wait anyway), so that its failure
         # names its own step; for a full disk the error says so in one line (orbax chains several tracebacks).
         self.wait()
+        self._held.hold()
         try:
             saved = self.manager.save(step, args=ocp.args.Composite(**args), force=force)
         except Exception as e:  # noqa: BLE001 - re-raised with the path
+            self._held.release(failed=True)
             raise CheckpointError(f"saving step {step} in {self.directory} failed: {_short(e)}") from e
         self._pending = step if saved else None
+        if not saved:
+            self._held.release(failed=False)
         if saved and not self.async_save:
             self.wait()  # a synchronous save is committed: seal it now
         return saved
@@ -298,9 +338,11 @@ class Checkpointer:
         try:
             self.manager.wait_until_finished()
         except Exception as e:  # noqa: BLE001 - re-raised with the path
+            self._held.release(failed=True)
             step = self._pending
             what = f"step {step}" if step is not None else "a checkpoint"
             raise CheckpointError(f"committing {what} in {self.directory} failed: {_short(e)}") from e
+        self._held.release(failed=False)
         step, self._pending = self._pending, None
         if step is not None and jax.process_index() == 0 and (self.directory / str(step)).is_dir():
             try:

@@ -157,6 +157,9 @@ def test_full_disk_is_one_line_and_the_run_resumes_once_space_is_back(tmp_path, 
     assert (tmp_path / "rc1").read_text().strip() == "1", err1[-3000:]
     line = error_line(err1)
     assert "no space left on device" in line and f"{mnt}/wd/checkpoints" in line, line
+    # issue 31.6: nothing but that line: no absl / orbax ERROR records, no traceback (--debug shows them)
+    assert not [ln for ln in err1.splitlines() if " ERROR " in ln], err1[-3000:]
+    assert "Traceback" not in err1, err1[-3000:]
     steps = sorted(int(s) for s in (tmp_path / "ls1").read_text().split() if s.isdigit())
     assert steps, "no step was committed before the disk filled up"
     err2 = (tmp_path / "err2").read_text()
