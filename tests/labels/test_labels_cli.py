@@ -316,8 +316,9 @@ def test_states_outside_your_robots_limits_are_reported(tmp_path, capsys):
         assert "episode 0, frame 25" in err and f"column {col}" in err and what in err and "outside the robot" in err
         shutil.copytree(side, bad_root / "amc_labels")  # the sidecar of the good data names the robot and model
         meta_file = bad_root / "amc_labels" / "meta.json"  # as a sidecar written before fingerprints: accepted
-        meta_file.write_text(json.dumps({k: v for k, v in json.loads(meta_file.read_text()).items()
-                                         if k != FINGERPRINT_KEY}))  # fmt: skip
+        meta = json.loads(meta_file.read_text())
+        meta.get("dataset", {}).pop(FINGERPRINT_KEY, None)
+        meta_file.write_text(json.dumps(meta))
         ds = LeRobotDataset(bad_root)
         limits = validate.limits_of_robot(robot_layout.resolve_robot(None, bad_root / "amc_labels"))
         assert limits is not None and what in limits.names[col]
