@@ -15,9 +15,10 @@ refused before any work).
    demonstrated, TCP RMS, chunk-to-noise correlation) and the closed-loop line (fruit, force route off: the recorded
    layout of one training episode and two held-out layout seeds, progress per trial), after training the grounding
    diagnostic on the held-out split (`amc_jax.eval.grounding`: nearest-code accuracy of z_T's and z_M's directions on
-   single-atom rows, hold apart, against updates, drawn to WORKDIR/grounding_curves.png), and at the end the atomic steering table via
-   `amc_jax.eval.steering.run_quick`, then the same interventions with the oracle coordinate (the requested mode's
-   code as the prompted arm's z: execution without grounding); it prints where the checkpoints and plots are.
+   single-atom rows, hold apart, against updates, drawn to WORKDIR/grounding_curves.png), and at the end the atomic
+   steering table via `amc_jax.eval.steering.run_quick`, then the same interventions with the oracle coordinate (the
+   requested mode's code as the prompted arm's z: execution without grounding); it prints where the checkpoints and
+   plots are.
 
 Every step is skipped when its output already exists, so an interrupted quickstart continues where it stopped
 (a stage itself resumes from its last checkpoint).

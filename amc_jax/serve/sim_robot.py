@@ -112,8 +112,9 @@ def run(server: str, out: str | Path, ecfg: EvalConfig, *, stream_wrench: bool =
     cl = ecfg.closed_loop
     runner = TimedRunner(server, episodes=len(cl.tasks) * cl.trials, progress=progress, stream_wrench=stream_wrench)
     try:
-        res = run_closed_loop(None, out_dir, cl, subtask_factory=closed_loop_subtask_factory(ecfg), runner=runner,
-                              progress=False)  # its own bar counts episodes
+        res = run_closed_loop(
+            None, out_dir, cl, subtask_factory=closed_loop_subtask_factory(ecfg), runner=runner, progress=False
+        )  # its own bar counts episodes
     finally:
         runner.close()
     latency = latency_summary(runner.round_trip_ms, runner.server_ms)
