@@ -57,6 +57,7 @@ from amc_jax.eval.latent import codebooks
 from amc_jax.eval.policy import InferencePolicy
 from amc_jax.labels.cli import main as labels_main
 from amc_jax.lerobot import LeRobotDataset
+from amc_jax.lerobot import episode_family
 from amc_jax.lerobot import select_episodes
 from amc_jax.nn.routes import build_model
 from amc_jax.sim.generate import QUICKSTART
@@ -237,12 +238,14 @@ def _grounding(workdir: Path, data_dir: Path, zt_start, sets: dict | None = None
             start = load_params(workdir / "zt")[0]
         pts = grounding.grounding_curve(
             LinenPolicy(model), workdir / stage, batches, codebooks, vision=view == "zm", start_params=start,
-            episode_of=dataset.episode_of,
+            episode_of=dataset.episode_of, family_of=lambda ep: episode_family(dataset.episode_meta(ep), ep),
         )  # fmt: skip
         curves[f"{stage} ({'full obs, native prompt' if view == 'zm' else 'vision-free, atomic prompt'})"] = pts
         last = pts[-1]
         label = f"{stage} after {last['step']} updates"
         print(f"[quickstart] {grounding.summary_line(last['report'], label)}")
+        for line in grounding.family_lines(last.get("by_family", {})):  # atomic vs task episodes, n in both units
+            print(f"[quickstart]   {stage} single-atom rows by episode family, {line}")
         for line in grounding.per_atom_lines(last["per_atom"]):  # which atoms fail, and as what they are read
             print(f"[quickstart]   {stage} single-atom rows by atom, {line}")
     png = grounding.plot_curves(curves, workdir / "grounding_curves.png")

@@ -34,8 +34,8 @@ from amc_jax.eval import metrics as M
 from amc_jax.eval.stats import wilson_interval
 from amc_jax.training import checkpoints as ck
 
-__all__ = ["VIEWS", "directions", "grounding_curve", "grounding_report", "oracle_directions", "per_atom",
-           "per_atom_lines", "plot_curves", "view_data_config"]  # fmt: skip
+__all__ = ["VIEWS", "by_family", "directions", "family_lines", "grounding_curve", "grounding_report",
+           "oracle_directions", "per_atom", "per_atom_lines", "plot_curves", "view_data_config"]  # fmt: skip
 
 VIEWS = ("zt", "zm")
 
@@ -128,6 +128,45 @@ def per_atom(d: np.ndarray, kind: np.ndarray, weights: np.ndarray, codebook: np.
     return out
 
 
+def by_family(d: np.ndarray, kind: np.ndarray, weights: np.ndarray, codebook: np.ndarray, episodes: np.ndarray,
+              families: np.ndarray) -> dict:  # fmt: skip
+    """Single-atom nearest-code accuracy per arm and episode family (e.g. atomic vs task episodes):
+    {arm: {family: {n, episodes, acc, ci_rows, ci_episodes}}}.
+
+    Rows of one episode share its state path and scene, so they are not independent samples: `ci_episodes` is the
+    95% Wilson interval of the same accuracy with n = the number of episodes behind the rows (an effective sample
+    size), beside `ci_rows` counted in rows."""
+    cb = _unit(np.asarray(codebook, np.float64))
+    episodes, families = np.asarray(episodes), np.asarray(families)
+    out = {}
+    for a, arm in enumerate(ARMS):
+        single = kind[:, a] == LabelKind.SINGLE
+        arm_out = {}
+        for fam in sorted(set(families[single].tolist())):
+            m = single & (families == fam)
+            n = int(m.sum())
+            tgt = np.argmax(weights[m, a], axis=-1)
+            acc = M.nearest_code_accuracy(d[m, a], cb[a], tgt)
+            n_ep = int(len(np.unique(episodes[m])))
+            arm_out[fam] = {"n": n, "episodes": n_ep, "acc": acc, "ci_rows": wilson_interval(round(acc * n), n),
+                            "ci_episodes": wilson_interval(round(acc * n_ep), n_ep)}  # fmt: skip
+        out[arm] = arm_out
+    return out
+
+
+def family_lines(table: dict) -> list[str]:
+    """One line per arm: `atomic 100% of 165 rows [98, 100] / 12 episodes [76, 100]; task ...`."""
+    lines = []
+    for arm, fams in table.items():
+        parts = []
+        for fam, r in fams.items():
+            (lo, hi), (elo, ehi) = r["ci_rows"], r["ci_episodes"]
+            parts.append(f"{fam} {100 * r['acc']:.0f}% of {r['n']} rows [{100 * lo:.0f}, {100 * hi:.0f}] / "
+                         f"{r['episodes']} episodes [{100 * elo:.0f}, {100 * ehi:.0f}]")  # fmt: skip
+        lines.append(f"{arm}: " + "; ".join(parts))
+    return lines
+
+
 def per_atom_lines(table: dict) -> list[str]:
     """One line per arm: `+x 46% of 35 (1 ep; read as +rz 19, +x 16)` for each target atom."""
     lines = []
@@ -163,10 +202,11 @@ def oracle_directions(weights: np.ndarray, kind: np.ndarray, codebook: np.ndarra
 
 
 def grounding_curve(policy, stage_dir: str | Path, batches_fn, codebook_fn, *, vision: bool,
-                    start_params=None, episode_of=None) -> list[dict]:  # fmt: skip
+                    start_params=None, episode_of=None, family_of=None) -> list[dict]:  # fmt: skip
     """`grounding_report` at every kept checkpoint of `stage_dir` (ascending steps), preceded by step 0 when
     `start_params` (the stage's initial params) is given: [{"step", "report"}, ...]; the last point also carries
-    "per_atom" (`per_atom`, episodes counted through `episode_of(frame_index)` when given).
+    "per_atom" (`per_atom`, episodes counted through `episode_of(frame_index)` when given) and, with `family_of`
+    (episode -> family) too, "by_family" (`by_family`: atomic vs task episodes, intervals in rows and episodes).
 
     `batches_fn()` gives a fresh iterable of the view's batches, `codebook_fn(params)` the (2, M, Z) codebook."""
     out = []
@@ -188,6 +228,10 @@ def grounding_curve(policy, stage_dir: str | Path, batches_fn, codebook_fn, *, v
             if episode_of is not None and "frame_index" in data:
                 groups = np.array([episode_of(int(f)) for f in data["frame_index"]])
             out[-1]["per_atom"] = per_atom(data["d"], data["label_kind"], data["label_weights"], cb, groups)
+            if groups is not None and family_of is not None:
+                fams = np.array([family_of(int(e)) for e in groups])
+                out[-1]["by_family"] = by_family(data["d"], data["label_kind"], data["label_weights"], cb, groups,
+                                                 fams)  # fmt: skip
     return out
 
 

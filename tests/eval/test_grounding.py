@@ -112,3 +112,28 @@ def test_per_atom_against_a_loop():
             assert r["predicted"][0][1] == preds.count(top)
     lines = G.per_atom_lines(table)
     assert len(lines) == 2 and lines[0].startswith("right: ") and "ep; read as" in lines[0]
+
+
+def test_by_family_against_a_loop():
+    """Accuracy per arm and episode family, with the Wilson interval in rows and, as an effective sample size, in
+    episodes (rows of one episode are not independent)."""
+    d, kind, w, cb, tgt = _case(seed=5, n=160)
+    episodes = np.arange(len(d)) // 8
+    families = np.where(episodes % 3 == 0, "atomic", "fruit")
+    table = G.by_family(d, kind, w, cb, episodes, families)
+    for a, arm in enumerate(("right", "left")):
+        for fam in ("atomic", "fruit"):
+            rows = [i for i in range(len(d)) if kind[i, a] == 1 and families[i] == fam]
+            right = sum(
+                int(np.argmax([np.dot(d[i, a], cb[a, m]) / np.linalg.norm(d[i, a]) / np.linalg.norm(cb[a, m])
+                               for m in range(M)])) == tgt[i, a]
+                for i in rows
+            )  # fmt: skip
+            n_ep = len({int(episodes[i]) for i in rows})
+            r = table[arm][fam]
+            assert (r["n"], r["episodes"]) == (len(rows), n_ep) and r["acc"] == pytest.approx(right / len(rows))
+            assert r["ci_rows"] == pytest.approx(wilson_interval(right, len(rows)))
+            assert r["ci_episodes"] == pytest.approx(wilson_interval(round(right / len(rows) * n_ep), n_ep))
+            assert r["ci_episodes"][1] - r["ci_episodes"][0] > r["ci_rows"][1] - r["ci_rows"][0]  # fewer samples
+    lines = G.family_lines(table)
+    assert len(lines) == 2 and "rows [" in lines[0] and "episodes [" in lines[0]
