@@ -59,7 +59,7 @@ class TrainingInterrupted(Exception):
         super().__init__(f"interrupted by {signame} at step {step}; {where}; rerun the same command to resume")
 
 
-_startup: dict = {"over": False, "prog": None}
+_startup: dict = {"over": False, "prog": None, "saved": "nothing was saved"}
 
 
 def startup_over() -> None:
@@ -74,7 +74,7 @@ def exit_interrupted_now(signame: str, when: str) -> None:
     the first compile, the first batch). `os.write` / `os._exit`: no cleanup that could hang (e.g. on data workers
     the same group signal killed); files written before the loop are written atomically, so none is half-written."""
     prog = _startup["prog"] or os.path.basename(sys.argv[0] or "amc_jax")
-    msg = f"{prog}: interrupted by {signame} {when}: nothing was saved; rerun the same command\n"
+    msg = f"{prog}: interrupted by {signame} {when}: {_startup['saved']}; rerun the same command\n"
     try:
         os.write(2, msg.encode())
     finally:
@@ -84,7 +84,7 @@ def exit_interrupted_now(signame: str, when: str) -> None:
 STARTUP = "during start-up, before the training loop"
 
 
-def exit_on_startup_signals(prog: str, when: str = STARTUP) -> None:
+def exit_on_startup_signals(prog: str, when: str = STARTUP, saved: str = "nothing was saved") -> None:
     """Until the training loop installs its own handlers (which save and exit 75), SIGTERM / SIGINT end the process
     at once with exit 75 and one line saying that nothing was saved (`exit_interrupted_now`, `PROG: interrupted by
     SIG WHEN: ...`): before the loop nothing of the run's state exists to save, and imports, the data open, the model
@@ -94,10 +94,13 @@ def exit_on_startup_signals(prog: str, when: str = STARTUP) -> None:
     An entry point without a training loop (eval, labels) never calls `startup_over`, so the handler stays in charge
     to the end: a signal at any point exits 75 with the one line (the label sidecar is written by rename; an eval
     report being written at that instant may be left partial, and the rerun rewrites it). `serve` calls
-    `startup_over` when it starts serving (its own SIGTERM drain takes over; Ctrl-C is KeyboardInterrupt again)."""
+    `startup_over` when it starts serving (its own SIGTERM drain takes over; Ctrl-C is KeyboardInterrupt again).
+    A pipeline of several loops (the quickstart) calls it again after each one, with `saved` saying what is kept."""
     import signal
 
     _startup["prog"] = prog
+    _startup["saved"] = saved
+    _startup["over"] = False  # a pipeline of loops (the quickstart) re-arms it between them
 
     def handle(signum, frame) -> None:
         del frame

@@ -327,6 +327,13 @@ def main(argv: list[str] | None = None) -> int:
         t1 = time.time()
         res = train(cfg, workdir / stage)
         t2 = time.time()
+        # between (and after) the stages' loops a signal again ends the run at once, rc 75, saying what is kept
+        from amc_jax import entry
+
+        entry.exit_on_startup_signals(
+            "python -m amc_jax.quickstart", when=f"after stage {stage}",
+            saved=f"the stages up to {stage} are saved in {workdir} and the rerun continues from there",
+        )  # fmt: skip
         before, after = _fixed_batch_losses(cfg, [start, res.state.params])
         dt = time.time() - t0
         results[stage] = (res, dt, before, after)

@@ -61,3 +61,28 @@ def test_a_signal_while_an_entry_point_works_exits_75_with_one_line(tmp_path, su
     assert err.strip().splitlines() == [
         f"python -m {mod}: interrupted by {sig.name} {when}: nothing was saved; rerun the same command"
     ], err[-3000:]
+
+
+REARM = """
+import sys, time
+from amc_jax import entry
+entry.exit_on_startup_signals("prog")
+entry.startup_over()  # a stage's training loop ran (its own handler saved and exited, or it finished)
+entry.exit_on_startup_signals("prog", when="after stage zt", saved="the stages up to zt are saved in WD")
+print("busy", flush=True)
+time.sleep(60)
+"""
+
+
+def test_between_quickstart_stages_a_signal_exits_75_saying_what_is_kept(sub_env):
+    """The quickstart re-arms the start-up handler after each stage: between two stages' loops a group signal ends
+    it at once with rc 75 and a line saying which stages are kept (not the default rc 143 and no word)."""
+    proc = subprocess.Popen([sys.executable, "-c", REARM], cwd=REPO, env=sub_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+    assert proc.stdout.readline().strip() == "busy", proc.communicate(timeout=30)[1][-3000:]
+    os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 75, err[-3000:]
+    assert err.strip().splitlines() == [
+        "prog: interrupted by SIGTERM after stage zt: the stages up to zt are saved in WD; rerun the same command"
+    ]
