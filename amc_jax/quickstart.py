@@ -7,7 +7,8 @@ refused before any work).
 
 1. generates the built-in simulation dataset (`amc_jax.sim.generate.quickstart_dataset`) into WORKDIR/data,
 2. writes its FK atomic labels (`amc_jax.labels`) and quantile norm stats (train split),
-3. trains z_T -> z_M -> B1 -> B2 with the tiny model (about 1,300 updates in all; each stage starts from the
+3. trains z_T -> z_M -> B1 -> B2 with the tiny model (about 2,900 updates in all, z_M's 2400 with an EMA of the
+   parameters: `ZM_DEFAULTS`; each stage starts from the
    previous stage's params), in WORKDIR/{zt,zm,b1,b2}, and prints each stage's objective on one fixed batch
    (training episodes, no augmentation, fixed flow noise and time) before and after the stage, so that a falling
    loss is visible through the batch-to-batch noise of the logged losses (batch 8-32),
@@ -68,6 +69,13 @@ from amc_jax.training.checkpoints import load_params
 from amc_jax.training.metrics import read_jsonl
 from amc_jax.training.model_view import LinenPolicy
 
+# The quickstart's z_M on top of the tiny config (800 updates, no EMA): one compiled step for every phase (issue 28)
+# halved the run, and the time it freed buys 2400 updates with an EMA of 0.99 (openpi's default), measured on the
+# default dataset and z_T (2026-12-24, one seed): pair separation 73.1% -> 92.3% of 26, single Vs. Empty 51.9% vs
+# the Empty endpoint's 45.4% (p 0.14) -> 53.7% vs 33.3% (p 5e-7), TCP step 8.0x -> 3.9x, held-out d_M right 79% ->
+# 84%, left 57% -> 45% (README "The quickstart's numbers"; 2026-12-17, 2400 updates at teacher weight 0.05: 76.9%,
+# p 5e-4, 3.6x). `--set zm.num_steps=800 --set zm.ema_decay=null` restores the tiny config's.
+ZM_DEFAULTS = ("num_steps=2400", "ema_decay=0.99")
 EVAL_BATCH = 16  # examples in the fixed evaluation batch
 EVAL_SEED = 1234  # its shuffle and its flow noise / time
 FAST = {"xla_backend_optimization_level": 0}
@@ -124,7 +132,10 @@ def split_sets(sets: list[str]) -> dict[str, list[str]]:
 def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | None, sets: dict | None = None):
     """The tiny stage config of the quickstart; `sets`: `split_sets` of the --set overrides."""
     arg = f"tiny,dataset={data_dir}" + (f",steps={steps}" if steps else "")
-    overrides = ["progress=true", *(sets or {}).get(stage, [])]
+    own = list(ZM_DEFAULTS) if stage == "zm" else []  # before the user's --set, which may override them
+    if stage == "zm" and steps:
+        own = [o for o in own if not o.startswith("num_steps=")]
+    overrides = ["progress=true", *own, *(sets or {}).get(stage, [])]
     if prev is not None:
         overrides.append(f"init_from={prev}")
     if stage == "zm":

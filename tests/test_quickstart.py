@@ -27,9 +27,15 @@ def test_stage_configs_chain(tmp_path):
         prev = tmp_path / stage
     zm = quickstart._stage_config("zm", data, None, None)
     assert zm.cf_from_frac == zm.stabilize_from_frac == 0.8
+    assert (zm.num_steps, zm.ema_decay) == (2400, 0.99)  # quickstart.ZM_DEFAULTS, on top of the tiny config
     total = sum(quickstart._stage_config(s, data, None, None).num_steps for s in quickstart.STAGES)
-    # about a thousand updates in all: z_M's 1000 are what it takes the tiny policy to imitate (experiments/imitation)
-    assert 100 <= total <= 1500
+    # about three thousand updates in all, 2400 of them z_M's (the 15-minute budget, quickstart.ZM_DEFAULTS)
+    assert 1000 <= total <= 3000
+    # --steps and the user's --set win over the quickstart's own z_M settings
+    assert quickstart._stage_config("zm", data, None, 50).num_steps == 50
+    sets = quickstart.split_sets(["zm.num_steps=800", "zm.ema_decay=null"])
+    zm800 = quickstart._stage_config("zm", data, None, None, sets)
+    assert (zm800.num_steps, zm800.ema_decay) == (800, None)
 
 
 def test_eval_hook_skips_when_missing(tmp_path, monkeypatch, capsys):
