@@ -58,7 +58,7 @@ def test_a_chain_of_short_calls_finishes_every_phase_once(env):
         assert f"train {stage} done 40" in calls
         assert sum(c.startswith(f"train {stage} from 0") for c in calls) == 1  # later starts resume
     evals = [c for c in calls if "amc_jax.eval" in c]
-    assert len(evals) == len(set(evals)) == 7  # each evaluation once, none repeated after it succeeded
+    assert len(evals) == len(set(evals)) == 8  # each evaluation once, none repeated after it succeeded
     log = (Path(env["WORKDIR"]) / "results" / "run.log").read_text()
     assert "skip generate: done in an earlier call" in log
     assert "a rerun resumes it" in log or "rerun to continue" in log  # cut at its limit, or stopped before a phase

@@ -307,6 +307,14 @@ def run_stage(
                     host_batch = next(data_iter)
                 except StopIteration:
                     raise RuntimeError(f"the data iterator ended after step {step} of {loop.num_steps}") from None
+                except Exception:
+                    # a group SIGTERM also ends the data workers, and grain reports their death before the loop
+                    # sees its own flag: the state at this step is intact, so save it and exit 75 (issue 31.4)
+                    if stop.signum is None:
+                        time.sleep(0.5)  # the failure path only: let a signal sent with the workers' arrive
+                    if stop.signum is not None and jax.process_count() == 1:
+                        raise interrupt(stop) from None
+                    raise
                 batch = _to_device(host_batch, mesh, data_sharding)
                 state, metrics = step_fn(state, batch, step_rng)
                 stop.nothing_to_save = False
