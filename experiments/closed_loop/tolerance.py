@@ -9,9 +9,15 @@ arm joints (grippers untouched), and executed:
   white    i.i.d. per-step error of std sigma (jagged chunks)
 
 Nothing corrects the error (this is the demonstration, not a policy that sees): the progress against sigma says how
-close to the demonstration an open-loop chunk must stay for the task to still succeed. Run from the repo root:
+close to the demonstration an open-loop chunk must stay for the task to still succeed.
 
-    python experiments/closed_loop/tolerance.py --dataset DIR [--episodes 2] [--reps 10] [--out FILE.json]
+`--anchor recorded` executes the recorded chunk as ABSOLUTE joint targets instead (what a policy trained with
+`data.action_mode=absolute` would send with the same error): an error then ends with its chunk instead of carrying
+into the next one, which separates the tolerance of the task from the compounding of the delta encoding.
+Run from the repo root:
+
+    python experiments/closed_loop/tolerance.py --dataset DIR [--episodes 2] [--reps 10] [--anchor current|recorded]
+        [--out FILE.json]
 
 Axis legend: T steps of an episode, 16 state / action dims [q_L(7), g_L, q_R(7), g_R].
 """
@@ -34,7 +40,9 @@ from amc_jax.sim.env import SimEnv
 GRIPPERS = [7, 15]
 
 
-def replay(ds, ep: int, kind: str, sigma: float, chunk: int, rng: np.random.Generator) -> float:
+def replay(
+    ds, ep: int, kind: str, sigma: float, chunk: int, rng: np.random.Generator, anchor: str = "current"
+) -> float:
     """Progress of one perturbed, re-anchored replay of episode `ep`."""
     meta = ds.episode_meta(ep)
     a, b = ds.episode_bounds(ep)
@@ -42,7 +50,9 @@ def replay(ds, ep: int, kind: str, sigma: float, chunk: int, rng: np.random.Gene
     states = np.stack([ds.frame(j, keys=["observation.state"])["observation.state"] for j in range(a, b)])
     with SimEnv.make(meta["family"], meta["seed"], meta["split"], render=False) as env:
         for h in range(0, len(acts), chunk):
-            ch = acts[h : h + chunk] - states[h] + env.state16()
+            ch = acts[h : h + chunk].copy()
+            if anchor == "current":  # delta encoding: the chunk is relative to where the robot is now
+                ch += env.state16() - states[h]
             ch[:, GRIPPERS] = acts[h : h + chunk, GRIPPERS]  # grippers are absolute targets
             if kind == "offset":
                 off = rng.normal(0.0, sigma, 16)
@@ -69,6 +79,7 @@ def main(argv=None) -> int:
     p.add_argument("--reps", type=int, default=10)
     p.add_argument("--chunk", type=int, default=50)
     p.add_argument("--sigmas", default="0,0.005,0.01,0.02,0.04")
+    p.add_argument("--anchor", choices=["current", "recorded"], default="current")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     ds = LeRobotDataset(args.dataset)
@@ -80,7 +91,7 @@ def main(argv=None) -> int:
     for kind in ("offset", "white"):
         for sigma in (float(s) for s in args.sigmas.split(",")):
             rng = np.random.default_rng(0)
-            prog = [replay(ds, ep, kind, sigma, args.chunk, rng) for ep in eps for _ in range(args.reps)]
+            prog = [replay(ds, ep, kind, sigma, args.chunk, rng, args.anchor) for ep in eps for _ in range(args.reps)]
             rows.append({"kind": kind, "sigma_rad": sigma, "n": len(prog), "mean_progress": float(np.mean(prog)),
                          "full_success": float(np.mean(np.asarray(prog) >= 1.0)), "progress": prog})  # fmt: skip
             print(f"{kind:6s} sigma {sigma:.3f} rad: mean progress {100 * np.mean(prog):5.1f}% "
@@ -88,7 +99,11 @@ def main(argv=None) -> int:
     print(f"{len(rows)} settings in {time.time() - t0:.0f} s")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"dataset": args.dataset, "episodes": eps, "chunk": args.chunk, "rows": rows}, f, indent=1)
+            json.dump(
+                {"dataset": args.dataset, "episodes": eps, "chunk": args.chunk, "anchor": args.anchor, "rows": rows},
+                f,
+                indent=1,
+            )
     return 0
 
 
