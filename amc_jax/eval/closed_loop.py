@@ -219,25 +219,30 @@ class TrialSpec:
 
 
 def replay_layouts(dataset, family: str, split: str, n: int) -> list[tuple[int, int]]:
-    """(episode index, layout seed) of the first n episodes of `family` and `split` in a dataset's episode table
-    (`amc_jax.lerobot.select_episodes`, the training pipeline's own selection); an error if it holds fewer."""
+    """(episode index, layout seed) of n trials on the recorded layouts of `family` and `split`, in a dataset's
+    episode table order (`amc_jax.lerobot.select_episodes`, the training pipeline's own selection).
+
+    A layout recorded more than once (DART copies share their clean episode's seed, `sim.generate`) counts once, at
+    its first episode; with fewer distinct layouts than n, trials cycle through them (each trial draws its own
+    policy noise, so a repeated layout is a new trial of the same scene)."""
     from amc_jax.lerobot import LeRobotDataset
     from amc_jax.lerobot import select_episodes
 
     ds = dataset if hasattr(dataset, "episode_meta") else LeRobotDataset(dataset)
-    eps = select_episodes(ds, splits=(split,), families=(family,))
-    if len(eps) < n:
-        raise ValueError(
-            f"closed_loop.layouts=replay needs {n} recorded {family!r} episodes of split {split!r}; "
-            f"{getattr(ds, 'root', 'the dataset')} has {len(eps)} (lower closed_loop.trials)"
-        )
-    out = []
-    for ep in eps[:n]:
+    layouts, seen = [], set()
+    for ep in select_episodes(ds, splits=(split,), families=(family,)):
         meta = ds.episode_meta(ep)
         if "seed" not in meta:
             raise KeyError(f"episode {ep} meta has no 'seed': its layout cannot be replayed")
-        out.append((int(ep), int(meta["seed"])))
-    return out
+        if int(meta["seed"]) not in seen:
+            seen.add(int(meta["seed"]))
+            layouts.append((int(ep), int(meta["seed"])))
+    if not layouts:
+        raise ValueError(
+            f"closed_loop.layouts=replay needs recorded {family!r} episodes of split {split!r}; "
+            f"{getattr(ds, 'root', 'the dataset')} has none"
+        )
+    return [layouts[t % len(layouts)] for t in range(n)]
 
 
 def trial_specs(cfg: ClosedLoopConfig, dataset=None) -> list[TrialSpec]:

@@ -9,6 +9,13 @@ attempt); an expert run that does not reach full progress is retried with the ne
 --max-attempts) unless --keep-failures. Train episodes are written before OOD ones, held-out ones last (info.json
 splits are ranges).
 
+DART copies (`--dart-sigma S [--dart-copies K] [--dart-tau T]`): each TRAINING layout is recorded once clean and K
+more times while the robot executes the expert's command plus Ornstein-Uhlenbeck noise of std S rad on the arm
+joints (`sim.perturb`), the frames keeping the clean command, so the dataset shows the way back to the expert's path
+from states off it. The copies follow their clean episode and share its layout seed; a noisy run that misses full
+progress is retried with a new noise draw on the same layout. OOD and held-out episodes stay clean (they are
+evaluation data).
+
 Held-out split (`--heldout-episodes N`, per family; atomic 4x with --task all): episodes of the TRAINING layout
 distribution under their own seeds, written with split "heldout". Training, norm stats and the steering source all
 read split "train" only, so these episodes are never seen in training: the latent analysis and the force ablation
@@ -36,6 +43,7 @@ if sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
 import numpy as np  # noqa: E402
 
 from amc_jax.sim import vocab  # noqa: E402
+from amc_jax.sim.perturb import ExecutionNoise  # noqa: E402
 
 # Same counts as `--task all --episodes 6 --split both` (atomic 4x, OOD a quarter, at least 1 per family).
 # *_heldout: episodes of the training layout under their own seeds (split "heldout"), for the quickstart's grounding
@@ -57,11 +65,19 @@ class Job:
     render: bool
     max_attempts: int
     keep_failures: bool
+    noise: ExecutionNoise | None = None  # DART copies' execution noise (training jobs only)
+    copies: int = 0  # noisy copies of the layout recorded after the clean episode
+    noise_draws: int = 10  # noise draws tried per copy before it is dropped (a perturbed expert misses more often)
 
     def seed(self, attempt: int) -> int:
         fam = vocab.FAMILIES.index(self.family)
         spl = SPLITS.index(self.split)  # train 0, ood 1 (the seeds of datasets written before), heldout 2
         ss = np.random.SeedSequence([int(self.base_seed), fam, spl, int(self.index), int(attempt)])
+        return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
+
+    def noise_seed(self, attempt: int, copy: int, draw: int) -> int:
+        # a stream of its own (the trailing 1): no noise seed equals a layout seed of the same job
+        ss = np.random.SeedSequence([int(self.base_seed), int(self.index), int(attempt), int(copy), int(draw), 1])
         return int(ss.generate_state(1)[0] & 0x7FFFFFFF)
 
 
@@ -72,41 +88,67 @@ def _worker_init() -> None:
 
 
 def run_job(job: Job):
-    """Record one episode (retrying failed expert runs); returns (episode or None, [summary per attempt])."""
+    """Record one layout's episodes (retrying failed expert runs): the clean one, then its `job.copies` noisy copies.
+    Returns ([episode ...] in write order, empty when the clean run never succeeded, [summary per attempt])."""
     from amc_jax.sim.recorder import record_episode
     from amc_jax.sim.tasks import make_task
 
     task = make_task(job.family).for_episode(job.index)  # atomic: the episode's cell of the balanced schedule
     summaries = []
-    for attempt in range(job.max_attempts):
+
+    def record(attempt, copy=0, draw=0):
         t0, c0 = time.perf_counter(), time.process_time()
+        noisy = copy > 0
         ep, summary = record_episode(
             task, job.seed(attempt), LAYOUT_SPLIT[job.split], image_size=job.image_size, render=job.render,
-            dataset_split=job.split,
+            dataset_split=job.split, noise=job.noise if noisy else None,
+            noise_seed=job.noise_seed(attempt, copy, draw) if noisy else 0,
         )  # fmt: skip
         summary.update(
             {
                 "index": job.index,
                 "attempt": attempt,
+                "copy": copy,
+                "written": False,
                 "seconds": time.perf_counter() - t0,
                 "cpu_seconds": time.process_time() - c0,  # all threads of the worker (llvmpipe included)
             }
         )
         summaries.append(summary)
-        if summary["success"] or job.keep_failures:
-            return ep, summaries
-    return None, summaries
+        ok = bool(summary["success"] or job.keep_failures)
+        summary["written"] = ok
+        return ep, ok
+
+    for attempt in range(job.max_attempts):
+        ep, ok = record(attempt)
+        if not ok:
+            continue
+        episodes = [ep]
+        for copy in range(1, job.copies + 1):
+            for draw in range(job.noise_draws):  # a new noise draw, the same layout
+                ep, ok = record(attempt, copy, draw)
+                if ok:
+                    episodes.append(ep)
+                    break
+        return episodes, summaries
+    return [], summaries
 
 
 def make_jobs(
     families, episodes: dict[str, int], ood_episodes: dict[str, int], *, seed: int, image_size, render: bool,
     max_attempts: int = 3, keep_failures: bool = False, heldout_episodes: dict[str, int] | None = None,
+    noise: ExecutionNoise | None = None, noise_copies: int = 1,
 ) -> list[Job]:  # fmt: skip
+    """noise / noise_copies: DART copies of every training layout (module docstring); none when noise is None."""
+    if noise is not None and noise_copies < 1:
+        raise ValueError(f"DART noise needs at least one noisy copy per layout, got noise_copies={noise_copies}")
     jobs = []
     for split, counts in (("train", episodes), ("ood", ood_episodes), ("heldout", heldout_episodes or {})):
+        dart = noise if split == "train" and noise is not None and noise.sigma > 0 else None
         for fam in families:
             for i in range(int(counts.get(fam, 0))):
-                jobs.append(Job(fam, split, i, seed, tuple(image_size), render, max_attempts, keep_failures))
+                jobs.append(Job(fam, split, i, seed, tuple(image_size), render, max_attempts, keep_failures,
+                                noise=dart, copies=noise_copies if dart is not None else 0))  # fmt: skip
     return jobs
 
 
@@ -136,6 +178,9 @@ def generate(
     extra = json.loads(json.dumps(INFO_EXTRA))
     extra["amc"]["image_size"] = list(jobs[0].image_size)
     extra["amc"]["generator_seed"] = jobs[0].base_seed
+    noisy = [j for j in jobs if j.copies]
+    if noisy:
+        extra["amc"]["execution_noise"] = {**noisy[0].noise.to_json(), "copies_per_train_layout": noisy[0].copies}
     writer = DatasetWriter(
         out, fps=30, image_mode=image_mode, video_codec=video_codec, feature_names=FEATURE_NAMES,
         extra_info=extra, overwrite=overwrite,
@@ -146,14 +191,14 @@ def generate(
 
     def consume(result):
         nonlocal frames, sim_seconds
-        ep, summaries = result
+        episodes, summaries = result
         sim_seconds += sum(s["seconds"] for s in summaries)
-        if ep is None:
+        if not episodes:
             report["dropped"].append(summaries)
-        else:
+        for ep in episodes:
             writer.add_episode(ep)
             frames += ep.length
-            report["episodes"].append(summaries[-1])
+        report["episodes"] += [s for s in summaries if s["written"]]
         report.setdefault("attempts", []).extend(summaries)
         bar.update(1)
         bar.set_postfix(frames=frames, fps=f"{frames / max(time.perf_counter() - t_start, 1e-9):.0f}")
@@ -262,11 +307,22 @@ def main(argv=None) -> int:
     p.add_argument("--keep-failures", action="store_true", help="keep expert runs that miss full progress")
     p.add_argument("--no-images", action="store_true", help="skip rendering (state/action/wrench only)")
     p.add_argument("--preview", action="store_true", help="write PNG contact sheets of the cameras per family")
+    p.add_argument("--dart-sigma", type=float, default=0.0,
+                   help="DART: record noisy copies of each training layout, OU noise of this std (rad) on the arm "
+                   "joints (0 = clean only)")  # fmt: skip
+    p.add_argument("--dart-copies", type=int, default=1, help="DART: noisy copies per training layout")
+    p.add_argument("--dart-tau", type=float, default=15.0, help="DART: noise correlation time (control steps)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--quiet", action="store_true")
     args = p.parse_args(argv)
     if args.episodes < 0 or args.workers < 1 or args.heldout_episodes < 0:
         p.error("--episodes and --heldout-episodes must be >= 0 and --workers >= 1")
+    if args.dart_copies < 1:
+        p.error(f"--dart-copies must be >= 1, got {args.dart_copies}")
+    try:
+        noise = ExecutionNoise(args.dart_sigma, args.dart_tau) if args.dart_sigma > 0 else None
+    except ValueError as e:
+        p.error(str(e))
 
     from amc_jax.sim.tasks import available_families
 
@@ -293,6 +349,7 @@ def main(argv=None) -> int:
     jobs = make_jobs(
         fams, n_train, n_ood, seed=args.seed, image_size=args.image_size, render=not args.no_images,
         max_attempts=args.max_attempts, keep_failures=args.keep_failures, heldout_episodes=n_heldout,
+        noise=noise, noise_copies=args.dart_copies,
     )  # fmt: skip
     report = generate(
         args.out, jobs, workers=args.workers, image_mode=args.image_mode, video_codec=args.video_codec,

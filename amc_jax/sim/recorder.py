@@ -4,6 +4,9 @@ Frame t pairs the observation o_t with the action a_t the expert commanded from 
 robot state and images at t, the four 120 Hz wrench samples of the step that led to t, and the subtask text the
 expert was executing. Actions are the 16 joint-position targets in the state layout, zero-padded to 32.
 
+With `noise` (`sim.perturb.ExecutionNoise`, DART), the robot executes the expert's command plus noise on the arm
+joints while the frame records the clean command: the states leave the expert's path and the actions lead back.
+
 Feature keys (WORKSPACE "Dataset"): observation.state (16), action (32), observation.images.{base, left_wrist,
 right_wrist} (H, W, 3) uint8, observation.wrench (4, 2, 6) with arm axis [right, left].
 """
@@ -15,6 +18,8 @@ import numpy as np
 from amc_jax.lerobot import EpisodeData
 from amc_jax.sim import scene as sc
 from amc_jax.sim.env import SimEnv
+from amc_jax.sim.perturb import ARM_JOINT_DIMS
+from amc_jax.sim.perturb import ExecutionNoise
 
 STATE_NAMES = [f"left_joint{i}" for i in range(1, 8)] + ["left_gripper"]
 STATE_NAMES += [f"right_joint{i}" for i in range(1, 8)] + ["right_gripper"]
@@ -45,14 +50,20 @@ def record_episode(
     image_size: tuple[int, int] = (96, 96),
     render: bool = True,
     dataset_split: str | None = None,
+    noise: ExecutionNoise | None = None,
+    noise_seed: int = 0,
 ) -> tuple[EpisodeData, dict]:
     """Run task's scripted expert for (seed, split) and return (episode, summary).
 
     split: the layout distribution (train / ood); dataset_split: the split the episode is written under (default
-    `split`; "heldout" for training-distribution episodes that training never reads).
-    summary: family, seed, split (the dataset split), frames, progress (normalized), success, layout (JSON).
+    `split`; "heldout" for training-distribution episodes that training never reads). noise / noise_seed: DART
+    execution noise (module docstring); the layout depends on `seed` only, so a noisy copy shares its layout.
+    summary: family, seed, split (the dataset split), frames, progress (normalized), success, layout (JSON), and
+    with noise: execution_noise (its parameters and seed) and noise_rms_rad (the offsets actually drawn).
     """
     dataset_split = split if dataset_split is None else str(dataset_split)
+    proc = noise.process(noise_seed) if noise is not None and noise.sigma > 0 else None
+    drawn = []
     with SimEnv.make(task, seed, split, image_size, render=render) as env:
         obs = env.observe()
         states, actions, wrenches, subtasks = [], [], [], []
@@ -69,7 +80,12 @@ def record_episode(
                 for cam in sc.CAMERAS:
                     images[cam].append(obs["images"][cam])
             last = env.steps + 1 >= env.task.max_steps
-            obs = env.step_action(a16, render=render and not last)
+            executed = a16
+            if proc is not None:
+                off = proc.next()
+                drawn.append(off)
+                executed = a16 + off
+            obs = env.step_action(executed, render=render and not last)
             if last:
                 break
         if not states:
@@ -92,7 +108,11 @@ def record_episode(
             "success": bool(progress >= 1.0 - 1e-6 or env.task.success(env, env.layout)),
             "layout": env.layout.to_json(),
         }
-        meta = {k: summary[k] for k in ("family", "seed", "progress", "success", "layout")}
+        if proc is not None:
+            summary["execution_noise"] = {**noise.to_json(), "seed": int(noise_seed)}
+            summary["noise_rms_rad"] = float(np.sqrt(np.mean(np.square(np.asarray(drawn)[:, ARM_JOINT_DIMS]))))
+        meta = {k: summary[k] for k in ("family", "seed", "progress", "success", "layout", "execution_noise")
+                if k in summary}  # fmt: skip
         episode = EpisodeData(
             frames=frames, task=env.task.task_text(env.layout), subtasks=subtasks, split=dataset_split, meta=meta
         )
