@@ -9,6 +9,9 @@ asset `config_spec` names the training config, without norm stats `norm_stats` n
 
 The state width is the one the checkpoint was trained with (the width of its state norm stats), not a default, so a
 14-D robot loads as well as the built-in 16-D one.
+
+`load_policy(checkpoint, PolicyOptions(...))` is the one way from a checkpoint to an `InferencePolicy`: the eval CLI
+and the policy server both call it, so a checkpoint evaluated and served samples with the same model and settings.
 """
 
 from __future__ import annotations
@@ -18,12 +21,14 @@ import os
 
 from amc_jax.data.norm import NormStats
 from amc_jax.eval.policy import InferenceConfig
+from amc_jax.eval.policy import InferencePolicy
+from amc_jax.nn.routes import build_model
 from amc_jax.nn.routes import get_route
 from amc_jax.tokenizer import SIM_MODEL_PATH
 from amc_jax.tokenizer import PaligemmaTokenizer
 from amc_jax.tokenizer import tokenizer_from_asset
 
-__all__ = ["TrainedCheckpoint", "inference_config", "load_checkpoint", "train_config"]
+__all__ = ["PolicyOptions", "TrainedCheckpoint", "inference_config", "load_checkpoint", "load_policy", "train_config"]
 
 
 def _tokenizer(assets: dict | None, cfg) -> PaligemmaTokenizer:
@@ -111,3 +116,38 @@ def inference_config(cfg, stats: NormStats, *, num_steps: int = 10, use_force: b
         wrench_channels=cfg.data.wrench_channels,
         normalize_wrench=cfg.data.normalize_wrench and cfg.data.wrench_key is not None,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyOptions:
+    """How `load_policy` builds the policy: the eval CLI fills it from `EvalConfig`, the server from `ServeConfig`."""
+
+    num_steps: int = 10  # Euler steps
+    # None: on when the route has a force input and its training data a wrench stream (the server's default);
+    # True: on wherever the route has a force input (a baseline without one runs force-free); False: off
+    use_force: bool | None = None
+    guidance: float | None = None  # RSS gamma; None: the checkpoint config's TrainConfig.guidance
+    dtype: str | None = None  # compute dtype override of the model (None: the checkpoint's)
+    xla_opt_level: int | None = None  # e.g. 0 for fast CPU compiles of tiny models
+    config_spec: str | None = None  # training config when the checkpoint has no config asset
+    dataset: str | None = None  # replaces the stored dataset path (None: kept; serving and closed loop read none)
+
+
+def load_policy(checkpoint: str | os.PathLike, options: PolicyOptions = PolicyOptions()):
+    """(InferencePolicy, TrainConfig) of a checkpoint directory (params + assets). The policy carries what a caller
+    needs besides: its model (`.model.config`), norm stats, tokenizer and `InferenceConfig` (`.cfg`)."""
+    ck = load_checkpoint(checkpoint, config_spec=options.config_spec, dataset=options.dataset)
+    cfg = ck.config
+    route = get_route(cfg.route)
+    guidance = options.guidance if options.guidance is not None else cfg.guidance
+    if guidance is not None and not route.guidance:  # before the model is built: a usage error costs no time
+        raise ValueError(f"guidance (RSS) needs a route with guided sampling; this checkpoint is route {route.name!r}")
+    use_force = options.use_force
+    if use_force is None:
+        use_force = route.uses_force and cfg.data.wrench_key is not None
+    model, _, _ = build_model(cfg)
+    if options.dtype is not None:
+        model = model.clone(config=model.config.replace(dtype=options.dtype))
+    icfg = inference_config(cfg, ck.stats, num_steps=options.num_steps, use_force=use_force, guidance=guidance)
+    opts = None if options.xla_opt_level is None else {"xla_backend_optimization_level": int(options.xla_opt_level)}
+    return InferencePolicy(model, ck.params, ck.stats, ck.tokenizer, icfg, compiler_options=opts), cfg

@@ -37,15 +37,12 @@ from amc_jax.eval import latent
 from amc_jax.eval import steering
 from amc_jax.eval.budget import BudgetError
 from amc_jax.eval.budget import checkpoint_budget
-from amc_jax.eval.checkpoint import inference_config
-from amc_jax.eval.checkpoint import load_checkpoint
+from amc_jax.eval.checkpoint import PolicyOptions
+from amc_jax.eval.checkpoint import load_policy as checkpoint_policy
 from amc_jax.eval.closed_loop import ClosedLoopConfig
 from amc_jax.eval.imitation import ImitationConfig
-from amc_jax.eval.policy import InferencePolicy
 from amc_jax.eval.steering import SteeringConfig
 from amc_jax.kinematics import Robot
-from amc_jax.nn.routes import build_model
-from amc_jax.nn.routes import get_route
 from amc_jax.training.checkpoints import load_assets
 from amc_jax.training.codebook_record import initial_codebook
 
@@ -80,21 +77,11 @@ class EvalConfig:
 
 def load_policy(checkpoint: str, dataset: str | None, ecfg: EvalConfig, *, config_spec: str | None = None,
                 use_force: bool = True):  # fmt: skip
-    """(InferencePolicy, TrainConfig) from a checkpoint directory (params + assets); `dataset` replaces the stored
-    dataset path (None: keep it; closed loop reads no data). The state width is the trained one (its norm stats)."""
-    ck = load_checkpoint(checkpoint, config_spec=config_spec, dataset=dataset)
-    cfg = ck.config
-    guidance = ecfg.guidance if ecfg.guidance is not None else cfg.guidance
-    route = get_route(cfg.route)
-    if guidance is not None and not route.guidance:
-        raise ValueError(f"guidance (RSS) needs a route with guided sampling; this checkpoint is route {route.name!r}")
-    model, _, _ = build_model(cfg)
-    if ecfg.dtype is not None:
-        model = model.clone(config=model.config.replace(dtype=ecfg.dtype))
-    icfg = inference_config(cfg, ck.stats, num_steps=ecfg.num_steps, use_force=use_force, guidance=guidance)
-    opts = None if ecfg.xla_opt_level is None else {"xla_backend_optimization_level": int(ecfg.xla_opt_level)}
-    pol = InferencePolicy(model, ck.params, ck.stats, ck.tokenizer, icfg, compiler_options=opts)
-    return pol, cfg
+    """(InferencePolicy, TrainConfig): `checkpoint.load_policy` with the sampling options of `ecfg`; `dataset`
+    replaces the stored dataset path (None: keep it; closed loop reads no data). `use_force` is the protocol's."""
+    opts = PolicyOptions(num_steps=ecfg.num_steps, use_force=use_force, guidance=ecfg.guidance, dtype=ecfg.dtype,
+                         xla_opt_level=ecfg.xla_opt_level, config_spec=config_spec, dataset=dataset)  # fmt: skip
+    return checkpoint_policy(checkpoint, opts)
 
 
 def policy_meta(checkpoint: str, cfg, use_force: bool) -> dict:

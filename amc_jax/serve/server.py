@@ -78,38 +78,26 @@ class ServeConfig:
 def build(checkpoint: str, scfg: ServeConfig):
     """(HostSpec, backend, norm stats, tokenizer) of a checkpoint directory, from its assets alone."""
     from amc_jax.data.source import CAMERA_SLOTS
-    from amc_jax.eval.checkpoint import inference_config
-    from amc_jax.eval.checkpoint import load_checkpoint
-    from amc_jax.eval.policy import InferencePolicy
-    from amc_jax.nn.routes import build_model
+    from amc_jax.eval.checkpoint import PolicyOptions
+    from amc_jax.eval.checkpoint import load_policy
     from amc_jax.nn.routes import get_route
 
-    ck = load_checkpoint(checkpoint)
-    cfg = ck.config
-    route = get_route(cfg.route)
-    model, _, _ = build_model(cfg)
-    if scfg.dtype is not None:
-        model = model.clone(config=model.config.replace(dtype=scfg.dtype))
-    has_force = route.uses_force and cfg.data.wrench_key is not None
-    use_force = has_force if scfg.use_force is None else bool(scfg.use_force)
-    if use_force and not route.uses_force:
+    opts = PolicyOptions(num_steps=scfg.num_steps, use_force=scfg.use_force, guidance=scfg.guidance,
+                         dtype=scfg.dtype, xla_opt_level=scfg.xla_opt_level)  # fmt: skip
+    policy, cfg = load_policy(checkpoint, opts)
+    route, icfg, mc = get_route(cfg.route), policy.cfg, policy.model.config
+    # eval's protocols run a force-free route without force; a server asked for force on one is misconfigured
+    if scfg.use_force and not route.uses_force:
         raise ValueError(f"use_force: this checkpoint is route {route.name!r}, which has no force input")
-    guidance = scfg.guidance if scfg.guidance is not None else cfg.guidance
-    if guidance is not None and not route.guidance:
-        raise ValueError(f"guidance (RSS) needs a route with guided sampling; this checkpoint is route {route.name!r}")
-    icfg = inference_config(cfg, ck.stats, num_steps=scfg.num_steps, use_force=use_force, guidance=guidance)
-    opts = None if scfg.xla_opt_level is None else {"xla_backend_optimization_level": int(scfg.xla_opt_level)}
-    policy = InferencePolicy(model, ck.params, ck.stats, ck.tokenizer, icfg, compiler_options=opts)
     cmap = dict(cfg.data.camera_map) if cfg.data.vision else {}
     cameras = tuple((cmap[s], s) for s in CAMERA_SLOTS if cmap.get(s) is not None)
-    mc = model.config
     spec = HostSpec(
         state_dim=icfg.state_dim, model_action_dim=mc.action_dim, horizon=mc.action_horizon,
         image_size=mc.image_size, max_token_len=mc.max_token_len, cameras=cameras,
         optional_cameras=scfg.optional_cameras, rtc_offsets=icfg.rtc_offsets, action_mode=icfg.action_mode,
         route=route.name, use_force=icfg.use_force, normalize_wrench=icfg.normalize_wrench,
         slow_samples=policy.slow_samples, fast_samples=policy.fast_samples, channels=policy.channels,
-        guided=guidance is not None, discrete_state=icfg.discrete_state, state_key=cfg.data.state_key,
+        guided=icfg.guidance is not None, discrete_state=icfg.discrete_state, state_key=cfg.data.state_key,
         wrench_key=cfg.data.wrench_key or "observation.wrench", max_image_side=scfg.max_image_side,
     )  # fmt: skip
     if scfg.backend == "jax":
@@ -120,7 +108,7 @@ def build(checkpoint: str, scfg: ServeConfig):
         from amc_jax.serve.backend_torch import TorchBackend
 
         backend = TorchBackend.from_policy(policy, scfg.export_dir)
-    return spec, backend, ck.stats, ck.tokenizer
+    return spec, backend, policy.stats, policy.tokenizer
 
 
 def warmup(spec: HostSpec, backend, stats, tokenizer) -> float:
