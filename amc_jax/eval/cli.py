@@ -12,6 +12,9 @@ guided sampler when the config has `guidance` (override with `--set guidance=G`;
 sampler exactly); "forcevla" ForceVLA with its current-wrench token (zero in the steering protocol, the live wrench
 in closed loop unless closed_loop_force=false). Steering and closed loop run on every route; latent and force need
 z_M and the AMC force route and refuse baselines with a clear error.
+
+Each protocol is one `Evaluator` in `EVALUATORS` (how it runs and writes its outputs, whether its force route is on,
+whether it reads the dataset, whether it needs the AMC route); the parser's choices are its names.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import functools
 import json
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -48,10 +52,7 @@ from amc_jax.training.codebook_record import initial_codebook
 
 # The protocols and the checkpoint loader are called through their modules (`steering.run_on_dataset`,
 # `checkpoints.load_params`), the names tests replace.
-__all__ = ["EvalConfig", "PROTOCOLS", "load_policy", "main"]
-
-PROTOCOLS = ("steering", "latent", "force", "closed_loop", "imitation")
-AMC_ONLY = ("latent", "force")  # protocols that read z_M or the AMC force correction
+__all__ = ["EVALUATORS", "PROTOCOLS", "EvalConfig", "Evaluator", "Job", "load_policy", "main"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -133,6 +134,90 @@ def validate_dataset(dataset: str | os.PathLike) -> None:
                            wrench=wrench)  # fmt: skip
 
 
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """What an evaluator is handed: the loaded policy and what the command line said."""
+
+    protocol: str
+    policy: object  # InferencePolicy
+    cfg: object  # TrainConfig (the checkpoint's; vision on for the AMC-only protocols)
+    checkpoint: str
+    dataset: str | None
+    out_dir: Path
+    ecfg: EvalConfig
+    config_spec: str | None
+    robot: str | None  # see `dataset_robot`
+    use_force: bool
+    meta: dict  # the records header's policy description (`policy_meta`)
+
+
+def _no_force(ecfg: EvalConfig) -> bool:
+    return False
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluator:
+    """One protocol of the CLI: `run(job)` evaluates and writes its outputs (records, tables, plots) under
+    `job.out_dir`, returning (its result, the markdown report it wrote, which the CLI prints)."""
+
+    run: Callable[[Job], tuple]
+    use_force: Callable[[EvalConfig], bool] = _no_force  # the force route on during the protocol
+    amc_only: bool = False  # reads z_M or the AMC force correction: baselines are refused
+    needs_dataset: bool = True  # reads dataset frames: --dataset required and checked before the policy loads
+
+
+def _steering(job: Job) -> tuple:
+    own = dataset_robot(job.dataset, job.robot)  # None: the built-in robot, the protocol's default
+    res = steering.run_on_dataset(job.policy, job.dataset, job.out_dir, job.ecfg.steering, meta=job.meta,
+                                  **({} if own is None else {"robot": own}))  # fmt: skip
+    return res, job.out_dir / "steering.md"
+
+
+def _latent(job: Job) -> tuple:
+    e = job.ecfg
+    init = initial_codebook(load_assets(job.checkpoint)[1])
+    res = latent.run_on_dataset(job.policy, job.cfg.data, job.out_dir, split=e.split, per_kind=e.latent_per_kind,
+                                per_domain=e.mechanism_per_domain, domains=tuple(e.mechanism_domains),
+                                batch_size=e.latent_batch, seed=e.seed, meta=job.meta, init_codebook=init)  # fmt: skip
+    return res, job.out_dir / "latent.md"
+
+
+def _force(job: Job) -> tuple:
+    e = job.ecfg
+    robot = dataset_robot(job.dataset, job.robot) or Robot.builtin()
+    res = force_ablation.run_on_dataset(job.policy, robot, job.cfg.data, job.out_dir, split=e.split,
+                                        num_examples=e.force_examples, seed=e.seed, meta=job.meta,
+                                        families=tuple(e.force_families))  # fmt: skip
+    return res, job.out_dir / "force_ablation.md"
+
+
+def _imitation(job: Job) -> tuple:
+    source = make_source(job.cfg.data, split="train")  # imitation is a fitting check: the frames trained on
+    res = imitation.run_on_source(job.policy, source, cfg=job.ecfg.imitation)
+    return res, imitation.write_outputs(res, job.out_dir, job.ecfg.imitation)
+
+
+def _closed_loop(job: Job) -> tuple:
+    factory = functools.partial(_closed_loop_policy, job.checkpoint, job.dataset, job.ecfg, job.config_spec,
+                                job.use_force)  # fmt: skip
+    res = closed_loop.run_closed_loop(job.policy, job.out_dir, job.ecfg.closed_loop,
+                                      subtask_factory=closed_loop_subtask_factory(job.ecfg), meta=job.meta,
+                                      dataset=job.dataset, policy_factory=factory)  # fmt: skip
+    return res, job.out_dir / "closed_loop.md"
+
+
+# A new protocol is one entry here (the parser's choices and the errors list these names).
+EVALUATORS: dict[str, Evaluator] = {
+    "steering": Evaluator(_steering),
+    "latent": Evaluator(_latent, amc_only=True),
+    "force": Evaluator(_force, use_force=lambda ecfg: True, amc_only=True),
+    "closed_loop": Evaluator(_closed_loop, use_force=lambda ecfg: ecfg.closed_loop_force, needs_dataset=False),
+    "imitation": Evaluator(_imitation),
+}
+PROTOCOLS = tuple(EVALUATORS)
+AMC_ONLY = tuple(name for name, ev in EVALUATORS.items() if ev.amc_only)
+
+
 def run(
     protocol: str,
     checkpoint: str,
@@ -142,49 +227,24 @@ def run(
     config_spec: str | None = None,
     robot: str | None = None,
 ):
-    """Dispatch one protocol; returns its result dict (`robot`: see `dataset_robot`)."""
-    if protocol not in PROTOCOLS:
+    """Run one protocol of `EVALUATORS`; returns its result dict (`robot`: see `dataset_robot`)."""
+    if protocol not in EVALUATORS:
         raise ValueError(f"unknown protocol {protocol!r}; choose from {PROTOCOLS}")
-    if dataset is not None and protocol != "closed_loop":
+    ev = EVALUATORS[protocol]
+    if dataset is not None and ev.needs_dataset:
         validate_dataset(dataset)  # a bad frame fails here in one line, not deep in a protocol (e.g. KMeans)
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    use_force = {"steering": False, "latent": False, "force": True, "closed_loop": ecfg.closed_loop_force,
-                 "imitation": False}[protocol]  # fmt: skip
+    use_force = ev.use_force(ecfg)
     policy, cfg = load_policy(checkpoint, dataset, ecfg, config_spec=config_spec, use_force=use_force)
-    if protocol in AMC_ONLY:
+    if ev.amc_only:
         policy.require_amc(f"protocol {protocol!r}")
         if not cfg.data.vision:  # a vision-free stage (z_T, B1) still holds the whole policy; these read images
             cfg = dataclasses.replace(cfg, data=cfg.data.replace(vision=True))
     meta = policy_meta(checkpoint, cfg, use_force)
-    if protocol == "steering":
-        own = dataset_robot(dataset, robot)  # None: the built-in robot, the protocol's default
-        res = steering.run_on_dataset(policy, dataset, out_dir, ecfg.steering, meta=meta,
-                                      **({} if own is None else {"robot": own}))  # fmt: skip
-        md = out_dir / "steering.md"
-    elif protocol == "latent":
-        init = initial_codebook(load_assets(checkpoint)[1])
-        res = latent.run_on_dataset(policy, cfg.data, out_dir, split=ecfg.split, per_kind=ecfg.latent_per_kind,
-                                    per_domain=ecfg.mechanism_per_domain, domains=tuple(ecfg.mechanism_domains),
-                                    batch_size=ecfg.latent_batch, seed=ecfg.seed, meta=meta,
-                                    init_codebook=init)  # fmt: skip
-        md = out_dir / "latent.md"
-    elif protocol == "force":
-        res = force_ablation.run_on_dataset(policy, dataset_robot(dataset, robot) or Robot.builtin(), cfg.data, out_dir,
-                                            split=ecfg.split,
-                                            num_examples=ecfg.force_examples, seed=ecfg.seed, meta=meta,
-                                            families=tuple(ecfg.force_families))  # fmt: skip
-        md = out_dir / "force_ablation.md"
-    elif protocol == "imitation":
-        source = make_source(cfg.data, split="train")  # imitation is a fitting check: the frames trained on
-        res = imitation.run_on_source(policy, source, cfg=ecfg.imitation)
-        md = imitation.write_outputs(res, out_dir, ecfg.imitation)
-    else:
-        factory = functools.partial(_closed_loop_policy, checkpoint, dataset, ecfg, config_spec, use_force)
-        res = closed_loop.run_closed_loop(policy, out_dir, ecfg.closed_loop,
-                                          subtask_factory=closed_loop_subtask_factory(ecfg), meta=meta,
-                                          dataset=dataset, policy_factory=factory)  # fmt: skip
-        md = out_dir / "closed_loop.md"
+    job = Job(protocol=protocol, policy=policy, cfg=cfg, checkpoint=checkpoint, dataset=dataset, out_dir=out_dir,
+              ecfg=ecfg, config_spec=config_spec, robot=robot, use_force=use_force, meta=meta)  # fmt: skip
+    res, md = ev.run(job)
     (out_dir / "eval_config.json").write_text(
         json.dumps(
             {
@@ -240,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     _env.enable_compilation_cache()
-    if args.dataset is None and args.protocol != "closed_loop":
+    if args.dataset is None and EVALUATORS[args.protocol].needs_dataset:
         parser.error(f"--dataset is required for protocol {args.protocol!r}")
     ecfg = apply_overrides(EvalConfig(), args.overrides)
     run(args.protocol, args.checkpoint, args.dataset, args.out, ecfg, config_spec=args.config, robot=args.robot)
