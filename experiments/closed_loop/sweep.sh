@@ -57,6 +57,7 @@ sets() {  # the --set arguments of a recipe
     hd64state) echo "--set model.head_dim=64 --set model.state_token=true" ;;
     stateema) echo "--set model.state_token=true --set ema_decay=0.99" ;;
     stabs|stabsdart) echo "--set model.state_token=true --set ema_decay=0.99" ;;
+    stabsnoaug) echo "--set model.state_token=true --set ema_decay=0.99 --set data.augment=false" ;;
     statedeep|sd|sddart|sdabs|sdabsdart) echo "--set model.state_token=true --set model.depth=4 --set ema_decay=0.99" ;;
     *) echo "unknown recipe $1" >&2; return 1 ;;
   esac
