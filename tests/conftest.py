@@ -28,6 +28,7 @@ import pytest  # noqa: E402
 # starts these one-test files last and leaves one worker running them alone at the end. They go first instead (the
 # longest-first rule), and every other file keeps its collection order.
 HEAVY_FIRST = (
+    "tests/eval/test_closed_loop_replay.py",
     "tests/eval/test_imitation.py",
     "tests/training/test_loss_falls.py",
     "tests/training/test_multihost.py",

@@ -110,7 +110,7 @@ MAX_TCP_RMS_MM = 10.0
 MAX_NOISE_CORR = 0.1
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_policy_imitates_its_training_episodes(tmp_path, monkeypatch):
     from amc_jax.config import load_config
     from amc_jax.data import NormStats
