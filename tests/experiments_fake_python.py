@@ -37,6 +37,9 @@ def train(args: list[str]) -> int:
     ckpt.mkdir(parents=True, exist_ok=True)
     step = int((ckpt / "step").read_text()) if (ckpt / "step").is_file() else 0
     note("train", workdir.name, "from", str(step))
+    for a in args:  # the action encoding run.sh asked for (ACTION_MODE), if any
+        if a.startswith("--set=data.action_mode="):
+            note("train", workdir.name, "action_mode", a.split("=", 2)[2])
     stop = []
     signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
     compiler = subprocess.Popen(

@@ -66,6 +66,17 @@ def test_a_chain_of_short_calls_finishes_every_phase_once(env):
 
 
 @pytest.mark.slow
+def test_action_mode_reaches_the_norm_stats_and_every_training_run(env):
+    r = _call(env, ACTION_MODE="absolute", STEPS="2", BUDGET="100")
+    assert r.returncode == 0, r.stdout + r.stderr
+    calls = _calls(env)
+    norm = [c for c in calls if "compute_norm_stats.py" in c]
+    assert len(norm) == 1 and norm[0].endswith("--action-mode absolute"), norm
+    for stage in ("zt", "zm", "b1", "b2"):
+        assert f"train {stage} action_mode absolute" in calls, calls
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize("target", ["script", "group"])
 def test_sigterm_mid_training_saves_and_spares_the_compiler(env, target):
     env = {**env, "FAKE_COMPILE_S": "1.5", "FAKE_STEP_S": "0.2"}

@@ -21,7 +21,8 @@
 #
 # Knobs: VARIANT EPISODES HELDOUT STEPS (STEPS_ZT STEPS_ZM STEPS_B1 STEPS_B2 per stage) TRAIN_SET="k=v ..." (every
 # training run, both sides) WORKERS DATA_WORKERS TRIALS CL_WORKERS CLUSTERS LATENT_PER_KIND MECH_PER_DOMAIN FORCE_EXAMPLES
-# CL_MAX_STEPS (closed-loop trial length cap, for smoke runs);
+# CL_MAX_STEPS (closed-loop trial length cap, for smoke runs); ACTION_MODE=absolute (norm stats and every training run
+# on absolute joint targets: the encoding that replays in closed loop, experiments/closed_loop; default: delta);
 # BASELINES="pi05 rss la4vla forcevla"; time limits in seconds: BUDGET (this call), LIMIT_GEN, LIMIT_LABELS,
 # LIMIT_TRAIN (per STEPS x z_M-batch of samples; longer baseline runs get proportionally more), LIMIT_EVAL, LIMIT_CL;
 # REUSE_DATA=1 keeps $WORKDIR/data. Results land in $RESULTS (default $WORKDIR/results), packed into
@@ -48,6 +49,11 @@ PIPELINE=${PIPELINE:-amc}
 BASELINES=${BASELINES:-pi05 rss la4vla forcevla}
 read -ra TRAIN_SET <<< "${TRAIN_SET:-}"
 SETS=("${TRAIN_SET[@]/#/--set=}")
+NORM_MODE=()
+if [[ -n ${ACTION_MODE:-} && $ACTION_MODE != delta ]]; then
+  NORM_MODE=(--action-mode "$ACTION_MODE")
+  SETS+=("--set=data.action_mode=$ACTION_MODE")
+fi
 EPISODES=${EPISODES:-16}
 HELDOUT=${HELDOUT:-$(( (EPISODES + 3) / 4 ))}
 STEPS=${STEPS:-400}
@@ -145,7 +151,7 @@ FRESH=1 phase generate "${LIMIT_GEN:-150}" $PY -m amc_jax.sim.generate --task al
   --split both --ood-episodes "$(( (EPISODES + 3) / 4 ))" --heldout-episodes "$HELDOUT" --out "$D" \
   --workers "$WORKERS" --image-mode png --overwrite --quiet || finish $?
 phase labels "${LIMIT_LABELS:-90}" $PY -m amc_jax.labels --dataset "$D" --robot builtin --no-progress || finish $?
-phase norm "${LIMIT_NORM:-60}" $PY tools/compute_norm_stats.py --dataset "$D" || finish $?
+phase norm "${LIMIT_NORM:-60}" $PY tools/compute_norm_stats.py --dataset "$D" "${NORM_MODE[@]}" || finish $?
 fi
 
 plan() {  # plan zt=N zm=N ... -> "STEPS BATCH" matched to those AMC stages (kept in $W/.plan for later calls)
