@@ -159,8 +159,11 @@ def test_replay_trials_take_the_recorded_layouts(episode):
     assert [(s.family, s.seed, s.split, s.episode_index) for s in specs] == [("fruit", meta["seed"], "train", 0)]
     held = cl.trial_specs(cl.ClosedLoopConfig(tasks=("fruit",), trials=2))
     assert [s.seed for s in held] == [1_000_000, 1_000_001] and all(s.episode_index is None for s in held)
-    with pytest.raises(ValueError, match="needs 2 recorded 'fruit' episodes"):
-        cl.trial_specs(cl.ClosedLoopConfig(tasks=("fruit",), trials=2, layouts="replay"), dataset=str(root))
+    # more trials than recorded layouts: the trials cycle through them (each draws its own policy noise)
+    two = cl.trial_specs(cl.ClosedLoopConfig(tasks=("fruit",), trials=2, layouts="replay"), dataset=str(root))
+    assert [(s.trial, s.seed, s.episode_index) for s in two] == [(0, meta["seed"], 0), (1, meta["seed"], 0)]
+    with pytest.raises(ValueError, match="needs recorded 'plug' episodes"):
+        cl.trial_specs(cl.ClosedLoopConfig(tasks=("plug",), trials=1, layouts="replay"), dataset=str(root))
     with pytest.raises(ValueError, match="pass --dataset"):
         cl.trial_specs(cl.ClosedLoopConfig(tasks=("fruit",), trials=1, layouts="replay"))
     for bad in ({"layouts": "train"}, {"workers": 0}, {"replan_steps": 0}):
