@@ -8,6 +8,12 @@ Freezing (stack.md "optax: freezing"): the optimizer is an `optax.multi_transfor
 "frozen" with `optax.set_to_zero()` for frozen leaves, so frozen leaves carry no Adam moments and no weight decay
 touches them (`chain(freeze, adamw)` would decay them; `optax.masked` alone would pass raw gradients through). The
 gradient clip sits inside the trainable branch, so the global norm is that of the trainable gradients only.
+
+Per-group learning rates (`OptimConfig.lr_scale`, issue 27): `(("amc/codebook", 10.0), ...)` multiplies the AdamW
+update of every leaf whose "/"-joined path starts with the prefix, i.e. that group trains at k times the schedule's
+rate (AdamW's update is linear in the rate; weight decay scales with it too, as it would with a separate optimizer).
+The paper trains everything at one rate; at the tiny variant's few hundred z_T updates the codebooks barely leave
+their draw while the heads move (experiments/grounding), which a separate codebook rate is the usual answer to.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ __all__ = [
     "ScheduleConfig",
     "count_state_leaves",
     "ema_update",
+    "lr_scale_tree",
     "make_optimizer",
     "make_schedule",
 ]
@@ -62,6 +69,16 @@ class OptimConfig:
     eps: float = 1e-8
     weight_decay: float = 1e-10
     clip_norm: float = 1.0
+    # (parameter path prefix, multiplier of the learning rate) pairs; the first matching prefix wins, a prefix that
+    # matches no parameter is an error (a typo would silently train at the base rate)
+    lr_scale: tuple[tuple[str, float], ...] = ()
+
+    def __post_init__(self):
+        for item in self.lr_scale:
+            if len(item) != 2 or not isinstance(item[0], str) or not item[0]:
+                raise ValueError(f"optim.lr_scale items are (path prefix, factor) pairs, got {item!r}")
+            if not (isinstance(item[1], int | float) and item[1] >= 0 and item[1] == item[1]):
+                raise ValueError(f"optim.lr_scale factor of {item[0]!r} must be a number >= 0, got {item[1]!r}")
 
 
 def make_schedule(cfg: ScheduleConfig) -> optax.Schedule:
@@ -95,7 +112,45 @@ def make_optimizer(
         optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay),
     )
     labels = jax.tree.map(lambda m: TRAINABLE if m else FROZEN, mask)
-    return optax.multi_transform({TRAINABLE: inner, FROZEN: optax.set_to_zero()}, labels)
+    tx = optax.multi_transform({TRAINABLE: inner, FROZEN: optax.set_to_zero()}, labels)
+    if not cfg.lr_scale:
+        return tx
+    return optax.chain(tx, _scale_by_path(lr_scale_tree(mask, cfg.lr_scale)))
+
+
+def _path_str(path) -> str:
+    return "/".join(str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k)))) for k in path)
+
+
+def lr_scale_tree(like: PyTree, lr_scale: tuple[tuple[str, float], ...]) -> PyTree:
+    """A tree of floats shaped like `like`: the factor of the first prefix of `lr_scale` each leaf's path starts
+    with, else 1. Raises naming the prefixes that match no leaf."""
+    used: set[str] = set()
+
+    def factor(path, _):
+        name = _path_str(path)
+        for prefix, k in lr_scale:
+            if name == prefix or name.startswith(prefix.rstrip("/") + "/"):
+                used.add(prefix)
+                return float(k)
+        return 1.0
+
+    tree = jax.tree_util.tree_map_with_path(factor, like)
+    unused = [p for p, _ in lr_scale if p not in used]
+    if unused:
+        sample = sorted({_path_str(p).rsplit("/", 1)[0] for p, _ in jax.tree_util.tree_leaves_with_path(like)})[:12]
+        raise ValueError(f"optim.lr_scale prefixes {unused} match no parameter; parameter groups include {sample}")
+    return tree
+
+
+def _scale_by_path(scales: PyTree) -> optax.GradientTransformation:
+    """Multiply each leaf's update by its constant factor (no state)."""
+
+    def update(updates, state, params=None):
+        del params
+        return jax.tree.map(lambda u, k: u if k == 1.0 else u * jnp.asarray(k, u.dtype), updates, scales), state
+
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 
 def count_state_leaves(opt_state: PyTree) -> int:
