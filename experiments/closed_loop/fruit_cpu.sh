@@ -95,6 +95,9 @@ if [[ -n $CURVE ]]; then
   PI_SAVE=$(keep_every "$S_PI" "${pis[@]}")
 fi
 trained() { [[ -f $R/$1/.trained ]]; }
+last_line() {  # LOG: the training's own last summary line (grain's shutdown warnings come after it)
+  grep -hE '^(stage |python -m amc_jax.train)' "$1" | tail -n 1 | cut -c1-200 || true
+}
 train() {  # NAME CONFIG ARGS [INIT] [EXTRA --set ARGS]
   local name=$1 config=$2 args=$3 init=() rc=0 t1=$SECONDS
   [[ -n ${4:-} ]] && init=(--set "init_from=$R/$4")
@@ -103,7 +106,7 @@ train() {  # NAME CONFIG ARGS [INIT] [EXTRA --set ARGS]
   limited nice $PY -m amc_jax.train --config "configs/$config:$VARIANT,dataset=$D,$args" --workdir "$R/$name" \
     "${init[@]}" "${COMMON[@]}" ${5:-} >> "$OUT/train_$name.log" 2>&1 || rc=$?
   cp "$R/$name/loss_curves.png" "$OUT/loss_$name.png" 2>/dev/null || true
-  log "train $name rc=$rc in $((SECONDS - t1))s: $(tail -n 1 "$OUT/train_$name.log" | cut -c1-200)"
+  log "train $name rc=$rc in $((SECONDS - t1))s: $(last_line "$OUT/train_$name.log")"
   (( rc == 0 )) && touch "$R/$name/.trained"
   return $rc
 }
@@ -119,7 +122,7 @@ pack
 (( rc_amc == 75 || rc_pi == 75 )) && stop "training cut at the time limit (AMC rc=$rc_amc, pi0.5 rc=$rc_pi)"
 (( rc_amc == 0 )) || { log "AMC training failed: $OUT/train_z*.log"; exit 1; }
 (( rc_pi == 0 )) || { log "pi0.5 training failed: $OUT/train_pi05.log"; exit 1; }
-log "trained: $(tail -n 1 "$OUT/train_zm.log" | cut -c1-150) | $(tail -n 1 "$OUT/train_pi05.log" | cut -c1-150)"
+log "trained: $(last_line "$OUT/train_zm.log") | $(last_line "$OUT/train_pi05.log")"
 EVAL_MIN=${EVAL_MIN:-60}  # an evaluation is not begun with less time left than this
 evaluate() {  # TAG CHECKPOINT LAYOUTS TRIALS
   local out=$OUT/cl_$1_$3 rc=0 t1=$SECONDS
