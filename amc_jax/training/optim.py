@@ -19,6 +19,7 @@ their draw while the heads move (experiments/grounding), which a separate codebo
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -72,8 +73,13 @@ class OptimConfig:
     # (parameter path prefix, multiplier of the learning rate) pairs; the first matching prefix wins, a prefix that
     # matches no parameter is an error (a typo would silently train at the base rate)
     lr_scale: tuple[tuple[str, float], ...] = ()
+    # the lr_scale factors hold for the first N updates, then every group trains at the schedule's rate (None:
+    # always): a codebook held still while the heads first align to it (issue 27, experiments/grounding)
+    lr_scale_steps: int | None = None
 
     def __post_init__(self):
+        if self.lr_scale_steps is not None and self.lr_scale_steps < 1:
+            raise ValueError(f"optim.lr_scale_steps must be >= 1 or None, got {self.lr_scale_steps}")
         for item in self.lr_scale:
             if len(item) != 2 or not isinstance(item[0], str) or not item[0]:
                 raise ValueError(f"optim.lr_scale items are (path prefix, factor) pairs, got {item!r}")
@@ -115,7 +121,7 @@ def make_optimizer(
     tx = optax.multi_transform({TRAINABLE: inner, FROZEN: optax.set_to_zero()}, labels)
     if not cfg.lr_scale:
         return tx
-    return optax.chain(tx, _scale_by_path(lr_scale_tree(mask, cfg.lr_scale)))
+    return optax.chain(tx, _scale_by_path(lr_scale_tree(mask, cfg.lr_scale), cfg.lr_scale_steps))
 
 
 def _path_str(path) -> str:
@@ -143,14 +149,25 @@ def lr_scale_tree(like: PyTree, lr_scale: tuple[tuple[str, float], ...]) -> PyTr
     return tree
 
 
-def _scale_by_path(scales: PyTree) -> optax.GradientTransformation:
-    """Multiply each leaf's update by its constant factor (no state)."""
+class _ScaleState(NamedTuple):
+    count: jax.Array  # updates applied so far (int32)
+
+
+def _scale_by_path(scales: PyTree, until: int | None = None) -> optax.GradientTransformation:
+    """Multiply each leaf's update by its factor; with `until`, only the first `until` updates (then factor 1)."""
 
     def update(updates, state, params=None):
         del params
-        return jax.tree.map(lambda u, k: u if k == 1.0 else u * jnp.asarray(k, u.dtype), updates, scales), state
+        on = jnp.asarray(True) if until is None else state.count < until
 
-    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+        def scale(u, k):
+            if k == 1.0:
+                return u
+            return u * jnp.where(on, jnp.asarray(k, u.dtype), jnp.asarray(1.0, u.dtype))
+
+        return jax.tree.map(scale, updates, scales), _ScaleState(optax.safe_int32_increment(state.count))
+
+    return optax.GradientTransformation(lambda params: _ScaleState(jnp.zeros([], jnp.int32)), update)
 
 
 def count_state_leaves(opt_state: PyTree) -> int:

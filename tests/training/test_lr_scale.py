@@ -84,3 +84,21 @@ def test_bad_items_are_refused(bad):
 def test_set_override_parses_pairs():
     cfg = load_config("zt.py:tiny", ["optim.lr_scale=(('amc/codebook', 10.0), ('amc/queries', 2))"])
     assert cfg.optim.lr_scale == (("amc/codebook", 10.0), ("amc/queries", 2.0))
+
+
+def test_scale_holds_for_lr_scale_steps_then_base_rate():
+    params = _params()
+    mask = jax.tree.map(lambda _: True, params)
+    grads = _grads(params)
+    scaled = optim.make_optimizer(1e-3, mask, optim.OptimConfig(lr_scale=(("amc/codebook", 0.0),), lr_scale_steps=2))
+    base = optim.make_optimizer(1e-3, mask, optim.OptimConfig())
+    s_scaled, s_base = scaled.init(params), base.init(params)
+    for step in range(4):
+        u, s_scaled = scaled.update(grads, s_scaled, params)
+        ub, s_base = base.update(grads, s_base, params)
+        cb, cb_base = np.asarray(u["amc"]["codebook"]), np.asarray(ub["amc"]["codebook"])
+        if step < 2:
+            np.testing.assert_array_equal(cb, 0.0)
+        else:  # the moments kept accumulating meanwhile: the same step as the unscaled optimizer's
+            np.testing.assert_allclose(cb, cb_base, rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(u["expert"]["w"]), np.asarray(ub["expert"]["w"]), rtol=1e-6)
