@@ -3,32 +3,36 @@
 norm.py quantile normalization and stats; chunks.py action chunks and force-state windows; labels.py the FK label
 sidecar; source.py the random-access source; image.py resize and augmentation; transforms.py the per-example
 chain; spec.py the batch layout; loader.py DataConfig, make_dataset, to_global.
+
+The names below are imported on first use (PEP 562): importing one numpy module of the package (`chunks`, `norm`,
+`image`) must not pull in the grain loader and JAX, so that the JAX-free serving client
+(`amc_jax.serve.client`, through `amc_jax.runtime.history`) can cut the training layout's windows.
 """
 
-from amc_jax.data.chunks import to_absolute
-from amc_jax.data.loader import DataConfig
-from amc_jax.data.loader import make_dataset
-from amc_jax.data.loader import make_source
-from amc_jax.data.loader import to_global
-from amc_jax.data.norm import NormStats
-from amc_jax.data.norm import compute_norm_stats
-from amc_jax.data.norm import normalize
-from amc_jax.data.norm import unnormalize
-from amc_jax.data.spec import BatchSpecError
-from amc_jax.data.spec import batch_spec
-from amc_jax.data.transforms import output_actions
+from __future__ import annotations
 
-__all__ = [
-    "BatchSpecError",
-    "DataConfig",
-    "NormStats",
-    "batch_spec",
-    "compute_norm_stats",
-    "make_dataset",
-    "make_source",
-    "normalize",
-    "output_actions",
-    "to_absolute",
-    "to_global",
-    "unnormalize",
-]
+import importlib
+
+# name -> the module of this package that defines it
+_EXPORTS = {
+    "BatchSpecError": "spec",
+    "DataConfig": "loader",
+    "NormStats": "norm",
+    "batch_spec": "spec",
+    "compute_norm_stats": "norm",
+    "make_dataset": "loader",
+    "make_source": "loader",
+    "normalize": "norm",
+    "output_actions": "transforms",
+    "to_absolute": "chunks",
+    "to_global": "loader",
+    "unnormalize": "norm",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"amc_jax.data.{_EXPORTS[name]}"), name)
+    raise AttributeError(f"module 'amc_jax.data' has no attribute {name!r}")
