@@ -26,10 +26,10 @@ ForceVLA         configs/baseline_forcevla.py         route "forcevla": force to
                                                       TokensChooseScatterRouter (jitter 0.01, capacity factor 1.0).
 
 Guided sampling (RSS "RAS"): two prefix passes (the conditional prompt and the null prompt) give two KV caches; at
-each Euler step v = v_uncond + gamma (v_cond - v_uncond), written as gamma v_cond + (1 - gamma) v_uncond so that
-gamma = 1 is the plain conditional sampler and gamma = 0 the unconditional one exactly (in floating point
-v_u + (v_c - v_u) need not equal v_c). It is one more `velocity_fn` of the one integrator,
-`amc_jax.ops.flow.euler_integrate`, RTC clamp included.
+each Euler step v = v_uncond + gamma (v_cond - v_uncond), `amc_jax.ops.flow.guided_velocity` (the one statement of
+the mix, exact at gamma = 1 and 0). It is one more `velocity_fn` of the one integrator,
+`amc_jax.ops.flow.euler_integrate`; the inference path's version on cached prefixes, RTC clamp included, is the plain
+route's `guided_sample` (`amc_jax.nn.routes`).
 
 The recipe constants (`RSS_GAMMA`, `RSS_PROMPT_DROPOUT`) live with the route registry (`amc_jax.nn.routes`) and the
 config helper `plain_flow` with `TrainConfig` (`amc_jax.training.train_config`), so configs need not import eval.
@@ -53,11 +53,11 @@ from amc_jax.nn.pi05 import Pi05
 from amc_jax.nn.routes import RSS_GAMMA
 from amc_jax.nn.routes import RSS_PROMPT_DROPOUT
 from amc_jax.ops.flow import euler_integrate
+from amc_jax.ops.flow import guided_velocity
 
 __all__ = [
     "RSS_GAMMA",
     "RSS_PROMPT_DROPOUT",
-    "guided_euler_sample",
     "guided_sample_actions",
     "null_observation",
     "prompt_dropout",
@@ -147,38 +147,10 @@ def guided_sample_actions(
     variables = {"params": params}
     kv_c, m_c = model.apply(variables, obs, images, method=_prefix)
     kv_u, m_u = model.apply(variables, null_obs, images, method=_prefix)
-    gamma = jnp.asarray(gamma, jnp.float32)
 
     def velocity_fn(x, t):
         v_c = model.apply(variables, kv_c, m_c, x, t, xattn_cond, method=_velocity)
         v_u = model.apply(variables, kv_u, m_u, x, t, xattn_cond, method=_velocity)
-        return gamma * v_c + (1.0 - gamma) * v_u
+        return guided_velocity(v_c, v_u, gamma)
 
     return euler_integrate(velocity_fn, noise, num_steps)
-
-
-def guided_euler_sample(
-    model,
-    params,
-    prefix_cond,
-    prefix_null,
-    noise: Float[Array, "B H A"],
-    rtc_prefix: Float[Array, "B H A"],
-    offset,
-    num_steps: int,
-    gamma: float | Float[Array, ""],
-) -> Float[Array, "B H A"]:
-    """`guided_sample_actions` on two cached prefixes (the model's `encode` of the prompt and of the null prompt),
-    with the RTC clamp of `amc_jax.ops.flow.euler_integrate`: steps h < offset are held at `rtc_prefix` with flow
-    time 0, the rest follow v = gamma v(prompt) + (1 - gamma) v(null). `model` has the `velocity(prefix, x, t, z,
-    update_mask)` surface (`amc_jax.nn.policy.PlainPolicy`); no latent (z None)."""
-    if isinstance(num_steps, int) and num_steps < 1:
-        raise ValueError(f"guided_euler_sample: num_steps must be >= 1, got {num_steps}")
-    gamma = jnp.asarray(gamma, jnp.float32)
-
-    def velocity_fn(x, t):
-        v_c = model.apply({"params": params}, prefix_cond, x, t, method="velocity")
-        v_u = model.apply({"params": params}, prefix_null, x, t, method="velocity")
-        return gamma * v_c + (1.0 - gamma) * v_u
-
-    return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=offset)

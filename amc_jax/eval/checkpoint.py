@@ -140,8 +140,7 @@ def load_policy(checkpoint: str | os.PathLike, options: PolicyOptions = PolicyOp
     cfg = ck.config
     route = get_route(cfg.route)
     guidance = options.guidance if options.guidance is not None else cfg.guidance
-    if guidance is not None and not route.guidance:  # before the model is built: a usage error costs no time
-        raise ValueError(f"guidance (RSS) needs a route with guided sampling; this checkpoint is route {route.name!r}")
+    route.check_guidance(guidance, "guidance")  # before the model is built: a usage error costs no time
     use_force = options.use_force
     if use_force is None:
         use_force = route.uses_force and cfg.data.wrench_key is not None

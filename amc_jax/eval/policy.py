@@ -55,12 +55,10 @@ from amc_jax.data.norm import NormStats
 from amc_jax.data.norm import normalize
 from amc_jax.data.transforms import NULL_PROMPT
 from amc_jax.data.transforms import output_actions
-from amc_jax.eval.baselines import guided_euler_sample
 from amc_jax.nn.forcevla import current_wrench
 from amc_jax.nn.pi05 import Observation
 from amc_jax.nn.pi05 import Pi05
 from amc_jax.nn.policy import ForceInputs
-from amc_jax.nn.routes import ROUTES
 from amc_jax.nn.routes import Route
 from amc_jax.nn.routes import canonical_route
 from amc_jax.nn.routes import get_route
@@ -108,9 +106,7 @@ class InferenceConfig:
             object.__setattr__(self, "route", canonical_route(self.route))
         except ValueError as e:
             raise ValueError(f"InferenceConfig.route: {e}") from None
-        if self.guidance is not None and not get_route(self.route).guidance:
-            need = " or ".join(repr(r.name) for r in ROUTES.values() if r.guidance)
-            raise ValueError(f"InferenceConfig.guidance (RSS) needs route {need}, got {self.route!r}")
+        get_route(self.route).check_guidance(self.guidance, "InferenceConfig.guidance")
         if self.num_steps < 1:
             raise ValueError(f"InferenceConfig.num_steps must be >= 1, got {self.num_steps}")
         if self.images not in ("full", "drop", "mask"):
@@ -307,9 +303,7 @@ class InferencePolicy:
             g = float(self.cfg.guidance)
             encode = jit(lambda p, o, w, u: _encode_guided(rd, model, images, p, o, w, u))
             self.encode_fn = lambda p, o, wrench=None, null_obs=None: encode(p, o, wrench, null_obs)
-            self.sample_fn = jit(
-                lambda p, pre, z, x0, rp, off: guided_euler_sample(model, p, pre[0], pre[1], x0, rp, off, n, g)
-            )
+            self.sample_fn = jit(lambda p, pre, z, x0, rp, off: rd.guided_sample(model, p, pre, z, x0, rp, off, n, g))
         self.force_fn = jit(lambda p, z, s, f, v, off: _force(model, p, z, s, f, v, off)) if rd.latent else None
         self.refuse_fn = jit(lambda p, pre, w: _refuse(model, p, pre, w)) if rd.force_token else None
 

@@ -8,12 +8,14 @@ plain     PlainPolicy (plain pi0.5 backbone)  vlm action_expert                 
 forcevla  ForceVLA (late force fusion)        vlm action_expert force_adapter       zm (+ its  the prefix fusion's
                                                                                     fusion)    force token
 
-Every module that depends on the route asks this registry (`get_route(name)`) instead of comparing names: the
-trainer, the evaluation and the tools build the model with `build_model`; `amc_jax.training.stages.route_mask` builds
-the stage masks from `groups`, `stages` and `extra_trainable` (the group names of `training.stages.GROUPS`; nn sits
-below training, so the registry holds names only); the objectives pick their family with `amc_objectives`; the
-inference policy encodes with `encode` and samples every route with `sample` (one RTC-clamped Euler integrator,
-`amc_jax.ops.flow.euler_integrate`), and asks `latent`, `force_token` and `guidance` what the route supports.
+Every module that depends on the route asks this registry (`get_route(name)`) instead of comparing names or branching
+on what a route supports: the trainer, the evaluation and the tools build the model with `build_model`;
+`amc_jax.training.stages.route_mask` builds the stage masks from `groups`, `stages` and `extra_trainable` (the group
+names of `training.stages.GROUPS`; nn sits below training, so the registry holds names only); the objectives pick
+their family with `amc_objectives`; the inference policy encodes with `encode`, samples every route with `sample` (one
+RTC-clamped Euler integrator, `amc_jax.ops.flow.euler_integrate`) and a guided route with `guided_sample`, and asks
+`latent` and `force_token` what the route supports; `check_guidance` is the one rule that RSS guidance needs a route
+with a guided sampler.
 
 "none" is the name "plain" had before (configs, `--set route=none`, checkpoint config assets): `canonical_route`
 maps it, so those still load; an unknown name is an error listing the known ones.
@@ -48,6 +50,8 @@ from amc_jax.nn.policy import PlainPolicy
 from amc_jax.nn.policy import init_policy_params
 from amc_jax.nn.policy import model_from_config
 from amc_jax.nn.policy import policy_param_shapes
+from amc_jax.ops.flow import euler_integrate
+from amc_jax.ops.flow import guided_velocity
 
 __all__ = [
     "FORCEVLA_FORCE_DIM",
@@ -60,6 +64,7 @@ __all__ = [
     "build_model",
     "canonical_route",
     "get_route",
+    "guided_sample",
     "sample",
 ]
 
@@ -97,6 +102,34 @@ def sample(
     )
 
 
+def guided_sample(
+    model,
+    params,
+    prefixes: tuple,
+    z: None,
+    noise: Float[ArrayLike, "B H A"],
+    rtc_prefix: Float[ArrayLike, "B H A"],
+    rtc_offset: Int[ArrayLike, " B"] | Int[ArrayLike, ""],
+    num_steps: int | Int[ArrayLike, ""],
+    gamma: float | Float[ArrayLike, ""],
+) -> Float[Array, "B H A"]:
+    """RSS two-pass guided sampling on two cached prefixes (the route's `encode` of the prompt and of the null
+    prompt, `prefixes` = (prompt, null)): at each Euler step `ops.flow.guided_velocity` of the two velocities, steps
+    h < rtc_offset clamped to rtc_prefix as in `sample`. `model` has the `velocity(prefix, x, t)` surface
+    (`amc_jax.nn.policy.PlainPolicy`); no latent (z None)."""
+    del z
+    if isinstance(num_steps, int) and num_steps < 1:
+        raise ValueError(f"guided_sample: num_steps must be >= 1, got {num_steps}")
+    prefix_cond, prefix_null = prefixes
+
+    def velocity_fn(x, t):
+        v_c = model.apply({"params": params}, prefix_cond, x, t, method="velocity")
+        v_u = model.apply({"params": params}, prefix_null, x, t, method="velocity")
+        return guided_velocity(v_c, v_u, gamma)
+
+    return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=rtc_offset)
+
+
 def _encode_amc(model, params, obs: Observation, images: str, wrench=None):
     del wrench  # the AMC force route acts on z_M after the encode (force_correct), not on the prefix
     prefix = model.apply({"params": params}, obs, images=images, method="encode")
@@ -121,12 +154,13 @@ def _forcevla_encode_kwargs(batch: dict) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class Route:
-    """One route: its network, the parameter groups and stages it trains, and its encode / sample functions.
+    """One route: its network, the parameter groups and stages it trains, and its inference behaviour.
 
     build(variant, options=None, **overrides) -> model (options: `ModelOptions`, the AMC theta_max bounds);
     init(model, rng) -> params; shapes(model) -> ShapeDtypeStruct tree.
     encode(model, params, obs, images, wrench=None) -> (prefix, z_M or None): one VLM pass (the wrench is read by
-    routes with `force_token` only). sample: `routes.sample` (the same for every route). encode_kwargs(batch):
+    routes with `force_token` only). sample: `routes.sample` (the same for every route). guided_sample: the RSS
+    sampler over two prefixes (`routes.guided_sample`), None for a route without guidance. encode_kwargs(batch):
     the module encode's extra training inputs (ForceVLA: the current wrench), None when there are none.
     """
 
@@ -141,15 +175,26 @@ class Route:
     amc_objectives: bool = False  # True: the stage objectives of the paper; False: the plain flow loss (baselines)
     latent: bool = False  # z_M and the AMC force correction exist (z_override, latent and force protocols)
     force_token: bool = False  # the current wrench enters through the encode (ForceVLA's fusion token)
-    guidance: bool = False  # RSS two-pass guided sampling over the prompt's and the null prompt's prefixes
     encode: Callable[..., tuple] = _encode_plain
     sample: Callable[..., Any] = sample
+    guided_sample: Callable[..., Any] | None = None  # RSS two-pass guided sampling (prompt and null-prompt prefixes)
     encode_kwargs: Callable[[dict], dict] | None = None
 
     @property
     def uses_force(self) -> bool:
         """The wrench history reaches the actions (AMC's force route or ForceVLA's token)."""
         return self.latent or self.force_token
+
+    @property
+    def guidance(self) -> bool:
+        """RSS guided sampling exists for this route."""
+        return self.guided_sample is not None
+
+    def check_guidance(self, guidance: float | None, what: str = "guidance") -> None:
+        """Raise unless `guidance` is None or this route has a guided sampler (the one statement of the rule)."""
+        if guidance is not None and not self.guidance:
+            need = " or ".join(repr(r.name) for r in ROUTES.values() if r.guidance)
+            raise ValueError(f"{what} (RSS guided sampling) needs route {need}, got route {self.name!r}")
 
     def check_stage(self, stage: str) -> None:
         if stage not in self.stages:
@@ -209,8 +254,8 @@ ROUTES: dict[str, Route] = {
             param_shapes,
             groups=("vlm", "action_expert"),
             stages=("zt", "zm"),
-            guidance=True,
             encode=_encode_plain,
+            guided_sample=guided_sample,
         ),
         Route(
             "forcevla",

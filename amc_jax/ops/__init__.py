@@ -10,6 +10,7 @@ from amc_jax.ops.dct import dct_coeffs
 from amc_jax.ops.dct import dct_lowpass
 from amc_jax.ops.flow import euler_integrate
 from amc_jax.ops.flow import euler_step
+from amc_jax.ops.flow import guided_velocity
 from amc_jax.ops.flow import interpolate
 from amc_jax.ops.flow import masked_flow_loss
 from amc_jax.ops.flow import rtc_clamp_mask
@@ -46,6 +47,7 @@ __all__ = [
     "euler_step",
     "free_cone_hinge",
     "geodesic_angle",
+    "guided_velocity",
     "hat",
     "interpolate",
     "masked_flow_loss",

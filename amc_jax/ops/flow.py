@@ -9,7 +9,8 @@ The flow terms of eq. (zt) (with the DCT target) and of the z_M / B2 stages use 
 baselines, RSS guidance, the inference policy's RTC runner) integrates its own `velocity_fn(x_t, t) -> v` with it,
 and `amc_torch.ops.euler_integrate` is its torch twin. RTC (paper Fig. overview (d)): at an offset i > 0 the first
 i action steps are the committed prefix of the previous chunk; they are held at that prefix before every step and
-at the end, and carry flow time 0 (already data), so only the suffix h >= i is regenerated.
+at the end, and carry flow time 0 (already data), so only the suffix h >= i is regenerated. RSS guidance mixes two
+velocities per step with `guided_velocity`, the one statement of the mix (both guided samplers call it).
 
 Axis legend: B batch, H action horizon (50), A action dim (32); `...` any further trailing axes.
 """
@@ -30,6 +31,7 @@ from jaxtyping import PRNGKeyArray
 __all__ = [
     "euler_integrate",
     "euler_step",
+    "guided_velocity",
     "interpolate",
     "masked_flow_loss",
     "rtc_clamp_mask",
@@ -111,6 +113,16 @@ def euler_step(
 ) -> Float[Array, "B H A"]:
     """One Euler step toward the data end: x_{t - dt} = x_t - dt * v (dt > 0)."""
     return x - dt * v
+
+
+def guided_velocity(
+    v_cond: Float[ArrayLike, "B H A"], v_null: Float[ArrayLike, "B H A"], gamma: float | Float[ArrayLike, ""]
+) -> Float[Array, "B H A"]:
+    """RSS classifier-free guidance: v = v_null + gamma (v_cond - v_null), written gamma v_cond + (1 - gamma) v_null
+    so that gamma = 1 is the conditional velocity and gamma = 0 the null-prompt one exactly (in floating point
+    v_u + (v_c - v_u) need not equal v_c)."""
+    gamma = jnp.asarray(gamma, jnp.float32)
+    return gamma * v_cond + (1.0 - gamma) * v_null
 
 
 def rtc_clamp_mask(

@@ -25,7 +25,6 @@ import math
 from amc_jax import config_rules
 from amc_jax.data import DataConfig
 from amc_jax.nn.config import ModelOptions
-from amc_jax.nn.routes import ROUTES
 from amc_jax.nn.routes import canonical_route
 from amc_jax.nn.routes import get_route
 from amc_jax.training import losses
@@ -119,11 +118,8 @@ class TrainConfig:
             for name in ("cf_from_frac", "stabilize_from_frac"):
                 if getattr(self, name) is not None:
                     raise ValueError(f"route {self.route!r} trains the plain flow loss: {name} must be None (z_M only)")
+        route.check_guidance(self.guidance)
         if self.guidance is not None:
-            if not route.guidance:
-                supported = [r.name for r in ROUTES.values() if r.guidance]
-                need = " or ".join(repr(n) for n in supported)
-                raise ValueError(f"guidance (RSS guided sampling) needs route {need}, got route {self.route!r}")
             if not self.data.prompt_dropout > 0:
                 raise ValueError("guidance needs a model trained with null prompts: set data.prompt_dropout > 0")
             if not math.isfinite(self.guidance):

@@ -35,6 +35,30 @@ def test_capabilities():
         fv.check_stage("zt")
 
 
+def test_guidance_rule_is_the_routes_everywhere():
+    """One rule, one message: a route without a guided sampler refuses RSS guidance in the training config, the
+    inference config and the checkpoint loader alike (`Route.check_guidance`); the plain route's sampler is
+    `routes.guided_sample`."""
+    import dataclasses
+
+    from amc_jax.config import load_config
+    from amc_jax.eval.policy import InferenceConfig
+
+    plain = routes.get_route("plain")
+    assert plain.guided_sample is routes.guided_sample and plain.guidance
+    plain.check_guidance(1.25)
+    plain.check_guidance(None)
+    routes.get_route("amc").check_guidance(None)  # no guidance asked: every route is fine
+    want = r"guidance \(RSS guided sampling\) needs route 'plain', got route 'forcevla'"
+    with pytest.raises(ValueError, match=want):
+        routes.get_route("forcevla").check_guidance(1.25)
+    with pytest.raises(ValueError, match="InferenceConfig." + want):
+        InferenceConfig(route="forcevla", guidance=1.25)
+    cfg = load_config("configs/baseline_forcevla.py:tiny")
+    with pytest.raises(ValueError, match=want):
+        dataclasses.replace(cfg, guidance=1.25)
+
+
 @pytest.mark.parametrize(("name", "cls"), [("amc", AMCPolicy), ("plain", PlainPolicy), ("forcevla", ForceVLA)])
 def test_each_route_builds_its_network(name, cls):
     r = routes.get_route(name)

@@ -223,3 +223,15 @@ class EulerIntegrateTest(chex.TestCase):
                 euler_integrate(v, x, 2, rtc_prefix=jnp.zeros((B, HZ + 1, A)), rtc_offset=3)
             with pytest.raises(ValueError, match="B, H, A"):
                 euler_integrate(v, jnp.zeros((HZ, A)), 2)
+
+
+def test_guided_velocity_is_exact_at_the_ends_and_linear_between():
+    """RSS's mix: gamma = 1 is the conditional velocity and gamma = 0 the null one bit for bit (written gamma v_c +
+    (1 - gamma) v_u, not v_u + gamma (v_c - v_u)); between, v_u + gamma (v_c - v_u)."""
+    from amc_jax.ops import guided_velocity
+
+    v_c, v_u = (jnp.asarray(x, jnp.float32) for x in _arrays(7))
+    np.testing.assert_array_equal(np.asarray(guided_velocity(v_c, v_u, 1.0)), np.asarray(v_c))
+    np.testing.assert_array_equal(np.asarray(guided_velocity(v_c, v_u, 0.0)), np.asarray(v_u))
+    want = np.asarray(v_u, np.float64) + 1.25 * (np.asarray(v_c, np.float64) - np.asarray(v_u, np.float64))
+    np.testing.assert_allclose(np.asarray(guided_velocity(v_c, v_u, 1.25)), want, rtol=1e-5, atol=1e-6)
