@@ -9,7 +9,8 @@ Beside `atoms.py` on the ground floor (imports only `amc_jax.atoms`), so every l
   bounds      theta_max of the bounded spherical updates and the free cone of their hinge, in degrees (the paper's
               values; a run sets its own through `TrainConfig.model`, see `amc_jax.nn.config.ModelOptions`)
   labels      `LabelKind`: the per-arm label kind codes of the FK labels and the training batch
-  cameras     the robot's three views and the model's image slots, in the same order
+  cameras     the robot's three views and the model's image slots, in the same order; `CAMERA_ALIASES`, every
+              name an observation may give an image under (view, dataset key, slot) -> its slot
   state       `StateLayout`: where each arm's joints and gripper sit in the state / action vector
 
 Arm order: every ordered pair and arm axis is [right, left] (`atoms.ARMS`, index 0 = right); only the state and
@@ -32,6 +33,7 @@ __all__ = [
     "ARMS",
     "ATOMIC_LABEL_KINDS",
     "CAMERAS",
+    "CAMERA_ALIASES",
     "CAMERA_SLOTS",
     "CONTROL_HZ",
     "FAST_SAMPLES",
@@ -118,6 +120,13 @@ ATOMIC_LABEL_KINDS = (int(LabelKind.SINGLE), int(LabelKind.DUAL), int(LabelKind.
 CAMERAS = ("base", "left_wrist", "right_wrist")  # the robot's views (dataset `observation.images.{view}`)
 CAMERA_SLOTS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")  # the model's image slots (openpi names)
 SLOT_OF_CAMERA = dict(zip(CAMERAS, CAMERA_SLOTS, strict=True))
+# The simulator's camera names (SimEnv obs), the dataset's keys and the slots themselves, mapped to the model's slots:
+# what an observation dict may key its images by (the inference input assembly and the serving client read it).
+CAMERA_ALIASES = {
+    **SLOT_OF_CAMERA,
+    **{f"observation.images.{view}": slot for view, slot in SLOT_OF_CAMERA.items()},
+    **{s: s for s in CAMERA_SLOTS},
+}
 
 # ------------------------------------------------------------------------------------------ state layout
 

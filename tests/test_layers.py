@@ -50,6 +50,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("nn", ("amc_jax.nn",)),
     ("weights", ("amc_jax.weights", "amc_jax.tokenizer")),
     ("data", ("amc_jax.data",)),
+    # the inference runtime below eval and serve: input assembly, wrench history, the RTC session, the JAX backend
+    ("runtime", ("amc_jax.runtime",)),
     ("training", ("amc_jax.training",)),
     # experiment configs build frozen dataclasses from the floors below (data, nn, training configs); never from
     # eval or an entry point, so loading a config cannot pull in a CLI
@@ -60,7 +62,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("entry", ("amc_jax.train", "amc_jax.quickstart")),
     # the PyTorch port: above the library so that no amc_jax module imports torch code (see also SELF_CONTAINED)
     ("amc_torch", ("amc_torch",)),
-    # the policy server: above amc_torch (its torch backend loads the port) and eval (it drives InferencePolicy)
+    # the policy server: above amc_torch (its torch backend loads the port) and eval (it loads the policy)
     ("serve", ("amc_jax.serve",)),
     # CLIs, benchmarks and per-table experiment scripts: may import everything above
     ("scripts", ("tools", "experiments")),

@@ -24,7 +24,8 @@ force correction and the latent / force-ablation protocols exist for the route w
 
 Every jitted function is pure (params and all inputs are arguments); the runner keeps the per-cycle values (prefix
 cache, z_M, noise, committed chunk) as plain Python attributes between calls. The input assembly is plain numpy
-(`observation_batch`, `force_arrays`), shared with the policy server's host side (`amc_jax.serve.host`).
+(`amc_jax.runtime.inputs`: `observation_batch`, `force_arrays`), shared with the policy server's host side
+(`amc_jax.serve.host`), and so is the wrench history (`amc_jax.runtime.history.WrenchHistory`).
 
 Axis legend: B batch, H horizon (50), A action width (32), S state dims (16), Z latent width, W 120 Hz samples,
 C force channels (6 or 6 + S), arm axis 2 = [right, left].
@@ -40,19 +41,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from amc_jax.conventions import CAMERA_SLOTS
+from amc_jax.conventions import CAMERA_ALIASES
 from amc_jax.conventions import FAST_SAMPLES
 from amc_jax.conventions import RTC_OFFSETS
-from amc_jax.conventions import SAMPLES_PER_FRAME
-from amc_jax.conventions import SLOT_OF_CAMERA
 from amc_jax.conventions import SLOW_SAMPLES
 from amc_jax.conventions import STATE_DIM
-from amc_jax.conventions import WRENCH_DIM
 from amc_jax.data import chunks
 from amc_jax.data import robot_layout
-from amc_jax.data.image import resize_with_pad
 from amc_jax.data.norm import NormStats
-from amc_jax.data.norm import normalize
 from amc_jax.data.transforms import NULL_PROMPT
 from amc_jax.data.transforms import output_actions
 from amc_jax.nn.forcevla import current_wrench
@@ -62,7 +58,12 @@ from amc_jax.nn.policy import ForceInputs
 from amc_jax.nn.routes import Route
 from amc_jax.nn.routes import canonical_route
 from amc_jax.nn.routes import get_route
+from amc_jax.runtime.history import WrenchHistory
+from amc_jax.runtime.inputs import force_arrays
+from amc_jax.runtime.inputs import observation_batch
 
+# CAMERA_ALIASES, WrenchHistory, force_arrays and observation_batch live in amc_jax.conventions / amc_jax.runtime and
+# are re-exported here for the callers that import them from the policy.
 __all__ = [
     "CAMERA_ALIASES",
     "InferenceConfig",
@@ -72,13 +73,6 @@ __all__ = [
     "force_arrays",
     "observation_batch",
 ]
-
-# The simulator's camera names (SimEnv obs) and the dataset's keys, mapped to the model's camera slots.
-CAMERA_ALIASES = {
-    **SLOT_OF_CAMERA,
-    **{f"observation.images.{view}": slot for view, slot in SLOT_OF_CAMERA.items()},
-    **{s: s for s in CAMERA_SLOTS},
-}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,123 +125,6 @@ def _encode_guided(route: Route, model, images: str, params, obs: Observation, w
     pre_c, _ = route.encode(model, params, obs, images, wrench)
     pre_u, _ = route.encode(model, params, null_obs, images, wrench)
     return (pre_c, pre_u), None
-
-
-# ------------------------------------------------------------------------------------------- host-side inputs
-def observation_batch(
-    obs_dicts: Sequence[dict], prompts: Sequence[str], *, stats: NormStats, tokenizer, state_dim: int,
-    action_dim: int, image_size: int, discrete_state: bool = True,
-) -> tuple[dict, np.ndarray]:  # fmt: skip
-    """The training-batch layout (numpy) of B raw observations and prompts, and the raw padded states (B, A).
-
-    Pure numpy (no model): `InferencePolicy.observation` wraps it in an `Observation`, the serving host feeds any
-    backend with it. Images are keyed by the model's camera slots or their `CAMERA_ALIASES`; a slot without an
-    image is a zero image with mask False, as the training pipeline masks a missing camera.
-    """
-    if len(obs_dicts) != len(prompts):
-        raise ValueError(f"{len(obs_dicts)} observations for {len(prompts)} prompts")
-    sd, a = state_dim, action_dim
-    raw, images, masks, toks, tmasks = [], {s: [] for s in CAMERA_SLOTS}, {s: [] for s in CAMERA_SLOTS}, [], []
-    for o, prompt in zip(obs_dicts, prompts):
-        st = np.asarray(o["state"], np.float32).reshape(-1)
-        if st.shape[0] < sd or not np.all(np.isfinite(st[:sd])):
-            raise ValueError(f"observation state must be finite with >= {sd} entries, got {st.shape}")
-        pad = np.zeros(a, np.float32)
-        pad[:sd] = st[:sd]
-        raw.append(pad)
-        norm_state = np.asarray(normalize(pad, stats["state"]))
-        got = {}
-        for name, img in (o.get("images") or {}).items():
-            if name not in CAMERA_ALIASES:
-                raise KeyError(f"unknown camera {name!r}; known: {sorted(CAMERA_ALIASES)}")
-            got[CAMERA_ALIASES[name]] = img
-        for slot in CAMERA_SLOTS:
-            if slot in got:
-                img = np.asarray(got[slot])
-                if img.ndim != 3 or img.shape[-1] != 3 or img.dtype != np.uint8:
-                    raise ValueError(f"image {slot!r} must be uint8 (h, w, 3), got {img.dtype} {img.shape}")
-                images[slot].append(resize_with_pad(img, (image_size, image_size)))
-                masks[slot].append(True)
-            else:
-                images[slot].append(np.zeros((image_size, image_size, 3), np.uint8))
-                masks[slot].append(False)
-        t, m = tokenizer.tokenize(str(prompt), norm_state[:sd] if discrete_state else None)
-        toks.append(np.asarray(t, np.int32))
-        tmasks.append(np.asarray(m, bool))
-    batch = {
-        "image": {s: np.stack(v) for s, v in images.items()},
-        "image_mask": {s: np.asarray(v, bool) for s, v in masks.items()},
-        "state": np.asarray(normalize(np.stack(raw), stats["state"])),
-        "tokenized_prompt": np.stack(toks),
-        "tokenized_prompt_mask": np.stack(tmasks),
-    }
-    return batch, np.stack(raw)
-
-
-def force_arrays(
-    windows: Sequence[tuple[np.ndarray, ...]], stats: NormStats, *, normalize_wrench: bool, slow_samples: int,
-    fast_samples: int, channels: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-    """Normalized numpy (slow (B, 2, Ws, C), fast (B, 2, Wf, C), fast_valid (B, 2, Wf)) from raw
-    `WrenchHistory.windows` tuples: wrench channels with the wrench stats, state channels with the state stats,
-    invalid slots 0 (the training transform's layout)."""
-    if any(len(w) != 4 for w in windows):
-        raise ValueError("force windows must be (slow, slow_valid, fast, fast_valid) tuples (WrenchHistory.windows)")
-    slow, slow_valid, fast, valid = (np.stack([w[k] for w in windows]) for k in range(4))
-    for name, x, n in (("slow", slow, slow_samples), ("fast", fast, fast_samples)):
-        if x.shape[1:] != (2, n, channels):
-            raise ValueError(f"{name} window must be (B, 2, {n}, {channels}), got {x.shape}")
-
-    def norm(x, v):
-        if normalize_wrench:
-            parts = [np.asarray(normalize(x[..., :6], stats["wrench"]))]
-            if x.shape[-1] > 6:
-                parts.append(np.asarray(normalize(x[..., 6:], stats["state"])))
-            x = np.concatenate(parts, axis=-1)
-        return np.where(v[..., None], x, 0.0).astype(np.float32)
-
-    return norm(slow, slow_valid), norm(fast, valid), np.asarray(valid)
-
-
-# ------------------------------------------------------------------------------------------- wrench history
-class WrenchHistory:
-    """Per-frame wrench (4, 2, 6) and state (16,) since the episode start; cuts the model's force windows.
-
-    Frame 0 is the observation after reset; frame j the observation after the j-th executed action. The windows follow
-    the training layout exactly (`amc_jax.data.chunks`): slow = the 120 samples up to the anchor frame, fast at offset
-    i = the 40 samples up to frame anchor + i, valid only after the anchor.
-    """
-
-    def __init__(self):
-        self.wrench: list[np.ndarray] = []
-        self.states: list[np.ndarray] = []
-
-    def __len__(self) -> int:
-        return len(self.wrench)
-
-    def append(self, obs: dict) -> None:
-        w = np.asarray(obs.get("wrench"), np.float32) if "wrench" in obs else None
-        if w is None or w.shape != (SAMPLES_PER_FRAME, 2, WRENCH_DIM):
-            raise ValueError(
-                f"observation 'wrench' must be ({SAMPLES_PER_FRAME}, 2, {WRENCH_DIM}), "
-                f"got {None if w is None else w.shape}"
-            )
-        self.wrench.append(w)
-        self.states.append(np.asarray(obs["state"], np.float32))
-
-    def windows(
-        self, anchor: int, offset: int, slow: int = SLOW_SAMPLES, fast: int = FAST_SAMPLES, with_state: bool = True
-    ):
-        """Raw (slow (2, Ws, C), slow_valid (2, Ws), fast (2, Wf, C), fast_valid (2, Wf)) at `anchor`."""
-        n = len(self)
-        if not 0 <= anchor < n or anchor + offset >= n:
-            raise ValueError(
-                f"windows(anchor={anchor}, offset={offset}) needs frames up to {anchor + offset}; have {n}"
-            )
-        w, s = np.stack(self.wrench), np.stack(self.states)
-        ws, vs = chunks.slow_window(w, s, anchor, 0, slow, with_state)
-        wf, vf = chunks.fast_window(w, s, anchor, n, offset, fast, with_state)
-        return ws, vs, wf, vf
 
 
 # ------------------------------------------------------------------------------------------- the policy

@@ -17,8 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from websockets.sync.client import connect
 
-from amc_jax.eval.policy import CAMERA_ALIASES
-from amc_jax.eval.policy import WrenchHistory
+from amc_jax.conventions import CAMERA_ALIASES
+from amc_jax.runtime.history import WrenchHistory
 from amc_jax.serve import wire
 
 __all__ = ["PolicyClient", "RemoteRunner", "ServerError"]

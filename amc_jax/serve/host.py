@@ -19,7 +19,7 @@ frame, are grouped into 30 Hz frames of 4 (the dataset's `observation.wrench` la
 state sent with its newest sample (`wrench_state` per sample, else the message's state, else the last state seen).
 At a chunk or update request the samples must fill whole frames. Frame f of the session is the f-th complete frame;
 a chunk request anchors its horizon at the newest frame; the windows are cut exactly as the training data and the
-in-process runner cut them (`amc_jax.eval.policy.WrenchHistory`), so a served closed loop equals the in-process one.
+in-process runner cut them (`amc_jax.runtime.history.WrenchHistory`), so a served closed loop equals the in-process one.
 A request is checked completely before the session changes: a bad request leaves the session as it was.
 
 Axis legend: H horizon, A model action width (32), S state dims, W 120 Hz samples, C force channels, arm axis
@@ -46,9 +46,9 @@ from amc_jax.data.norm import NormStats
 from amc_jax.data.norm import normalize
 from amc_jax.data.transforms import NULL_PROMPT
 from amc_jax.data.transforms import output_actions
-from amc_jax.eval.policy import WrenchHistory
-from amc_jax.eval.policy import force_arrays
-from amc_jax.eval.policy import observation_batch
+from amc_jax.runtime.history import WrenchHistory
+from amc_jax.runtime.inputs import force_arrays
+from amc_jax.runtime.inputs import observation_batch
 
 __all__ = ["Backend", "HostSpec", "RequestError", "Session", "CONTROL_HZ", "WRENCH_HZ"]
 
@@ -396,10 +396,7 @@ class Session:
 
     def _trim(self) -> None:
         """Keep the frames a window can still reach: the slow window's frames up to the newest one."""
-        keep = self.spec.slow_frames
-        if len(self.history) > keep:
-            self.history.wrench = self.history.wrench[-keep:]
-            self.history.states = self.history.states[-keep:]
+        self.history.keep_newest(self.spec.slow_frames)
 
     def _force(self, anchor: int | None, offset: int) -> tuple | None:
         sp = self.spec
