@@ -20,10 +20,10 @@ import dataclasses
 import os
 
 from amc_jax.data.norm import NormStats
-from amc_jax.eval.policy import InferenceConfig
 from amc_jax.eval.policy import InferencePolicy
 from amc_jax.nn.routes import build_model
 from amc_jax.nn.routes import get_route
+from amc_jax.runtime.backend_jax import InferenceConfig
 from amc_jax.tokenizer import SIM_MODEL_PATH
 from amc_jax.tokenizer import PaligemmaTokenizer
 from amc_jax.tokenizer import tokenizer_from_asset

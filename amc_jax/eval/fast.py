@@ -10,7 +10,9 @@ noise buffer donated (it becomes the chunk). `FastPolicy.update_fn` is `nn.fast_
 (force_correct from the fixed z_M and the new wrench windows) and the suffix regeneration on the cached prefix, ending
 in robot space, the committed chunk donated (the runner replaces it). The reference path
 (`InferencePolicy.infer_batch`, `RTCRunner`) is unchanged; `tests/eval/test_fast_policy.py` holds this path to it
-within bf16 tolerance.
+within bf16 tolerance. `FastRTCRunner` keeps its own cycle (the force correction and the suffix are one compiled call,
+which the runtime session's encode / condition / denoise steps would split) and shares the session's offset rule
+(`amc_jax.runtime.session.check_update_offset`).
 
 Covered: the `amc` and `plain` routes without guidance; ForceVLA (fusion token) and RSS guidance raise (use the
 reference path). Host-side input assembly (images, tokens, wrench windows) is the reference's own.
@@ -24,11 +26,12 @@ import numpy as np
 from amc_jax.conventions import has_state_channels
 from amc_jax.data.norm import EPS
 from amc_jax.eval.policy import InferencePolicy
-from amc_jax.eval.policy import WrenchHistory
 from amc_jax.nn import fast_infer
 from amc_jax.nn.fast_infer import FastOptions
 from amc_jax.nn.fast_infer import Unnorm
 from amc_jax.nn.policy import ForceInputs
+from amc_jax.runtime.history import WrenchHistory
+from amc_jax.runtime.session import check_update_offset
 
 __all__ = ["FastPolicy", "FastRTCRunner", "unnorm_from_policy"]
 
@@ -142,13 +145,8 @@ class FastRTCRunner:
         return np.asarray(out)[0]
 
     def update(self, offset: int, history: WrenchHistory | None = None) -> np.ndarray:
-        if self._cycle is None:
-            raise RuntimeError("FastRTCRunner.update before start")
-        if offset not in self.offsets or offset == 0:
-            raise ValueError(f"update offset must be one of {self.offsets[1:]}, got {offset}")
+        check_update_offset(self.offsets, None if self._cycle is None else self._cycle["offset"], offset)
         c = self._cycle
-        if offset <= c["offset"]:
-            raise ValueError(f"offsets must increase within a horizon: {c['offset']} -> {offset}")
         force = self.fast._force(self._windows(c["anchor"], offset, history), 1)
         out, x, _ = self.fast.update_fn(self.policy.params, c["prefix"], c["z_m"], force,
                                         jnp.full((1,), offset, jnp.int32), c["noise"], c["chunk"], c["raw"],

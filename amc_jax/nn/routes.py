@@ -1,4 +1,5 @@
-"""The route registry: what each `TrainConfig.route` builds, trains, encodes and samples (one object per route).
+"""The route registry: what each `TrainConfig.route` builds, trains, encodes, conditions and samples (one object per
+route).
 
 route     model                               parameter groups it owns              stages     the wrench enters
 --------  ----------------------------------  ------------------------------------  ---------  ---------------------
@@ -12,10 +13,14 @@ Every module that depends on the route asks this registry (`get_route(name)`) in
 on what a route supports: the trainer, the evaluation and the tools build the model with `build_model`;
 `amc_jax.training.stages.route_mask` builds the stage masks from `groups`, `stages` and `extra_trainable` (the group
 names of `training.stages.GROUPS`; nn sits below training, so the registry holds names only); the objectives pick
-their family with `amc_objectives`; the inference policy encodes with `encode`, samples every route with `sample` (one
-RTC-clamped Euler integrator, `amc_jax.ops.flow.euler_integrate`) and a guided route with `guided_sample`, and asks
-`latent` and `force_token` what the route supports; `check_guidance` is the one rule that RSS guidance needs a route
-with a guided sampler.
+their family with `amc_objectives`; inference (`amc_jax.runtime`) encodes with `encode`, conditions each RTC step
+with `condition`, samples every route with `sample` (one RTC-clamped Euler integrator,
+`amc_jax.ops.flow.euler_integrate`) and a guided route with `guided_sample`; `check_guidance` is the one rule that
+RSS guidance needs a route with a guided sampler.
+
+`condition` is backend-neutral: it decides what the wrench does at an RTC step and calls the backend's kernels for
+it (`RouteKernels`: the JAX backend's jitted functions, or the torch port's), so the JAX and torch backends do not
+branch on the route themselves.
 
 "none" is the name "plain" had before (configs, `--set route=none`, checkpoint config assets): `canonical_route`
 maps it, so those still load; an unknown name is an error listing the known ones.
@@ -30,6 +35,7 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 from typing import NamedTuple
+from typing import Protocol
 
 from jaxtyping import Array
 from jaxtyping import ArrayLike
@@ -61,6 +67,7 @@ __all__ = [
     "RSS_PROMPT_DROPOUT",
     "BuiltModel",
     "Route",
+    "RouteKernels",
     "build_model",
     "canonical_route",
     "get_route",
@@ -130,19 +137,54 @@ def guided_sample(
     return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=rtc_offset)
 
 
-def _encode_amc(model, params, obs: Observation, images: str, wrench=None):
-    del wrench  # the AMC force route acts on z_M after the encode (force_correct), not on the prefix
+# ------------------------------------------------------------------------------------------- encode (traced)
+# encode(model, params, obs, images, force=None) -> (prefix, z_M or None). `force` is the normalized
+# (wrench_slow, wrench_fast, fast_valid) of offset 0 (`amc_jax.runtime.inputs.force_arrays`), None without force input.
+def _encode_amc(model, params, obs: Observation, images: str, force=None):
+    del force  # the AMC force route acts on z_M after the encode (`condition`), not on the prefix
     prefix = model.apply({"params": params}, obs, images=images, method="encode")
     return prefix, model.apply({"params": params}, prefix, method="coordinates").z_M
 
 
-def _encode_plain(model, params, obs: Observation, images: str, wrench=None):
-    del wrench
+def _encode_plain(model, params, obs: Observation, images: str, force=None):
+    del force
     return model.apply({"params": params}, obs, images=images, method="encode"), None
 
 
-def _encode_forcevla(model, params, obs: Observation, images: str, wrench=None):
+def _encode_forcevla(model, params, obs: Observation, images: str, force=None):
+    # the force token is the current wrench: the newest sample of the slow window (zeros without force input)
+    wrench = None if force is None else current_wrench(force[0])
     return model.apply({"params": params}, obs, images=images, wrench=wrench, method="encode"), None
+
+
+# ------------------------------------------------------------------------------------------- condition (host side)
+class RouteKernels(Protocol):
+    """What a backend computes for a route's `condition` (the JAX backend's jitted functions, the torch port's)."""
+
+    def force_correct(self, z_m, force: tuple, offset: int):
+        """AMC: z_exec = S(z_M, z_F; theta) from z_M and the normalized windows at RTC offset `offset`."""
+
+    def refuse(self, prefix, force: tuple):
+        """ForceVLA: the prefix with its fusion recomputed for the newest sample of the fast window."""
+
+
+# condition(kernels: RouteKernels, prefix, z_m, force, offset) -> (prefix, z) at RTC offset `offset` (0: the
+# chunk, > 0: an update); force None: the force route is off or the route has none.
+def _condition_amc(kernels, prefix, z_m, force, offset: int):
+    # from the horizon's FIXED nominal z_M, never from the previous z_exec: the correction does not accumulate
+    return prefix, (z_m if force is None else kernels.force_correct(z_m, force, offset))
+
+
+def _condition_plain(kernels, prefix, z_m, force, offset: int):
+    del kernels, z_m, force, offset  # the wrench never enters; no latent
+    return prefix, None
+
+
+def _condition_forcevla(kernels, prefix, z_m, force, offset: int):
+    del z_m
+    if force is not None and offset > 0:  # at offset 0 the encode read the wrench already
+        prefix = kernels.refuse(prefix, force)  # the fusion only: no second VLM pass
+    return prefix, None
 
 
 def _forcevla_encode_kwargs(batch: dict) -> dict:
@@ -158,10 +200,12 @@ class Route:
 
     build(variant, options=None, **overrides) -> model (options: `ModelOptions`, the AMC theta_max bounds);
     init(model, rng) -> params; shapes(model) -> ShapeDtypeStruct tree.
-    encode(model, params, obs, images, wrench=None) -> (prefix, z_M or None): one VLM pass (the wrench is read by
-    routes with `force_token` only). sample: `routes.sample` (the same for every route). guided_sample: the RSS
-    sampler over two prefixes (`routes.guided_sample`), None for a route without guidance. encode_kwargs(batch):
-    the module encode's extra training inputs (ForceVLA: the current wrench), None when there are none.
+    encode(model, params, obs, images, force=None) -> (prefix, z_M or None): one VLM pass, traced (the force is
+    read by routes with `force_token` only). condition(kernels, prefix, z_m, force, offset) -> (prefix, z): what
+    the wrench does at an RTC step (host side, over a backend's `RouteKernels`). sample: `routes.sample` (the same
+    for every route). guided_sample: the RSS sampler over two prefixes (`routes.guided_sample`), None for a route
+    without guidance. encode_kwargs(batch): the module encode's extra training inputs (ForceVLA: the current
+    wrench), None when there are none.
     """
 
     name: str
@@ -176,6 +220,7 @@ class Route:
     latent: bool = False  # z_M and the AMC force correction exist (z_override, latent and force protocols)
     force_token: bool = False  # the current wrench enters through the encode (ForceVLA's fusion token)
     encode: Callable[..., tuple] = _encode_plain
+    condition: Callable[..., tuple] = _condition_plain
     sample: Callable[..., Any] = sample
     guided_sample: Callable[..., Any] | None = None  # RSS two-pass guided sampling (prompt and null-prompt prefixes)
     encode_kwargs: Callable[[dict], dict] | None = None
@@ -245,6 +290,7 @@ ROUTES: dict[str, Route] = {
             amc_objectives=True,
             latent=True,
             encode=_encode_amc,
+            condition=_condition_amc,
         ),
         Route(
             "plain",
@@ -255,6 +301,7 @@ ROUTES: dict[str, Route] = {
             groups=("vlm", "action_expert"),
             stages=("zt", "zm"),
             encode=_encode_plain,
+            condition=_condition_plain,
             guided_sample=guided_sample,
         ),
         Route(
@@ -268,6 +315,7 @@ ROUTES: dict[str, Route] = {
             extra_trainable=("force_adapter",),
             force_token=True,
             encode=_encode_forcevla,
+            condition=_condition_forcevla,
             encode_kwargs=_forcevla_encode_kwargs,
         ),
     )

@@ -33,7 +33,9 @@ Reply: "actions" float32 (H, S) absolute joint targets in the state layout (robo
 "horizon_index", "anchor_frame", "wrench_frames", "server_timing" {"infer_ms", "encode_ms", "force_ms",
 "denoise_ms", "assemble_ms", "prev_total_ms"} (an update reports no encode: the prefix is the horizon's).
 
-Layout: `host` (backend-neutral: request checks, observation assembly, wrench history, RTC cycle, un-normalization),
-`backend_jax` / `backend_torch` (the model behind `host.Backend`), `server` (websockets, sessions), `wire` (codec),
-`client` (PolicyClient, RemoteRunner), `sim_robot` (the simulator's closed loop through the socket).
+Layout: `host` (backend-neutral: request checks, 120 Hz wrench framing, replies; a `Session` of the runtime, whose
+`amc_jax.runtime.session` holds the RTC cycle, input assembly and un-normalization), `backend_torch` (the amc_torch
+port behind `runtime.session.Backend`; the JAX backend is the policy's own, `amc_jax.runtime.backend_jax`), `server`
+(websockets, sessions), `wire` (codec), `client` (PolicyClient, RemoteRunner; imports no JAX), `sim_robot` (the
+simulator's closed loop through the socket).
 """

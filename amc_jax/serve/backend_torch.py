@@ -2,7 +2,8 @@
 
 The checkpoint is exported with `amc_jax.export.export` (what `tools/export_torch.py` writes) into `export_dir` (a
 temporary directory by default) and loaded with `amc_torch.load`; the graph computes in float32. Routes: AMC and the
-plain pi0.5 backbone; ForceVLA and RSS's guided sampler have no torch port and are refused by name.
+plain pi0.5 backbone; ForceVLA and RSS's guided sampler have no torch port and are refused by name. What the wrench
+does at each RTC step is the route's `condition` (`amc_jax.nn.routes`) over this backend's `force_correct`.
 
 Inputs arrive in the training-batch layout (numpy) and are converted exactly as `Observation.from_batch` converts
 them (uint8 images to float32 in [-1, 1] as x / 127.5 - 1), so a float32 JAX backend and this one agree within the
@@ -49,7 +50,8 @@ class TorchBackend:
         import amc_torch
 
         _check_route(route, guided)
-        self.route, self.num_steps = route, int(num_steps)
+        self.route_def = get_route(route)
+        self.route, self.num_steps = self.route_def.name, int(num_steps)
         self.model = amc_torch.load(export_dir)
         self.export_dir = Path(export_dir)
         self._tmp = _tmp  # keeps a temporary export directory alive with the backend
@@ -82,13 +84,18 @@ class TorchBackend:
         return prefix, z_m
 
     def condition(self, prefix, z_m, force: tuple | None, offset: int):
+        return self.route_def.condition(self, prefix, z_m, force, offset)  # the route decides what the wrench does
+
+    # ---- the route's kernels (amc_jax.nn.routes.RouteKernels) on the torch port
+    def force_correct(self, z_m, force: tuple, offset: int):
         import torch
 
-        if z_m is None or force is None:
-            return prefix, z_m
         slow, fast, valid = (torch.from_numpy(np.ascontiguousarray(x)) for x in force)
         _, z = self.model.force.correct(z_m, slow, fast, valid, torch.tensor([offset], dtype=torch.int32))
-        return prefix, z
+        return z
+
+    def refuse(self, prefix, force: tuple):
+        raise NotImplementedError("ForceVLA has no torch port (refused when the backend is built)")
 
     def denoise(self, prefix, z, noise: np.ndarray, rtc_prefix: np.ndarray, offset: int) -> np.ndarray:
         import torch

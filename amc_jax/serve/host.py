@@ -1,26 +1,27 @@
-"""The host side of serving, shared by every backend: request checks, observation assembly, the 120 Hz wrench
-history, the RTC cycle and the un-normalization back to robot units.
+"""The host side of serving, shared by every backend: request checks, the 120 Hz wrench framing, and the reply; the
+RTC cycle itself is the runtime's (`amc_jax.runtime.session.Session`, which this `Session` extends), the same one
+the in-process `RTCRunner` runs.
 
 One `Session` per client connection (sessions share nothing but the backend). A session sees three kinds of
 request (message fields: `amc_jax/serve/__init__.py`):
 
-  chunk     prompt + state + the cameras [+ wrench samples, noise, reset]: a new 50-step horizon. The VLM prefix is
-            computed ONCE (`Backend.encode`), z_M read from it, z_exec(0) from z_M and the slow window, and the
-            whole chunk sampled at RTC offset 0.
+  chunk     prompt + state + the cameras [+ wrench samples, noise, reset]: a new 50-step horizon (the runtime's
+            `chunk`: the VLM prefix ONCE, z_M, z_exec(0) from z_M and the slow window, the whole chunk at offset 0).
   update    rtc_offset = i (one of the checkpoint's offsets > 0) [+ the wrench samples of the executed steps]: the
-            suffix h >= i is regenerated over the SAME prefix with z_exec(i) recomputed from the horizon's fixed
-            z_M and the newest fast window (never from the previous z_exec, so the correction does not
-            accumulate); the executed prefix h < i is clamped to the committed chunk (bit-identical) and the
-            initial noise is the horizon's.
+            runtime's `rtc_update(i)`: the suffix h >= i regenerated over the SAME prefix with z_exec(i) from the
+            horizon's fixed z_M and the newest fast window; the executed prefix h < i clamped to the committed
+            chunk (bit-identical), the initial noise the horizon's.
   wrench    wrench samples only (sent between observations, e.g. at 120 Hz): appended to the history.
 
 Wrench history: 120 Hz samples (k, 2, 6) oldest first, arm axis [right, left], [fx fy fz tx ty tz] in the sensor
 frame, are grouped into 30 Hz frames of 4 (the dataset's `observation.wrench` layout); a frame's state is the robot
 state sent with its newest sample (`wrench_state` per sample, else the message's state, else the last state seen).
-At a chunk or update request the samples must fill whole frames. Frame f of the session is the f-th complete frame;
-a chunk request anchors its horizon at the newest frame; the windows are cut exactly as the training data and the
-in-process runner cut them (`amc_jax.runtime.history.WrenchHistory`), so a served closed loop equals the in-process one.
-A request is checked completely before the session changes: a bad request leaves the session as it was.
+At a chunk or update request the samples must fill whole frames. Frame f of the session is the f-th complete frame
+(anchors are numbered so; the history keeps only the newest frames, `_history_index` maps one to the other); a
+chunk request anchors its horizon at the newest frame; the windows are cut by `amc_jax.runtime.history.
+WrenchHistory` exactly as the training data and the in-process runner cut them, so a served closed loop equals the
+in-process one. A request is checked completely before the session changes: a bad request leaves the session as it
+was.
 
 Axis legend: H horizon, A model action width (32), S state dims, W 120 Hz samples, C force channels, arm axis
 2 = [right, left].
@@ -30,25 +31,19 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Any
-from typing import Protocol
-from typing import runtime_checkable
 
 import numpy as np
 
 from amc_jax.conventions import CONTROL_HZ
+from amc_jax.conventions import SAMPLES_PER_FRAME
+from amc_jax.conventions import WRENCH_DIM
 from amc_jax.conventions import WRENCH_HZ
-from amc_jax.conventions import fast_window_valid
-from amc_jax.conventions import has_state_channels
-from amc_jax.data import robot_layout
-from amc_jax.data.chunks import SAMPLES_PER_FRAME
 from amc_jax.data.norm import NormStats
 from amc_jax.data.norm import normalize
-from amc_jax.data.transforms import NULL_PROMPT
-from amc_jax.data.transforms import output_actions
+from amc_jax.runtime import session as runtime
 from amc_jax.runtime.history import WrenchHistory
-from amc_jax.runtime.inputs import force_arrays
-from amc_jax.runtime.inputs import observation_batch
+from amc_jax.runtime.session import Backend
+from amc_jax.runtime.session import SessionSpec
 
 __all__ = ["Backend", "HostSpec", "RequestError", "Session", "CONTROL_HZ", "WRENCH_HZ"]
 
@@ -60,46 +55,15 @@ class RequestError(ValueError):
     """A request the server refuses; its message goes back to the client, the session is unchanged."""
 
 
-@runtime_checkable
-class Backend(Protocol):
-    """Model compute on numpy inputs (the training-batch layout); returns materialized results."""
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class HostSpec(SessionSpec):
+    """What the host needs to know about the served checkpoint: the runtime's `SessionSpec` and the wire's names
+    (the server's metadata is built from it)."""
 
-    name: str
-    route: str
-
-    def encode(self, batch: dict, null_batch: dict | None, force: tuple | None) -> tuple[Any, Any]:
-        """(prefix, z_M or None): ONE VLM pass (RSS: two, prompt and null prompt; ForceVLA: with the current
-        wrench of `force`, the normalized (slow, fast, fast_valid) of offset 0)."""
-
-    def condition(self, prefix, z_m, force: tuple | None, offset: int) -> tuple[Any, Any]:
-        """(prefix, z) at RTC offset `offset`: AMC z_exec = S(z_M, z_F) from the fixed z_M (z_M when force is
-        None); ForceVLA a refreshed fusion at offset > 0; the plain backbone (prefix, None)."""
-
-    def denoise(self, prefix, z, noise: np.ndarray, rtc_prefix: np.ndarray, offset: int) -> np.ndarray:
-        """Model-space chunk (1, H, A): Euler t = 1 -> 0, steps h < offset clamped to rtc_prefix."""
-
-
-@dataclasses.dataclass(frozen=True)
-class HostSpec:
-    """What the host needs to know about the served checkpoint (the server's metadata is built from it)."""
-
-    state_dim: int
-    model_action_dim: int
-    horizon: int
-    image_size: int
     max_token_len: int
     cameras: tuple[tuple[str, str], ...]  # (request key = the dataset's camera name, model slot)
     optional_cameras: tuple[str, ...]
-    rtc_offsets: tuple[int, ...]
-    action_mode: str
     route: str
-    use_force: bool
-    normalize_wrench: bool
-    slow_samples: int
-    fast_samples: int
-    channels: int
-    guided: bool = False
-    discrete_state: bool = True
     state_key: str = "observation.state"
     wrench_key: str = "observation.wrench"
     max_image_side: int = 4096
@@ -109,15 +73,12 @@ class HostSpec:
         bad = [c for c in self.optional_cameras if c not in keys]
         if bad:
             raise ValueError(f"optional_cameras {bad} are not cameras of this checkpoint ({keys})")
-        if self.use_force and self.channels not in (6, 6 + self.state_dim):
+        if self.use_force and self.channels not in (WRENCH_DIM, WRENCH_DIM + self.state_dim):
             raise ValueError(
-                f"the force route takes C={self.channels} channels per sample, but this robot's samples have 6 "
-                f"(wrench) + {self.state_dim} (state) = {6 + self.state_dim}: serve with --set use_force=false"
+                f"the force route takes C={self.channels} channels per sample, but this robot's samples have "
+                f"{WRENCH_DIM} (wrench) + {self.state_dim} (state) = {WRENCH_DIM + self.state_dim}: serve with "
+                "--set use_force=false"
             )
-
-    @property
-    def slow_frames(self) -> int:
-        return self.slow_samples // SAMPLES_PER_FRAME
 
     def metadata(self) -> dict:
         """Sent to every client on connect."""
@@ -174,20 +135,17 @@ def _float_array(name: str, x, shape_desc: str) -> np.ndarray:
     return np.asarray(x, np.float32)
 
 
-class Session:
-    """One client's wrench history and RTC cycle over a shared backend (see the module docstring)."""
+class Session(runtime.Session):
+    """One client's wrench history and the runtime's RTC cycle over a shared backend (see the module docstring)."""
 
     def __init__(self, spec: HostSpec, backend: Backend, stats: NormStats, tokenizer, *, seed: int = 0,
                  session_id: int = 0):  # fmt: skip
-        self.spec, self.backend, self.stats, self.tokenizer = spec, backend, stats, tokenizer
-        # the robot's state layout (recorded in the norm stats): which columns are delta-encoded joints
-        self.layout = robot_layout.resolve_layout(spec.state_dim, stats=stats, where="the served checkpoint")
+        super().__init__(spec, backend, stats, tokenizer, where="the served checkpoint")
         self.rng = np.random.default_rng([seed, session_id & 0xFFFFFFFF])
         self.history = WrenchHistory()
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []  # (sample (2, 6), state (S,)) of an open frame
         self._last_state: np.ndarray | None = None
         self._frames = 0  # frames since the session's (episode's) start; history may hold only the newest
-        self._cycle: dict | None = None
         self.horizons = 0
         self._stale_after = max(spec.rtc_offsets) + 2 * spec.horizon + spec.slow_frames
 
@@ -314,15 +272,12 @@ class Session:
         req.prompt, req.images = prompt, images
 
     def _parse_update(self, req: _Request) -> None:
-        sp, c = self.spec, self._cycle
-        if req.offset not in sp.rtc_offsets[1:]:
-            raise RequestError(f"rtc_offset must be one of {list(sp.rtc_offsets[1:])}, got {req.offset}")
         if req.reset:
             raise RequestError("'reset' starts a new episode: send it with a chunk request, not an RTC update")
-        if c is None:
-            raise RequestError("RTC update before any chunk request in this session (send a chunk request first)")
-        if req.offset <= c["offset"]:
-            raise RequestError(f"rtc_offset must increase within a horizon: {c['offset']} -> {req.offset}")
+        try:  # the runtime's rule (offsets after 0, increasing within the horizon), told as a bad request
+            self.check_update(req.offset)
+        except (ValueError, RuntimeError) as e:
+            raise RequestError(str(e)) from None
 
     def _check_frames(self, req: _Request) -> None:
         """Whole frames at chunk / update requests; an update needs the frames of the executed steps."""
@@ -390,78 +345,31 @@ class Session:
         if c is None or c["anchor"] is None:  # no window of the current horizon reaches back into the history
             self._trim()
 
-    def _anchor_index(self, frame: int) -> int:
-        """Index in `history` of session frame `frame` (the history keeps only the newest frames)."""
-        return frame - (self._frames - len(self.history))
+    def _history_index(self, anchor: int) -> int:
+        """Index in `history` of session frame `anchor` (the history keeps only the newest frames)."""
+        return anchor - (self._frames - len(self.history))
 
     def _trim(self) -> None:
         """Keep the frames a window can still reach: the slow window's frames up to the newest one."""
         self.history.keep_newest(self.spec.slow_frames)
 
-    def _force(self, anchor: int | None, offset: int) -> tuple | None:
-        sp = self.spec
-        if not sp.use_force:
-            return None
-        if anchor is None:  # no wrench at all: the zero history of `InferencePolicy.infer` without force windows
-            valid = fast_window_valid(offset, sp.fast_samples)
-            return (np.zeros((1, 2, sp.slow_samples, sp.channels), np.float32),
-                    np.zeros((1, 2, sp.fast_samples, sp.channels), np.float32),
-                    np.broadcast_to(valid, (1, 2, sp.fast_samples)).copy())  # fmt: skip
-        win = self.history.windows(self._anchor_index(anchor), offset, sp.slow_samples, sp.fast_samples,
-                                   has_state_channels(sp.channels))  # fmt: skip
-        return force_arrays([win], self.stats, normalize_wrench=sp.normalize_wrench, slow_samples=sp.slow_samples,
-                            fast_samples=sp.fast_samples, channels=sp.channels)  # fmt: skip
-
     def _start(self, req: _Request) -> dict:
-        sp, be = self.spec, self.backend
-        timing = {}
-        t = time.perf_counter()
+        sp = self.spec
         self._trim()
-        anchor = self._frames - 1 if self._frames else None
-        obs = {"state": req.state, "images": req.images}
-        kw = dict(stats=self.stats, tokenizer=self.tokenizer, state_dim=sp.state_dim, action_dim=sp.model_action_dim,
-                  image_size=sp.image_size, discrete_state=sp.discrete_state)  # fmt: skip
-        batch, raw = observation_batch([obs], [req.prompt], **kw)
-        null_batch = observation_batch([obs], [NULL_PROMPT], **kw)[0] if sp.guided else None
-        force = self._force(anchor, 0)
+        anchor = self._frames - 1 if self._frames else None  # None: no wrench yet, the zero history
         noise = req.noise if req.noise is not None else self.rng.standard_normal((1, sp.horizon, sp.model_action_dim))
-        noise = np.asarray(noise, np.float32)
-        timing["assemble_ms"] = 1e3 * (time.perf_counter() - t)
-        t = time.perf_counter()
-        prefix, z_m = be.encode(batch, null_batch, force)
-        timing["encode_ms"] = 1e3 * (time.perf_counter() - t)
-        t = time.perf_counter()
-        prefix, z = be.condition(prefix, z_m, force, 0)
-        timing["force_ms"] = 1e3 * (time.perf_counter() - t)
-        t = time.perf_counter()
-        chunk = be.denoise(prefix, z, noise, np.zeros_like(noise), 0)
-        timing["denoise_ms"] = 1e3 * (time.perf_counter() - t)
-        self._cycle = {"prefix": prefix, "z_m": z_m, "noise": noise, "raw": raw, "anchor": anchor, "offset": 0,
-                       "chunk": chunk}  # fmt: skip
+        actions, timing = self.chunk({"state": req.state, "images": req.images}, req.prompt, noise, self.history,
+                                     anchor)  # fmt: skip
         self.horizons += 1
-        return self._reply(chunk, timing)
+        return self._reply(actions, timing)
 
     def _update(self, offset: int) -> dict:
-        be, c = self.backend, self._cycle
-        timing = {}
-        t = time.perf_counter()
-        force = self._force(c["anchor"], offset)
-        # from the horizon's fixed z_M, never from the previous z_exec: the correction does not accumulate
-        prefix, z = be.condition(c["prefix"], c["z_m"], force, offset)
-        timing["force_ms"] = 1e3 * (time.perf_counter() - t)
-        t = time.perf_counter()
-        chunk = be.denoise(prefix, z, c["noise"], c["chunk"], offset)
-        timing["denoise_ms"] = 1e3 * (time.perf_counter() - t)
-        c["prefix"], c["chunk"], c["offset"] = prefix, chunk, offset
-        return self._reply(chunk, timing)
+        return self._reply(*self.rtc_update(offset, self.history))
 
-    def _reply(self, chunk: np.ndarray, timing: dict) -> dict:
-        sp, c = self.spec, self._cycle
-        acts = output_actions(np.asarray(chunk), c["raw"], self.stats, sp.action_mode, sp.state_dim, self.layout)[
-            0, :, : sp.state_dim
-        ]
+    def _reply(self, actions: np.ndarray, timing: dict) -> dict:
+        c = self._cycle
         return {
-            "actions": np.ascontiguousarray(acts, np.float32),
+            "actions": actions,
             "rtc_offset": c["offset"],
             "horizon_index": self.horizons,
             "anchor_frame": -1 if c["anchor"] is None else c["anchor"],

@@ -85,25 +85,21 @@ def build(checkpoint: str, scfg: ServeConfig):
     opts = PolicyOptions(num_steps=scfg.num_steps, use_force=scfg.use_force, guidance=scfg.guidance,
                          dtype=scfg.dtype, xla_opt_level=scfg.xla_opt_level)  # fmt: skip
     policy, cfg = load_policy(checkpoint, opts)
-    route, icfg, mc = get_route(cfg.route), policy.cfg, policy.model.config
+    route, mc = get_route(cfg.route), policy.model.config
     # eval's protocols run a force-free route without force; a server asked for force on one is misconfigured
     if scfg.use_force and not route.uses_force:
         raise ValueError(f"use_force: this checkpoint is route {route.name!r}, which has no force input")
     cmap = dict(cfg.data.camera_map) if cfg.data.vision else {}
     cameras = tuple((cmap[s], s) for s in CAMERA_SLOTS if cmap.get(s) is not None)
+    session = policy.backend.session_spec()  # the runtime's view of the model and its data conventions
     spec = HostSpec(
-        state_dim=icfg.state_dim, model_action_dim=mc.action_dim, horizon=mc.action_horizon,
-        image_size=mc.image_size, max_token_len=mc.max_token_len, cameras=cameras,
-        optional_cameras=scfg.optional_cameras, rtc_offsets=icfg.rtc_offsets, action_mode=icfg.action_mode,
-        route=route.name, use_force=icfg.use_force, normalize_wrench=icfg.normalize_wrench,
-        slow_samples=policy.slow_samples, fast_samples=policy.fast_samples, channels=policy.channels,
-        guided=icfg.guidance is not None, discrete_state=icfg.discrete_state, state_key=cfg.data.state_key,
-        wrench_key=cfg.data.wrench_key or "observation.wrench", max_image_side=scfg.max_image_side,
+        **{f.name: getattr(session, f.name) for f in dataclasses.fields(session)},
+        max_token_len=mc.max_token_len, cameras=cameras, optional_cameras=scfg.optional_cameras, route=route.name,
+        state_key=cfg.data.state_key, wrench_key=cfg.data.wrench_key or "observation.wrench",
+        max_image_side=scfg.max_image_side,
     )  # fmt: skip
     if scfg.backend == "jax":
-        from amc_jax.serve.backend_jax import JaxBackend
-
-        backend = JaxBackend(policy)
+        backend = policy.backend  # the policy's own jitted route functions (amc_jax.runtime.backend_jax)
     else:
         from amc_jax.serve.backend_torch import TorchBackend
 

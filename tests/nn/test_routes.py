@@ -59,6 +59,41 @@ def test_guidance_rule_is_the_routes_everywhere():
         dataclasses.replace(cfg, guidance=1.25)
 
 
+class _Kernels:
+    """Records what a route's `condition` asks of the backend (`routes.RouteKernels`)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def force_correct(self, z_m, force, offset):
+        self.calls.append(("force_correct", offset))
+        return ("z_exec", z_m, offset)
+
+    def refuse(self, prefix, force):
+        self.calls.append(("refuse",))
+        return ("refused", prefix)
+
+
+def test_each_route_conditions_an_rtc_step_itself():
+    """What the wrench does at an RTC step is the route's, over the backend's kernels: AMC corrects z from the
+    horizon's z_M at every offset (z_M itself without force input); ForceVLA refreshes the prefix fusion at updates
+    only (its encode read the wrench at offset 0) and has no latent; the plain backbone ignores the wrench."""
+    force = ("slow", "fast", "valid")
+    amc, plain, fv = (routes.get_route(n) for n in ("amc", "plain", "forcevla"))
+    k = _Kernels()
+    assert amc.condition(k, "pre", "z_m", force, 0) == ("pre", ("z_exec", "z_m", 0))
+    assert amc.condition(k, "pre", "z_m", force, 20) == ("pre", ("z_exec", "z_m", 20))
+    assert amc.condition(k, "pre", "z_m", None, 20) == ("pre", "z_m")
+    assert k.calls == [("force_correct", 0), ("force_correct", 20)]
+    k = _Kernels()
+    assert fv.condition(k, "pre", None, force, 0) == ("pre", None)
+    assert fv.condition(k, "pre", None, force, 10) == (("refused", "pre"), None)
+    assert fv.condition(k, "pre", None, None, 10) == ("pre", None)
+    assert k.calls == [("refuse",)]
+    k = _Kernels()
+    assert plain.condition(k, "pre", None, force, 10) == ("pre", None) and not k.calls
+
+
 @pytest.mark.parametrize(("name", "cls"), [("amc", AMCPolicy), ("plain", PlainPolicy), ("forcevla", ForceVLA)])
 def test_each_route_builds_its_network(name, cls):
     r = routes.get_route(name)

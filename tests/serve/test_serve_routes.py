@@ -8,6 +8,8 @@ import jax
 import numpy as np
 import pytest
 
+from amc_jax.eval.checkpoint import PolicyOptions
+from amc_jax.eval.checkpoint import load_policy
 from amc_jax.eval.policy import RTCRunner
 from amc_jax.eval.policy import WrenchHistory
 from amc_jax.serve.host import Session
@@ -33,7 +35,9 @@ def test_served_baseline_equals_in_process(tmp_path, config, route, guided):
     write_checkpoint(tmp_path, cfg, params, stats16())
     spec, backend, stats, tok = build(str(tmp_path), ServeConfig(xla_opt_level=0, num_steps=2))
     assert (spec.route, spec.guided, spec.use_force) == (route, guided, route == "forcevla")
-    session, runner = Session(spec, backend, stats, tok), RTCRunner(backend.policy)
+    # the in-process policy of the same checkpoint and options (the server's JAX backend is its own instance)
+    policy, _ = load_policy(str(tmp_path), PolicyOptions(xla_opt_level=0, num_steps=2))
+    session, runner = Session(spec, backend, stats, tok), RTCRunner(policy)
     rng = np.random.default_rng(0)
     o = sim_like_obs(rng)
     noise = rng.standard_normal((50, 32)).astype(np.float32)
