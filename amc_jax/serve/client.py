@@ -7,13 +7,16 @@ the checkpoint's camera keys, the horizon's noise, and the wrench frames recorde
 RTC offset an update (rtc_offset + the wrench frames of the executed steps). With `stream_wrench=True` every frame
 is sent as it is recorded instead, as four 120 Hz samples in four unacknowledged messages (the "in between" mode).
 
+The client imports no JAX (numpy, msgpack, websockets and the numpy wrench history of `amc_jax.runtime.history`),
+so a robot computer runs it without the model stack; `tests/serve/test_client_no_jax.py` imports it with JAX
+blocked. Only `RemoteRunner.policy.noise` (the closed loop's noise draw, `jax.random` so that a served episode
+equals the in-process one) imports JAX, when it is called.
+
 Axis legend: H horizon, A model action width, S state dims, arm axis 2 = [right, left].
 """
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from websockets.sync.client import connect
 
@@ -62,7 +65,12 @@ class _RemotePolicy:
     def __init__(self, horizon: int, action_dim: int):
         self.horizon, self.action_dim = horizon, action_dim
 
-    def noise(self, rng, batch: int = 1) -> jax.Array:
+    def noise(self, rng, batch: int = 1):
+        """`InferencePolicy.noise`: the same draw from the same key, so a served episode equals the in-process one.
+        JAX is imported here, not with the module: only the simulator's closed loop (which runs JAX) calls it."""
+        import jax
+        import jax.numpy as jnp
+
         return jax.random.normal(rng, (batch, self.horizon, self.action_dim), jnp.float32)
 
 
@@ -88,8 +96,10 @@ class _StreamingHistory(WrenchHistory):
 class RemoteRunner:
     """`RTCRunner.start / update / new_history` and `.policy`, `.offsets` against a policy server."""
 
-    def __init__(self, uri: str, *, stream_wrench: bool = False, timeout: float | None = 600.0):
-        self.client = PolicyClient(uri)
+    def __init__(self, server: str | PolicyClient, *, stream_wrench: bool = False, timeout: float | None = 600.0):
+        """server: the address ws://HOST:PORT, or a connected client (anything with PolicyClient's `metadata`,
+        `infer` and `send`)."""
+        self.client = PolicyClient(server) if isinstance(server, str) else server
         md = self.client.metadata
         self.metadata = md
         self.offsets = tuple(int(o) for o in md["rtc_offsets"])
