@@ -1,6 +1,7 @@
 """The issue-29 benchmark modes run on the CPU with the tiny variant and report what they promise: bench_backbone's
 rtc mode (the force fast loop beside the reference, medians and p90, the header, MFU peak n/a on a CPU) and the
-peak by device kind; bench_fk's end-to-end labels CLI run (every part timed)."""
+peak by device kind; bench_fk's end-to-end labels CLI run (every part timed); bench_serve's RTC splice measure
+(issue 30: the step across each splice against the steps within a chunk)."""
 
 from __future__ import annotations
 
@@ -59,3 +60,46 @@ def test_bench_fk_end_to_end(tmp_path, capsys):
     for part in ("parquet read", "FK + gate", "sidecar write", "MJX FK alone", "labels CLI end to end"):
         assert part in out
     assert (tmp_path / "synthetic" / "amc_labels" / "labels.npz").exists()
+
+
+def test_bench_serve_splice_steps():
+    """The executed path of a horizon under RTC: the chunk's targets 0..9, the update's from 10 on. A path moving
+    (1, 1) per step whose update at offset 10 shifts every regenerated target by 3 on one coordinate: within steps
+    sqrt 2, the splice step |(4, 1)| (the committed step sqrt 2 there, the target moved 3); an update that changes an
+    executed target is refused; the summary's ratio is splice / within."""
+    import numpy as np
+
+    bench = _load("bench_serve")
+    h = 50
+    base = np.arange(h, dtype=np.float64)[:, None] * np.ones((1, 2))  # (H, S = 2): one point per target
+    new = base.copy()
+    new[10:, 0] += 3.0  # the regenerated suffix moved by 3 on the first coordinate
+    ident = lambda a: np.asarray(a, np.float64)[:, None, :]  # noqa: E731  (joint space: one point)
+    steps = bench.splice_steps([(0, base), (10, new)], ident)
+    assert steps["within"].size == 9 + 39 and np.allclose(steps["within"], np.sqrt(2))
+    np.testing.assert_allclose(steps["splice"], [np.hypot(4.0, 1.0)])
+    np.testing.assert_allclose(steps["committed"], [np.sqrt(2)])
+    np.testing.assert_allclose(steps["moved"], [3.0])
+    bad = new.copy()
+    bad[9] += 1.0
+    with pytest.raises(ValueError, match="changed executed targets"):
+        bench.splice_steps([(0, base), (10, bad)], ident)
+    summary = bench.splice_summary([[(0, base), (10, new)]] * 2, ident, "rad (joint space)")
+    assert summary["n_splice"] == 2 and summary["splice_over_within"] == pytest.approx(np.hypot(4, 1) / np.sqrt(2))
+    assert list(summary["splice_over_within_by_offset"]) == [10]
+
+
+@pytest.mark.slow
+def test_bench_serve_reports_the_splice_on_tiny(tmp_path, capsys):
+    """End to end on a random tiny checkpoint served by a child process: latency rows and the splice line, the
+    built-in robot's TCP steps in mm."""
+    bench = _load("bench_serve")
+    out = tmp_path / "serve.json"
+    bench.main(["--variant", "tiny", "--calls", "2", "--warmup", "1", "--camera-size", "32", "--set", "num_steps=2",
+                "--set", "xla_opt_level=0", "--out", str(out)])  # fmt: skip
+    rep = json.loads(out.read_text())
+    sp = rep["splice"]
+    assert sp["unit"] == "mm (TCP)" and sp["n_splice"] == 2 * 2 * 4 and sp["n_within"] == 2 * 2 * 45
+    assert all(v >= 0 for v in sp["median"].values()) and set(sp["splice_over_within_by_offset"]) == {
+        "10", "20", "30", "40"}  # fmt: skip
+    assert "RTC splice, mm (TCP) per step" in capsys.readouterr().out
