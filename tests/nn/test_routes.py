@@ -35,6 +35,65 @@ def test_capabilities():
         fv.check_stage("zt")
 
 
+def test_guidance_rule_is_the_routes_everywhere():
+    """One rule, one message: a route without a guided sampler refuses RSS guidance in the training config, the
+    inference config and the checkpoint loader alike (`Route.check_guidance`); the plain route's sampler is
+    `routes.guided_sample`."""
+    import dataclasses
+
+    from amc_jax.config import load_config
+    from amc_jax.eval.policy import InferenceConfig
+
+    plain = routes.get_route("plain")
+    assert plain.guided_sample is routes.guided_sample and plain.guidance
+    plain.check_guidance(1.25)
+    plain.check_guidance(None)
+    routes.get_route("amc").check_guidance(None)  # no guidance asked: every route is fine
+    want = r"guidance \(RSS guided sampling\) needs route 'plain', got route 'forcevla'"
+    with pytest.raises(ValueError, match=want):
+        routes.get_route("forcevla").check_guidance(1.25)
+    with pytest.raises(ValueError, match="InferenceConfig." + want):
+        InferenceConfig(route="forcevla", guidance=1.25)
+    cfg = load_config("configs/baseline_forcevla.py:tiny")
+    with pytest.raises(ValueError, match=want):
+        dataclasses.replace(cfg, guidance=1.25)
+
+
+class _Kernels:
+    """Records what a route's `condition` asks of the backend (`routes.RouteKernels`)."""
+
+    def __init__(self):
+        self.calls = []
+
+    def force_correct(self, z_m, force, offset):
+        self.calls.append(("force_correct", offset))
+        return ("z_exec", z_m, offset)
+
+    def refuse(self, prefix, force):
+        self.calls.append(("refuse",))
+        return ("refused", prefix)
+
+
+def test_each_route_conditions_an_rtc_step_itself():
+    """What the wrench does at an RTC step is the route's, over the backend's kernels: AMC corrects z from the
+    horizon's z_M at every offset (z_M itself without force input); ForceVLA refreshes the prefix fusion at updates
+    only (its encode read the wrench at offset 0) and has no latent; the plain backbone ignores the wrench."""
+    force = ("slow", "fast", "valid")
+    amc, plain, fv = (routes.get_route(n) for n in ("amc", "plain", "forcevla"))
+    k = _Kernels()
+    assert amc.condition(k, "pre", "z_m", force, 0) == ("pre", ("z_exec", "z_m", 0))
+    assert amc.condition(k, "pre", "z_m", force, 20) == ("pre", ("z_exec", "z_m", 20))
+    assert amc.condition(k, "pre", "z_m", None, 20) == ("pre", "z_m")
+    assert k.calls == [("force_correct", 0), ("force_correct", 20)]
+    k = _Kernels()
+    assert fv.condition(k, "pre", None, force, 0) == ("pre", None)
+    assert fv.condition(k, "pre", None, force, 10) == (("refused", "pre"), None)
+    assert fv.condition(k, "pre", None, None, 10) == ("pre", None)
+    assert k.calls == [("refuse",)]
+    k = _Kernels()
+    assert plain.condition(k, "pre", None, force, 10) == ("pre", None) and not k.calls
+
+
 @pytest.mark.parametrize(("name", "cls"), [("amc", AMCPolicy), ("plain", PlainPolicy), ("forcevla", ForceVLA)])
 def test_each_route_builds_its_network(name, cls):
     r = routes.get_route(name)
