@@ -190,11 +190,16 @@ def _logged_losses(workdir: Path) -> tuple[float, float] | None:
     return (recs[0]["loss"], recs[-1]["loss"]) if recs else None
 
 
-def _inference_policy(cfg, params) -> InferencePolicy:
-    """The InferencePolicy of a stage config and its params (fast-compiling on CPU)."""
+def _inference_policy(cfg, params, use_force: bool = True) -> InferencePolicy:
+    """The InferencePolicy of a stage config and its params (fast-compiling on CPU), with the config's data
+    conventions (action mode, state width, wrench channels: `eval.checkpoint.inference_config`, as every loader)."""
+    from amc_jax.eval.checkpoint import inference_config
+
     model, _, _ = build_model(cfg)
     tokenizer = _default_tokenizer(cfg.data)()
-    return InferencePolicy(model, params, NormStats.load(cfg.data.norm_stats_path), tokenizer, compiler_options=FAST)
+    stats = NormStats.load(cfg.data.norm_stats_path)
+    icfg = inference_config(cfg, stats, use_force=use_force)
+    return InferencePolicy(model, params, stats, tokenizer, icfg, compiler_options=FAST)
 
 
 def _imitation(cfg, params) -> dict:
@@ -209,13 +214,9 @@ def _closed_loop(workdir: Path, data_dir: Path, cfg, params) -> None:
     """Closed-loop fruit trials of the z_M policy (force route off): the recorded layout of one training episode
     (replay: can it redo what it was trained on?) and two held-out layout seeds; one progress figure per trial."""
     from amc_jax.eval import closed_loop as cl
-    from amc_jax.eval.policy import InferenceConfig
 
     t0 = time.time()
-    model, _, _ = build_model(cfg)
-    stats = NormStats.load(cfg.data.norm_stats_path)
-    policy = InferencePolicy(model, params, stats, _default_tokenizer(cfg.data)(), InferenceConfig(use_force=False),
-                             compiler_options=FAST)  # fmt: skip
+    policy = _inference_policy(cfg, params, use_force=False)
     parts = []
     for layouts, trials in (("replay", 1), ("heldout", 2)):
         ccfg = cl.ClosedLoopConfig(tasks=("fruit",), trials=trials, layouts=layouts)

@@ -91,3 +91,23 @@ def test_oracle_vs_policy_line_counts_the_same_interventions(tmp_path, capsys):
     kp = sum(r["vs_empty"] for r in policy if not r["dual"])
     assert f"single, same interventions: Vs. Empty {ko} vs {kp} of {len(single)}" in out[0]
     assert out[1].startswith("[quickstart] oracle vs policy coordinate, dual") and "pair separation" in out[1]
+
+
+def test_inference_policy_follows_the_stage_config(tmp_path):
+    """The quickstart's imitation, closed-loop and steering policies decode with the training config's data
+    conventions (a policy built with the default delta mode refused an absolute-target run's imitation check)."""
+    import numpy as np
+
+    from amc_jax.data import NormStats
+    from amc_jax.data.norm import KeyStats
+
+    def stats(d, lo, hi):
+        return KeyStats(q01=np.full(d, lo), q99=np.full(d, hi), mean=np.zeros(d), std=np.ones(d))
+
+    path = tmp_path / "abs.json"
+    NormStats({"state": stats(16, -1.5, 1.5), "actions": stats(16, -1.5, 1.5), "wrench": stats(6, -20, 20)}).save(path)
+    sets = quickstart.split_sets(["data.action_mode=absolute", f"data.norm_stats={path}"])
+    cfg = quickstart._stage_config("zm", tmp_path / "data", None, None, sets)
+    params = quickstart._start_params(cfg, None)
+    assert quickstart._inference_policy(cfg, params).cfg.action_mode == "absolute"
+    assert quickstart._inference_policy(cfg, params, use_force=False).cfg.use_force is False
