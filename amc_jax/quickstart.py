@@ -7,8 +7,8 @@ refused before any work).
 
 1. generates the built-in simulation dataset (`amc_jax.sim.generate.quickstart_dataset`) into WORKDIR/data,
 2. writes its FK atomic labels (`amc_jax.labels`) and quantile norm stats (train split),
-3. trains z_T -> z_M -> B1 -> B2 with the tiny model (about 2,900 updates in all, z_M's 2400 with an EMA of the
-   parameters: `ZM_DEFAULTS`; each stage starts from the
+3. trains z_T -> z_M -> B1 -> B2 with the tiny model (about 3,200 updates in all: z_T's 600, `ZT_DEFAULTS`, z_M's
+   2400 with an EMA of the parameters, `ZM_DEFAULTS`; each stage starts from the
    previous stage's params), in WORKDIR/{zt,zm,b1,b2}, and prints each stage's objective on one fixed batch
    (training episodes, no augmentation, fixed flow noise and time) before and after the stage, so that a falling
    loss is visible through the batch-to-batch noise of the logged losses (batch 8-32),
@@ -76,6 +76,13 @@ from amc_jax.training.model_view import LinenPolicy
 # 84%, left 57% -> 45% (README "The quickstart's numbers"; 2026-12-17, 2400 updates at teacher weight 0.05: 76.9%,
 # p 5e-4, 3.6x). `--set zm.num_steps=800 --set zm.ema_decay=null` restores the tiny config's.
 ZM_DEFAULTS = ("num_steps=2400", "ema_decay=0.99")
+# The quickstart's z_T: 600 updates (the tiny config keeps 300). In its first 100 updates the codes drift together
+# and then spread; 300 stop mid-recovery (separation 89.8 -> 83.9 deg, opposite pairs 52-64 deg), 600 carry it past
+# the draw (91.9 / 91.9 deg), and on the default data single Vs. Empty rises 53.7% -> 68.5% against its Empty-endpoint
+# reference (p 4.1e-10), the oracle coordinate separates 26 of 26 pairs (was 23), pair separation stays 24 of 26
+# (experiments/grounding, "the codebook's geometry"; one seed, 2026-12-24). `--set zt.num_steps=300` restores it.
+ZT_DEFAULTS = ("num_steps=600",)
+STAGE_DEFAULTS = {"zt": ZT_DEFAULTS, "zm": ZM_DEFAULTS}
 EVAL_BATCH = 16  # examples in the fixed evaluation batch
 EVAL_SEED = 1234  # its shuffle and its flow noise / time
 FAST = {"xla_backend_optimization_level": 0}
@@ -132,8 +139,8 @@ def split_sets(sets: list[str]) -> dict[str, list[str]]:
 def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | None, sets: dict | None = None):
     """The tiny stage config of the quickstart; `sets`: `split_sets` of the --set overrides."""
     arg = f"tiny,dataset={data_dir}" + (f",steps={steps}" if steps else "")
-    own = list(ZM_DEFAULTS) if stage == "zm" else []  # before the user's --set, which may override them
-    if stage == "zm" and steps:
+    own = list(STAGE_DEFAULTS.get(stage, ()))  # before the user's --set, which may override them
+    if steps:
         own = [o for o in own if not o.startswith("num_steps=")]
     overrides = ["progress=true", *own, *(sets or {}).get(stage, [])]
     if prev is not None:

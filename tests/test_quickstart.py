@@ -28,9 +28,14 @@ def test_stage_configs_chain(tmp_path):
     zm = quickstart._stage_config("zm", data, None, None)
     assert zm.cf_from_frac == zm.stabilize_from_frac == 0.8
     assert (zm.num_steps, zm.ema_decay) == (2400, 0.99)  # quickstart.ZM_DEFAULTS, on top of the tiny config
+    assert quickstart._stage_config("zt", data, None, None).num_steps == 600  # quickstart.ZT_DEFAULTS
     total = sum(quickstart._stage_config(s, data, None, None).num_steps for s in quickstart.STAGES)
-    # about three thousand updates in all, 2400 of them z_M's (the 15-minute budget, quickstart.ZM_DEFAULTS)
-    assert 1000 <= total <= 3000
+    # about three thousand updates in all, 2400 of them z_M's, 600 z_T's (the 15-minute budget)
+    assert 1000 <= total <= 3200
+    assert quickstart._stage_config("zt", data, None, 50).num_steps == 50
+    assert (
+        quickstart._stage_config("zt", data, None, None, quickstart.split_sets(["zt.num_steps=300"])).num_steps == 300
+    )
     # --steps and the user's --set win over the quickstart's own z_M settings
     assert quickstart._stage_config("zm", data, None, 50).num_steps == 50
     sets = quickstart.split_sets(["zm.num_steps=800", "zm.ema_decay=null"])
