@@ -23,35 +23,12 @@ from amc_jax.runtime.session import SessionSpec
 from amc_jax.tokenizer import PaligemmaTokenizer
 from tests.eval.conftest import _stats
 from tests.eval.conftest import fake_obs
+from tests.serve.conftest import Stub
 
 REPO = Path(__file__).resolve().parents[2]
 SPEC = SessionSpec(state_dim=16, model_action_dim=32, horizon=50, image_size=16, rtc_offsets=(0, 10, 20, 30, 40),
                    action_mode="absolute", use_force=True, normalize_wrench=True, slow_samples=120, fast_samples=40,
                    channels=22)  # fmt: skip
-
-
-class Stub:
-    """Backend that records its inputs; z_M = a counter per encode, z = z_M + offset (to see what it was fed)."""
-
-    name, route = "stub", "amc"
-
-    def __init__(self):
-        self.calls, self.n = [], 0
-
-    def encode(self, batch, null_batch, force):
-        self.n += 1
-        self.calls.append(("encode", batch, force))
-        return {"prefix": self.n}, np.full((1, 2, 4), float(self.n))
-
-    def condition(self, prefix, z_m, force, offset):
-        self.calls.append(("condition", z_m.copy(), force, offset))
-        return prefix, z_m + offset
-
-    def denoise(self, prefix, z, noise, rtc_prefix, offset):
-        self.calls.append(("denoise", z.copy(), offset))
-        x = noise + z.mean()
-        x[:, :offset] = rtc_prefix[:, :offset]
-        return x
 
 
 @pytest.fixture(scope="module")

@@ -16,31 +16,8 @@ from amc_jax.serve.host import RequestError
 from amc_jax.serve.host import Session
 from amc_jax.serve.server import ServeConfig
 from amc_jax.serve.server import build
+from tests.serve.conftest import Stub
 from tests.serve.conftest import sim_like_obs
-
-
-class Stub:
-    """Backend that records its inputs; z_M = a counter per encode, z = z_M + offset (to see what it was fed)."""
-
-    name, route = "stub", "amc"
-
-    def __init__(self, horizon=50, width=32):
-        self.calls, self.h, self.a, self.n = [], horizon, width, 0
-
-    def encode(self, batch, null_batch, force):
-        self.n += 1
-        self.calls.append(("encode", batch, force))
-        return {"prefix": self.n}, np.full((1, 2, 4), float(self.n))
-
-    def condition(self, prefix, z_m, force, offset):
-        self.calls.append(("condition", z_m.copy(), force, offset))
-        return prefix, z_m + offset
-
-    def denoise(self, prefix, z, noise, rtc_prefix, offset):
-        self.calls.append(("denoise", z.copy(), offset))
-        x = noise + z.mean()
-        x[:, :offset] = rtc_prefix[:, :offset]
-        return x
 
 
 @pytest.fixture(scope="module")
