@@ -93,6 +93,7 @@ RULES: dict[str, dict[str, Bound]] = {
         "w_two_way": NON_NEG,
         "w_top2": NON_NEG,
         "w_teacher": NON_NEG,
+        "hold_row_weight": NON_NEG,
         "w_top5": NON_NEG,
         "w_cone": NON_NEG,
         "free_angle_deg": ANGLE_DEG,

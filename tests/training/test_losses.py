@@ -195,6 +195,47 @@ def test_zt_loss_by_hand():
     np.testing.assert_allclose(float(loss), l_fm + 0.1 * tw + 0.1 * t2, rtol=2e-4)
 
 
+@pytest.mark.parametrize("hold_w", [0.0, 0.3, 2.0])
+def test_hold_row_weight_reweights_the_direction_terms(hold_w):
+    """loss.hold_row_weight (issue 27, lead 2): a weighted per-arm mean of z_T's Two-Way / Top-2 and z_M's teacher
+    term, hold rows at `hold_w`, against float64 numpy; the flow terms do not change."""
+    params, batch = make_case(0)
+    batch["label_kind"] = np.array([[1, 4], [4, 3], [0, 4], [4, 1]], np.int32)  # hold rows on both arms
+    batch["label_weights"][1, 0] = 0
+    batch["label_weights"][1, 0, 12] = batch["label_weights"][0, 1, 12] = batch["label_weights"][2, 1, 12] = 1
+    batch["label_weights"][3, 0] = 0
+    batch["label_weights"][3, 0, 12] = 1
+    kind, w = batch["label_kind"], batch["label_weights"]
+
+    def arm_mean(per, valid):
+        out = 0.0
+        for a in range(2):
+            rw = np.where(kind[:, a] == 4, hold_w, 1.0) * valid[:, a]
+            out += np.sum(np.where(rw > 0, per[:, a], 0.0) * rw) / np.sum(rw) if np.sum(rw) > 0 else 0.0
+        return out
+
+    base, weighted = losses.LossConfig(stage="zt"), losses.LossConfig(stage="zt", hold_row_weight=hold_w)
+    _, m0 = losses.zt_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(1), base)
+    _, m = losses.zt_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(1), weighted)
+    d = np_normalize(params["d_free"])
+    atomic = np.isin(kind, (1, 2, 4))
+    tw = np.array([[np_two_way(d[i, a], params["cb"][a], w[i, a] > 0, 0.1) for a in range(2)] for i in range(B)])
+    t2 = np.array([[np_weighted_cos(d[i, a], params["cb"][a], w[i, a]) for a in range(2)] for i in range(B)])
+    np.testing.assert_allclose(float(m["two_way"]), arm_mean(tw, atomic), rtol=1e-4)
+    np.testing.assert_allclose(float(m["top2"]), arm_mean(t2, atomic), rtol=1e-4)
+    np.testing.assert_allclose(float(m["flow_dct"]), float(m0["flow_dct"]), rtol=1e-6)
+    if hold_w != 1.0:
+        assert abs(float(m["top2"]) - float(m0["top2"])) > 1e-4  # the weight is used
+
+    _, mz = losses.zm_loss(Probe(), to_jax(params), to_jax(batch), jax.random.key(2),
+                           losses.LossConfig(stage="zm", hold_row_weight=hold_w))  # fmt: skip
+    d_m, d_t = np_normalize(params["d_full"]), np_normalize(params["d_free"])
+    np.testing.assert_allclose(float(mz["teacher_cos"]), arm_mean(1 - np.sum(d_m * d_t, -1), atomic), rtol=2e-4)
+    grad = jax.grad(lambda p: losses.zm_loss(Probe(), p, to_jax(batch), jax.random.key(2),
+                                             losses.LossConfig(stage="zm", hold_row_weight=hold_w))[0])  # fmt: skip
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grad(to_jax(params))))
+
+
 @pytest.mark.parametrize("teacher", ["online", "table"])
 @pytest.mark.parametrize("stabilize", [False, True])
 def test_zm_loss_by_hand(stabilize, teacher):

@@ -48,6 +48,9 @@ class LossConfig:
     cf_margin: float = 2e-3
     # Label kinds that carry an atomic (strict) target: single, dual and hold (a single "hold" atom).
     atomic_kinds: tuple[int, ...] = ATOMIC_LABEL_KINDS
+    # Weight of a hold row against a single / dual row in the direction terms (z_T Two-Way and Top-2, z_M teacher):
+    # hold outnumbers the moving rows of task episodes (issue 27, lead 2); 1.0 is the paper's plain mean.
+    hold_row_weight: float = 1.0
     # z_M teacher d_T: "zt" the frozen z_T direction on the row's atomic prompt (`training.teacher`, the batch's
     # teacher_d); "online" the training parameters' vision-free direction on the row's own prompt (the earlier
     # behaviour, kept for comparison; also the fallback when a batch carries no teacher_d)

@@ -9,13 +9,15 @@ import jax.numpy as jnp
 from jaxtyping import Array
 from jaxtyping import Bool
 from jaxtyping import Float
+from jaxtyping import Int
 
+from amc_jax.conventions import LabelKind
 from amc_jax.ops.flow import sample_time
 from amc_jax.ops.sphere import safe_normalize
 from amc_jax.training.losses.config import LossConfig
 from amc_jax.typing import PRNGKey
 
-__all__ = ["cosine_distance", "masked_mean"]
+__all__ = ["cosine_distance", "kind_row_weight", "masked_mean"]
 
 
 def _branch(flag, on, off):
@@ -52,10 +54,23 @@ def _arm_channel_mask(cfg: LossConfig, dim: int) -> Float[Array, "2 A"]:
     return jnp.asarray(layout.arm_joint_mask(dim), jnp.float32)
 
 
-def _row_mean_sum_arms(per_row: Float[Array, "B 2"], valid: Bool[Array, "B 2"]) -> Float[Array, ""]:
-    """sum over arms of the mean over that arm's valid rows."""
+def _row_mean_sum_arms(per_row: Float[Array, "B 2"], valid: Bool[Array, "B 2"],
+                       row_weight: Float[Array, "B 2"] | None = None) -> Float[Array, ""]:  # fmt: skip
+    """sum over arms of the mean over that arm's valid rows (weighted by `row_weight` where given)."""
     v = valid.astype(jnp.float32)
-    return jnp.sum(jnp.sum(per_row * v, axis=0) / jnp.maximum(jnp.sum(v, axis=0), 1.0))
+    if row_weight is None:
+        return jnp.sum(jnp.sum(per_row * v, axis=0) / jnp.maximum(jnp.sum(v, axis=0), 1.0))
+    w = v * row_weight.astype(jnp.float32)
+    den = jnp.sum(w, axis=0)
+    return jnp.sum(jnp.sum(per_row * w, axis=0) / jnp.where(den > 0, den, 1.0))
+
+
+def kind_row_weight(kind: Int[Array, "B 2"], cfg: LossConfig) -> Float[Array, "B 2"] | None:
+    """Per-row weight of the direction terms by FK label kind: `cfg.hold_row_weight` on hold rows, 1 elsewhere;
+    None at the default 1 (the unweighted mean, bit for bit)."""
+    if cfg.hold_row_weight == 1.0:
+        return None
+    return jnp.where(kind == LabelKind.HOLD, jnp.float32(cfg.hold_row_weight), jnp.float32(1.0))
 
 
 def _check_batch(batch: dict, keys: tuple[str, ...], stage: str) -> None:

@@ -28,6 +28,7 @@ from amc_jax.training.losses.terms import _noise_and_time
 from amc_jax.training.losses.terms import _row_mean_sum_arms
 from amc_jax.training.losses.terms import _sq_err
 from amc_jax.training.losses.terms import cosine_distance
+from amc_jax.training.losses.terms import kind_row_weight
 from amc_jax.training.losses.terms import masked_mean
 from amc_jax.training.model_view import Policy
 from amc_jax.typing import Params
@@ -123,7 +124,7 @@ def zm_loss(
         taught = atomic
     drop = kind == LabelKind.DROP
 
-    l_teacher = _row_mean_sum_arms(cosine_distance(d_m, d_t), taught)
+    l_teacher = _row_mean_sum_arms(cosine_distance(d_m, d_t), taught, kind_row_weight(kind, cfg))
     l_top5 = _row_mean_sum_arms(weighted_cosine_loss(d_m, codebook[None], weights), drop)
     present = jnp.broadcast_to(jnp.asarray(cfg.arms_present), kind.shape)  # an absent arm has no z_M to bound
     l_cone = _row_mean_sum_arms(free_cone_hinge(coords.z_M, d_m, cfg.free_angle, policy.theta_max), present)

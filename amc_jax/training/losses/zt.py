@@ -15,6 +15,7 @@ from amc_jax.training.losses.terms import _flow_mask
 from amc_jax.training.losses.terms import _noise_and_time
 from amc_jax.training.losses.terms import _row_mean_sum_arms
 from amc_jax.training.losses.terms import _sq_err
+from amc_jax.training.losses.terms import kind_row_weight
 from amc_jax.training.losses.terms import masked_mean
 from amc_jax.training.model_view import Policy
 from amc_jax.typing import Params
@@ -47,7 +48,8 @@ def zt_loss(policy: Policy, params: Params, batch: dict, rng: PRNGKey, cfg: Loss
     codebook = policy.codebook(params)
     weights = batch["label_weights"].astype(jnp.float32)
     valid = jnp.isin(batch["label_kind"], jnp.asarray(cfg.atomic_kinds))
-    l_2way = _row_mean_sum_arms(two_way_loss(coords.d, codebook[None], weights > 0, cfg.tau), valid)
-    l_top2 = _row_mean_sum_arms(weighted_cosine_loss(coords.d, codebook[None], weights), valid)
+    row_w = kind_row_weight(batch["label_kind"], cfg)
+    l_2way = _row_mean_sum_arms(two_way_loss(coords.d, codebook[None], weights > 0, cfg.tau), valid, row_w)
+    l_top2 = _row_mean_sum_arms(weighted_cosine_loss(coords.d, codebook[None], weights), valid, row_w)
     loss = l_fm + cfg.w_two_way * l_2way + cfg.w_top2 * l_top2
     return loss, {"loss": loss, "flow_dct": l_fm, "two_way": l_2way, "top2": l_top2, "rows_atomic": jnp.sum(valid)}
