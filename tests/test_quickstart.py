@@ -116,3 +116,32 @@ def test_inference_policy_follows_the_stage_config(tmp_path):
     params = quickstart._start_params(cfg, None)
     assert quickstart._inference_policy(cfg, params).cfg.action_mode == "absolute"
     assert quickstart._inference_policy(cfg, params, use_force=False).cfg.use_force is False
+
+
+def test_episode_counts_reach_the_generator(tmp_path, monkeypatch):
+    """--atomic-episodes / --task-episodes are passed to `quickstart_dataset`; the held-out episodes do not move."""
+    import pytest
+
+    from amc_jax.sim import generate
+
+    seen = {}
+
+    def fake_dataset(out, **kw):
+        seen.update(kw)
+        raise SystemExit(0)  # stop before labels and training
+
+    monkeypatch.setattr(quickstart, "quickstart_dataset", fake_dataset)
+    with pytest.raises(SystemExit):
+        quickstart.main(["--workdir", str(tmp_path), "--task-episodes", "12", "--atomic-episodes", "24"])
+    assert (seen["task_episodes"], seen["atomic_episodes"]) == (12, 24)
+    with pytest.raises(SystemExit) as e:
+        quickstart.main(["--workdir", str(tmp_path), "--task-episodes", "0"])
+    assert e.value.code == 2
+
+    def heldout(n_task):
+        fams = ("atomic", "fruit")
+        jobs = generate.make_jobs(fams, {"atomic": 2, "fruit": n_task}, {f: 1 for f in fams}, seed=0,
+                                  image_size=(16, 16), render=False, heldout_episodes={f: 1 for f in fams})  # fmt: skip
+        return [(j.family, j.seed(0)) for j in jobs if j.split == "heldout"]
+
+    assert heldout(6) == heldout(12)  # more training episodes, the same held-out layouts

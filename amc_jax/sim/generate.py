@@ -250,11 +250,11 @@ def generate(
 
 def quickstart_dataset(
     out_dir: str | Path, *, workers: int = 2, seed: int = 0, image_size=(96, 96), overwrite: bool = True,
-    progress_bar: bool = False, atomic_episodes: int | None = None,
+    progress_bar: bool = False, atomic_episodes: int | None = None, task_episodes: int | None = None,
 ) -> Path:  # fmt: skip
     """The default small dataset: 72 atomic + 6 per task family (train), 1 per family (OOD, atomic included: the
     quickstart evaluates no OOD split) and 4 atomic + 1 per family held out (split "heldout", training layouts), 96x96.
-    `atomic_episodes` replaces the 72.
+    `atomic_episodes` replaces the 72, `task_episodes` the 6 per task family (the held-out and OOD episodes stay).
 
     72 atomic episodes are three cycles of the balanced schedule (`sim.tasks.atomic_schedule`: one cycle of 24 runs
     every atom of each arm once as a single and in duals), so z_T sees each atom from three start poses. With one
@@ -268,7 +268,8 @@ def quickstart_dataset(
 
     fams = available_families()
     n_atomic = QUICKSTART["atomic"] if atomic_episodes is None else int(atomic_episodes)
-    train = {f: n_atomic if f == "atomic" else QUICKSTART["task"] for f in fams}
+    n_task = QUICKSTART["task"] if task_episodes is None else int(task_episodes)
+    train = {f: n_atomic if f == "atomic" else n_task for f in fams}
     ood = {f: QUICKSTART["atomic_ood"] if f == "atomic" else QUICKSTART["task_ood"] for f in fams}
     heldout = {f: QUICKSTART["atomic_heldout"] if f == "atomic" else QUICKSTART["task_heldout"] for f in fams}
     jobs = make_jobs(fams, train, ood, seed=seed, image_size=image_size, render=True, heldout_episodes=heldout)
