@@ -17,11 +17,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-STEPS = 3000  # updates of batch 8 on the one episode
-# Off the floor, not the issue's 75%: five runs of this recipe on one layout replayed at 92, 92, 83, 50 (training seed
-# 1) and 42% (4000 updates) of 4 trials, and the delta-target recipe at 0% (experiments/closed_loop, second pass).
-# The bar is one fruit of three on average, which every run met and no delta policy ever did.
-MIN_PROGRESS = 1 / 3
+STEPS = 6000  # updates of batch 8 on the one episode
+# The issue's 75%. At 6000 updates this recipe fits its demonstration to 7-8 mm TCP RMS and replays its layout at 100,
+# 100 and 92% of 8 trials on training seeds 0, 1, 2; at 3000 updates (14 mm) at 83, 50 and 42%, which is why an
+# earlier version of this test asked only for one fruit of three (experiments/closed_loop, "replay on three training
+# seeds"; one H100). The delta-target recipe replays at 0%.
+MIN_PROGRESS = 0.75
 
 
 @pytest.mark.long
