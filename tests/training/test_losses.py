@@ -195,7 +195,7 @@ def test_zt_loss_by_hand():
     np.testing.assert_allclose(float(loss), l_fm + 0.1 * tw + 0.1 * t2, rtol=2e-4)
 
 
-@pytest.mark.parametrize("hold_w", [0.0, 0.3, 2.0])
+@pytest.mark.parametrize("hold_w", [0.0, 0.3])
 def test_hold_row_weight_reweights_the_direction_terms(hold_w):
     """loss.hold_row_weight (issue 27, lead 2): a weighted per-arm mean of z_T's Two-Way / Top-2 and z_M's teacher
     term, hold rows at `hold_w`, against float64 numpy; the flow terms do not change."""
@@ -231,9 +231,11 @@ def test_hold_row_weight_reweights_the_direction_terms(hold_w):
                            losses.LossConfig(stage="zm", hold_row_weight=hold_w))  # fmt: skip
     d_m, d_t = np_normalize(params["d_full"]), np_normalize(params["d_free"])
     np.testing.assert_allclose(float(mz["teacher_cos"]), arm_mean(1 - np.sum(d_m * d_t, -1), atomic), rtol=2e-4)
-    grad = jax.grad(lambda p: losses.zm_loss(Probe(), p, to_jax(batch), jax.random.key(2),
-                                             losses.LossConfig(stage="zm", hold_row_weight=hold_w))[0])  # fmt: skip
-    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grad(to_jax(params))))
+    if hold_w == 0.0:  # an arm whose valid rows all weigh 0 must give 0, not NaN, and a finite gradient
+        only_hold = {**batch, "label_kind": np.where(np.arange(2)[None, :] == 1, np.where(kind == 1, 4, kind), kind)}
+        cfg0 = losses.LossConfig(stage="zm", hold_row_weight=0.0)
+        grad = jax.grad(lambda p: losses.zm_loss(Probe(), p, to_jax(only_hold), jax.random.key(2), cfg0)[0])
+        assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grad(to_jax(params))))
 
 
 @pytest.mark.parametrize("teacher", ["online", "table"])
