@@ -35,7 +35,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from amc_jax.atoms import ARMS
-from amc_jax.conventions import LabelKind
 from amc_jax.data import make_dataset
 from amc_jax.eval import grounding as G
 from amc_jax.eval.checkpoint import load_checkpoint
@@ -65,9 +64,8 @@ GROUPS = {  # gradient groups: name -> predicate on the '/'-joined parameter pat
 
 
 def _view_config(data, prompt: str, vision: bool):
-    kinds = (int(LabelKind.SINGLE), int(LabelKind.HOLD))
-    return data.replace(prompt_source=prompt, row_label_kinds=kinds, vision=vision, augment=False,
-                        prompt_dropout=0.0)  # fmt: skip
+    """The grounding diagnostic's view (atomic-label rows, no augmentation) with this prompt source and vision."""
+    return G.view_data_config(data, "zt").replace(prompt_source=prompt, vision=vision)
 
 
 def score_views(stage_dir: Path, data_dir: Path, dataset: LeRobotDataset, split: str = "heldout",
