@@ -13,7 +13,18 @@ What differs from the reference, each a switch of `FastOptions`:
     loop, so every norm's modulations of every step are computed up front in one batched matmul per norm kind
     (`nn.gemma.Modulation`), and a step only gathers them: the AdaRMS weights are read once per chunk, not per step,
     and a step launches no modulation matmul.
-  * the arm tokens of z (AMC cross-attention keys) are computed once per chunk, not once per Euler step.
+  * the arm tokens of z (AMC cross-attention keys) are computed once per chunk, not once per Euler step; with
+    hoist_xattn every layer's cross-attention is folded through them once per chunk (`nn.gemma.XattnFold`: the
+    query projection times the two keys, the values times the output projection), so a step runs two small
+    matmuls there instead of five projections and two attention products.
+  * the suffix attention mask and positions depend on the prefix only: built once per chunk, not per step.
+  * layers="loop" also unrolls the vision tower's layers (the config's scan=False: same parameters).
+  * fused_qkv / fused_mlp: each expert's Q and K/V projections as one matmul, the GeGLU gate and up as one
+    (`nn.gemma.Attention`, `nn.gemma.FeedForward`; same parameters, fewer launches per layer).
+  * step_attention: the denoise steps' attention as the einsum reference, or `jax.nn.dot_product_attention`
+    ("xla", "cudnn"); the VLM pass keeps the einsum (its padded rows see no key, which cuDNN does not define).
+  * unroll_steps: the Euler loop unrolled in the program (no while loop: on a GPU every kernel of the ten steps
+    sits in one command buffer instead of being launched per iteration), at the price of a longer compile.
 
 `prefix_pass` is the VLM pass (vision + prefix + AMC queries), `denoise` the RTC-clamped Euler loop on a cached
 prefix (the one integrator, `ops.flow.euler_integrate`); the eval floor's `amc_jax.eval.fast` composes them with the
@@ -36,9 +47,11 @@ import jax.numpy as jnp
 
 from amc_jax.nn.amc import NUM_QUERIES
 from amc_jax.nn.amc import query_attention_mask
+from amc_jax.nn.gemma import ATTN_IMPLS
 from amc_jax.nn.gemma import Block
 from amc_jax.nn.gemma import Modulation
 from amc_jax.nn.gemma import RMSNorm
+from amc_jax.nn.gemma import XattnFold
 from amc_jax.nn.masks import make_attn_mask
 from amc_jax.nn.masks import suffix_attn_mask
 from amc_jax.nn.pi05 import Pi05
@@ -50,26 +63,42 @@ from amc_jax.nn.posemb import posemb_sincos
 from amc_jax.ops.flow import euler_integrate
 from amc_jax.ops.flow import rtc_clamp_mask
 
-__all__ = ["FastOptions", "Unnorm", "check_supported", "chunk", "denoise", "prefix_pass", "rtc_update", "run_layers"]
+__all__ = [
+    "FastOptions", "Unnorm", "check_supported", "chunk", "denoise", "fold_xattn", "prefix_pass", "rtc_update",
+    "run_layers", "suffix_geometry",
+]  # fmt: skip
 
 LayerMode = Literal["scan", "loop"]
 
 
 @dataclasses.dataclass(frozen=True)
 class FastOptions:
-    """The fast path's switches (module docstring); `FastOptions(layers="scan", kv_dtype=None, shared_time=False)`
-    is the reference computation through the functional code."""
+    """The fast path's switches (module docstring); `FastOptions.reference()` is the reference computation through
+    the functional code."""
 
     layers: LayerMode = "loop"
     kv_dtype: str | None = "bfloat16"
     shared_time: bool = True
     hoist_adarms: bool = True  # with shared_time and a Python-int step count: every step's modulations up front
+    hoist_xattn: bool = True  # the AMC cross-attention folded through the arm tokens once per chunk
+    fused_qkv: bool = True
+    fused_mlp: bool = True
+    step_attention: str = "einsum"  # "einsum" | "xla" | "cudnn" (the denoise steps only)
+    unroll_steps: bool = False  # the Euler loop unrolled (Python-int step count)
 
     def __post_init__(self):
         if self.layers not in ("scan", "loop"):
             raise ValueError(f"FastOptions.layers must be 'scan' or 'loop', got {self.layers!r}")
         if self.kv_dtype not in (None, "bfloat16", "float32", "float16"):
             raise ValueError(f"FastOptions.kv_dtype must be None, bfloat16, float32 or float16, got {self.kv_dtype!r}")
+        if self.step_attention not in ATTN_IMPLS:
+            raise ValueError(f"FastOptions.step_attention must be one of {ATTN_IMPLS}, got {self.step_attention!r}")
+
+    @classmethod
+    def reference(cls) -> FastOptions:
+        """Every switch off: the reference computation through the functional code (one call, scanned layers)."""
+        return cls(layers="scan", kv_dtype=None, shared_time=False, hoist_adarms=False, hoist_xattn=False,
+                   fused_qkv=False, fused_mlp=False)  # fmt: skip
 
 
 def check_supported(model) -> None:
@@ -78,43 +107,47 @@ def check_supported(model) -> None:
         raise TypeError(f"the fast inference path covers AMCPolicy and PlainPolicy, not {type(model).__name__}")
 
 
-def _block(model: Pi05) -> Block:
+def _block(model: Pi05, opts: FastOptions | None = None, *, step: bool = False) -> Block:
     c = model.config
-    return Block((c.llm, c.expert), c.param_dtype, c.amc_xattn, c.amc_xattn_heads, c.amc_xattn_head_dim)
+    o = opts or FastOptions.reference()
+    impl = o.step_attention if step else "einsum"
+    return Block((c.llm, c.expert), c.param_dtype, c.amc_xattn, c.amc_xattn_heads, c.amc_xattn_head_dim,
+                 fused_qkv=o.fused_qkv, fused_mlp=o.fused_mlp, attn_impl=impl)  # fmt: skip
 
 
 def run_layers(model: Pi05, params, xs, kv_cache, positions, mask, adarms, xattn_cond=None, upd=None, *, layers="loop",
-               layer_tables=None):  # fmt: skip
+               layer_tables=None, layer_xattn=None, block=None):  # fmt: skip
     """The Gemma mixture's layer stack on `params` (the full tree), without the final norms.
 
     xs: [expert-0 tokens or None, expert-1 tokens or None]; kv_cache None or (K, V) each (L, B, S, K, Hd).
     layer_tables: precomputed expert-1 modulations {norm name: (L, B, K, 3 D)} (with adarms[1] = the token index
     (B, S)): each layer gets its slice as a `Modulation`.
+    layer_xattn: the folded cross-attention, an `XattnFold` stacked on L (`fold_xattn`): each layer gets its
+    slice instead of `xattn_cond`. block: the `Block` to run (`_block(model, opts)`; default the reference).
     Returns (xs, (K, V) each (L, B, S_cache + S_present, K, Hd)).
     """
-    block = _block(model)
+    block = block or _block(model)
     stacked = params["PaliGemma"]["llm"]["layers"]
     depth = model.config.llm.depth
 
-    def one(p, xs, kv, tables):
+    def one(p, xs, kv, tables, fold):
         ada = adarms if tables is None else [adarms[0], Modulation(tables, adarms[1])]
-        return block.apply({"params": p}, xs, kv, positions, mask, ada, xattn_cond, upd)
+        cond = xattn_cond if fold is None else fold
+        return block.apply({"params": p}, xs, kv, positions, mask, ada, cond, upd)
 
     if layers == "scan":
 
         def body(xs, inp):
-            p, kv, tables = inp
-            return one(p, xs, kv, tables)
+            return one(*inp[:1], xs, *inp[1:])
 
-        return jax.lax.scan(body, xs, (stacked, kv_cache, layer_tables))
+        return jax.lax.scan(body, xs, (stacked, kv_cache, layer_tables, layer_xattn))
     if layers != "loop":
         raise ValueError(f"layers must be 'scan' or 'loop', got {layers!r}")
     ks, vs = [], []
     for i in range(depth):
-        p = jax.tree.map(lambda a, i=i: a[i], stacked)
+        sl = lambda t, i=i: None if t is None else jax.tree.map(lambda a: a[i], t)  # noqa: E731
         kv = None if kv_cache is None else (kv_cache[0][i], kv_cache[1][i])
-        tables = None if layer_tables is None else jax.tree.map(lambda a, i=i: a[i], layer_tables)
-        xs, (k, v) = one(p, xs, kv, tables)
+        xs, (k, v) = one(sl(stacked), xs, kv, sl(layer_tables), sl(layer_xattn))
         ks.append(k)
         vs.append(v)
     return xs, (jnp.stack(ks), jnp.stack(vs))
@@ -153,11 +186,31 @@ def step_modulations(model: Pi05, params, num_steps: int, batch: int):
     return tables, final
 
 
+def fold_xattn(model: Pi05, params, arm_tokens) -> XattnFold:
+    """Every layer's AMC cross-attention folded through the arm tokens (B, 2, Z') (`nn.gemma.XattnFold`), stacked
+    on the layer axis: once per chunk instead of the q / k / v / out projections in every Euler step. Computed in
+    float32 from the parameters, then cast to the compute dtype."""
+    c = model.config
+    xa = params["PaliGemma"]["llm"]["layers"]["amc_xattn"]
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    x = f32(arm_tokens)
+    k = jnp.einsum("BSZ,LZNH->LBSNH", x, f32(xa["k"]["kernel"])) + f32(xa["k"]["bias"])[:, None, None]
+    v = jnp.einsum("BSZ,LZNH->LBSNH", x, f32(xa["v"]["kernel"])) + f32(xa["v"]["bias"])[:, None, None]
+    scale = c.amc_xattn_head_dim**-0.5
+    qk = jnp.einsum("LDNH,LBSNH->LBDNS", f32(xa["q"]["kernel"]), k) * scale
+    qk_bias = jnp.einsum("LNH,LBSNH->LBNS", f32(xa["q"]["bias"]), k) * scale
+    vo = jnp.einsum("LBSNH,LNHD->LBNSD", v, f32(xa["out"]["kernel"]))
+    dt = c.dtype
+    return XattnFold(qk.astype(dt), qk_bias.astype(jnp.float32), vo.astype(dt))
+
+
 def prefix_pass(model: Pi05, params, obs, *, images: str = "full", opts: FastOptions = FastOptions()):
     """The VLM pass of `model.encode` (AMCPolicy: prefix + the four queries; PlainPolicy: prefix), the KV cache in
     `opts.kv_dtype`. Returns the model's own prefix type (`Prefix` / `PlainPrefix`)."""
     check_supported(model)
     v = {"params": params}
+    if opts.layers == "loop" and model.config.scan:  # the vision tower's layers unrolled too (same parameters)
+        model = model.clone(config=model.config.replace(scan=False))
     p_tok, p_mask, p_ar = model.apply(v, obs, images=images, method="embed_prefix")
     b, s = p_mask.shape
     if isinstance(model, AMCPolicy):
@@ -171,7 +224,7 @@ def prefix_pass(model: Pi05, params, obs, *, images: str = "full", opts: FastOpt
     positions = jnp.cumsum(input_mask.astype(jnp.int32), axis=1) - 1
     xs, (k, v_) = run_layers(
         model, params, [tokens.astype(model.config.dtype), None], None, positions, attn, [None, None],
-        layers=opts.layers,
+        layers=opts.layers, block=_block(model, opts),
     )  # fmt: skip
     k, v_ = k[:, :, :s], v_[:, :, :s]
     if opts.kv_dtype is not None:
@@ -182,13 +235,16 @@ def prefix_pass(model: Pi05, params, obs, *, images: str = "full", opts: FastOpt
     return PlainPrefix(kv_cache=(k, v_), prefix_mask=p_mask)
 
 
-def velocity(model: Pi05, params, prefix, x, t, arm_tokens, upd, *, opts: FastOptions = FastOptions(), mods=None):
+def velocity(model: Pi05, params, prefix, x, t, arm_tokens, upd, *, opts: FastOptions = FastOptions(), mods=None,
+             xattn=None, geometry=None):  # fmt: skip
     """v_t (B, H, A) of the action expert over the cached prefix (`AMCPolicy.velocity` / `PlainPolicy.velocity`).
 
     t: per-token flow time (B, H); with `opts.shared_time` the tokens are taken to carry at most two times, the
     step's (their row maximum) and 0 (RTC-held), which is what `euler_integrate` feeds.
     arm_tokens: the AMC cross-attention condition (B, 2, Z') or None; upd: its update mask (B, H) or None.
     mods: (`step_modulations(...)`, num_steps): the hoisted modulations, looked up by the step i = (1 - t) n.
+    xattn: `fold_xattn(...)`, every layer's folded cross-attention (replaces arm_tokens there).
+    geometry: `suffix_geometry(...)`, the suffix attention mask and positions (built here when None).
     """
     c = model.config
     b, h, _ = x.shape
@@ -209,16 +265,23 @@ def velocity(model: Pi05, params, prefix, x, t, arm_tokens, upd, *, opts: FastOp
             cond = final_cond = (table.astype(c.dtype), index)
     else:
         cond = final_cond = model.apply(v, t, method=_time_cond)
+    mask, positions = geometry or suffix_geometry(prefix, h)
+    xs, _ = run_layers(
+        model, params, [None, tokens.astype(c.dtype)], prefix.kv_cache, positions, mask, [None, cond], arm_tokens,
+        upd, layers=opts.layers, layer_tables=tables, layer_xattn=xattn, block=_block(model, opts, step=True),
+    )  # fmt: skip
+    out = _final_norm(model, params, xs[1], final_cond, 1)
+    return model.apply(v, out[:, -h:].astype(jnp.float32), method=lambda m, y: m.action_out_proj(y))
+
+
+def suffix_geometry(prefix, h: int):
+    """The action tokens' attention mask (B, H, S + H) over [prefix | suffix] and their positions (B, H)."""
+    b = prefix.prefix_mask.shape[0]
     smask = jnp.ones((b, h), bool)
     sar = jnp.zeros((h,), bool).at[0].set(True)
     mask = suffix_attn_mask(prefix.prefix_mask, smask, sar)
     positions = jnp.sum(prefix.prefix_mask, axis=1, dtype=jnp.int32)[:, None] + jnp.cumsum(smask, axis=1) - 1
-    xs, _ = run_layers(
-        model, params, [None, tokens.astype(c.dtype)], prefix.kv_cache, positions, mask, [None, cond], arm_tokens,
-        upd, layers=opts.layers, layer_tables=tables,
-    )  # fmt: skip
-    out = _final_norm(model, params, xs[1], final_cond, 1)
-    return model.apply(v, out[:, -h:].astype(jnp.float32), method=lambda m, y: m.action_out_proj(y))
+    return mask, positions
 
 
 def denoise(model: Pi05, params, prefix, z, noise, *, num_steps: int = 10, rtc_prefix=None, rtc_offset=None,
@@ -246,11 +309,17 @@ def denoise(model: Pi05, params, prefix, z, noise, *, num_steps: int = 10, rtc_p
     mods = None
     if opts.shared_time and opts.hoist_adarms and isinstance(num_steps, int):
         mods = (step_modulations(model, params, num_steps, b), num_steps)
+    fold = None
+    if arm is not None and opts.hoist_xattn and model.config.amc_xattn:
+        fold = fold_xattn(model, params, arm)
+    geometry = suffix_geometry(prefix, h)
 
     def velocity_fn(x, t):
-        return velocity(model, params, prefix, x, t, arm, upd, opts=opts, mods=mods)
+        return velocity(model, params, prefix, x, t, arm, upd, opts=opts, mods=mods, xattn=fold, geometry=geometry)
 
-    return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=rtc_offset)
+    unroll = opts.unroll_steps and isinstance(num_steps, int)
+    return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=rtc_offset,
+                           unroll=unroll)  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------- whole calls

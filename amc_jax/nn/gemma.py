@@ -54,9 +54,26 @@ class Einsum(nn.Module):
     param_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, eqn: str, x):
+    def __call__(self, eqn: str | None = None, x=None):
         w = self.param("w", self.init_fn, self.shape, self.param_dtype)
+        if eqn is None:  # the weight itself (a fused projection reads several before one matmul)
+            return w
         return jnp.einsum(eqn, x, w.astype(x.dtype))
+
+
+@flax.struct.dataclass
+class XattnFold:
+    """The AMC cross-attention of one layer folded through its two fixed arm tokens (the inference fast path: z is
+    fixed over a chunk, so this is computed once per chunk, `nn.fast_infer.fold_xattn`).
+
+    With h = LN(x), q = h W_q + b_q, k_j, v_j the arm tokens' keys / values (j = R, L) and s = Hd ** -0.5:
+      logits[n, j] = s q_n . k_jn = h . (s W_q[:, n] k_jn) + s b_qn . k_jn       -> qk (B, D, N, 2), qk_bias (B, N, 2)
+      out = sum_n (sum_j p[n, j] v_jn) W_o[n] + b_o = sum_{n, j} p[n, j] (v_jn W_o[n]) + b_o  -> vo (B, N, 2, D)
+    the same function with two small matmuls per step instead of five projections and two attention products."""
+
+    qk: jax.Array
+    qk_bias: jax.Array
+    vo: jax.Array
 
 
 @flax.struct.dataclass
@@ -126,26 +143,54 @@ def _gated_residual(x, y, gate):
     return x + y if gate is None else x + y * gate
 
 
+ATTN_IMPLS = ("einsum", "xla", "cudnn")
+
+
 class Attention(nn.Module):
-    """Joint attention over the concatenated tokens of all present experts (MQA when K = 1)."""
+    """Joint attention over the concatenated tokens of all present experts (MQA when K = 1).
+
+    fused_qkv: each expert's Q and K/V projections as ONE matmul on the weights concatenated in the graph (same
+    parameters; under jit the concatenation is loop-invariant, so an unrolled or hoisted caller pays it once).
+    impl: "einsum" (the reference: fp32 logits, openpi's mask fill), or `jax.nn.dot_product_attention` with
+    implementation "xla" / "cudnn" (cuDNN: bf16 only, rows with at least one visible key; the fast path uses it
+    for the denoise steps, whose rows all see the prefix).
+    """
 
     configs: Sequence[GemmaConfig]
     param_dtype: str = "float32"
+    fused_qkv: bool = False
+    impl: str = "einsum"
 
     @nn.compact
     def __call__(self, xs, positions, mask, kv_cache):
         c0 = self.configs[0]
         n, k_heads, hd = c0.num_heads, c0.num_kv_heads, c0.head_dim
+        if self.impl not in ATTN_IMPLS:
+            raise ValueError(f"Attention.impl must be one of {ATTN_IMPLS}, got {self.impl!r}")
         qs, ks, vs = [], [], []
         for i, (x, cfg) in enumerate(zip(xs, self.configs)):
             if x is None:
                 continue
-            q = Einsum((n, cfg.width, hd), _fan_in_init(-2, -1, (0,)), self.param_dtype, name=_name("q_einsum", i))(
-                "BTD,NDH->BTNH", x
-            )
-            kv = Einsum(
+            q_mod = Einsum((n, cfg.width, hd), _fan_in_init(-2, -1, (0,)), self.param_dtype, name=_name("q_einsum", i))
+            kv_mod = Einsum(
                 (2, k_heads, cfg.width, hd), _fan_in_init(-2, -1, (0, 1)), self.param_dtype, name=_name("kv_einsum", i)
-            )("BSD,CKDH->CBSKH", x)
+            )
+            if self.fused_qkv:
+                wq, wkv = q_mod().astype(x.dtype), kv_mod().astype(x.dtype)
+                d = cfg.width
+                w = jnp.concatenate(
+                    [wq.transpose(1, 0, 2).reshape(d, n * hd), wkv.transpose(2, 0, 1, 3).reshape(d, 2 * k_heads * hd)],
+                    axis=1,
+                )
+                y = jnp.dot(x, w)
+                q = y[..., : n * hd].reshape(*x.shape[:2], n, hd)
+                kv = y[..., n * hd :].reshape(*x.shape[:2], 2, k_heads, hd)
+                qs.append(q)
+                ks.append(kv[:, :, 0])
+                vs.append(kv[:, :, 1])
+                continue
+            q = q_mod("BTD,NDH->BTNH", x)
+            kv = kv_mod("BSD,CKDH->CBSKH", x)
             qs.append(q)
             ks.append(kv[0])
             vs.append(kv[1])
@@ -163,11 +208,14 @@ class Attention(nn.Module):
         s = k.shape[1]
         if mask.shape != (b, t, s):
             raise ValueError(f"attention mask {mask.shape} does not match (B, T, S) = {(b, t, s)}")
-        q = q.reshape(b, t, k_heads, n // k_heads, hd)
-        logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
-        logits = jnp.where(mask[:, None, None, :, :], logits, MASK_FILL)
-        probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
-        enc = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, hd)
+        if self.impl == "einsum":
+            q = q.reshape(b, t, k_heads, n // k_heads, hd)
+            logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
+            logits = jnp.where(mask[:, None, None, :, :], logits, MASK_FILL)
+            probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
+            enc = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, hd)
+        else:  # q is already scaled by hd ** -0.5
+            enc = jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], scale=1.0, implementation=self.impl)
         outs, start = [], 0
         for i, (x, cfg) in enumerate(zip(xs, self.configs)):
             if x is None:
@@ -189,6 +237,7 @@ class FeedForward(nn.Module):
     features: int
     hidden_dim: int
     param_dtype: str = "float32"
+    fused: bool = False  # gate and up as one matmul over the stacked (2, D, F) weight (same parameters)
 
     @nn.compact
     def __call__(self, x):
@@ -198,8 +247,12 @@ class FeedForward(nn.Module):
         w_linear = self.param(
             "linear", _fan_in_init(-2, -1), (self.hidden_dim, self.features), self.param_dtype
         ).astype(x.dtype)
-        gate = nn.gelu(jnp.dot(x, w_gating[0]), approximate=True)
-        up = jnp.dot(x, w_gating[1])
+        if self.fused:
+            both = jnp.einsum("...D,CDF->...CF", x, w_gating)
+            gate, up = nn.gelu(both[..., 0, :], approximate=True), both[..., 1, :]
+        else:
+            gate = nn.gelu(jnp.dot(x, w_gating[0]), approximate=True)
+            up = jnp.dot(x, w_gating[1])
         return jnp.dot(gate * up, w_linear)
 
 
@@ -216,13 +269,21 @@ class LatentCrossAttention(nn.Module):
         dtype = x.dtype
         kw = dict(dtype=dtype, param_dtype=self.param_dtype)
         h = nn.LayerNorm(epsilon=1e-6, name="ln", **kw)(x)
+        out_proj = nn.DenseGeneral(self.width, axis=(-2, -1), kernel_init=nn.initializers.zeros, name="out", **kw)
+        if isinstance(cond, XattnFold):  # folded once per chunk (nn.fast_infer): q / k / v stay unread here
+            logits = jnp.einsum("BTD,BDNS->BNTS", h, cond.qk.astype(dtype), preferred_element_type=jnp.float32)
+            logits = logits + cond.qk_bias.astype(jnp.float32)[:, :, None, :]
+            probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
+            bias = self.variables["params"]["out"]["bias"].astype(dtype)
+            out = jnp.einsum("BNTS,BNSD->BTD", probs, cond.vo.astype(dtype)) + bias
+            return x + out * update_mask[..., None].astype(dtype)
         q = nn.DenseGeneral((self.num_heads, self.head_dim), name="q", **kw)(h)
         k = nn.DenseGeneral((self.num_heads, self.head_dim), name="k", **kw)(cond.astype(dtype))
         v = nn.DenseGeneral((self.num_heads, self.head_dim), name="v", **kw)(cond.astype(dtype))
         logits = jnp.einsum("BTNH,BSNH->BNTS", q, k, preferred_element_type=jnp.float32) * self.head_dim**-0.5
         probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
         enc = jnp.einsum("BNTS,BSNH->BTNH", probs, v)
-        out = nn.DenseGeneral(self.width, axis=(-2, -1), kernel_init=nn.initializers.zeros, name="out", **kw)(enc)
+        out = out_proj(enc)
         return x + out * update_mask[..., None].astype(dtype)
 
 
@@ -234,6 +295,10 @@ class Block(nn.Module):
     amc_xattn: bool = False
     amc_xattn_heads: int = 2
     amc_xattn_head_dim: int = 256
+    # inference fast-path switches (nn.fast_infer.FastOptions); the defaults are the reference computation
+    fused_qkv: bool = False
+    fused_mlp: bool = False
+    attn_impl: str = "einsum"
 
     @nn.compact
     def __call__(self, xs, kv_cache, positions, mask, adarms_cond, xattn_cond, xattn_update_mask):
@@ -246,7 +311,8 @@ class Block(nn.Module):
             y, g = RMSNorm(self.param_dtype, name=_name("pre_attention_norm", i))(x, adarms_cond[i])
             normed.append(y)
             gates.append(g)
-        attn_out, kv = Attention(self.configs, self.param_dtype, name="attn")(normed, positions, mask, kv_cache)
+        attn = Attention(self.configs, self.param_dtype, self.fused_qkv, self.attn_impl, name="attn")
+        attn_out, kv = attn(normed, positions, mask, kv_cache)
         xs = [None if x is None else _gated_residual(x, y, g) for x, y, g in zip(xs, attn_out, gates)]
 
         # AMC cross-attention: after expert 1's self-attention residual, before its FFN (module docstring).
@@ -265,7 +331,7 @@ class Block(nn.Module):
                 out.append(None)
                 continue
             y, g = RMSNorm(self.param_dtype, name=_name("pre_ffw_norm", i))(x, adarms_cond[i])
-            y = FeedForward(cfg.width, cfg.mlp_dim, self.param_dtype, name=_name("mlp", i))(y)
+            y = FeedForward(cfg.width, cfg.mlp_dim, self.param_dtype, self.fused_mlp, name=_name("mlp", i))(y)
             out.append(_gated_residual(x, y, g))
         return out, kv
 

@@ -143,6 +143,7 @@ def euler_integrate(
     *,
     rtc_prefix: Float[ArrayLike, "B H A"] | None = None,
     rtc_offset: Int[ArrayLike, ""] | Int[ArrayLike, " B"] | None = None,
+    unroll: bool | int = 1,
 ) -> Float[Array, "B H A"]:
     """x_0 from x_1 = noise by `num_steps` Euler steps x <- x - dt v, dt = 1 / num_steps, t_i = 1 - i dt.
 
@@ -153,7 +154,8 @@ def euler_integrate(
     update mask) builds it with `rtc_clamp_mask` from the same offset.
 
     `num_steps` is a Python int (the loop is a scan) or a traced int32 scalar (a while loop): neither the offset
-    nor a traced step count retraces a jitted caller. Computes in float32.
+    nor a traced step count retraces a jitted caller. Computes in float32. `unroll` (a Python-int step count
+    only) is the scan's unroll: True puts every step in the program without a loop (the same values).
     """
     if noise.ndim != 3:
         raise ValueError(f"noise must be (B, H, A), got shape {noise.shape}")
@@ -167,6 +169,8 @@ def euler_integrate(
         if num_steps.shape != ():
             raise ValueError(f"num_steps must be a scalar, got shape {num_steps.shape}")
         dt = 1.0 / num_steps.astype(jnp.float32)
+        if unroll not in (1, False):
+            raise ValueError("euler_integrate: unroll needs a Python-int num_steps (a traced count is a while loop)")
     if (rtc_prefix is None) != (rtc_offset is None):
         raise ValueError("euler_integrate: rtc_prefix and rtc_offset go together (the offset says how much to hold)")
     if rtc_prefix is None:
@@ -183,5 +187,5 @@ def euler_integrate(
         t = jnp.where(clamp, 0.0, 1.0 - jnp.asarray(i, jnp.float32) * dt)  # i is a Python int under disable_jit
         return euler_step(x, velocity_fn(x, t), dt)
 
-    x = jax.lax.fori_loop(0, num_steps, body, jnp.asarray(noise, jnp.float32))
+    x = jax.lax.fori_loop(0, num_steps, body, jnp.asarray(noise, jnp.float32), unroll=unroll)
     return jnp.where(clamp[..., None], rtc_prefix, x)

@@ -1,8 +1,10 @@
 """The inference fast paths (`amc_jax.nn.fast_infer`) equal the module methods (the reference) on the tiny variant
-with random weights: the VLM pass (scan and loop layers, the KV cache in float32 and bfloat16) and the RTC-clamped
-Euler loop with the shared-time AdaRMS (two modulations per norm and step, or every step's hoisted before the loop),
-at offset 0 and inside a chunk."""
+with random weights: the VLM pass (scan and loop layers, the KV cache in float32 and bfloat16, fused projections)
+and the RTC-clamped Euler loop with the shared-time AdaRMS (two modulations per norm and step, or every step's
+hoisted before the loop), the cross-attention folded through the arm tokens, fused QKV / gate-up matmuls, the
+attention through `jax.nn.dot_product_attention` and the unrolled step loop, at offset 0 and inside a chunk."""
 
+import dataclasses
 import functools
 
 import jax
@@ -26,6 +28,7 @@ FAST = {"xla_backend_optimization_level": 0}
 jit = functools.partial(jax.jit, compiler_options=FAST)
 EXACT = FastOptions(layers="loop", kv_dtype=None, shared_time=True)
 BF16 = FastOptions(layers="loop", kv_dtype="bfloat16", shared_time=True)
+UNFUSED = FastOptions(layers="loop", kv_dtype=None, fused_qkv=False, fused_mlp=False, hoist_xattn=False)
 
 
 def _obs(cfg):
@@ -61,14 +64,13 @@ def _bf16_close(a, b, rel=3e-2):
     assert np.max(np.abs(a - b)) <= rel * max(1.0, float(np.max(np.abs(b)))), np.max(np.abs(a - b))
 
 
-@pytest.mark.parametrize("layers", ["scan", "loop"])
-def test_prefix_pass_equals_encode(amc, layers):
+@pytest.mark.parametrize("layers,fused", [("scan", True), ("loop", True), ("loop", False)])
+def test_prefix_pass_equals_encode(amc, layers, fused):
     model, params = amc
     obs = _obs(model.config)
     ref = jit(lambda p, o: model.apply({"params": p}, o, method="encode"))(params, obs)
-    ours = jit(lambda p, o: fast_infer.prefix_pass(model, p, o, opts=FastOptions(layers=layers, kv_dtype=None)))(
-        params, obs
-    )
+    f32 = FastOptions(layers=layers, kv_dtype=None, fused_qkv=fused, fused_mlp=fused)
+    ours = jit(lambda p, o: fast_infer.prefix_pass(model, p, o, opts=f32))(params, obs)
     _close(ours, ref, atol=1e-5)
     bf = jit(lambda p, o: fast_infer.prefix_pass(model, p, o, opts=FastOptions(layers=layers)))(params, obs)
     assert bf.kv_cache[0].dtype == jnp.bfloat16
@@ -105,12 +107,35 @@ def test_denoise_amc_equals_reference(amc):
     def z_fn(p, pre):
         return model.apply({"params": p}, pre, method="coordinates").z_M
 
-    for off, ours, ref, rp in _denoise_pair(model, params, z_fn, EXACT):
-        assert np.abs(ref).max() > 0.1  # a non-trivial chunk
-        np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"offset {off}")
-        np.testing.assert_array_equal(ours[:, :off], rp[:, :off])  # the committed steps, bit-identical
+    for opts in (EXACT, UNFUSED, dataclasses.replace(EXACT, unroll_steps=True, step_attention="xla")):
+        for off, ours, ref, rp in _denoise_pair(model, params, z_fn, opts):
+            assert np.abs(ref).max() > 0.1  # a non-trivial chunk
+            np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"{opts} offset {off}")
+            np.testing.assert_array_equal(ours[:, :off], rp[:, :off])  # the committed steps, bit-identical
     for _off, ours, ref, _ in _denoise_pair(model, params, z_fn, BF16):
         _bf16_close(ours, ref)
+
+
+def test_hoisted_cross_attention_is_live(amc):
+    """The AMC residual is zero-initialized; with random (nonzero) out-projections the folded cross-attention
+    must carry z: two latents give two chunks, and the folded path equals the per-step projections on each."""
+    model, params = amc
+    assert float(jnp.abs(params["PaliGemma"]["llm"]["layers"]["amc_xattn"]["out"]["kernel"]).max()) > 0
+    obs = _obs(model.config)
+    noise = jax.random.normal(jax.random.key(1), (B, model.config.action_horizon, model.config.action_dim))
+    z0 = jnp.zeros((B, 2, model.amc_config.latent_dim)).at[..., 0].set(1.0)
+    z1 = jnp.zeros((B, 2, model.amc_config.latent_dim)).at[..., 1].set(1.0)
+
+    @functools.partial(jit, static_argnums=2)
+    def run(p, z, hoist):
+        pre = fast_infer.prefix_pass(model, p, obs, opts=EXACT)
+        opts = dataclasses.replace(EXACT, hoist_xattn=hoist)
+        return fast_infer.denoise(model, p, pre, z, noise, num_steps=STEPS, opts=opts)
+
+    a0, a1 = np.asarray(run(params, z0, True)), np.asarray(run(params, z1, True))
+    assert np.abs(a0 - a1).max() > 1e-3
+    np.testing.assert_allclose(a0, np.asarray(run(params, z0, False)), atol=2e-5)
+    np.testing.assert_allclose(a1, np.asarray(run(params, z1, False)), atol=2e-5)
 
 
 def test_denoise_plain_equals_reference_scan_and_per_token(plain):
@@ -119,6 +144,8 @@ def test_denoise_plain_equals_reference_scan_and_per_token(plain):
         FastOptions(layers="scan", kv_dtype=None, shared_time=False),
         FastOptions(layers="scan", kv_dtype=None, hoist_adarms=True),  # hoisted tables through the layer scan
         FastOptions(layers="loop", kv_dtype=None, hoist_adarms=False),  # two modulations per norm per step
+        FastOptions.reference(),
+        dataclasses.replace(EXACT, unroll_steps=True),
         EXACT,
     ):
         for off, ours, ref, _ in _denoise_pair(model, params, lambda p, pre: None, opts):
@@ -128,5 +155,7 @@ def test_denoise_plain_equals_reference_scan_and_per_token(plain):
 def test_unsupported_and_bad_options():
     with unchecked(), pytest.raises(ValueError, match="layers"):
         FastOptions(layers="unroll")
+    with pytest.raises(ValueError, match="step_attention"):
+        FastOptions(step_attention="flash")
     with pytest.raises(TypeError, match="covers"):
         fast_infer.check_supported(object())
