@@ -12,6 +12,9 @@
     python tools/bench_backbone.py --variant paper --mode chunk --batch 1 [--layers scan] [--kv-dtype none]
     # the force fast loop: B2 adapter + RTC suffix regeneration on a cached prefix, one call per offset
     python tools/bench_backbone.py --variant paper --mode rtc --batch 1
+    # the step loop's variants alone (seconds to compile), with a kernel trace
+    python tools/bench_backbone.py --variant paper --mode rtc --synthetic-prefix --no-reference --unroll-steps \
+        --profile /tmp/trace
 
 Latency: median over --runs calls after --warmup calls, each ended by block_until_ready; also split into
 vision + prefix (KV cache fill) and the denoise loop. Train: median step time per batch size, samples/s, model
@@ -21,8 +24,15 @@ A batch that runs out of memory ends the search (--train-batches auto doubles fr
 XLA's cost_analysis counts a loop body once (scanned layers, the Euler while loop), so its FLOPs are only
 comparable to the analytic count with --no-scan (train); the inference figure is per loop body regardless.
 
-chunk / rtc: the fast path (`amc_jax.nn.fast_infer`, options --layers, --kv-dtype, --no-shared-time, --no-hoist) and the
-reference path timed in the same process; every figure is a median and p90 over --runs calls. The header line names
+chunk / rtc: the fast path (`amc_jax.nn.fast_infer`, options --layers, --kv-dtype, --no-shared-time, --no-hoist,
+--no-hoist-xattn, --no-fuse, --step-attention, --unroll-steps) and the reference path timed in the same process;
+every figure is a median and p90 over --runs calls, and the fast chunk's largest difference from the reference's
+(same noise, same weights) is reported beside them, so a GPU run checks the equality the CPU tests hold.
+--synthetic-prefix (rtc): a random bf16 KV cache of the paper's prefix length instead of a VLM pass (the step loop
+alone compiles in seconds; its values do not change its time). --profile DIR writes a `jax.profiler` trace of
+--profile-calls calls of each one-call path and prints its kernel summary (`tools/trace_summary.py`).
+--xla-flags '...' is appended to XLA_FLAGS before jax is imported (command-line runs), --compile-cache DIR keeps
+compiled programs between runs (a second call on a warm machine skips the compiles). The header line names
 the exact command, device kind, JAX version and date; MFU uses the dense bf16 peak of the device kind (H100 / H200:
 989 TFLOP/s), n/a on a CPU unless --peak is given.
 
@@ -37,6 +47,7 @@ import dataclasses
 import datetime
 import gc
 import json
+import os
 import shlex
 import statistics
 import sys
@@ -45,6 +56,20 @@ import types
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def _xla_flags_from_argv(argv: list[str]) -> str | None:
+    """The value of --xla-flags (XLA reads XLA_FLAGS once, when jax's backend starts: it must be set first)."""
+    for i, a in enumerate(argv):
+        if a == "--xla-flags" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--xla-flags="):
+            return a.split("=", 1)[1]
+    return None
+
+
+if __name__ == "__main__" and (_flags := _xla_flags_from_argv(sys.argv[1:])):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flags).strip()
 
 
 def _ensure_jaxtyping() -> None:
@@ -346,6 +371,52 @@ def _amc_setup(cfg: ModelConfig, b: int, param_dtype: str):
     return model, params, obs, noise, force, raw, Unnorm.identity(STATE_WIDTH, delta=True)
 
 
+def synthetic_prefix(model, cfg: ModelConfig, b: int, kv_dtype: str | None):
+    """A random cached prefix of the paper's prefix length (images + text + the four AMC queries' hidden states):
+    the step loop's inputs without a VLM pass (its time does not depend on the values)."""
+    from amc_jax.nn.amc import NUM_QUERIES
+    from amc_jax.nn.policy import Prefix
+
+    g = cfg.llm
+    s = int(analytic_flops(cfg)["prefix_tokens"])
+    ks = jax.random.split(jax.random.key(7), 3)
+    dt = jnp.dtype(kv_dtype or cfg.dtype)
+    shape = (g.depth, b, s, g.num_kv_heads, g.head_dim)
+    kv = (jax.random.normal(ks[0], shape).astype(dt), jax.random.normal(ks[1], shape).astype(dt))
+    hidden = jax.random.normal(ks[2], (b, NUM_QUERIES, g.width)).astype(cfg.dtype)
+    return Prefix(kv_cache=kv, prefix_mask=jnp.ones((b, s), bool), query_hidden=hidden)
+
+
+def max_diff(ours, ref) -> dict:
+    """Largest |ours - ref| and the reference's scale (model-space chunks: the on-device equality check)."""
+    a, r = np.asarray(ours, np.float32), np.asarray(ref, np.float32)
+    return {"max_abs_diff": float(np.max(np.abs(a - r))), "ref_max_abs": float(np.max(np.abs(r)))}
+
+
+def profile_calls(fn, make, calls: int, logdir: Path, label: str) -> dict:
+    """A jax.profiler trace of `calls` calls of fn (after the timing: compiled and warm), summarized by
+    tools/trace_summary.py (device streams on a GPU; the host's thunks on a CPU)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import trace_summary
+
+    d = logdir / label
+    with jax.profiler.trace(str(d), create_perfetto_trace=True):
+        for _ in range(calls):
+            args = make()
+            jax.block_until_ready(fn(*args))
+    on_gpu = jax.devices()[0].platform == "gpu"
+    kw = {} if on_gpu else {"process": r"/host:CPU", "thread": r"XLA|Eigen"}
+    try:
+        summary = trace_summary.summarize(trace_summary.load_events(trace_summary.find_trace(d)), calls=calls, **kw)
+    except (OSError, ValueError) as e:  # a trace this reader does not know must not cost the timings
+        print(f"kernel trace {d}: not summarized ({e})", flush=True)
+        return {"error": str(e), "dir": str(d)}
+    print(f"\n#### kernel trace: {label} ({calls} calls, {d})\n")
+    print(trace_summary.to_markdown(summary, top=12), flush=True)
+    summary["by_name"] = summary["by_name"][:40]
+    return summary
+
+
 def _copies(x, n: int) -> list:
     """n fresh device copies of x (a donated argument is consumed by each call)."""
     out = [jnp.array(x, copy=True) for _ in range(n)]
@@ -371,7 +442,8 @@ def _time_cases(cases: dict, *, warmup: int, runs: int) -> dict[str, dict]:
 
 
 def bench_chunk(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: int, param_dtype: str,
-                opts: FastOptions, reference: bool = True) -> dict:  # fmt: skip
+                opts: FastOptions, reference: bool = True, profile: Path | None = None, profile_calls_n: int = 10,
+                synthetic: bool = False) -> dict:  # fmt: skip
     """One AMC action chunk: the fast path as ONE call (+ its prefix / denoise parts) and the reference path."""
     model, params, obs, noise, force, raw, un = _amc_setup(cfg, b, param_dtype)
 
@@ -410,7 +482,7 @@ def bench_chunk(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: 
             return smp(p, pr, frc(p, z_m, f), n)
 
         cases["reference_3_calls"] = (ref, lambda: (params, obs, noise, force))
-    return {
+    out = {
         "mode": "chunk",
         "batch": b,
         "num_steps": num_steps,
@@ -418,16 +490,32 @@ def bench_chunk(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: 
         "compile_s": compile_s,
         **_time_cases(cases, warmup=warmup, runs=runs),
     }
+    if reference:
+        out["vs_reference"] = max_diff(
+            compiled(params, obs, _copies(noise, 1)[0], raw, force)[1], ref(params, obs, noise, force)
+        )
+    if profile is not None:
+        out["profile"] = profile_calls(compiled, cases["one_call"][1], profile_calls_n, profile, "chunk")
+    return out
 
 
 def bench_rtc(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: int, param_dtype: str,
-              opts: FastOptions, reference: bool = True) -> dict:  # fmt: skip
+              opts: FastOptions, reference: bool = True, profile: Path | None = None, profile_calls_n: int = 10,
+              synthetic: bool = False) -> dict:  # fmt: skip
     """The force fast loop: per RTC update (offsets 10..40 in turn, one compile), B2 adapter + suffix regeneration
-    on a cached prefix + un-normalization as ONE call; the parts alone; the reference (force_correct, sample)."""
+    on a cached prefix + un-normalization as ONE call; the parts alone; the reference (force_correct, sample).
+    synthetic: a random cached prefix and z_M instead of a VLM pass (`synthetic_prefix`)."""
     model, params, obs, noise, force, raw, un = _amc_setup(cfg, b, param_dtype)
-    prefix, z_m = jax.jit(
-        lambda p, o: fast_infer.chunk(model, p, o, noise, raw, un, force, num_steps=num_steps, opts=opts)[2:]
-    )(params, obs)
+    if synthetic:
+        if reference:
+            raise ValueError("--synthetic-prefix times the fast path alone: add --no-reference")
+        prefix = synthetic_prefix(model, cfg, b, opts.kv_dtype)
+        z_m = jax.random.normal(jax.random.key(8), (b, 2, cfg.amc_latent_dim))
+        z_m = z_m / jnp.linalg.norm(z_m, axis=-1, keepdims=True)
+    else:
+        prefix, z_m = jax.jit(
+            lambda p, o: fast_infer.chunk(model, p, o, noise, raw, un, force, num_steps=num_steps, opts=opts)[2:]
+        )(params, obs)
     committed = jax.random.normal(jax.random.key(4), noise.shape)
     offsets = [jnp.full((b,), o, jnp.int32) for o in (10, 20, 30, 40)]
 
@@ -470,14 +558,21 @@ def bench_rtc(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: in
             return smp(p, pr, frc_ref(p, zm, f, off), n, c, off)
 
         cases["reference_2_calls"] = (ref, lambda: (params, ref_prefix, z_m, force, offsets[1], noise, committed))
-    return {
+    out = {
         "mode": "rtc",
         "batch": b,
         "num_steps": num_steps,
         "options": dataclasses.asdict(opts),
+        "synthetic_prefix": synthetic,
         "compile_s": compile_s,
         **_time_cases(cases, warmup=warmup, runs=runs),
     }
+    if reference:  # the fast prefix (bf16 KV) against the reference's: the bf16 tolerance of the tests
+        ours = compiled(params, prefix, z_m, force, offsets[1], noise, _copies(committed, 1)[0], raw)[1]
+        out["vs_reference"] = max_diff(ours, ref(params, ref_prefix, z_m, force, offsets[1], noise, committed))
+    if profile is not None:
+        out["profile"] = profile_calls(compiled, args, profile_calls_n, profile, "rtc_update")
+    return out
 
 
 def _free():
@@ -515,6 +610,21 @@ def main(argv=None) -> None:
     ap.add_argument("--no-shared-time", action="store_true", help="chunk / rtc: AdaRMS modulated per token")
     ap.add_argument("--no-hoist", action="store_true", help="chunk / rtc: modulate in every step (not hoisted)")
     ap.add_argument("--no-reference", action="store_true", help="chunk / rtc: skip timing the reference path")
+    ap.add_argument(
+        "--no-hoist-xattn",
+        action="store_true",
+        help="chunk / rtc: the cross-attention projected in every step (not folded)",
+    )
+    ap.add_argument("--no-fuse", action="store_true", help="chunk / rtc: separate Q / KV and gate / up matmuls")
+    ap.add_argument("--step-attention", default="einsum", choices=["einsum", "xla", "cudnn"],
+                    help="chunk / rtc: the denoise steps' attention")  # fmt: skip
+    ap.add_argument("--unroll-steps", action="store_true", help="chunk / rtc: the Euler loop unrolled")
+    ap.add_argument("--synthetic-prefix", action="store_true",
+                    help="rtc: a random cached prefix instead of a VLM pass (needs --no-reference)")  # fmt: skip
+    ap.add_argument("--profile", type=Path, default=None, help="chunk / rtc: write a jax.profiler trace here")
+    ap.add_argument("--profile-calls", type=int, default=10)
+    ap.add_argument("--xla-flags", default=None, help="appended to XLA_FLAGS before jax starts (command line)")
+    ap.add_argument("--compile-cache", type=Path, default=None, help="jax's persistent compilation cache dir")
     ap.add_argument("--amc-xattn", action="store_true")
     ap.add_argument("--dtype", default="bfloat16", choices=["bfloat16", "float32"])
     ap.add_argument("--peak", default="auto",
@@ -523,6 +633,11 @@ def main(argv=None) -> None:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
 
+    if args.xla_flags and args.xla_flags not in os.environ.get("XLA_FLAGS", ""):
+        ap.error("--xla-flags only acts on a command-line run (XLA reads its flags before this call)")
+    if args.compile_cache is not None:
+        jax.config.update("jax_compilation_cache_dir", str(args.compile_cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     remats = [r.strip() for r in args.remat.split(",") if r.strip()]
     bad = [r for r in remats if r not in REMAT_POLICIES]
     if bad or not remats:
@@ -550,21 +665,27 @@ def main(argv=None) -> None:
         "action_horizon": cfg.action_horizon,
         "peak_flops": peak,
         "xla_flops_count_loop_bodies_once": cfg.scan,
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
     print(f"# {header['command']}")
     peak_s = "n/a" if peak is None else f"{peak / 1e12:.0f} TFLOP/s"
     print(
         f"# {header['date']} | device {header['device']} | jax {header['jax']} | variant {args.variant} | "
-        f"dtype {cfg.dtype} | peak {peak_s}",
+        f"dtype {cfg.dtype} | peak {peak_s} | XLA_FLAGS {header['xla_flags'] or '-'}",
         flush=True,
     )
     results = []
     opts = FastOptions(
         layers=args.layers, kv_dtype=None if args.kv_dtype == "none" else args.kv_dtype,
-        shared_time=not args.no_shared_time, hoist_adarms=not args.no_hoist,
+        shared_time=not args.no_shared_time, hoist_adarms=not args.no_hoist, hoist_xattn=not args.no_hoist_xattn,
+        fused_qkv=not args.no_fuse, fused_mlp=not args.no_fuse, step_attention=args.step_attention,
+        unroll_steps=args.unroll_steps,
     )  # fmt: skip
+    if args.synthetic_prefix and args.mode not in ("rtc",):
+        ap.error("--synthetic-prefix is for --mode rtc (the chunk's prefix pass is part of what it times)")
     fast_kw = dict(num_steps=args.num_steps, warmup=args.warmup, runs=args.runs, param_dtype=args.infer_param_dtype,
-                   opts=opts, reference=not args.no_reference)  # fmt: skip
+                   opts=opts, reference=not args.no_reference, profile=args.profile,
+                   profile_calls_n=args.profile_calls)  # fmt: skip
     if args.mode in ("chunk", "fast"):
         r = bench_chunk(cfg, args.batch, **fast_kw)
         results.append(r)
@@ -574,9 +695,12 @@ def main(argv=None) -> None:
         print(f"|   {args.num_steps} Euler steps | {_fmt(r['denoise_loop'])} |")
         if "reference_3_calls" in r:
             print(f"| reference (encode, force, sample: 3 calls) | {_fmt(r['reference_3_calls'])} |", flush=True)
+            d = r["vs_reference"]
+            print(f"|   max abs diff to the reference chunk | {d['max_abs_diff']:.3g} "
+                  f"(reference max {d['ref_max_abs']:.3g}) |")  # fmt: skip
         _free()
     if args.mode in ("rtc", "fast"):
-        r = bench_rtc(cfg, args.batch, **fast_kw)
+        r = bench_rtc(cfg, args.batch, **fast_kw, synthetic=args.synthetic_prefix)
         results.append(r)
         print(f"| rtc update (one call, {opts}) | {args.variant} | B={args.batch} | {_fmt(r['one_call'])} | "
               f"compile {r['compile_s']:.1f} s |")  # fmt: skip
@@ -584,6 +708,9 @@ def main(argv=None) -> None:
         print(f"|   suffix regeneration ({args.num_steps} steps) | {_fmt(r['suffix_denoise'])} |")
         if "reference_2_calls" in r:
             print(f"| reference (force_fn, sample_fn: 2 calls) | {_fmt(r['reference_2_calls'])} |", flush=True)
+            d = r["vs_reference"]
+            print(f"|   max abs diff to the reference update | {d['max_abs_diff']:.3g} "
+                  f"(reference max {d['ref_max_abs']:.3g}) |")  # fmt: skip
         _free()
     if args.mode in ("infer", "both"):
         r = bench_infer(

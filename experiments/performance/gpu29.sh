@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Issue 29's GPU measurements, in device calls of under 10 minutes each (paper variant, random bf16 weights, B = 1).
+#   bash experiments/performance/gpu29.sh steps    # the step loop's variants (synthetic prefix: seconds to compile)
+#   bash experiments/performance/gpu29.sh chunk    # the whole chunk and the RTC update beside the reference
+#   bash experiments/performance/gpu29.sh train    # train step per remat policy and batch
+# Every run's log and JSON go to $OUT/<phase>/ and are packed into $OUT/<phase>.tgz after each run, so a call cut
+# short still returns what finished; each run's kernel trace summary (tools/trace_summary.py) is in its log / JSON. A persistent compile cache in /tmp/jcache serves later calls on a warm machine.
+# Extra arguments after the phase are passed to every bench_backbone run of it (e.g. --unroll-steps).
+set -u
+phase=${1:?steps | chunk | train}
+shift
+out=${OUT:-/tmp/out}/$phase
+mkdir -p "$out"
+export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda} XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
+B=("${PYTHON:-python}" tools/bench_backbone.py --variant "${VARIANT:-paper}" --batch 1 --compile-cache /tmp/jcache)
+CB_ALL="FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+
+run() {  # run NAME SECONDS ARGS...: one benchmark process under a deadline, then repack the results
+    local name=$1 secs=$2
+    shift 2
+    echo "=== $name ($(date -u +%H:%M:%S), limit ${secs}s)" | tee -a "$out/index.txt"
+    timeout "$secs" "${B[@]}" "$@" --profile "/tmp/trace/$phase/$name" --profile-calls 5 --out "$out/$name.json" \
+        >"$out/$name.log" 2>&1
+    echo "rc=$? $name" | tee -a "$out/index.txt"
+    tail -n 40 "$out/$name.log" | grep -v "^WARNING\|^I0000\|^W0000" | tail -n 25
+    tar czf "$out.tgz" -C "$out" .
+}
+
+case $phase in
+steps)
+    R=(--mode rtc --synthetic-prefix --no-reference --runs 30 --warmup 3)
+    run before_this_issue 90 "${R[@]}" --no-fuse --no-hoist-xattn "$@"
+    run default 90 "${R[@]}" "$@"
+    run cmdbuf_while 90 "${R[@]}" "--xla-flags=--xla_gpu_enable_command_buffer=$CB_ALL" "$@"
+    run cudnn_attention 90 "${R[@]}" --step-attention cudnn "$@"
+    run unroll_steps 200 "${R[@]}" --unroll-steps "$@"
+    ;;
+chunk)
+    run fast 420 --mode fast --runs 30 --warmup 3 "$@"
+    ;;
+train)  # the last call's H200 row: nothing_saveable at 32 gave 40.3% MFU, dots_saveable at 32 ran out of memory
+    run train_dots16 200 --mode train --train-batches 16 --remat dots_saveable --train-runs 5 "$@"
+    run train_saveattn32 200 --mode train --train-batches 32 --remat save_attention --train-runs 5 "$@"
+    run train_nothing32 200 --mode train --train-batches 32 --remat nothing_saveable --train-runs 5 "$@"
+    ;;
+*)
+    echo "unknown phase $phase" >&2
+    exit 2
+    ;;
+esac
+tar czf "$out.tgz" -C "$out" .  # the traces stay in /tmp/trace (too large to return); their summaries are in the logs
+ls -la "$out"
