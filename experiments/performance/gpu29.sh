@@ -13,7 +13,7 @@ out=${OUT:-/tmp/out}/$phase
 mkdir -p "$out"
 export JAX_PLATFORMS=${JAX_PLATFORMS:-cuda} XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
-B=("${PYTHON:-python}" tools/bench_backbone.py --variant "${VARIANT:-paper}" --batch 1 --compile-cache /tmp/jcache)
+B=("${PYTHON:-python}" tools/bench_backbone.py --variant "${VARIANT:-paper}" --batch 1 --amc-xattn --compile-cache /tmp/jcache)
 CB_ALL="FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 
 run() {  # run NAME SECONDS ARGS...: one benchmark process under a deadline, then repack the results
