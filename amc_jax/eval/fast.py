@@ -73,6 +73,8 @@ class FastPolicy:
 
         # donated: the noise (a per-call copy; its buffer becomes the model-space chunk), and in an update the
         # committed chunk (replaced by the result). XLA reuses a donated buffer only for an output of its shape.
+        # the action expert's fused weights laid out once per policy (nn.fast_infer.prepare_params), not per call
+        self.params = fast_infer.prepare_params(model, policy.params, o)  # eager: new leaves only, the rest shared
         self.chunk_fn = policy.jit(chunk, donate_argnums=(2,))
         self.update_fn = policy.jit(update, donate_argnums=(6,))  # the committed chunk: replaced by the result
 
@@ -89,7 +91,7 @@ class FastPolicy:
         obs, raw = p.observation(obs_dicts, prompts)
         noise = jnp.array(p._check_noise(noise, len(prompts)), copy=True)  # donated: the caller keeps its own
         force = self._force(force_windows, len(prompts))
-        out, x, prefix, z_m = self.chunk_fn(p.params, obs, noise, jnp.asarray(raw), force, self.unnorm)
+        out, x, prefix, z_m = self.chunk_fn(self.params, obs, noise, jnp.asarray(raw), force, self.unnorm)
         return out, x, prefix, z_m, raw
 
     def infer_batch(self, obs_dicts, prompts, *, noise=None, rng=None, force_windows=None, return_model_space=False):
@@ -148,7 +150,7 @@ class FastRTCRunner:
         check_update_offset(self.offsets, None if self._cycle is None else self._cycle["offset"], offset)
         c = self._cycle
         force = self.fast._force(self._windows(c["anchor"], offset, history), 1)
-        out, x, _ = self.fast.update_fn(self.policy.params, c["prefix"], c["z_m"], force,
+        out, x, _ = self.fast.update_fn(self.fast.params, c["prefix"], c["z_m"], force,
                                         jnp.full((1,), offset, jnp.int32), c["noise"], c["chunk"], c["raw"],
                                         self.fast.unnorm)  # fmt: skip
         c["chunk"], c["offset"] = x, offset

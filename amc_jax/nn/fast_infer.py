@@ -19,8 +19,12 @@ What differs from the reference, each a switch of `FastOptions`:
     matmuls there instead of five projections and two attention products.
   * the suffix attention mask and positions depend on the prefix only: built once per chunk, not per step.
   * layers="loop" also unrolls the vision tower's layers (the config's scan=False: same parameters).
-  * fused_qkv / fused_mlp: each expert's Q and K/V projections as one matmul, the GeGLU gate and up as one
-    (`nn.gemma.Attention`, `nn.gemma.FeedForward`; same parameters, fewer launches per layer).
+  * fused_qkv / fused_mlp: the action expert's Q and K/V projections as one matmul, its GeGLU gate and up as
+    one, on weights laid side by side once by `prepare_params` (held by `eval.fast.FastPolicy`; a chunk given
+    raw parameters lays them out once per call, outside the step loop: a layout made inside a step would be
+    rebuilt every step, which on an H100 cost 12 us per layer and step).
+  * split_kv: a step's attention reads the prefix KV cache in place (two logits matmuls, one softmax) instead of
+    copying it into a [cache | present] concatenation (four copies per layer and step on an H100).
   * step_attention: the denoise steps' attention as the einsum reference, or `jax.nn.dot_product_attention`
     ("xla", "cudnn"); the VLM pass keeps the einsum (its padded rows see no key, which cuDNN does not define).
   * unroll_steps: the Euler loop unrolled in the program (no while loop: on a GPU every kernel of the ten steps
@@ -64,8 +68,8 @@ from amc_jax.ops.flow import euler_integrate
 from amc_jax.ops.flow import rtc_clamp_mask
 
 __all__ = [
-    "FastOptions", "Unnorm", "check_supported", "chunk", "denoise", "fold_xattn", "prefix_pass", "rtc_update",
-    "run_layers", "suffix_geometry",
+    "FastOptions", "Unnorm", "check_supported", "chunk", "denoise", "fold_xattn", "prefix_pass", "prepare_params",
+    "rtc_update", "run_layers", "suffix_geometry",
 ]  # fmt: skip
 
 LayerMode = Literal["scan", "loop"]
@@ -83,8 +87,9 @@ class FastOptions:
     hoist_xattn: bool = True  # the AMC cross-attention folded through the arm tokens once per chunk
     fused_qkv: bool = True
     fused_mlp: bool = True
+    split_kv: bool = True  # the steps read the KV cache in place (no concatenation)
     step_attention: str = "einsum"  # "einsum" | "xla" | "cudnn" (the denoise steps only)
-    unroll_steps: bool = False  # the Euler loop unrolled (Python-int step count)
+    unroll_steps: bool = False  # the Euler loop unrolled (Python-int step count; compiles for minutes at paper size)
 
     def __post_init__(self):
         if self.layers not in ("scan", "loop"):
@@ -98,7 +103,7 @@ class FastOptions:
     def reference(cls) -> FastOptions:
         """Every switch off: the reference computation through the functional code (one call, scanned layers)."""
         return cls(layers="scan", kv_dtype=None, shared_time=False, hoist_adarms=False, hoist_xattn=False,
-                   fused_qkv=False, fused_mlp=False)  # fmt: skip
+                   fused_qkv=False, fused_mlp=False, split_kv=False)  # fmt: skip
 
 
 def check_supported(model) -> None:
@@ -112,7 +117,30 @@ def _block(model: Pi05, opts: FastOptions | None = None, *, step: bool = False) 
     o = opts or FastOptions.reference()
     impl = o.step_attention if step else "einsum"
     return Block((c.llm, c.expert), c.param_dtype, c.amc_xattn, c.amc_xattn_heads, c.amc_xattn_head_dim,
-                 fused_qkv=o.fused_qkv, fused_mlp=o.fused_mlp, attn_impl=impl)  # fmt: skip
+                 fused_qkv=o.fused_qkv and step, fused_mlp=o.fused_mlp and step, attn_impl=impl,
+                 split_kv=o.split_kv and step)  # fmt: skip
+
+
+def prepare_params(model: Pi05, params, opts: FastOptions | None = None):
+    """`params` with the action expert's fused weights added (idempotent; the other leaves are shared):
+    layers/attn/qkv_fused_1 (L, D, (N + 2 K) Hd) = [q_einsum_1 | kv_einsum_1] and layers/mlp_1/gating_fused
+    (L, D, 2 F) = [gate | up], in the parameters' dtype. Do it once per loaded policy (`eval.fast.FastPolicy`)."""
+    o = opts or FastOptions()
+    layers = params["PaliGemma"]["llm"]["layers"]
+    attn, mlp = dict(layers["attn"]), dict(layers["mlp_1"])
+    if o.fused_qkv and "qkv_fused_1" not in attn:
+        wq, wkv = attn["q_einsum_1"]["w"], attn["kv_einsum_1"]["w"]  # (L, N, D, Hd), (L, 2, K, D, Hd)
+        n_l, d = wq.shape[0], wq.shape[2]
+        attn["qkv_fused_1"] = jnp.concatenate(
+            [wq.transpose(0, 2, 1, 3).reshape(n_l, d, -1), wkv.transpose(0, 3, 1, 2, 4).reshape(n_l, d, -1)], axis=-1
+        )
+    if o.fused_mlp and "gating_fused" not in mlp:
+        g = mlp["gating_einsum"]  # (L, 2, D, F)
+        mlp["gating_fused"] = g.transpose(0, 2, 1, 3).reshape(g.shape[0], g.shape[2], -1)
+    if attn.keys() == layers["attn"].keys() and mlp.keys() == layers["mlp_1"].keys():
+        return params
+    llm = {**params["PaliGemma"]["llm"], "layers": {**layers, "attn": attn, "mlp_1": mlp}}
+    return {**params, "PaliGemma": {**params["PaliGemma"], "llm": llm}}
 
 
 def run_layers(model: Pi05, params, xs, kv_cache, positions, mask, adarms, xattn_cond=None, upd=None, *, layers="loop",
@@ -292,6 +320,7 @@ def denoise(model: Pi05, params, prefix, z, noise, *, num_steps: int = 10, rtc_p
     computed once here instead of once per step.
     """
     check_supported(model)
+    params = prepare_params(model, params, opts)  # a no-op on prepared parameters
     b, h, _ = noise.shape
     if rtc_prefix is not None and rtc_offset is None:
         raise ValueError("denoise: rtc_prefix needs rtc_offset")

@@ -146,20 +146,30 @@ def _gated_residual(x, y, gate):
 ATTN_IMPLS = ("einsum", "xla", "cudnn")
 
 
+def _prepared_only(key, shape, dtype=jnp.float32):
+    """Init of a fused weight: never drawn (flax evaluates it only for its shape); a parameter tree without it is
+    refused by flax by name ("Could not find parameter named qkv_fused_1"): `nn.fast_infer.prepare_params` adds it."""
+    return jnp.zeros(shape, dtype)
+
+
 class Attention(nn.Module):
     """Joint attention over the concatenated tokens of all present experts (MQA when K = 1).
 
-    fused_qkv: each expert's Q and K/V projections as ONE matmul on the weights concatenated in the graph (same
-    parameters; under jit the concatenation is loop-invariant, so an unrolled or hoisted caller pays it once).
-    impl: "einsum" (the reference: fp32 logits, openpi's mask fill), or `jax.nn.dot_product_attention` with
-    implementation "xla" / "cudnn" (cuDNN: bf16 only, rows with at least one visible key; the fast path uses it
-    for the denoise steps, whose rows all see the prefix).
+    Inference fast-path switches (`nn.fast_infer`; the defaults are the reference):
+      fused_qkv: the action expert's Q and K/V projections as ONE matmul on `qkv_fused_1` (D, (N + 2 K) H), the
+        two weights laid side by side once by `nn.fast_infer.prepare_params` (a layout made in the graph would
+        be rebuilt in every Euler step).
+      split_kv: with a KV cache, the logits over [cache | present] as two matmuls and one softmax over both, so
+        the cache is never copied into a concatenation (the same function).
+      impl: "einsum" (fp32 logits, openpi's mask fill), or `jax.nn.dot_product_attention` with implementation
+        "xla" / "cudnn" (cuDNN: bf16 only; slower than the einsum for the 50-token steps on an H100).
     """
 
     configs: Sequence[GemmaConfig]
     param_dtype: str = "float32"
     fused_qkv: bool = False
     impl: str = "einsum"
+    split_kv: bool = False
 
     @nn.compact
     def __call__(self, xs, positions, mask, kv_cache):
@@ -171,26 +181,20 @@ class Attention(nn.Module):
         for i, (x, cfg) in enumerate(zip(xs, self.configs)):
             if x is None:
                 continue
-            q_mod = Einsum((n, cfg.width, hd), _fan_in_init(-2, -1, (0,)), self.param_dtype, name=_name("q_einsum", i))
-            kv_mod = Einsum(
-                (2, k_heads, cfg.width, hd), _fan_in_init(-2, -1, (0, 1)), self.param_dtype, name=_name("kv_einsum", i)
-            )
-            if self.fused_qkv:
-                wq, wkv = q_mod().astype(x.dtype), kv_mod().astype(x.dtype)
-                d = cfg.width
-                w = jnp.concatenate(
-                    [wq.transpose(1, 0, 2).reshape(d, n * hd), wkv.transpose(2, 0, 1, 3).reshape(d, 2 * k_heads * hd)],
-                    axis=1,
-                )
-                y = jnp.dot(x, w)
-                q = y[..., : n * hd].reshape(*x.shape[:2], n, hd)
+            if self.fused_qkv and i > 0:  # the action expert: weights laid out once (prepare_params)
+                w = self.param(_name("qkv_fused", i), _prepared_only, (cfg.width, (n + 2 * k_heads) * hd))
+                y = jnp.dot(x, w.astype(x.dtype))
+                qs.append(y[..., : n * hd].reshape(*x.shape[:2], n, hd))
                 kv = y[..., n * hd :].reshape(*x.shape[:2], 2, k_heads, hd)
-                qs.append(q)
                 ks.append(kv[:, :, 0])
                 vs.append(kv[:, :, 1])
                 continue
-            q = q_mod("BTD,NDH->BTNH", x)
-            kv = kv_mod("BSD,CKDH->CBSKH", x)
+            q = Einsum((n, cfg.width, hd), _fan_in_init(-2, -1, (0,)), self.param_dtype, name=_name("q_einsum", i))(
+                "BTD,NDH->BTNH", x
+            )
+            kv = Einsum(
+                (2, k_heads, cfg.width, hd), _fan_in_init(-2, -1, (0, 1)), self.param_dtype, name=_name("kv_einsum", i)
+            )("BSD,CKDH->CBSKH", x)
             qs.append(q)
             ks.append(kv[0])
             vs.append(kv[1])
@@ -200,22 +204,43 @@ class Attention(nn.Module):
         q = apply_rope(q, positions)
         q = q * jnp.asarray(hd**-0.5, q.dtype)
         k = apply_rope(k, positions)
-        if kv_cache is not None:
-            k_cache, v_cache = kv_cache
-            k = jnp.concatenate([k_cache.astype(k.dtype), k], axis=1)
-            v = jnp.concatenate([v_cache.astype(v.dtype), v], axis=1)
         b, t = q.shape[:2]
-        s = k.shape[1]
-        if mask.shape != (b, t, s):
-            raise ValueError(f"attention mask {mask.shape} does not match (B, T, S) = {(b, t, s)}")
-        if self.impl == "einsum":
-            q = q.reshape(b, t, k_heads, n // k_heads, hd)
-            logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=jnp.float32)
-            logits = jnp.where(mask[:, None, None, :, :], logits, MASK_FILL)
-            probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
-            enc = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, hd)
-        else:  # q is already scaled by hd ** -0.5
-            enc = jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], scale=1.0, implementation=self.impl)
+        if kv_cache is not None and self.split_kv and self.impl == "einsum":
+            k_cache, v_cache = (c.astype(k.dtype) for c in kv_cache)
+            sc = k_cache.shape[1]
+            if mask.shape != (b, t, sc + k.shape[1]):
+                raise ValueError(f"attention mask {mask.shape} does not match (B, T, S) = {(b, t, sc + k.shape[1])}")
+            qg = q.reshape(b, t, k_heads, n // k_heads, hd)
+            parts = []
+            for kk, m in ((k_cache, mask[:, :, :sc]), (k, mask[:, :, sc:])):
+                lg = jnp.einsum("BTKGH,BSKH->BKGTS", qg, kk, preferred_element_type=jnp.float32)
+                parts.append(jnp.where(m[:, None, None, :, :], lg, MASK_FILL))
+            top = jnp.maximum(jnp.max(parts[0], axis=-1, keepdims=True), jnp.max(parts[1], axis=-1, keepdims=True))
+            ex = [jnp.exp(lg - top) for lg in parts]
+            denom = jnp.sum(ex[0], axis=-1, keepdims=True) + jnp.sum(ex[1], axis=-1, keepdims=True)
+            enc = sum(
+                jnp.einsum("BKGTS,BSKH->BTKGH", (e / denom).astype(k.dtype), vv) for e, vv in zip(ex, (v_cache, v))
+            ).reshape(b, t, n, hd)
+            # the [cache | present] keys / values, as the reference returns them (dropped by a caller that
+            # does not keep them: the steps' callers do not)
+            k = jnp.concatenate([k_cache, k], axis=1)
+            v = jnp.concatenate([v_cache, v], axis=1)
+        else:
+            if kv_cache is not None:
+                k_cache, v_cache = kv_cache
+                k = jnp.concatenate([k_cache.astype(k.dtype), k], axis=1)
+                v = jnp.concatenate([v_cache.astype(v.dtype), v], axis=1)
+            s = k.shape[1]
+            if mask.shape != (b, t, s):
+                raise ValueError(f"attention mask {mask.shape} does not match (B, T, S) = {(b, t, s)}")
+            if self.impl == "einsum":
+                qg = q.reshape(b, t, k_heads, n // k_heads, hd)
+                logits = jnp.einsum("BTKGH,BSKH->BKGTS", qg, k, preferred_element_type=jnp.float32)
+                logits = jnp.where(mask[:, None, None, :, :], logits, MASK_FILL)
+                probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype)
+                enc = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(b, t, n, hd)
+            else:  # q is already scaled by hd ** -0.5
+                enc = jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], scale=1.0, implementation=self.impl)
         outs, start = [], 0
         for i, (x, cfg) in enumerate(zip(xs, self.configs)):
             if x is None:
@@ -237,19 +262,23 @@ class FeedForward(nn.Module):
     features: int
     hidden_dim: int
     param_dtype: str = "float32"
-    fused: bool = False  # gate and up as one matmul over the stacked (2, D, F) weight (same parameters)
+    # gate and up as one matmul on `gating_fused` (D, 2 F), laid out once by nn.fast_infer.prepare_params
+    fused: bool = False
 
     @nn.compact
     def __call__(self, x):
-        w_gating = self.param(
-            "gating_einsum", _fan_in_init(-2, -1, (0,)), (2, self.features, self.hidden_dim), self.param_dtype
-        ).astype(x.dtype)
+        if self.fused:  # parameters declared in the reference's order (initialization draws follow it)
+            w = self.param("gating_fused", _prepared_only, (self.features, 2 * self.hidden_dim)).astype(x.dtype)
+        else:
+            w_gating = self.param(
+                "gating_einsum", _fan_in_init(-2, -1, (0,)), (2, self.features, self.hidden_dim), self.param_dtype
+            ).astype(x.dtype)
         w_linear = self.param(
             "linear", _fan_in_init(-2, -1), (self.hidden_dim, self.features), self.param_dtype
         ).astype(x.dtype)
         if self.fused:
-            both = jnp.einsum("...D,CDF->...CF", x, w_gating)
-            gate, up = nn.gelu(both[..., 0, :], approximate=True), both[..., 1, :]
+            both = jnp.dot(x, w)
+            gate, up = nn.gelu(both[..., : self.hidden_dim], approximate=True), both[..., self.hidden_dim :]
         else:
             gate = nn.gelu(jnp.dot(x, w_gating[0]), approximate=True)
             up = jnp.dot(x, w_gating[1])
@@ -299,6 +328,7 @@ class Block(nn.Module):
     fused_qkv: bool = False
     fused_mlp: bool = False
     attn_impl: str = "einsum"
+    split_kv: bool = False
 
     @nn.compact
     def __call__(self, xs, kv_cache, positions, mask, adarms_cond, xattn_cond, xattn_update_mask):
@@ -311,7 +341,7 @@ class Block(nn.Module):
             y, g = RMSNorm(self.param_dtype, name=_name("pre_attention_norm", i))(x, adarms_cond[i])
             normed.append(y)
             gates.append(g)
-        attn = Attention(self.configs, self.param_dtype, self.fused_qkv, self.attn_impl, name="attn")
+        attn = Attention(self.configs, self.param_dtype, self.fused_qkv, self.attn_impl, self.split_kv, name="attn")
         attn_out, kv = attn(normed, positions, mask, kv_cache)
         xs = [None if x is None else _gated_residual(x, y, g) for x, y, g in zip(xs, attn_out, gates)]
 
@@ -331,7 +361,8 @@ class Block(nn.Module):
                 out.append(None)
                 continue
             y, g = RMSNorm(self.param_dtype, name=_name("pre_ffw_norm", i))(x, adarms_cond[i])
-            y = FeedForward(cfg.width, cfg.mlp_dim, self.param_dtype, self.fused_mlp, name=_name("mlp", i))(y)
+            fused = self.fused_mlp and i > 0  # the action expert only (prepare_params)
+            y = FeedForward(cfg.width, cfg.mlp_dim, self.param_dtype, fused, name=_name("mlp", i))(y)
             out.append(_gated_residual(x, y, g))
         return out, kv
 

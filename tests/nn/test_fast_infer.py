@@ -28,7 +28,7 @@ FAST = {"xla_backend_optimization_level": 0}
 jit = functools.partial(jax.jit, compiler_options=FAST)
 EXACT = FastOptions(layers="loop", kv_dtype=None, shared_time=True)
 BF16 = FastOptions(layers="loop", kv_dtype="bfloat16", shared_time=True)
-UNFUSED = FastOptions(layers="loop", kv_dtype=None, fused_qkv=False, fused_mlp=False, hoist_xattn=False)
+UNFUSED = FastOptions(layers="loop", kv_dtype=None, fused_qkv=False, fused_mlp=False, hoist_xattn=False, split_kv=False)
 
 
 def _obs(cfg):
@@ -150,6 +150,31 @@ def test_denoise_plain_equals_reference_scan_and_per_token(plain):
     ):
         for off, ours, ref, _ in _denoise_pair(model, params, lambda p, pre: None, opts):
             np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"{opts} offset {off}")
+
+
+def test_prepare_params_lays_out_the_expert_once(amc):
+    """The fused weights are the two projections side by side (one matmul gives both outputs), added once; a fused
+    block on raw parameters names the missing layout."""
+    model, params = amc
+    prepared = fast_infer.prepare_params(model, params)
+    assert fast_infer.prepare_params(model, prepared) is prepared  # idempotent
+    layers = prepared["PaliGemma"]["llm"]["layers"]
+    x = jax.random.normal(jax.random.key(5), (3, model.config.expert.width))
+    wq, wkv = layers["attn"]["q_einsum_1"]["w"][0], layers["attn"]["kv_einsum_1"]["w"][0]
+    y = x @ layers["attn"]["qkv_fused_1"][0]
+    nq = wq.shape[0] * wq.shape[2]
+    np.testing.assert_allclose(y[:, :nq].reshape(3, *wq.shape[::2]), jnp.einsum("TD,NDH->TNH", x, wq), atol=1e-5)
+    kv = y[:, nq:].reshape(3, 2, *wkv.shape[1:2], wkv.shape[-1])
+    np.testing.assert_allclose(kv, jnp.einsum("TD,CKDH->TCKH", x, wkv), atol=1e-5)
+    g = layers["mlp_1"]["gating_einsum"][0]
+    both = x @ layers["mlp_1"]["gating_fused"][0]
+    np.testing.assert_allclose(both, jnp.concatenate([x @ g[0], x @ g[1]], axis=-1), atol=1e-5)
+    block = fast_infer._block(model, FastOptions(), step=True)
+    one = jax.tree.map(lambda a: a[0], params["PaliGemma"]["llm"]["layers"])
+    tok = jnp.zeros((1, 4, model.config.expert.width))
+    with pytest.raises(Exception, match="qkv_fused_1|prepare_params"):
+        block.apply({"params": one}, [None, tok], None, jnp.zeros((1, 4), jnp.int32), jnp.ones((1, 4, 4), bool),
+                    [None, tok], None, None)  # fmt: skip
 
 
 def test_unsupported_and_bad_options():
