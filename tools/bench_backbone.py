@@ -25,9 +25,9 @@ XLA's cost_analysis counts a loop body once (scanned layers, the Euler while loo
 comparable to the analytic count with --no-scan (train); the inference figure is per loop body regardless.
 
 chunk / rtc: the fast path (`amc_jax.nn.fast_infer`, options --layers, --kv-dtype, --no-shared-time, --no-hoist,
---no-hoist-xattn, --no-fuse, --step-attention, --unroll-steps) and the reference path timed in the same process;
-every figure is a median and p90 over --runs calls, and the fast chunk's largest difference from the reference's
-(same noise, same weights) is reported beside them, so a GPU run checks the equality the CPU tests hold.
+--no-hoist-xattn, --no-fuse, --no-split-kv, --step-attention, --unroll-steps) and the reference path timed in the
+same process; every figure is a median and p90 over --runs calls, and the fast chunk's largest difference from the
+reference's (same noise, same weights) is reported beside them, so a GPU run checks the equality the CPU tests hold.
 --synthetic-prefix (rtc): a random bf16 KV cache of the paper's prefix length instead of a VLM pass (the step loop
 alone compiles in seconds; its values do not change its time). --profile DIR writes a `jax.profiler` trace of
 --profile-calls calls of each one-call path and prints its kernel summary (`tools/trace_summary.py`).
@@ -371,6 +371,13 @@ def _amc_setup(cfg: ModelConfig, b: int, param_dtype: str):
     return model, params, obs, noise, force, raw, Unnorm.identity(STATE_WIDTH, delta=True)
 
 
+def _prepared(model, params, opts: FastOptions):
+    """The fast path's parameters: the action expert's fused weights laid out once (as FastPolicy holds them)."""
+    out = fast_infer.prepare_params(model, params, opts)
+    jax.block_until_ready(out)
+    return out
+
+
 def synthetic_prefix(model, cfg: ModelConfig, b: int, kv_dtype: str | None):
     """A random cached prefix of the paper's prefix length (images + text + the four AMC queries' hidden states):
     the step loop's inputs without a VLM pass (its time does not depend on the values)."""
@@ -446,6 +453,7 @@ def bench_chunk(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: 
                 synthetic: bool = False) -> dict:  # fmt: skip
     """One AMC action chunk: the fast path as ONE call (+ its prefix / denoise parts) and the reference path."""
     model, params, obs, noise, force, raw, un = _amc_setup(cfg, b, param_dtype)
+    ref_params, params = params, _prepared(model, params, opts)
 
     def chunk(p, o, n, r, f):
         return fast_infer.chunk(model, p, o, n, r, un, f, num_steps=num_steps, opts=opts)[:2]
@@ -481,7 +489,7 @@ def bench_chunk(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: 
             pr, z_m = enc(p, o)
             return smp(p, pr, frc(p, z_m, f), n)
 
-        cases["reference_3_calls"] = (ref, lambda: (params, obs, noise, force))
+        cases["reference_3_calls"] = (ref, lambda: (ref_params, obs, noise, force))
     out = {
         "mode": "chunk",
         "batch": b,
@@ -506,6 +514,7 @@ def bench_rtc(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: in
     on a cached prefix + un-normalization as ONE call; the parts alone; the reference (force_correct, sample).
     synthetic: a random cached prefix and z_M instead of a VLM pass (`synthetic_prefix`)."""
     model, params, obs, noise, force, raw, un = _amc_setup(cfg, b, param_dtype)
+    ref_params, params = params, _prepared(model, params, opts)
     if synthetic:
         if reference:
             raise ValueError("--synthetic-prefix times the fast path alone: add --no-reference")
@@ -546,7 +555,7 @@ def bench_rtc(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: in
         from amc_jax.nn.routes import get_route
 
         rd = get_route("amc")
-        ref_prefix, _ = jax.jit(lambda p, o: rd.encode(model, p, o, "full"))(params, obs)
+        ref_prefix, _ = jax.jit(lambda p, o: rd.encode(model, p, o, "full"))(ref_params, obs)
         frc_ref = jax.jit(
             lambda p, z, f, off: model.apply(
                 {"params": p}, z, f.wrench_slow, f.wrench_fast, f.fast_valid, off, method="force_correct"
@@ -557,7 +566,7 @@ def bench_rtc(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: in
         def ref(p, pr, zm, f, off, n, c):
             return smp(p, pr, frc_ref(p, zm, f, off), n, c, off)
 
-        cases["reference_2_calls"] = (ref, lambda: (params, ref_prefix, z_m, force, offsets[1], noise, committed))
+        cases["reference_2_calls"] = (ref, lambda: (ref_params, ref_prefix, z_m, force, offsets[1], noise, committed))
     out = {
         "mode": "rtc",
         "batch": b,
@@ -569,7 +578,7 @@ def bench_rtc(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: in
     }
     if reference:  # the fast prefix (bf16 KV) against the reference's: the bf16 tolerance of the tests
         ours = compiled(params, prefix, z_m, force, offsets[1], noise, _copies(committed, 1)[0], raw)[1]
-        out["vs_reference"] = max_diff(ours, ref(params, ref_prefix, z_m, force, offsets[1], noise, committed))
+        out["vs_reference"] = max_diff(ours, ref(ref_params, ref_prefix, z_m, force, offsets[1], noise, committed))
     if profile is not None:
         out["profile"] = profile_calls(compiled, args, profile_calls_n, profile, "rtc_update")
     return out
@@ -616,6 +625,7 @@ def main(argv=None) -> None:
         help="chunk / rtc: the cross-attention projected in every step (not folded)",
     )
     ap.add_argument("--no-fuse", action="store_true", help="chunk / rtc: separate Q / KV and gate / up matmuls")
+    ap.add_argument("--no-split-kv", action="store_true", help="chunk / rtc: the steps concatenate the KV cache")
     ap.add_argument("--step-attention", default="einsum", choices=["einsum", "xla", "cudnn"],
                     help="chunk / rtc: the denoise steps' attention")  # fmt: skip
     ap.add_argument("--unroll-steps", action="store_true", help="chunk / rtc: the Euler loop unrolled")
@@ -679,7 +689,7 @@ def main(argv=None) -> None:
         layers=args.layers, kv_dtype=None if args.kv_dtype == "none" else args.kv_dtype,
         shared_time=not args.no_shared_time, hoist_adarms=not args.no_hoist, hoist_xattn=not args.no_hoist_xattn,
         fused_qkv=not args.no_fuse, fused_mlp=not args.no_fuse, step_attention=args.step_attention,
-        unroll_steps=args.unroll_steps,
+        unroll_steps=args.unroll_steps, split_kv=not args.no_split_kv,
     )  # fmt: skip
     if args.synthetic_prefix and args.mode not in ("rtc",):
         ap.error("--synthetic-prefix is for --mode rtc (the chunk's prefix pass is part of what it times)")

@@ -2,6 +2,7 @@
 # Issue 29's GPU measurements, in device calls of under 10 minutes each (paper variant, random bf16 weights, B = 1).
 #   bash experiments/performance/gpu29.sh steps    # the step loop's variants (synthetic prefix: seconds to compile)
 #   bash experiments/performance/gpu29.sh chunk    # the whole chunk and the RTC update beside the reference
+#   bash experiments/performance/gpu29.sh steps_chunk   # both in one call (DEADLINE seconds, default 570)
 #   bash experiments/performance/gpu29.sh train    # train step per remat policy and batch
 # Every run's log and JSON go to $OUT/<phase>/ and are packed into $OUT/<phase>.tgz after each run, so a call cut
 # short still returns what finished; each run's kernel trace summary (tools/trace_summary.py) is in its log / JSON. A persistent compile cache in /tmp/jcache serves later calls on a warm machine.
@@ -27,17 +28,33 @@ run() {  # run NAME SECONDS ARGS...: one benchmark process under a deadline, the
     tar czf "$out.tgz" -C "$out" .
 }
 
-case $phase in
-steps)
+t0=$(date +%s)
+left() { echo $((${DEADLINE:-570} - ($(date +%s) - t0))); }  # seconds left of this call's budget
+
+steps() {
     R=(--mode rtc --synthetic-prefix --no-reference --runs 30 --warmup 3)
-    run before_this_issue 90 "${R[@]}" --no-fuse --no-hoist-xattn "$@"
+    run before_this_issue 150 "${R[@]}" --no-fuse --no-hoist-xattn --no-split-kv "$@"
     run default 90 "${R[@]}" "$@"
-    run cmdbuf_while 90 "${R[@]}" "--xla-flags=--xla_gpu_enable_command_buffer=$CB_ALL" "$@"
-    run cudnn_attention 90 "${R[@]}" --step-attention cudnn "$@"
-    run unroll_steps 200 "${R[@]}" --unroll-steps "$@"
+    run no_split_kv 90 "${R[@]}" --no-split-kv "$@"
+    run no_fuse 90 "${R[@]}" --no-fuse "$@"
+}
+
+case $phase in
+steps)  # the variants measured in the first call (2026-12-25, H100): kept for the record, not rerun by default
+    steps "$@"
+    if [[ ${ALL_VARIANTS:-0} == 1 ]]; then
+        R=(--mode rtc --synthetic-prefix --no-reference --runs 30 --warmup 3)
+        run cmdbuf_while 90 "${R[@]}" "--xla-flags=--xla_gpu_enable_command_buffer=$CB_ALL" "$@"
+        run cudnn_attention 90 "${R[@]}" --step-attention cudnn "$@"
+        run unroll_steps 200 "${R[@]}" --unroll-steps "$@"
+    fi
     ;;
 chunk)
     run fast 420 --mode fast --runs 30 --warmup 3 "$@"
+    ;;
+steps_chunk)  # both in one call: the chunk gets what the steps left of the deadline
+    steps "$@"
+    run fast "$(left)" --mode fast --runs 30 --warmup 3 "$@"
     ;;
 train)  # the last call's H200 row: nothing_saveable at 32 gave 40.3% MFU, dots_saveable at 32 ran out of memory
     run train_dots16 200 --mode train --train-batches 16 --remat dots_saveable --train-runs 5 "$@"
