@@ -62,6 +62,27 @@ def test_bench_fk_end_to_end(tmp_path, capsys):
     assert (tmp_path / "synthetic" / "amc_labels" / "labels.npz").exists()
 
 
+def test_bench_fk_dataset_dir_is_built_once_then_reused(tmp_path, capsys):
+    bench = _load("bench_fk")
+    ds = tmp_path / "ds"
+    argv = ["--e2e", "--frames", "120", "--episode-len", "60", "--dataset-dir", str(ds)]
+    assert bench.main(argv) == 0
+    assert "dataset build" in capsys.readouterr().out
+    info = (ds / "meta" / "info.json").stat().st_mtime_ns
+    assert bench.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "dataset reused" in out and "labels CLI end to end" in out
+    assert (ds / "meta" / "info.json").stat().st_mtime_ns == info  # not rewritten
+    assert bench.main([*argv[:2], "100", *argv[3:]]) == 0  # other --frames: rebuilt in place
+    assert "dataset build" in capsys.readouterr().out
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "keep.txt").write_text("not a dataset")
+    with pytest.raises(SystemExit, match="not replacing it"):
+        bench.main([*argv[:-1], str(other)])
+    assert (other / "keep.txt").exists()
+
+
 def test_bench_serve_splice_steps():
     """The executed path of a horizon under RTC: the chunk's targets 0..9, the update's from 10 on. A path moving
     (1, 1) per step whose update at offset 10 shifts every regenerated target by 3 on one coordinate: within steps

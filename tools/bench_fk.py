@@ -14,15 +14,17 @@ Times are medians over `repeats` calls after one warm-up call (compile time repo
 
 End to end (`--e2e`, issue 29): FK labels at corpus scale through the labels CLI. A synthetic state-only dataset of
 `--frames` frames (episodes of `--episode-len` frames, joint sweeps around a ready pose: moving and holding
-stretches) is written with `amc_jax.lerobot.DatasetWriter`, then `amc_jax.labels.cli.main` labels it, its parts
-timed in place: parquet read (`read_states`), FK + gate (`label_dataset`, the labeler's batches and host copies),
-sidecar write (`write_sidecar`); beside them MJX FK alone over the same batches (FK vs gate split):
+stretches) is written with `amc_jax.lerobot.DatasetWriter` (timed, not part of the figures; `--dataset-dir DIR` keeps
+it in DIR and a later run with the same --frames / --episode-len reuses it, no build), then `amc_jax.labels.cli.main`
+labels it, its parts timed in place: parquet read (`read_states`), FK + gate (`label_dataset`: the states' copy to
+the device, the labeler's batches and the labels' copy back), sidecar write (`write_sidecar`), the rest of the CLI
+(fingerprint, limit check, counts, meta); beside them MJX FK alone over the same batches (FK vs gate split):
 
     python tools/bench_fk.py --e2e --warm                                        # CPU: 3,000 frames
-    python tools/bench_fk.py --e2e --warm --frames 3070000 --label-batch 16384   # the paper's corpus, on the GPU
+    python tools/bench_fk.py --e2e --warm --frames 3070000 --label-batch 16384 --dataset-dir /tmp/fk3m  # the GPU
 
 The cold run includes the labeler's compile (as a fresh `python -m amc_jax.labels` does); --warm repeats the CLI in
-the same process (compiled), so the difference is the compile.
+the same process (compiled), so the difference is the compile. The last line gives the whole run's wall time.
 
 Runs unchanged on a CUDA machine (Python 3.12, jax 0.11) given the `mujoco` and `mujoco-mjx` wheels; on such a
 machine MJX runs on both the GPU and the host CPU. Prints a markdown table.
@@ -111,6 +113,12 @@ def main(argv=None) -> int:
     ap.add_argument("--label-batch", type=int, default=256, help="--e2e: the labels CLI's --batch")
     ap.add_argument("--workdir", default=None, help="--e2e: where the dataset goes (default: a temp dir, removed)")
     ap.add_argument("--keep", action="store_true", help="--e2e: keep the temp dataset")
+    ap.add_argument(
+        "--dataset-dir",
+        default=None,
+        help="--e2e: the synthetic dataset's directory, kept: built there if missing (or of other --frames / "
+        "--episode-len), reused as is by a later run",
+    )
     ap.add_argument("--warm", action="store_true", help="--e2e: run the CLI a second time (labeler compiled)")
     args = ap.parse_args(argv)
     if args.e2e:
@@ -185,6 +193,10 @@ def synthetic_states(n: int, rng) -> np.ndarray:
     return s
 
 
+SYNTH_KEY = "bench_fk_synthetic"  # info.json record of what was built: a --dataset-dir with the same one is reused
+SYNTH_VERSION = 1
+
+
 def write_synthetic(root: Path, frames: int, episode_len: int, seed: int = 0) -> int:
     """A state-only LeRobot dataset of `frames` frames; returns the number of episodes."""
     from amc_jax.lerobot import DatasetWriter
@@ -192,7 +204,8 @@ def write_synthetic(root: Path, frames: int, episode_len: int, seed: int = 0) ->
 
     rng = np.random.default_rng(seed)
     n_ep = 0
-    with DatasetWriter(root, fps=30, image_mode="png", overwrite=True) as w:
+    extra = {SYNTH_KEY: _synth_record(frames, episode_len, seed)}
+    with DatasetWriter(root, fps=30, image_mode="png", overwrite=True, extra_info=extra) as w:
         left = frames
         while left > 0:
             n = min(episode_len, left)
@@ -200,6 +213,32 @@ def write_synthetic(root: Path, frames: int, episode_len: int, seed: int = 0) ->
             left -= n
             n_ep += 1
     return n_ep
+
+
+def _synth_record(frames: int, episode_len: int, seed: int) -> dict:
+    return {"version": SYNTH_VERSION, "frames": frames, "episode_len": episode_len, "seed": seed}
+
+
+def ensure_synthetic(root: Path, frames: int, episode_len: int, seed: int = 0) -> tuple[int, float | None]:
+    """(episodes, build seconds): the dataset at `root` if it is this synthetic one (same frames, episode length,
+    seed; build time None), else built there. A non-empty `root` that is not a bench_fk dataset is refused, never
+    replaced."""
+    import json
+
+    info = root / "meta" / "info.json"
+    rec = None
+    if info.is_file():
+        try:
+            rec = json.loads(info.read_text()).get(SYNTH_KEY)
+        except (json.JSONDecodeError, UnicodeDecodeError, AttributeError):
+            rec = None
+        if rec == _synth_record(frames, episode_len, seed) and (root / "meta" / "stats.json").is_file():
+            return int(json.loads(info.read_text())["total_episodes"]), None
+    if root.is_dir() and any(root.iterdir()) and rec is None:
+        raise SystemExit(f"{root} is not empty and holds no bench_fk synthetic dataset: not replacing it")
+    t0 = time.perf_counter()
+    n_ep = write_synthetic(root, frames, episode_len, seed)
+    return n_ep, time.perf_counter() - t0
 
 
 def e2e(args) -> int:
@@ -210,11 +249,13 @@ def e2e(args) -> int:
 
     from amc_jax.labels import cli
 
-    work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="bench_fk_"))
-    root = work / "synthetic"
-    t0 = time.perf_counter()
-    n_ep = write_synthetic(root, args.frames, args.episode_len)
-    t_write = time.perf_counter() - t0
+    t_start = time.perf_counter()
+    if args.dataset_dir:
+        work, root = None, Path(args.dataset_dir)
+    else:
+        work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="bench_fk_"))
+        root = work / "synthetic"
+    n_ep, t_write = ensure_synthetic(root, args.frames, args.episode_len)
     runs = ["cold (compile included)"] + (["warm (same process)"] if args.warm else [])
     parts: dict[str, dict[str, float]] = {r: {} for r in runs}
     totals: dict[str, float] = {}
@@ -244,6 +285,7 @@ def e2e(args) -> int:
             totals[r] = time.perf_counter() - t0
             if rc != 0:
                 raise RuntimeError(f"labels CLI exited {rc}")
+            parts[r]["rest of the CLI (fingerprint, limit check, counts, meta)"] = totals[r] - sum(parts[r].values())
     finally:
         for k, f in orig.items():
             setattr(cli, k, f)
@@ -263,22 +305,31 @@ def e2e(args) -> int:
         jax.block_until_ready(fk(qd))
     fk_s = time.perf_counter() - t0
     dev = jax.devices()[0]
+    built = (
+        f"dataset build {t_write:.2f} s (not in the figures below)"
+        if t_write is not None
+        else f"dataset reused from {root} (no build)"
+    )
     print(f"\n# python tools/bench_fk.py {' '.join(sys.argv[1:])}")
     print(
         f"# {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} | device {dev.platform}:{dev.device_kind} | jax "
         f"{jax.__version__} | mujoco {mujoco.__version__} | {os.cpu_count()} CPUs\n"
     )
-    print(f"{args.frames:,} frames in {n_ep} episodes; label batch {b}; dataset write {t_write:.2f} s (not counted)\n")
+    print(f"{args.frames:,} frames in {n_ep} episodes; label batch {b}; {built}\n")
     print("| part | " + " | ".join(f"{r}: s | frames/s" for r in runs) + " |")
     print("|---|" + "---:|---:|" * len(runs))
     for name in parts[runs[0]]:
-        cells = [f"{parts[r][name]:.3f} | {args.frames / parts[r][name]:,.0f}" for r in runs]
+        cells = [f"{parts[r][name]:.3f} | {args.frames / max(parts[r][name], 1e-9):,.0f}" for r in runs]
         print(f"| {name} | " + " | ".join(cells) + " |")
     fk_cells = " | ".join(f"{fk_s:.3f} | {args.frames / fk_s:,.0f}" for _ in runs)
-    print(f"| of which MJX FK alone ({n_batches} batches, compiled) | {fk_cells} |")
+    print(f"| of FK + gate: MJX FK alone ({n_batches} batches, compiled) | {fk_cells} |")
     cells = [f"**{totals[r]:.3f}** | {args.frames / totals[r]:,.0f}" for r in runs]
     print("| **labels CLI end to end** | " + " | ".join(cells) + " |")
-    if not args.workdir and not args.keep:
+    print(
+        f"\nbench wall {time.perf_counter() - t_start:.1f} s: dataset build "
+        f"{t_write or 0.0:.1f} + CLI runs {sum(totals.values()):.1f} + MJX FK alone {fk_s:.1f} + the rest"
+    )
+    if work is not None and not args.workdir and not args.keep:
         shutil.rmtree(work, ignore_errors=True)
     return 0
 

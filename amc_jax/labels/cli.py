@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import functools
 import json
 import sys
 from pathlib import Path
@@ -145,7 +146,14 @@ def _horizons(data: StateData, rows: np.ndarray, horizon: int) -> tuple[np.ndarr
 def label_dataset(
     data: StateData, robot: Robot, cfg: LabelConfig, batch: int = 256, progress: bool = True
 ) -> dict[str, np.ndarray]:
-    """Sidecar arrays for every frame. Batches are padded to `batch` rows so one executable serves them all."""
+    """Sidecar arrays for every frame. Batches are padded to `batch` rows so one executable serves them all.
+
+    The states go to the device once (N x D floats: 0.2 GB for 3M frames of 16); each batch's horizons are gathered
+    there (`_device_horizons`, one compile per batch size and N) rather than built on the host and copied over
+    (H + 1 = 51 times the state bytes: host gather and copy were ~95% of this on a GPU, the FK 3%), and batch k's
+    labels are fetched (one `device_get`) while batch k + 1 runs. Horizons, padding and labeler call are those of
+    `_horizons` + `labeler(x)` on the host, so the labels are too (bit for bit)."""
+    import jax
     from tqdm import tqdm
 
     d = data.states.shape[1]
@@ -159,27 +167,57 @@ def label_dataset(
     n = len(data.states)
     out = empty_fields(n)
     arm_slot = [ARMS.index(a) for a in robot.arm_names]
+    valid = np.minimum(cfg.horizon, data.ep_stop - 1 - np.arange(n)).astype(np.int32)
+    for slot in arm_slot:
+        out["label_horizon"][:, slot] = valid
+    fields = (
+        ("label_kind", "kind"),
+        ("label_atoms", "atoms"),
+        ("label_weights", "weights"),
+        ("displacement", "displacement"),
+        ("label_probs", "probs"),
+        ("label_active_blocks", "n_active"),
+    )
+    states = jax.device_put(data.states)
+    last = jax.device_put((data.ep_stop - 1).astype(np.int32))
+    gather = _device_horizons(batch, cfg.horizon)
+
+    def store(i0: int, m: int, lab) -> None:
+        lab = jax.device_get(lab)  # every field in one go
+        for k, slot in enumerate(arm_slot):
+            for dst, src in fields:
+                out[dst][i0 : i0 + m, slot] = getattr(lab, src)[:m, k]
+        bar.update(m)
+
     with tqdm(total=n, unit="frame", desc="FK labels", disable=not progress) as bar:
+        pending = None
         for i0 in range(0, n, batch):
-            rows = np.arange(i0, min(i0 + batch, n))
-            x, valid = _horizons(data, rows, cfg.horizon)
-            if len(rows) < batch:
-                x = np.concatenate([x, np.broadcast_to(x[:1], (batch - len(rows),) + x.shape[1:])])
-            lab = labeler(x)
-            m = len(rows)
-            for k, slot in enumerate(arm_slot):
-                out["label_kind"][rows, slot] = np.asarray(lab.kind[:m, k])
-                out["label_atoms"][rows, slot] = np.asarray(lab.atoms[:m, k])
-                out["label_weights"][rows, slot] = np.asarray(lab.weights[:m, k])
-                out["displacement"][rows, slot] = np.asarray(lab.displacement[:m, k])
-                out["label_probs"][rows, slot] = np.asarray(lab.probs[:m, k])
-                out["label_active_blocks"][rows, slot] = np.asarray(lab.n_active[:m, k])
-                out["label_horizon"][rows, slot] = valid
-            bar.update(m)
+            lab = labeler(gather(states, last, np.int32(i0)))  # dispatched: runs while the last batch is stored
+            if pending is not None:
+                store(*pending)
+            pending = (i0, min(batch, n - i0), lab)
+        if pending is not None:
+            store(*pending)
     out["index"] = data.index.astype(np.int64)
     out["episode_index"] = data.episode_index.astype(np.int64)
     out["frame_index"] = data.frame_index.astype(np.int64)
     return out
+
+
+@functools.lru_cache(maxsize=8)
+def _device_horizons(batch: int, horizon: int):
+    """jit (states (N, D), last (N,) episode-end index, i0) -> the (batch, H + 1, D) horizons of rows i0 ..
+    i0 + batch - 1, as `_horizons`; rows past N repeat row i0's horizon (the host path's padding by x[:1])."""
+    import jax
+    import jax.numpy as jnp
+
+    def f(states, last, i0):
+        rows = i0 + jnp.arange(batch, dtype=jnp.int32)
+        rows = jnp.where(rows < states.shape[0], rows, i0)
+        idx = jnp.minimum(rows[:, None] + jnp.arange(horizon + 1, dtype=jnp.int32)[None], last[rows][:, None])
+        return states[idx]
+
+    return jax.jit(f)
 
 
 def counts(arrays: dict[str, np.ndarray], arms=ARMS) -> dict:

@@ -18,8 +18,10 @@ This is the layout `amc_jax.data.labels.load_labels` reads (it calls `load_sidec
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +46,12 @@ SIDECAR_FIELDS: dict[str, tuple[tuple[int, ...], type, float]] = {
     "label_active_blocks": ((2,), np.int32, 0),
 }
 INDEX_FIELDS = ("index", "episode_index", "frame_index")
+# labels.npz is a plain npz (np.load reads it) written with zlib's fastest level, not np.savez_compressed's default
+# 6: on label data 1.8x faster for ~12% more bytes (a 300k-frame sidecar: 1.54 -> 0.84 s, 18.6 -> 20.8 MB); the
+# displacement floats (full-entropy mantissas: 0.69 of their bytes at level 6, 40% of its time) are stored as they
+# are, which brings the write to 0.5 s. The arrays read back are the same either way.
+NPZ_LEVEL = 1
+NPZ_STORED = frozenset({"displacement"})
 
 
 def empty_fields(n: int) -> dict[str, np.ndarray]:
@@ -66,13 +74,23 @@ def write_sidecar(out_dir: str | os.PathLike, arrays: dict[str, np.ndarray], met
             raise ValueError(f"sidecar field {k!r}: expected shape {(n, *shape)}, got {a.shape}")
         arrays[k] = a.astype(dtype, copy=False)
     tmp = out / (LABELS_FILE + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
+    _write_npz(tmp, arrays)
     os.replace(tmp, out / LABELS_FILE)
     meta = {"version": SIDECAR_VERSION, "arms": list(ARMS), "num_frames": n, **meta}
     tmp_meta = out / (META_FILE + ".tmp")
     tmp_meta.write_text(json.dumps(meta, indent=2, sort_keys=False))
     os.replace(tmp_meta, out / META_FILE)
     return out
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """`np.savez_compressed(path, **arrays)` at deflate level NPZ_LEVEL, the NPZ_STORED fields uncompressed."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=NPZ_LEVEL, allowZip64=True) as zf:
+        for k, a in arrays.items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asanyarray(a), allow_pickle=False)
+            kind = zipfile.ZIP_STORED if k in NPZ_STORED else zipfile.ZIP_DEFLATED
+            zf.writestr(k + ".npy", buf.getbuffer(), compress_type=kind, compresslevel=NPZ_LEVEL)
 
 
 def load_sidecar_meta(path: str | os.PathLike) -> dict:

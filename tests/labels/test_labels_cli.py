@@ -99,6 +99,52 @@ def test_sidecar_contents(labeled, capsys):
     np.testing.assert_allclose(np.asarray(direct.weights), z["label_weights"][-16:], atol=1e-6)
 
 
+def test_label_dataset_equals_the_host_horizons_path(dataset):
+    """The device-side horizon gather gives the labels of `_horizons` + `labeler(x)` on the host, bit for bit, for a
+    batch size that leaves a padded last batch and batches that cross the episode boundary."""
+    from amc_jax.labels import cli
+
+    data = read_states(dataset)
+    robot, cfg, batch = Robot.builtin(), LabelConfig(), 32
+    got = cli.label_dataset(data, robot, cfg, batch=batch, progress=False)
+    lab = shared_labeler(robot, cfg)
+    n = len(data.states)
+    for i0 in range(0, n, batch):
+        rows = np.arange(i0, min(i0 + batch, n))
+        x, valid = cli._horizons(data, rows, cfg.horizon)
+        x = np.concatenate([x, np.broadcast_to(x[:1], (batch - len(rows),) + x.shape[1:])])
+        ref = lab(x)
+        m = len(rows)
+        for k, slot in enumerate(ARMS.index(a) for a in robot.arm_names):
+            np.testing.assert_array_equal(got["label_kind"][rows, slot], np.asarray(ref.kind[:m, k]))
+            np.testing.assert_array_equal(got["label_atoms"][rows, slot], np.asarray(ref.atoms[:m, k]))
+            np.testing.assert_array_equal(got["label_weights"][rows, slot], np.asarray(ref.weights[:m, k]))
+            np.testing.assert_array_equal(got["displacement"][rows, slot], np.asarray(ref.displacement[:m, k]))
+            np.testing.assert_array_equal(got["label_probs"][rows, slot], np.asarray(ref.probs[:m, k]))
+            np.testing.assert_array_equal(got["label_active_blocks"][rows, slot], np.asarray(ref.n_active[:m, k]))
+            np.testing.assert_array_equal(got["label_horizon"][rows, slot], valid)
+
+
+def test_sidecar_npz_reads_back_exactly(tmp_path):
+    """labels.npz (deflate level 1, displacement stored) is a plain npz: np.load gives the arrays written."""
+    from amc_jax.labels.sidecar import empty_fields
+    from amc_jax.labels.sidecar import write_sidecar
+
+    rng = np.random.default_rng(0)
+    arrays = empty_fields(257)
+    for a in arrays.values():
+        a[...] = rng.integers(-1, 13, a.shape) if a.dtype.kind == "i" else rng.standard_normal(a.shape)
+    arrays.update(index=np.arange(257), episode_index=np.zeros(257, np.int64), frame_index=np.arange(257))
+    expect = {k: v.copy() for k, v in arrays.items()}
+    write_sidecar(tmp_path / "amc_labels", arrays, {})
+    with np.load(tmp_path / "amc_labels" / "labels.npz") as z:
+        assert sorted(z.files) == sorted(expect)
+        for k, v in expect.items():
+            assert z[k].dtype == v.dtype
+            np.testing.assert_array_equal(z[k], v)
+    assert sorted(load_sidecar(tmp_path)) == sorted(expect)
+
+
 def test_meta_and_summary(dataset, labeled, capsys):
     meta = load_sidecar_meta(labeled)
     assert meta["version"] == 1 and meta["num_frames"] == sum(LENGTHS) and meta["arms"] == ["right", "left"]
