@@ -25,9 +25,10 @@ XLA's cost_analysis counts a loop body once (scanned layers, the Euler while loo
 comparable to the analytic count with --no-scan (train); the inference figure is per loop body regardless.
 
 chunk / rtc: the fast path (`amc_jax.nn.fast_infer`, options --layers, --kv-dtype, --no-shared-time, --no-hoist,
---no-hoist-xattn, --no-fuse, --no-split-kv, --step-attention, --unroll-steps) and the reference path timed in the
-same process; every figure is a median and p90 over --runs calls, and the fast chunk's largest difference from the
-reference's (same noise, same weights) is reported beside them, so a GPU run checks the equality the CPU tests hold.
+--no-hoist-xattn, --no-fuse, --split-kv, --no-unstack, --step-attention, --unroll-steps) and the reference path
+timed in the same process; every figure is a median and p90 over --runs calls, and the fast chunk's largest
+difference from the reference's (same noise, same weights) is reported beside them, so a GPU run checks the
+equality the CPU tests hold.
 --synthetic-prefix (rtc): a random bf16 KV cache of the paper's prefix length instead of a VLM pass (the step loop
 alone compiles in seconds; its values do not change its time). --profile DIR writes a `jax.profiler` trace of
 --profile-calls calls of each one-call path and prints its kernel summary (`tools/trace_summary.py`).
@@ -625,7 +626,8 @@ def main(argv=None) -> None:
         help="chunk / rtc: the cross-attention projected in every step (not folded)",
     )
     ap.add_argument("--no-fuse", action="store_true", help="chunk / rtc: separate Q / KV and gate / up matmuls")
-    ap.add_argument("--no-split-kv", action="store_true", help="chunk / rtc: the steps concatenate the KV cache")
+    ap.add_argument("--split-kv", action="store_true", help="chunk / rtc: the steps' attention without the concat")
+    ap.add_argument("--no-unstack", action="store_true", help="chunk / rtc: slice the stacked layer parameters")
     ap.add_argument("--step-attention", default="einsum", choices=["einsum", "xla", "cudnn"],
                     help="chunk / rtc: the denoise steps' attention")  # fmt: skip
     ap.add_argument("--unroll-steps", action="store_true", help="chunk / rtc: the Euler loop unrolled")
@@ -689,7 +691,7 @@ def main(argv=None) -> None:
         layers=args.layers, kv_dtype=None if args.kv_dtype == "none" else args.kv_dtype,
         shared_time=not args.no_shared_time, hoist_adarms=not args.no_hoist, hoist_xattn=not args.no_hoist_xattn,
         fused_qkv=not args.no_fuse, fused_mlp=not args.no_fuse, step_attention=args.step_attention,
-        unroll_steps=args.unroll_steps, split_kv=not args.no_split_kv,
+        unroll_steps=args.unroll_steps, split_kv=args.split_kv, unstack_layers=not args.no_unstack,
     )  # fmt: skip
     if args.synthetic_prefix and args.mode not in ("rtc",):
         ap.error("--synthetic-prefix is for --mode rtc (the chunk's prefix pass is part of what it times)")

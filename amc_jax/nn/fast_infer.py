@@ -23,8 +23,12 @@ What differs from the reference, each a switch of `FastOptions`:
     one, on weights laid side by side once by `prepare_params` (held by `eval.fast.FastPolicy`; a chunk given
     raw parameters lays them out once per call, outside the step loop: a layout made inside a step would be
     rebuilt every step, which on an H100 cost 12 us per layer and step).
-  * split_kv: a step's attention reads the prefix KV cache in place (two logits matmuls, one softmax) instead of
-    copying it into a [cache | present] concatenation (four copies per layer and step on an H100).
+  * unstack_layers (layers="loop"): every layer's parameters as arrays of their own, sliced once per policy by
+    `prepare_params` (a slice of the stacked (L, ...) parameters taken inside the step loop is copied before
+    each matmul that cannot read it in place: four weight copies per layer and step on an H100), and the KV
+    cache split per layer once per call, before the loop. Costs a second copy of the layer weights in memory.
+  * split_kv: a step's attention reads the prefix KV cache as two logits matmuls and one softmax instead of a
+    [cache | present] concatenation (the same function; slower on an H200: more reduction kernels, off).
   * step_attention: the denoise steps' attention as the einsum reference, or `jax.nn.dot_product_attention`
     ("xla", "cudnn"); the VLM pass keeps the einsum (its padded rows see no key, which cuDNN does not define).
   * unroll_steps: the Euler loop unrolled in the program (no while loop: on a GPU every kernel of the ten steps
@@ -69,7 +73,7 @@ from amc_jax.ops.flow import rtc_clamp_mask
 
 __all__ = [
     "FastOptions", "Unnorm", "check_supported", "chunk", "denoise", "fold_xattn", "prefix_pass", "prepare_params",
-    "rtc_update", "run_layers", "suffix_geometry",
+    "rtc_update", "run_layers", "split_cache", "suffix_geometry",
 ]  # fmt: skip
 
 LayerMode = Literal["scan", "loop"]
@@ -87,7 +91,8 @@ class FastOptions:
     hoist_xattn: bool = True  # the AMC cross-attention folded through the arm tokens once per chunk
     fused_qkv: bool = True
     fused_mlp: bool = True
-    split_kv: bool = True  # the steps read the KV cache in place (no concatenation)
+    split_kv: bool = False  # the steps' attention without the [cache | present] concatenation
+    unstack_layers: bool = True  # layers="loop": per-layer parameter arrays (prepare_params), KV split per layer
     step_attention: str = "einsum"  # "einsum" | "xla" | "cudnn" (the denoise steps only)
     unroll_steps: bool = False  # the Euler loop unrolled (Python-int step count; compiles for minutes at paper size)
 
@@ -103,7 +108,7 @@ class FastOptions:
     def reference(cls) -> FastOptions:
         """Every switch off: the reference computation through the functional code (one call, scanned layers)."""
         return cls(layers="scan", kv_dtype=None, shared_time=False, hoist_adarms=False, hoist_xattn=False,
-                   fused_qkv=False, fused_mlp=False, split_kv=False)  # fmt: skip
+                   fused_qkv=False, fused_mlp=False, split_kv=False, unstack_layers=False)  # fmt: skip
 
 
 def check_supported(model) -> None:
@@ -121,10 +126,14 @@ def _block(model: Pi05, opts: FastOptions | None = None, *, step: bool = False) 
                  split_kv=o.split_kv and step)  # fmt: skip
 
 
+UNSTACKED = "layers_unstacked"  # prepare_params: {"0": layer 0's parameter tree, ...} beside the stacked layers
+
+
 def prepare_params(model: Pi05, params, opts: FastOptions | None = None):
-    """`params` with the action expert's fused weights added (idempotent; the other leaves are shared):
-    layers/attn/qkv_fused_1 (L, D, (N + 2 K) Hd) = [q_einsum_1 | kv_einsum_1] and layers/mlp_1/gating_fused
-    (L, D, 2 F) = [gate | up], in the parameters' dtype. Do it once per loaded policy (`eval.fast.FastPolicy`)."""
+    """`params` with the fast path's layouts added (idempotent; the other leaves are shared): the action expert's
+    fused weights layers/attn/qkv_fused_1 (L, D, (N + 2 K) Hd) = [q_einsum_1 | kv_einsum_1] and
+    layers/mlp_1/gating_fused (L, D, 2 F) = [gate | up] in the parameters' dtype, and with unstack_layers every
+    layer's slice as arrays of their own under llm/layers_unstacked. Once per loaded policy (`eval.fast.FastPolicy`)."""
     o = opts or FastOptions()
     layers = params["PaliGemma"]["llm"]["layers"]
     attn, mlp = dict(layers["attn"]), dict(layers["mlp_1"])
@@ -137,9 +146,14 @@ def prepare_params(model: Pi05, params, opts: FastOptions | None = None):
     if o.fused_mlp and "gating_fused" not in mlp:
         g = mlp["gating_einsum"]  # (L, 2, D, F)
         mlp["gating_fused"] = g.transpose(0, 2, 1, 3).reshape(g.shape[0], g.shape[2], -1)
-    if attn.keys() == layers["attn"].keys() and mlp.keys() == layers["mlp_1"].keys():
+    llm = params["PaliGemma"]["llm"]
+    unstack = o.unstack_layers and o.layers == "loop" and UNSTACKED not in llm
+    if attn.keys() == layers["attn"].keys() and mlp.keys() == layers["mlp_1"].keys() and not unstack:
         return params
-    llm = {**params["PaliGemma"]["llm"], "layers": {**layers, "attn": attn, "mlp_1": mlp}}
+    llm = {**llm, "layers": {**layers, "attn": attn, "mlp_1": mlp}}
+    if unstack:
+        depth = model.config.llm.depth
+        llm[UNSTACKED] = {str(i): jax.tree.map(lambda a, i=i: a[i], llm["layers"]) for i in range(depth)}
     return {**params, "PaliGemma": {**params["PaliGemma"], "llm": llm}}
 
 
@@ -147,7 +161,9 @@ def run_layers(model: Pi05, params, xs, kv_cache, positions, mask, adarms, xattn
                layer_tables=None, layer_xattn=None, block=None):  # fmt: skip
     """The Gemma mixture's layer stack on `params` (the full tree), without the final norms.
 
-    xs: [expert-0 tokens or None, expert-1 tokens or None]; kv_cache None or (K, V) each (L, B, S, K, Hd).
+    xs: [expert-0 tokens or None, expert-1 tokens or None]; kv_cache None or (K, V) each (L, B, S, K, Hd), or
+    (layers="loop") a list of one (k, v) per layer (`split_cache`). Per-layer parameters under
+    llm/layers_unstacked (`prepare_params`) are read instead of slices of the stacked ones.
     layer_tables: precomputed expert-1 modulations {norm name: (L, B, K, 3 D)} (with adarms[1] = the token index
     (B, S)): each layer gets its slice as a `Modulation`.
     layer_xattn: the folded cross-attention, an `XattnFold` stacked on L (`fold_xattn`): each layer gets its
@@ -156,6 +172,7 @@ def run_layers(model: Pi05, params, xs, kv_cache, positions, mask, adarms, xattn
     """
     block = block or _block(model)
     stacked = params["PaliGemma"]["llm"]["layers"]
+    unstacked = params["PaliGemma"]["llm"].get(UNSTACKED)
     depth = model.config.llm.depth
 
     def one(p, xs, kv, tables, fold):
@@ -174,8 +191,12 @@ def run_layers(model: Pi05, params, xs, kv_cache, positions, mask, adarms, xattn
     ks, vs = [], []
     for i in range(depth):
         sl = lambda t, i=i: None if t is None else jax.tree.map(lambda a: a[i], t)  # noqa: E731
-        kv = None if kv_cache is None else (kv_cache[0][i], kv_cache[1][i])
-        xs, (k, v) = one(sl(stacked), xs, kv, sl(layer_tables), sl(layer_xattn))
+        if kv_cache is None or isinstance(kv_cache, list):  # a list: one (k, v) per layer (split_cache)
+            kv = None if kv_cache is None else kv_cache[i]
+        else:
+            kv = (kv_cache[0][i], kv_cache[1][i])
+        p = sl(stacked) if unstacked is None else unstacked[str(i)]
+        xs, (k, v) = one(p, xs, kv, sl(layer_tables), sl(layer_xattn))
         ks.append(k)
         vs.append(v)
     return xs, (jnp.stack(ks), jnp.stack(vs))
@@ -264,7 +285,7 @@ def prefix_pass(model: Pi05, params, obs, *, images: str = "full", opts: FastOpt
 
 
 def velocity(model: Pi05, params, prefix, x, t, arm_tokens, upd, *, opts: FastOptions = FastOptions(), mods=None,
-             xattn=None, geometry=None):  # fmt: skip
+             xattn=None, geometry=None, kv_layers=None):  # fmt: skip
     """v_t (B, H, A) of the action expert over the cached prefix (`AMCPolicy.velocity` / `PlainPolicy.velocity`).
 
     t: per-token flow time (B, H); with `opts.shared_time` the tokens are taken to carry at most two times, the
@@ -273,6 +294,7 @@ def velocity(model: Pi05, params, prefix, x, t, arm_tokens, upd, *, opts: FastOp
     mods: (`step_modulations(...)`, num_steps): the hoisted modulations, looked up by the step i = (1 - t) n.
     xattn: `fold_xattn(...)`, every layer's folded cross-attention (replaces arm_tokens there).
     geometry: `suffix_geometry(...)`, the suffix attention mask and positions (built here when None).
+    kv_layers: `split_cache(...)`, the prefix KV cache per layer (read instead of prefix.kv_cache).
     """
     c = model.config
     b, h, _ = x.shape
@@ -294,12 +316,20 @@ def velocity(model: Pi05, params, prefix, x, t, arm_tokens, upd, *, opts: FastOp
     else:
         cond = final_cond = model.apply(v, t, method=_time_cond)
     mask, positions = geometry or suffix_geometry(prefix, h)
+    kv = kv_layers or prefix.kv_cache
     xs, _ = run_layers(
-        model, params, [None, tokens.astype(c.dtype)], prefix.kv_cache, positions, mask, [None, cond], arm_tokens,
-        upd, layers=opts.layers, layer_tables=tables, layer_xattn=xattn, block=_block(model, opts, step=True),
+        model, params, [None, tokens.astype(c.dtype)], kv, positions, mask, [None, cond], arm_tokens, upd,
+        layers=opts.layers, layer_tables=tables, layer_xattn=xattn, block=_block(model, opts, step=True),
     )  # fmt: skip
     out = _final_norm(model, params, xs[1], final_cond, 1)
     return model.apply(v, out[:, -h:].astype(jnp.float32), method=lambda m, y: m.action_out_proj(y))
+
+
+def split_cache(prefix, depth: int) -> list:
+    """The prefix's KV cache as a list of one (k, v) per layer, split once before the step loop (a slice taken
+    inside the loop would be copied in every step)."""
+    k, v = prefix.kv_cache
+    return [(k[i], v[i]) for i in range(depth)]
 
 
 def suffix_geometry(prefix, h: int):
@@ -342,9 +372,13 @@ def denoise(model: Pi05, params, prefix, z, noise, *, num_steps: int = 10, rtc_p
     if arm is not None and opts.hoist_xattn and model.config.amc_xattn:
         fold = fold_xattn(model, params, arm)
     geometry = suffix_geometry(prefix, h)
+    kv_layers = None
+    if opts.unstack_layers and opts.layers == "loop":
+        kv_layers = split_cache(prefix, model.config.llm.depth)
 
     def velocity_fn(x, t):
-        return velocity(model, params, prefix, x, t, arm, upd, opts=opts, mods=mods, xattn=fold, geometry=geometry)
+        return velocity(model, params, prefix, x, t, arm, upd, opts=opts, mods=mods, xattn=fold, geometry=geometry,
+                        kv_layers=kv_layers)  # fmt: skip
 
     unroll = opts.unroll_steps and isinstance(num_steps, int)
     return euler_integrate(velocity_fn, noise, num_steps, rtc_prefix=rtc_prefix, rtc_offset=rtc_offset,

@@ -33,10 +33,11 @@ left() { echo $((${DEADLINE:-570} - ($(date +%s) - t0))); }  # seconds left of t
 
 steps() {
     R=(--mode rtc --synthetic-prefix --no-reference --runs 30 --warmup 3)
-    run before_this_issue 150 "${R[@]}" --no-fuse --no-hoist-xattn --no-split-kv "$@"
-    run default 90 "${R[@]}" "$@"
-    run no_split_kv 90 "${R[@]}" --no-split-kv "$@"
-    run no_fuse 90 "${R[@]}" --no-fuse "$@"
+    run default 150 "${R[@]}" "$@"  # the first run pays the machine's cold start (CUDA init, autotuning)
+    run stacked 90 "${R[@]}" --no-unstack "$@"  # call 2's best (fold + fuse, stacked layer slices)
+    run before_this_issue 90 "${R[@]}" --no-fuse --no-hoist-xattn --no-unstack "$@"
+    [[ ${ALL_VARIANTS:-0} == 1 ]] && run split_kv 90 "${R[@]}" --split-kv "$@"
+    [[ ${ALL_VARIANTS:-0} == 1 ]] && run no_fuse 90 "${R[@]}" --no-fuse "$@"
 }
 
 case $phase in

@@ -28,7 +28,10 @@ FAST = {"xla_backend_optimization_level": 0}
 jit = functools.partial(jax.jit, compiler_options=FAST)
 EXACT = FastOptions(layers="loop", kv_dtype=None, shared_time=True)
 BF16 = FastOptions(layers="loop", kv_dtype="bfloat16", shared_time=True)
-UNFUSED = FastOptions(layers="loop", kv_dtype=None, fused_qkv=False, fused_mlp=False, hoist_xattn=False, split_kv=False)
+UNFUSED = FastOptions(
+    layers="loop", kv_dtype=None, fused_qkv=False, fused_mlp=False, hoist_xattn=False, unstack_layers=False
+)
+SPLIT = FastOptions(layers="loop", kv_dtype=None, split_kv=True)
 
 
 def _obs(cfg):
@@ -107,7 +110,7 @@ def test_denoise_amc_equals_reference(amc):
     def z_fn(p, pre):
         return model.apply({"params": p}, pre, method="coordinates").z_M
 
-    for opts in (EXACT, UNFUSED, dataclasses.replace(EXACT, unroll_steps=True, step_attention="xla")):
+    for opts in (EXACT, UNFUSED, SPLIT, dataclasses.replace(EXACT, unroll_steps=True, step_attention="xla")):
         for off, ours, ref, rp in _denoise_pair(model, params, z_fn, opts):
             assert np.abs(ref).max() > 0.1  # a non-trivial chunk
             np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"{opts} offset {off}")
