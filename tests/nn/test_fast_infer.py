@@ -81,7 +81,9 @@ def test_prefix_pass_equals_encode(amc, layers, fused):
         _bf16_close(x, y, rel=1e-2)
 
 
-def _denoise_pair(model, params, z_fn, opts):
+def _denoise_cases(model, params, z_fn, options):
+    """(opts, offset, fast chunk, reference chunk, rtc prefix) for every option set at offsets 0 and 20; the
+    reference is compiled and run once for all of them."""
     obs = _obs(model.config)
     noise = jax.random.normal(jax.random.key(1), (B, model.config.action_horizon, model.config.action_dim))
     rp = jax.random.normal(jax.random.key(2), noise.shape)
@@ -93,15 +95,19 @@ def _denoise_pair(model, params, z_fn, opts):
         return model.apply({"params": p}, pre, z, noise, num_steps=STEPS, rtc_prefix=rp, rtc_offset=off,
                            method="denoise")  # fmt: skip
 
-    @jit
-    def fast(p, off):
-        pre = fast_infer.prefix_pass(model, p, obs, opts=opts)
-        z = z_fn(p, pre)
-        return fast_infer.denoise(model, p, pre, z, noise, num_steps=STEPS, rtc_prefix=rp, rtc_offset=off, opts=opts)
+    offsets = [jnp.full((B,), off, jnp.int32) for off in (0, 20)]
+    refs = [np.asarray(ref(params, o)) for o in offsets]
+    for opts in options:
 
-    for off in (0, 20):
-        o = jnp.full((B,), off, jnp.int32)
-        yield off, np.asarray(fast(params, o)), np.asarray(ref(params, o)), np.asarray(rp)
+        @jit
+        def fast(p, off, opts=opts):
+            pre = fast_infer.prefix_pass(model, p, obs, opts=opts)
+            z = z_fn(p, pre)
+            return fast_infer.denoise(model, p, pre, z, noise, num_steps=STEPS, rtc_prefix=rp, rtc_offset=off,
+                                      opts=opts)  # fmt: skip
+
+        for o, r in zip(offsets, refs):
+            yield opts, int(o[0]), np.asarray(fast(params, o)), r, np.asarray(rp)
 
 
 def test_denoise_amc_equals_reference(amc):
@@ -110,18 +116,19 @@ def test_denoise_amc_equals_reference(amc):
     def z_fn(p, pre):
         return model.apply({"params": p}, pre, method="coordinates").z_M
 
-    for opts in (EXACT, UNFUSED, SPLIT, dataclasses.replace(EXACT, unroll_steps=True, step_attention="xla")):
-        for off, ours, ref, rp in _denoise_pair(model, params, z_fn, opts):
-            assert np.abs(ref).max() > 0.1  # a non-trivial chunk
-            np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"{opts} offset {off}")
-            np.testing.assert_array_equal(ours[:, :off], rp[:, :off])  # the committed steps, bit-identical
-    for _off, ours, ref, _ in _denoise_pair(model, params, z_fn, BF16):
-        _bf16_close(ours, ref)
+    options = (EXACT, UNFUSED, SPLIT, dataclasses.replace(EXACT, unroll_steps=True, step_attention="xla"), BF16)
+    for opts, off, ours, ref, rp in _denoise_cases(model, params, z_fn, options):
+        assert np.abs(ref).max() > 0.1  # a non-trivial chunk
+        if opts is BF16:
+            _bf16_close(ours, ref)
+            continue
+        np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"{opts} offset {off}")
+        np.testing.assert_array_equal(ours[:, :off], rp[:, :off])  # the committed steps, bit-identical
 
 
-def test_hoisted_cross_attention_is_live(amc):
+def test_folded_cross_attention_is_live(amc):
     """The AMC residual is zero-initialized; with random (nonzero) out-projections the folded cross-attention
-    must carry z: two latents give two chunks, and the folded path equals the per-step projections on each."""
+    (equal to the reference in the test above) must carry z: two latents give two chunks."""
     model, params = amc
     assert float(jnp.abs(params["PaliGemma"]["llm"]["layers"]["amc_xattn"]["out"]["kernel"]).max()) > 0
     obs = _obs(model.config)
@@ -129,30 +136,26 @@ def test_hoisted_cross_attention_is_live(amc):
     z0 = jnp.zeros((B, 2, model.amc_config.latent_dim)).at[..., 0].set(1.0)
     z1 = jnp.zeros((B, 2, model.amc_config.latent_dim)).at[..., 1].set(1.0)
 
-    @functools.partial(jit, static_argnums=2)
-    def run(p, z, hoist):
+    @jit
+    def run(p, z):
         pre = fast_infer.prefix_pass(model, p, obs, opts=EXACT)
-        opts = dataclasses.replace(EXACT, hoist_xattn=hoist)
-        return fast_infer.denoise(model, p, pre, z, noise, num_steps=STEPS, opts=opts)
+        return fast_infer.denoise(model, p, pre, z, noise, num_steps=STEPS, opts=EXACT)
 
-    a0, a1 = np.asarray(run(params, z0, True)), np.asarray(run(params, z1, True))
-    assert np.abs(a0 - a1).max() > 1e-3
-    np.testing.assert_allclose(a0, np.asarray(run(params, z0, False)), atol=2e-5)
-    np.testing.assert_allclose(a1, np.asarray(run(params, z1, False)), atol=2e-5)
+    assert np.abs(np.asarray(run(params, z0)) - np.asarray(run(params, z1))).max() > 1e-3
 
 
 def test_denoise_plain_equals_reference_scan_and_per_token(plain):
     model, params = plain
-    for opts in (
+    options = (
         FastOptions(layers="scan", kv_dtype=None, shared_time=False),
         FastOptions(layers="scan", kv_dtype=None, hoist_adarms=True),  # hoisted tables through the layer scan
         FastOptions(layers="loop", kv_dtype=None, hoist_adarms=False),  # two modulations per norm per step
         FastOptions.reference(),
         dataclasses.replace(EXACT, unroll_steps=True),
         EXACT,
-    ):
-        for off, ours, ref, _ in _denoise_pair(model, params, lambda p, pre: None, opts):
-            np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"{opts} offset {off}")
+    )
+    for opts, off, ours, ref, _ in _denoise_cases(model, params, lambda p, pre: None, options):
+        np.testing.assert_allclose(ours, ref, atol=2e-5, err_msg=f"{opts} offset {off}")
 
 
 def test_prepare_params_lays_out_the_expert_once(amc):
