@@ -28,10 +28,14 @@ PALIGEMMA_VOCAB_SIZE = 257_152
 # Size of the committed SentencePiece model amc_jax/assets/amc_sp.model (tests check the two agree).
 SIM_VOCAB_SIZE = 512
 
-RematPolicy = Literal["nothing_saveable", "dots_saveable", "save_attention", "none"]
+RematPolicy = Literal[
+    "nothing_saveable", "dots_saveable", "save_attention", "offload_attention", "offload_dots", "none"
+]
 # What each layer keeps for the backward pass (`amc_jax.nn.siglip.remat_policy`): nothing (recompute the layer,
-# openpi's default), every matmul output, or only the attention outputs (`checkpoint_name(..., "attn_out")`).
-REMAT_POLICIES = ("nothing_saveable", "dots_saveable", "save_attention", "none")
+# openpi's default), every matmul output, only the attention outputs (`checkpoint_name(..., "attn_out")`), or the
+# attention outputs / the weight matmuls' outputs moved to pinned host memory until the backward pass needs them
+# (device memory of nothing_saveable, recompute of save_attention / dots_saveable, at the cost of PCIe traffic).
+REMAT_POLICIES = ("nothing_saveable", "dots_saveable", "save_attention", "offload_attention", "offload_dots", "none")
 
 
 @dataclasses.dataclass(frozen=True)

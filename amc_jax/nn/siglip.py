@@ -25,18 +25,28 @@ def remat_policy(name: str):
 
     save_attention keeps the values named "attn_out" (each expert's attention output after its output projection,
     `nn.gemma.Attention`) and recomputes the rest; in SigLIP (no names) it acts as nothing_saveable.
+    offload_attention moves those same values to pinned host memory in the forward pass and back in the backward
+    (nothing of them stays on the device); offload_dots does that for every matmul without batch dimensions (the
+    weight projections: dots_saveable's residuals, minus the attention score products). On a backend without a
+    separate host memory (CPU) the transfers are no-ops and both act as their saving counterparts.
     """
     if name == "none":
         return None
+    cp = jax.checkpoint_policies
     policies = {
-        "nothing_saveable": jax.checkpoint_policies.nothing_saveable,
-        "dots_saveable": jax.checkpoint_policies.dots_saveable,
-        "save_attention": jax.checkpoint_policies.save_only_these_names("attn_out"),
+        "nothing_saveable": cp.nothing_saveable,
+        "dots_saveable": cp.dots_saveable,
+        "save_attention": cp.save_only_these_names("attn_out"),
+        "offload_attention": cp.save_and_offload_only_these_names(
+            names_which_can_be_saved=[],
+            names_which_can_be_offloaded=["attn_out"],
+            offload_src="device",
+            offload_dst="pinned_host",
+        ),
+        "offload_dots": cp.offload_dot_with_no_batch_dims(offload_src="device", offload_dst="pinned_host"),
     }
     if name not in policies:
-        raise ValueError(
-            f"unknown remat policy {name!r}; expected nothing_saveable, dots_saveable, save_attention or none"
-        )
+        raise ValueError(f"unknown remat policy {name!r}; expected one of {sorted(policies) + ['none']}")
     return policies[name]
 
 

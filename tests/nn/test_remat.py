@@ -25,14 +25,14 @@ def test_policies_give_the_same_gradients():
     obs = fake_observation(cfg, 2)
     actions = jax.random.normal(jax.random.key(1), (2, cfg.action_horizon, cfg.action_dim))
     grads = {}
-    for policy in ("none", "save_attention", "dots_saveable"):
+    for policy in ("none", "save_attention", "dots_saveable", "offload_attention", "offload_dots"):
         model = Pi05(cfg.replace(remat_policy=policy))
 
         def loss(p, model=model):
             return jnp.mean(model.apply({"params": p}, jax.random.key(0), obs, actions, method="compute_loss"))
 
         grads[policy] = jax.jit(jax.grad(loss), compiler_options=FAST)(params)
-    for policy in ("save_attention", "dots_saveable"):
+    for policy in ("save_attention", "dots_saveable", "offload_attention", "offload_dots"):
         for a, b in zip(jax.tree.leaves(grads[policy]), jax.tree.leaves(grads["none"])):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6, rtol=1e-5)
 
@@ -76,3 +76,32 @@ def test_save_attention_keeps_the_attention_outputs():
     assert sorted(extra) == sorted(
         [f"f32[{depth},1,{s0},{d0}] output of scan", f"f32[{depth},1,{h},{d1}] output of scan"]
     )
+
+
+def test_offload_policies_move_their_residuals_to_the_host():
+    """offload_attention sends exactly the attention outputs to pinned host memory (and back for the backward
+    pass); offload_dots sends more (every weight matmul); the saving policies send nothing. Read from the jaxpr of
+    the gradient, so it holds on CPU, where XLA later drops the transfers."""
+    import re
+
+    cfg = get_variant("tiny")
+    params = random_params(param_shapes(Pi05(cfg)))
+    obs = fake_observation(cfg, 1)
+    actions = jnp.zeros((1, cfg.action_horizon, cfg.action_dim))
+    to_host = {}
+    for policy in ("save_attention", "dots_saveable", "offload_attention", "offload_dots"):
+        model = Pi05(cfg.replace(remat_policy=policy))
+
+        def loss(p, model=model):
+            return jnp.mean(model.apply({"params": p}, jax.random.key(0), obs, actions, method="compute_loss"))
+
+        text = str(jax.make_jaxpr(jax.grad(loss))(params))
+        # a residual on the host is typed with the <host> memory space in the jaxpr (f32<host>[...])
+        to_host[policy] = re.findall(r"(\w+<host>\[[\d,]*\])", text)
+    assert to_host["save_attention"] == [] and to_host["dots_saveable"] == []
+    depth, s0, d0, d1, h = cfg.llm.depth, cfg.prefix_len, cfg.llm.width, cfg.expert.width, cfg.action_horizon
+    shapes = set(to_host["offload_attention"])
+    # per layer inside the scan, and stacked over the layers as the scan's residual output
+    per_layer = {f"1,{s0},{d0}", f"1,{h},{d1}"}
+    assert shapes == {f"f32<host>[{x}]" for x in per_layer | {f"{depth},{x}" for x in per_layer}}, shapes
+    assert len(set(to_host["offload_dots"])) > len(shapes)
