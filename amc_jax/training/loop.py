@@ -214,7 +214,10 @@ def run_stage(
     mesh = shd.make_mesh(loop.fsdp) if mesh is None else mesh
     if loop.batch_size % mesh.size:
         raise ValueError(f"batch_size {loop.batch_size} is not divisible by the {mesh.size} devices of the mesh")
-    tx = optim.make_optimizer(optim.make_schedule(schedule), mask, optim_cfg or optim.OptimConfig())
+    optim_cfg = optim_cfg or optim.OptimConfig()
+    if optim_cfg.fused and mesh.shape[shd.FSDP_AXIS] > 1:
+        raise ValueError(f"optim.fused needs a mesh without FSDP (its flat vector has no per-array sharding): {mesh}")
+    tx = optim.make_optimizer(optim.make_schedule(schedule), mask, optim_cfg)
     lr_fn = optim.make_schedule(schedule)
     ckpt = ckpt_lib.Checkpointer(workdir / "checkpoints", max_to_keep=loop.keep, async_save=loop.async_save)
     resumable_data = hasattr(data_iter, "get_state")

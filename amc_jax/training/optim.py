@@ -14,6 +14,12 @@ update of every leaf whose "/"-joined path starts with the prefix, i.e. that gro
 rate (AdamW's update is linear in the rate; weight decay scales with it too, as it would with a separate optimizer).
 The paper trains everything at one rate; at the tiny variant's few hundred z_T updates the codebooks barely leave
 their draw while the heads move (experiments/grounding), which a separate codebook rate is the usual answer to.
+
+Fused update (`OptimConfig.fused`, issue 29): the trainable branch (clip + AdamW) runs on one flat fp32 vector
+(`optax.flatten`): the global norm is one reduction and the moment / parameter updates one elementwise pass instead
+of one per parameter array. The same arithmetic (tests: equal to the per-array update), stored as two flat moment
+vectors, so a checkpoint written with one setting does not restore with the other. A flat vector has no per-array
+sharding: fused needs fsdp=1 (data parallel), which `TrainConfig` checks.
 """
 
 from __future__ import annotations
@@ -76,6 +82,8 @@ class OptimConfig:
     # the lr_scale factors hold for the first N updates, then every group trains at the schedule's rate (None:
     # always): a codebook held still while the heads first align to it (issue 27, experiments/grounding)
     lr_scale_steps: int | None = None
+    # clip + AdamW over one flat vector of the trainable parameters (one fused pass; needs fsdp=1)
+    fused: bool = False
 
     def __post_init__(self):
         if self.lr_scale_steps is not None and self.lr_scale_steps < 1:
@@ -117,6 +125,10 @@ def make_optimizer(
         optax.clip_by_global_norm(cfg.clip_norm),
         optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay),
     )
+    if cfg.fused:
+        # the frozen leaves reach the trainable branch as empty MaskedNodes, so the flat vector holds only the
+        # trainable parameters (ravel_pytree promotes to their common dtype; the parameters are fp32 masters)
+        inner = optax.flatten(inner)
     labels = jax.tree.map(lambda m: TRAINABLE if m else FROZEN, mask)
     tx = optax.multi_transform({TRAINABLE: inner, FROZEN: optax.set_to_zero()}, labels)
     if not cfg.lr_scale:

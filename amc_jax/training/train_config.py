@@ -87,6 +87,11 @@ class TrainConfig:
             raise ValueError(f"loss.stage {self.loss.stage!r} differs from stage {self.stage!r}")
         if self.model_variant not in MODEL_VARIANTS:
             raise ValueError(f"model_variant must be one of {MODEL_VARIANTS}, got {self.model_variant!r}")
+        if self.optim.fused and self.fsdp > 1:
+            raise ValueError(
+                f"optim.fused=true flattens the trainable parameters into one vector, which has no per-array "
+                f"sharding: it needs fsdp=1 (data parallel), got fsdp={self.fsdp}"
+            )
         if self.num_steps < 1 or self.batch_size < 1:
             raise ValueError(f"need num_steps >= 1 and batch_size >= 1, got {self.num_steps}, {self.batch_size}")
         optim.ScheduleConfig(self.peak_lr, self.min_lr, self.warmup_steps, self.num_steps)  # validates
