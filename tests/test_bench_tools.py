@@ -52,6 +52,25 @@ def test_device_peak_by_kind():
     assert bench.device_peak(Dev("cpu", "cpu")) is None
 
 
+def test_largest_batch_search_against_brute_force():
+    """The auto train search (double, then bisect to --batch-step) finds the largest multiple of the step that
+    fits, for every memory limit, in a logarithmic number of probes."""
+    bench = _load("bench_backbone")
+    for limit in range(4, 500):
+        probes = []
+
+        def run(b, limit=limit, probes=probes):
+            probes.append(b)
+            return None if b > limit else {"batch": b}
+
+        fit, oom = bench.largest_batch(run, 4, 512, 4)
+        brute = max(b for b in range(4, min(limit, 512) + 1, 4))
+        assert fit == brute, (limit, fit, probes)
+        assert oom is None if limit >= 512 else oom == fit + 4
+        assert len(probes) <= 2 * 8, probes
+    assert bench.largest_batch(lambda b: None, 4, 512, 4) == (None, 4)
+
+
 @pytest.mark.slow
 def test_bench_fk_end_to_end(tmp_path, capsys):
     bench = _load("bench_fk")

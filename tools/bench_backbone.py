@@ -6,7 +6,7 @@
     python tools/bench_backbone.py --variant paper --mode train --train-batches auto --remat nothing_saveable
     # the same per remat policy (one table row per policy and batch)
     python tools/bench_backbone.py --variant paper --mode train --train-batches 8,16,32 \
-        --remat nothing_saveable,dots_saveable,save_attention
+        --remat nothing_saveable,dots_saveable,save_attention,offload_attention,offload_dots --optimizer plain,fused
     # one whole chunk as ONE compiled call (amc_jax.nn.fast_infer.chunk: vision, bf16 KV prefix, z_M, force, 10
     # steps, un-normalization; AMCPolicy), beside the reference path of InferencePolicy (encode, force, sample)
     python tools/bench_backbone.py --variant paper --mode chunk --batch 1 [--layers scan] [--kv-dtype none]
@@ -20,7 +20,8 @@ Latency: median over --runs calls after --warmup calls, each ended by block_unti
 vision + prefix (KV cache fill) and the denoise loop. Train: median step time per batch size, samples/s, model
 FLOPs per sample counted analytically (6N-style: forward + 2x backward, attention included, remat excluded) and by
 XLA's cost_analysis of the compiled step (hardware FLOPs, remat included) when available; MFU = model FLOP/s / peak.
-A batch that runs out of memory ends the search (--train-batches auto doubles from --start-batch).
+A batch that runs out of memory ends the list; --train-batches auto doubles from --start-batch until one does, then
+bisects to --batch-step (`largest_batch`) and reports the largest batch that fits per remat policy and optimizer.
 XLA's cost_analysis counts a loop body once (scanned layers, the Euler while loop), so its FLOPs are only
 comparable to the analytic count with --no-scan (train); the inference figure is per loop body regardless.
 
@@ -290,12 +291,44 @@ def bench_infer(cfg: ModelConfig, b: int, *, num_steps: int, warmup: int, runs: 
     }
 
 
-def bench_train(cfg: ModelConfig, b: int, *, warmup: int, runs: int, peak: float | None) -> dict:
+def largest_batch(run, start: int, max_batch: int, step: int) -> tuple[int | None, int | None]:
+    """The largest batch b (a multiple of `step` past the doubling phase) for which `run(b)` is not None.
+
+    Doubles from `start` until `run` fails (returns None) or `max_batch` is passed, then bisects between the last
+    batch that ran and the first that did not, down to `step`. Returns (largest that ran or None, smallest that
+    failed or None). Each probe is one `run` call (a compile and a timed row on a GPU).
+    """
+    if start < 1 or step < 1:
+        raise ValueError(f"need start >= 1 and step >= 1, got {start}, {step}")
+    fit, oom, b = None, None, start
+    while b <= max_batch:
+        if run(b) is None:
+            oom = b
+            break
+        fit, b = b, 2 * b
+    if fit is None or oom is None:
+        return fit, oom
+    while oom - fit > step:
+        mid = (fit + oom) // 2 // step * step
+        if mid <= fit:
+            break
+        if run(mid) is None:
+            oom = mid
+        else:
+            fit = mid
+    return fit, oom
+
+
+def bench_train(cfg: ModelConfig, b: int, *, warmup: int, runs: int, peak: float | None, fused: bool = False) -> dict:
     import optax
+
+    from amc_jax.training import optim
 
     model = Pi05(cfg)
     params = random_params(param_shapes(model))
-    tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adamw(2.5e-5, b1=0.9, b2=0.95, weight_decay=1e-10))
+    # the project's optimizer (clip + AdamW, openpi's constants), every parameter trainable; fused: one flat vector
+    mask = jax.tree.map(lambda _: True, params)
+    tx = optim.make_optimizer(2.5e-5, mask, optim.OptimConfig(fused=fused))
     opt_state = jax.jit(tx.init)(params)
     obs = make_obs(cfg, b)
     actions = jax.random.normal(jax.random.key(2), (b, cfg.action_horizon, cfg.action_dim))
@@ -338,6 +371,7 @@ def bench_train(cfg: ModelConfig, b: int, *, warmup: int, runs: int, peak: float
         "mode": "train",
         "batch": b,
         "remat": cfg.remat_policy,
+        "optimizer": "fused" if fused else "plain",
         "compile_s": compile_s,
         "step_ms_median": 1e3 * med,
         "step_ms_p90": 1e3 * p90,
@@ -609,6 +643,15 @@ def main(argv=None) -> None:
     ap.add_argument("--start-batch", type=int, default=4)
     ap.add_argument("--max-batch", type=int, default=512, help="auto search stops here")
     ap.add_argument(
+        "--batch-step",
+        type=int,
+        default=4,
+        help="auto: after the first OOM, bisect between the last batch that fit and it to this granularity",
+    )
+    ap.add_argument("--optimizer", default="plain",
+                    help="train: plain (per-array AdamW), fused (one flat vector, optim.OptimConfig.fused) or both "
+                         "as a comma list (one row each)")  # fmt: skip
+    ap.add_argument(
         "--remat",
         default="nothing_saveable",
         help=f"a remat policy or a comma list of them (train: one row each); {', '.join(REMAT_POLICIES)}",
@@ -650,6 +693,9 @@ def main(argv=None) -> None:
     if args.compile_cache is not None:
         jax.config.update("jax_compilation_cache_dir", str(args.compile_cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    optimizers = [o.strip() for o in args.optimizer.split(",") if o.strip()]
+    if not optimizers or set(optimizers) - {"plain", "fused"}:
+        ap.error(f"--optimizer: expected plain, fused or both as a comma list, got {args.optimizer!r}")
     remats = [r.strip() for r in args.remat.split(",") if r.strip()]
     bad = [r for r in remats if r not in REMAT_POLICIES]
     if bad or not remats:
@@ -742,41 +788,45 @@ def main(argv=None) -> None:
         )
         _free()
     if args.mode in ("train", "both"):
-        print("| remat | batch | step ms (median / p90) | samples/s | TFLOP/sample (analytic / XLA) | MFU | HFU (XLA) "
-              "| compile s |")  # fmt: skip
-        print("|---|---:|---:|---:|---:|---:|---:|---:|", flush=True)
+        print("| remat | optimizer | batch | step ms (median / p90) | samples/s | TFLOP/sample (analytic / XLA) | MFU "
+              "| HFU (XLA) | compile s |")  # fmt: skip
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|", flush=True)
         pct = lambda x: "n/a" if x is None else f"{100 * x:.1f}%"  # noqa: E731
-        for remat in remats:
+        for remat, opt in [(r, o) for r in remats for o in optimizers]:
             rcfg = cfg.replace(remat_policy=remat)
-            if args.train_batches == "auto":
-                batches, auto = [args.start_batch], True
-            else:
-                batches, auto = [int(x) for x in args.train_batches.split(",")], False
-            i = 0
-            while i < len(batches):
-                b = batches[i]
+
+            def run_one(b, rcfg=rcfg, remat=remat, opt=opt):
+                """One row; None when batch b runs out of memory (anything else is re-raised)."""
                 try:
-                    r = bench_train(rcfg, b, warmup=2, runs=args.train_runs, peak=peak)
-                except Exception as e:  # noqa: BLE001 - OOM ends the search; anything else is re-raised
+                    r = bench_train(rcfg, b, warmup=2, runs=args.train_runs, peak=peak, fused=opt == "fused")
+                except Exception as e:  # noqa: BLE001
                     if not _is_oom(e):
                         raise
-                    results.append({"mode": "train", "batch": b, "remat": remat, "oom": True})
-                    print(f"| {remat} | {b} | OOM | | | | | |", flush=True)
+                    results.append({"mode": "train", "batch": b, "remat": remat, "optimizer": opt, "oom": True})
+                    print(f"| {remat} | {opt} | {b} | OOM | | | | | |", flush=True)
                     _free()
-                    break
+                    return None
                 results.append(r)
                 xla = r["xla_tflop_per_sample"]
                 print(
-                    f"| {remat} | {b} | {r['step_ms_median']:.1f} / {r['step_ms_p90']:.1f} | "
+                    f"| {remat} | {opt} | {b} | {r['step_ms_median']:.1f} / {r['step_ms_p90']:.1f} | "
                     f"{r['samples_per_s']:.2f} | "
                     f"{r['analytic_tflop_per_sample']:.4g} / {'-' if xla is None else f'{xla:.4g}'} | "
                     f"{pct(r['mfu_analytic'])} | {pct(r['hfu_xla'])} | {r['compile_s']:.0f} |",
                     flush=True,
                 )
                 _free()
-                if auto and 2 * b <= args.max_batch:
-                    batches.append(2 * b)
-                i += 1
+                return r
+
+            if args.train_batches != "auto":
+                for b in (int(x) for x in args.train_batches.split(",")):
+                    if run_one(b) is None:
+                        break  # a larger batch will not fit either
+                continue
+            fit, oom = largest_batch(run_one, args.start_batch, args.max_batch, args.batch_step)
+            results.append({"mode": "train", "remat": remat, "optimizer": opt, "largest_batch": fit, "first_oom": oom})
+            why = f"first OOM at {oom}" if oom is not None else f"no OOM up to --max-batch {args.max_batch}"
+            print(f"largest batch that fits ({remat}, {opt}): {fit} ({why})", flush=True)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({**header, "results": results}, indent=2))

@@ -3,12 +3,13 @@
 #   bash experiments/performance/gpu29.sh steps    # the step loop's variants (synthetic prefix: seconds to compile)
 #   bash experiments/performance/gpu29.sh chunk    # the whole chunk and the RTC update beside the reference
 #   bash experiments/performance/gpu29.sh steps_chunk   # both in one call (DEADLINE seconds, default 570)
-#   bash experiments/performance/gpu29.sh train    # train step per remat policy and batch
+#   bash experiments/performance/gpu29.sh train    # train step per remat policy, plain and fused AdamW
+#   bash experiments/performance/gpu29.sh train_search   # the largest batch that fits (DEADLINE seconds)
 # Every run's log and JSON go to $OUT/<phase>/ and are packed into $OUT/<phase>.tgz after each run, so a call cut
 # short still returns what finished; each run's kernel trace summary (tools/trace_summary.py) is in its log / JSON. A persistent compile cache in /tmp/jcache serves later calls on a warm machine.
 # Extra arguments after the phase are passed to every bench_backbone run of it (e.g. --unroll-steps).
 set -u
-phase=${1:?steps | chunk | train}
+phase=${1:?steps | chunk | steps_chunk | train | train_search}
 shift
 out=${OUT:-/tmp/out}/$phase
 mkdir -p "$out"
@@ -58,9 +59,14 @@ steps_chunk)  # both in one call: the chunk gets what the steps left of the dead
     run fast "$(left)" --mode fast --runs 30 --warmup 3 "$@"
     ;;
 train)  # the last call's H200 row: nothing_saveable at 32 gave 40.3% MFU, dots_saveable at 32 ran out of memory
-    run train_dots16 200 --mode train --train-batches 16 --remat dots_saveable --train-runs 5 "$@"
-    run train_saveattn32 200 --mode train --train-batches 32 --remat save_attention --train-runs 5 "$@"
-    run train_nothing32 200 --mode train --train-batches 32 --remat nothing_saveable --train-runs 5 "$@"
+    T=(--mode train --train-runs 5 --optimizer plain,fused)
+    run train_nothing32 200 "${T[@]}" --train-batches 32 --remat nothing_saveable "$@"
+    run train_saveattn32 200 "${T[@]}" --train-batches 32 --remat save_attention,offload_attention "$@"
+    run train_dots16 200 "${T[@]}" --train-batches 16 --remat dots_saveable,offload_dots "$@"
+    ;;
+train_search)  # the largest batch that fits per policy (doubling from 16 until out of memory, then bisection)
+    S=(--mode train --train-runs 3 --train-batches auto --start-batch 16 --batch-step 4)
+    run search_saveattn "$(left)" "${S[@]}" --remat save_attention,offload_attention "$@"
     ;;
 *)
     echo "unknown phase $phase" >&2
