@@ -81,6 +81,9 @@ class DataConfig:
     labels: str | None = "auto"  # label sidecar dir; "auto": DATASET/amc_labels if present; None: no labels
     tokenizer: str | None = None  # SentencePiece model path (PaligemmaTokenizer); None: the simulation vocabulary
     prompt_source: str = "subtask"  # "subtask" | "task" | "label" (atomic prompt from the FK label)
+    # label prompts: also name an arm that holds while the other moves, as the authors' template names every annotated
+    # arm (issue 27, lead 4); False: a holding arm is named only when no arm moves (source.label_prompt)
+    name_holding_arms: bool = False
     # keep only anchor frames where some arm's FK label kind is in this set (z_T: (1, 2, 4) single / dual / hold);
     # None keeps every frame
     row_label_kinds: Sequence[int] | None = None
@@ -239,6 +242,7 @@ def make_source(
         camera_map=cfg.camera_map,
         with_images=cfg.vision,
         prompt_source=cfg.prompt_source,
+        name_holding_arms=cfg.name_holding_arms,
         action_mode=cfg.action_mode,
         action_horizon=cfg.action_horizon,
         action_dim=cfg.action_dim,

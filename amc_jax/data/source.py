@@ -147,6 +147,7 @@ class LeRobotSource:
         row_label_kinds: Sequence[int] | None = None,
         layout: StateLayout | None = None,
         limits: validate.StateLimits | None = None,
+        name_holding_arms: bool = False,
     ):
         chunks.check_action_mode(action_mode)
         if prompt_source not in PROMPT_SOURCES:
@@ -156,6 +157,7 @@ class LeRobotSource:
         if not features:
             raise ValueError(f"{type(dataset).__name__} exposes no `features`: cannot check the keys it provides")
         self.prompt_source = prompt_source
+        self.name_holding_arms = bool(name_holding_arms)
         self.action_mode = action_mode
         self.horizon = int(action_horizon)
         self.action_dim = int(action_dim)
@@ -406,7 +408,7 @@ class LeRobotSource:
     def prompt(self, i: int) -> str:
         f, ep = int(self._frames[i]), int(self._eps[i])
         if self.prompt_source == "label":
-            text = label_prompt(self.labels.get(f))
+            text = label_prompt(self.labels.get(f), name_holding_arms=self.name_holding_arms)
             if text:
                 return text
             return self._subtask_or_task(f, ep)
@@ -468,18 +470,23 @@ class LeRobotSource:
         return out
 
 
-def label_prompt(label: dict) -> str:
+def label_prompt(label: dict, *, name_holding_arms: bool = False) -> str:
     """Templated atomic prompt from one frame's FK label, in the simulation's wording (amc_jax.atoms.atom_prompt).
 
     Arms with a single or dual label are named (right first; a dual arm names both atoms in atom order, as the
-    simulation's atomic episodes and the steering protocol word a pair, whatever their FK probability order); arms
-    that hold are named only when no arm moves; "" when no arm carries a usable label (none / drop).
+    simulation's atomic episodes and the steering protocol word a pair, whatever their FK probability order); "" when
+    no arm carries a usable label (none / drop). An arm that holds is named when no arm moves, and with
+    `name_holding_arms` also beside a moving arm ("move the right arm up and hold the left arm still"), as the
+    authors' template names every annotated arm; without it the prompt says nothing of the holding arm, whose hold
+    target z_T then has to read from the state alone.
     """
     kind, atom_idx = np.asarray(label["label_kind"]), np.asarray(label["label_atoms"])
+    kinds = [int(k) for k in kind]
+    moving = any(k in (LabelKind.SINGLE, LabelKind.DUAL) for k in kinds)
     parts = []
     for arm, name in enumerate(ARMS):
-        if int(kind[arm]) in (LabelKind.SINGLE, LabelKind.DUAL):
+        if kinds[arm] in (LabelKind.SINGLE, LabelKind.DUAL):
             parts += [atom_prompt({name: int(k)}) for k in sorted(int(k) for k in atom_idx[arm] if k >= 0)]
-    if not parts:
-        parts = [atom_prompt({name: HOLD}) for arm, name in enumerate(ARMS) if int(kind[arm]) == LabelKind.HOLD]
+        elif kinds[arm] == LabelKind.HOLD and (name_holding_arms or not moving):
+            parts.append(atom_prompt({name: HOLD}))
     return " and ".join(parts)

@@ -190,6 +190,17 @@ def test_label_prompts(dataset):
     assert label_prompt(lab([4, 1], [[12, -1], [up, -1]])) == "move the left arm up"  # a holding arm stays unnamed
     assert label_prompt(lab([4, 4], [[12, -1], [12, -1]])) == "hold the right arm still and hold the left arm still"
     assert label_prompt(lab([3, 0], [[-1, -1], [-1, -1]])) == ""
+    # name_holding_arms (the authors' template): a holding arm is named beside a moving one, in arm order
+    hold = "hold the right arm still and move the left arm up"
+    assert label_prompt(lab([4, 1], [[12, -1], [up, -1]]), name_holding_arms=True) == hold
+    assert label_prompt(lab([1, 4], [[up, -1], [12, -1]]), name_holding_arms=True) == (
+        "move the right arm up and hold the left arm still"
+    )
+    assert label_prompt(lab([4, 3], [[12, -1], [-1, -1]]), name_holding_arms=True) == "hold the right arm still"
+    assert label_prompt(lab([4, 4], [[12, -1], [12, -1]]), name_holding_arms=True) == (
+        label_prompt(lab([4, 4], [[12, -1], [12, -1]]))  # nothing moves: the same either way
+    )
+    assert label_prompt(lab([3, 0], [[-1, -1], [-1, -1]]), name_holding_arms=True) == ""
     n = dataset.num_frames
     arrays = {"label_kind": np.zeros((n, 2), np.int32), "label_weights": np.zeros((n, 2, 13), np.float32),
               "label_atoms": np.full((n, 2, 2), -1, np.int32)}  # fmt: skip
@@ -198,6 +209,11 @@ def test_label_prompts(dataset):
     src = LeRobotSource(dataset, labels=labels_lib.ArrayLabels(arrays), prompt_source="label")
     assert src[20]["prompt"] == "move the right arm up"
     assert src[21]["prompt"] == LeRobotSource(dataset)[21]["prompt"]  # unlabeled: the subtask text
+    arrays["label_kind"][22] = [4, 1]
+    arrays["label_atoms"][22, :, 0] = [12, up]
+    named = LeRobotSource(dataset, labels=labels_lib.ArrayLabels(arrays), prompt_source="label", name_holding_arms=True)
+    assert (src[22]["prompt"], named[22]["prompt"]) == ("move the left arm up", hold)
+    assert named[20]["prompt"] == "move the right arm up"  # the left arm of row 20 carries no label: not named
 
 
 def test_unmapped_camera_is_an_error_whose_printed_map_set_accepts():

@@ -169,3 +169,27 @@ def test_make_dataset_error_on_too_few_labelled_rows(dataset, tokenizer, monkeyp
     with pytest.raises(ValueError, match=r"fewer than one batch of 8: these are the rows where an arm has an FK label"):
         make_dataset(cfg, dataset=dataset, norm_stats=norm.compute_norm_stats(dataset), tokenizer=tokenizer, seed=0,
                      global_batch=8, shard_index=0, shard_count=1)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_name_holding_arms_reaches_the_source_and_the_teacher_view(sim_root):
+    """`data.name_holding_arms` (--set data.name_holding_arms=true) reaches the source through make_source, and the
+    z_M teacher's and the grounding probe's views of z_T keep it, so the teacher is read in the wording z_T learned."""
+    from amc_jax.config import load_config
+    from amc_jax.data.loader import make_source
+    from amc_jax.eval.grounding import view_data_config
+    from amc_jax.training.teacher import teacher_data_config
+
+    cfg = load_config(f"configs/zt.py:tiny,dataset={sim_root}", ["data.name_holding_arms=true"])
+    assert cfg.data.name_holding_arms
+    assert teacher_data_config(cfg.data, ATOMIC_KINDS).name_holding_arms
+    assert view_data_config(cfg.data, "zt").name_holding_arms
+    named, plain = make_source(cfg.data), make_source(cfg.data.replace(name_holding_arms=False))
+    labels = load_labels(sim_root, int(named.dataset.num_frames))
+    kinds = labels.column("label_kind")[named.frames]
+    # rows where one arm moves (single / dual) and the other holds: only there do the two wordings differ
+    mixed = np.flatnonzero((np.isin(kinds, (1, 2)).any(-1)) & (kinds == 4).any(-1))
+    assert mixed.size > 0
+    for i in mixed[:20]:
+        a, b = named.prompt(int(i)), plain.prompt(int(i))
+        assert a != b and "hold the" in a and "hold the" not in b and b in a.replace(" and hold the left arm still", "")
