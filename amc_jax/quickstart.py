@@ -2,8 +2,9 @@
 
 Knobs for a larger run of the same pipeline (a GPU, or a longer CPU run): `--steps N` (updates per stage),
 `--atomic-episodes N` (training atomic episodes; default 72), `--task-episodes N` (training episodes per task family;
-default 6) and `--set [STAGE.]key=value` (a stage-config override, `zt.batch_size=32`, `zm.peak_lr=1e-3`; without a
-stage prefix it applies to all four stages; unknown keys are refused before any work).
+default 6), `--heldout-task-episodes N` (held-out episodes per task family for the grounding lines; default 1) and
+`--set [STAGE.]key=value` (a stage-config override, `zt.batch_size=32`, `zm.peak_lr=1e-3`; without a stage prefix it
+applies to all four stages; unknown keys are refused before any work).
 
 1. generates the built-in simulation dataset (`amc_jax.sim.generate.quickstart_dataset`) into WORKDIR/data,
 2. writes its FK atomic labels (`amc_jax.labels`) and quantile norm stats (train split),
@@ -89,14 +90,14 @@ FAST = {"xla_backend_optimization_level": 0}
 
 
 def _dataset(data_dir: Path, regenerate: bool, atomic_episodes: int | None = None, workers: int = 2,
-             task_episodes: int | None = None) -> None:  # fmt: skip
+             task_episodes: int | None = None, heldout_task_episodes: int | None = None) -> None:  # fmt: skip
     if (data_dir / "meta" / "info.json").exists() and not regenerate:
         print(f"[quickstart] dataset exists: {data_dir}")
         return
 
     t0 = time.time()
     quickstart_dataset(data_dir, overwrite=True, atomic_episodes=atomic_episodes, workers=workers,
-                       task_episodes=task_episodes)  # fmt: skip
+                       task_episodes=task_episodes, heldout_task_episodes=heldout_task_episodes)  # fmt: skip
     print(f"[quickstart] generated the simulation dataset in {time.time() - t0:.0f} s: {data_dir}")
 
 
@@ -317,6 +318,11 @@ def main(argv: list[str] | None = None) -> int:
         "--task-episodes", type=int, default=None,
         help=f"training episodes per task family (default {QUICKSTART['task']}); existing data: --regenerate",
     )  # fmt: skip
+    p.add_argument(
+        "--heldout-task-episodes", type=int, default=None,
+        help=f"held-out episodes per task family, scored by the grounding lines (default {QUICKSTART['task_heldout']}"
+             "; the training episodes stay the same); existing data: --regenerate",
+    )  # fmt: skip
     p.add_argument("--workers", type=int, default=2, help="simulation processes for the dataset (default 2)")
     p.add_argument(
         "--set", dest="sets", action="append", default=[], metavar="[STAGE.]KEY=VALUE",
@@ -332,6 +338,8 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--atomic-episodes must be >= 1, got {args.atomic_episodes}")
     if args.task_episodes is not None and args.task_episodes < 1:
         p.error(f"--task-episodes must be >= 1, got {args.task_episodes}")
+    if args.heldout_task_episodes is not None and args.heldout_task_episodes < 1:
+        p.error(f"--heldout-task-episodes must be >= 1, got {args.heldout_task_episodes}")
     sets = split_sets(args.sets)
     for stage in STAGES:  # every override is checked before minutes of data generation (a ConfigError: exit 2)
         load_config(f"{stage}.py:tiny", sets[stage])
@@ -340,7 +348,9 @@ def main(argv: list[str] | None = None) -> int:
     workdir = Path(args.workdir).absolute()
     data_dir = workdir / "data"
     workdir.mkdir(parents=True, exist_ok=True)
-    _dataset(data_dir, args.regenerate, args.atomic_episodes, args.workers, args.task_episodes)
+    _dataset(
+        data_dir, args.regenerate, args.atomic_episodes, args.workers, args.task_episodes, args.heldout_task_episodes
+    )
     _labels(data_dir)
     _norm_stats(data_dir)
     prev = None

@@ -145,3 +145,25 @@ def test_episode_counts_reach_the_generator(tmp_path, monkeypatch):
         return [(j.family, j.seed(0)) for j in jobs if j.split == "heldout"]
 
     assert heldout(6) == heldout(12)  # more training episodes, the same held-out layouts
+
+    with pytest.raises(SystemExit):
+        quickstart.main(["--workdir", str(tmp_path), "--heldout-task-episodes", "4"])
+    assert seen["heldout_task_episodes"] == 4
+    with pytest.raises(SystemExit) as e:
+        quickstart.main(["--workdir", str(tmp_path), "--heldout-task-episodes", "0"])
+    assert e.value.code == 2
+
+    # through quickstart_dataset: more held-out task episodes add layouts and change none of the others
+    jobs = {}
+
+    def fake_generate(out, job_list, **kw):
+        jobs[len(jobs)] = [(j.family, j.split, j.seed(0)) for j in job_list]
+
+    monkeypatch.setattr(generate, "generate", fake_generate)
+    generate.quickstart_dataset(tmp_path / "d1")
+    generate.quickstart_dataset(tmp_path / "d3", heldout_task_episodes=3)
+    one, three = jobs[0], jobs[1]
+    assert set(one) < set(three)
+    added = [j for j in three if j not in one]
+    assert added and all(split == "heldout" and fam != "atomic" for fam, split, _ in added)
+    assert len(added) == 2 * len({fam for fam, _, _ in added})  # two more per task family

@@ -251,10 +251,13 @@ def generate(
 def quickstart_dataset(
     out_dir: str | Path, *, workers: int = 2, seed: int = 0, image_size=(96, 96), overwrite: bool = True,
     progress_bar: bool = False, atomic_episodes: int | None = None, task_episodes: int | None = None,
+    heldout_task_episodes: int | None = None,
 ) -> Path:  # fmt: skip
     """The default small dataset: 72 atomic + 6 per task family (train), 1 per family (OOD, atomic included: the
     quickstart evaluates no OOD split) and 4 atomic + 1 per family held out (split "heldout", training layouts), 96x96.
-    `atomic_episodes` replaces the 72, `task_episodes` the 6 per task family (the held-out and OOD episodes stay).
+    `atomic_episodes` replaces the 72, `task_episodes` the 6 per task family (the held-out and OOD episodes stay),
+    `heldout_task_episodes` the 1 held-out episode per task family (an episode's layout depends only on its family,
+    split and index, so the training episodes and the first held-out ones stay the same: runs stay paired).
 
     72 atomic episodes are three cycles of the balanced schedule (`sim.tasks.atomic_schedule`: one cycle of 24 runs
     every atom of each arm once as a single and in duals), so z_T sees each atom from three start poses. With one
@@ -271,7 +274,8 @@ def quickstart_dataset(
     n_task = QUICKSTART["task"] if task_episodes is None else int(task_episodes)
     train = {f: n_atomic if f == "atomic" else n_task for f in fams}
     ood = {f: QUICKSTART["atomic_ood"] if f == "atomic" else QUICKSTART["task_ood"] for f in fams}
-    heldout = {f: QUICKSTART["atomic_heldout"] if f == "atomic" else QUICKSTART["task_heldout"] for f in fams}
+    n_task_heldout = QUICKSTART["task_heldout"] if heldout_task_episodes is None else int(heldout_task_episodes)
+    heldout = {f: QUICKSTART["atomic_heldout"] if f == "atomic" else n_task_heldout for f in fams}
     jobs = make_jobs(fams, train, ood, seed=seed, image_size=image_size, render=True, heldout_episodes=heldout)
     generate(out_dir, jobs, workers=workers, overwrite=overwrite, progress_bar=progress_bar)
     return Path(out_dir)
