@@ -40,6 +40,7 @@ import numpy as np
 from amc_jax.atoms import ARMS
 from amc_jax.atoms import ATOM_NAMES
 from amc_jax.conventions import LabelKind
+from amc_jax.eval import latent_breakdown as breakdown
 from amc_jax.eval import metrics as M
 from amc_jax.eval import records as rec_lib
 from amc_jax.eval import samples as S
@@ -250,7 +251,8 @@ def direction_records(data: dict, codebook: np.ndarray, selection: dict | None =
 
 def summarize(header: dict, records: list[dict]) -> dict:
     """The table from the records alone: per arm the single / dual counts (and how many the split held), hit rates
-    (%) with 95% Wilson intervals, mean angles, the codebook separation; per domain the z_M removal / shuffle RMS."""
+    (%) with 95% Wilson intervals, mean angles, the codebook separation; per domain the z_M removal / shuffle RMS;
+    the same accuracies by episode family (intervals in rows and in episodes) and by atom (`latent_breakdown`)."""
     per_arm = {}
     avail = header.get("available") or {}
     for arm in ARMS:
@@ -278,7 +280,13 @@ def summarize(header: dict, records: list[dict]) -> dict:
         xs = mech if dom == "all" else [x for x in mech if x["domain"] == dom]
         sq = {k: np.array([x[k] for x in xs], np.float64) for k in ("sq_h", "sq_removed", "sq_shuffled")}
         rms[dom] = {"n": len(xs), **_rms_pct(sq)}
-    return {"per_arm": per_arm, "hidden_rms": rms}
+    return {
+        "per_arm": per_arm,
+        "hidden_rms": rms,
+        "by_family": breakdown.by_family(records, "single"),
+        "by_family_dual": breakdown.by_family(records, "dual"),
+        "per_atom": breakdown.per_atom(records),
+    }
 
 
 def markdown(summary: dict, header: dict | None = None) -> str:
@@ -312,6 +320,10 @@ def markdown(summary: dict, header: dict | None = None) -> str:
         lines += ["", "| z_M check: domain | n | removed: hidden-state RMS change (%) | shuffled (%) |",
                   "|---|---:|---:|---:|"]  # fmt: skip
         lines += [f"| {d} | {r['n']} | {f(r['removed_pct'])} | {f(r['shuffled_pct'])} |" for d, r in rms.items()]
+    more = breakdown.breakdown_markdown(summary.get("by_family") or {}, summary.get("per_atom") or {},
+                                        summary.get("by_family_dual"))  # fmt: skip
+    if more:
+        lines += ["", more.rstrip("\n")]
     notes = []
     if header.get("split"):
         notes.append(f"Samples from split `{header['split']}` ({header.get('episodes', '?')} episodes); up to "

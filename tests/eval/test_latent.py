@@ -192,5 +192,16 @@ def test_run_on_dataset_reads_only_heldout_episodes(policy, tmp_path):
     assert sorted({r["domain"] for r in mech}) == ["fruit", "plug", "vase"] and len(mech) == 9
     assert all(r["family"] == r["domain"] for r in mech)
     assert (out / "latent.md").read_text() == lt.markdown(lt.summarize(head, recs), head)
+    # the family breakdown is counted in the held-out episodes the records name (one episode per family here)
+    import json
+
+    fam = json.loads((out / "latent.json").read_text())["by_family"]
+    for arm in ("right", "left"):
+        single = [r for r in dirs if r["arm"] == arm and r["kind"] == "single"]
+        assert {f: c["n"] for f, c in fam[arm].items() if f != "task episodes"} == {
+            f: sum(r["family"] == f for r in single) for f in {r["family"] for r in single}
+        }
+        assert all(c["episodes"] == 1 for f, c in fam[arm].items() if f != "task episodes")
+    assert "#### By episode family" in (out / "latent.md").read_text()
     with pytest.raises(ValueError, match="heldout-episodes"):
         lt.run_on_dataset(policy, cfg.replace(labels=None), out, dataset=MemoryDataset([10], ["train"], ["atomic"]))
