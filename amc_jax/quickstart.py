@@ -4,7 +4,9 @@ Knobs for a larger run of the same pipeline (a GPU, or a longer CPU run): `--ste
 `--atomic-episodes N` (training atomic episodes; default 72), `--task-episodes N` (training episodes per task family;
 default 6), `--heldout-task-episodes N` (held-out episodes per task family for the grounding lines; default 1) and
 `--set [STAGE.]key=value` (a stage-config override, `zt.batch_size=32`, `zm.peak_lr=1e-3`; without a stage prefix it
-applies to all four stages; unknown keys are refused before any work).
+applies to all four stages; unknown keys are refused before any work). `--variant small` trains the small model
+(112-pixel images; the small tier's stage configs) on a GPU, `--last-stage zm` stops after z_M (all the grounding and
+steering lines need), `--image-mode png` stores a generated dataset's cameras as PNG frames (no PyAV to read them).
 
 1. generates the built-in simulation dataset (`amc_jax.sim.generate.quickstart_dataset`) into WORKDIR/data,
 2. writes its FK atomic labels (`amc_jax.labels`) and quantile norm stats (train split),
@@ -84,20 +86,32 @@ ZM_DEFAULTS = ("num_steps=2400", "ema_decay=0.99")
 # (experiments/grounding, "the codebook's geometry"; one seed, 2026-12-24). `--set zt.num_steps=300` restores it.
 ZT_DEFAULTS = ("num_steps=600",)
 STAGE_DEFAULTS = {"zt": ZT_DEFAULTS, "zm": ZM_DEFAULTS}
+# `--variant small` (a GPU: 112-pixel images, ~80M parameters) keeps the small tier's stage configs (3,000 z_T and
+# z_M updates at batch 32, configs/common.py) and takes only the quickstart's z_M EMA: the counts above are tuned to
+# the tiny model's 15 CPU minutes, not to the small one.
+VARIANT_STAGE_DEFAULTS = {"tiny": STAGE_DEFAULTS, "small": {"zm": ("ema_decay=0.99",)}}
+VARIANTS = tuple(VARIANT_STAGE_DEFAULTS)
 EVAL_BATCH = 16  # examples in the fixed evaluation batch
 EVAL_SEED = 1234  # its shuffle and its flow noise / time
 FAST = {"xla_backend_optimization_level": 0}
 
 
+def _compiler_options(cfg) -> dict | None:
+    """Fast-compiling XLA for the tiny model on a CPU (seconds per program); the small one runs compiled as usual."""
+    return FAST if cfg.model_variant == "tiny" else None
+
+
 def _dataset(data_dir: Path, regenerate: bool, atomic_episodes: int | None = None, workers: int = 2,
-             task_episodes: int | None = None, heldout_task_episodes: int | None = None) -> None:  # fmt: skip
+             task_episodes: int | None = None, heldout_task_episodes: int | None = None,
+             image_mode: str = "video") -> None:  # fmt: skip
     if (data_dir / "meta" / "info.json").exists() and not regenerate:
         print(f"[quickstart] dataset exists: {data_dir}")
         return
 
     t0 = time.time()
     quickstart_dataset(data_dir, overwrite=True, atomic_episodes=atomic_episodes, workers=workers,
-                       task_episodes=task_episodes, heldout_task_episodes=heldout_task_episodes)  # fmt: skip
+                       task_episodes=task_episodes, heldout_task_episodes=heldout_task_episodes,
+                       image_mode=image_mode)  # fmt: skip
     print(f"[quickstart] generated the simulation dataset in {time.time() - t0:.0f} s: {data_dir}")
 
 
@@ -139,10 +153,11 @@ def split_sets(sets: list[str]) -> dict[str, list[str]]:
     return out
 
 
-def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | None, sets: dict | None = None):
-    """The tiny stage config of the quickstart; `sets`: `split_sets` of the --set overrides."""
-    arg = f"tiny,dataset={data_dir}" + (f",steps={steps}" if steps else "")
-    own = list(STAGE_DEFAULTS.get(stage, ()))  # before the user's --set, which may override them
+def _stage_config(stage: str, data_dir: Path, prev: Path | None, steps: int | None, sets: dict | None = None,
+                  variant: str = "tiny"):  # fmt: skip
+    """The quickstart's stage config of `variant` (tiny by default); `sets`: `split_sets` of the --set overrides."""
+    arg = f"{variant},dataset={data_dir}" + (f",steps={steps}" if steps else "")
+    own = list(VARIANT_STAGE_DEFAULTS[variant].get(stage, ()))  # before the user's --set, which may override them
     if steps:
         own = [o for o in own if not o.startswith("num_steps=")]
     overrides = ["progress=true", *own, *(sets or {}).get(stage, [])]
@@ -160,7 +175,7 @@ def _start_params(cfg, prev: Path | None):
         return load_params(prev)[0]
     _, init_params, _ = build_model(cfg)
     init_rng, _ = jax.random.split(jax.random.key(cfg.seed))  # as amc_jax.training.loop.run_stage
-    return jax.jit(init_params, compiler_options=FAST)(init_rng)
+    return jax.jit(init_params, compiler_options=_compiler_options(cfg))(init_rng)
 
 
 def _fixed_batch_losses(cfg, params_list) -> list[float]:
@@ -169,7 +184,9 @@ def _fixed_batch_losses(cfg, params_list) -> list[float]:
     policy = LinenPolicy(model)
     batch = next(iter(make_dataset(cfg.data, split="train", seed=EVAL_SEED, global_batch=EVAL_BATCH, train=False)))
     rng = jax.random.key(EVAL_SEED)
-    fn = jax.jit(lambda p, b: losses.stage_loss(policy, p, b, rng, cfg.loss)[0], compiler_options=FAST)
+    fn = jax.jit(
+        lambda p, b: losses.stage_loss(policy, p, b, rng, cfg.loss)[0], compiler_options=_compiler_options(cfg)
+    )
     return [float(fn(p, batch)) for p in params_list]
 
 
@@ -209,7 +226,7 @@ def _inference_policy(cfg, params, use_force: bool = True) -> InferencePolicy:
     tokenizer = _default_tokenizer(cfg.data)()
     stats = NormStats.load(cfg.data.norm_stats_path)
     icfg = inference_config(cfg, stats, use_force=use_force)
-    return InferencePolicy(model, params, stats, tokenizer, icfg, compiler_options=FAST)
+    return InferencePolicy(model, params, stats, tokenizer, icfg, compiler_options=_compiler_options(cfg))
 
 
 def _imitation(cfg, params) -> dict:
@@ -238,7 +255,7 @@ def _closed_loop(workdir: Path, data_dir: Path, cfg, params) -> None:
           f"(records in {workdir}/closed_loop_*; {time.time() - t0:.0f} s)")  # fmt: skip
 
 
-def _grounding(workdir: Path, data_dir: Path, zt_start, sets: dict | None = None) -> None:
+def _grounding(workdir: Path, data_dir: Path, zt_start, sets: dict | None = None, variant: str = "tiny") -> None:
     """Nearest-code accuracy and angle on held-out single-atom rows against updates (`amc_jax.eval.grounding`):
     z_T's view (vision-free, atomic prompt) over the z_T checkpoints, z_M's (full observation, native prompt) over
     the z_M ones; printed after each stage's last checkpoint and drawn to WORKDIR/grounding_curves.png."""
@@ -249,7 +266,7 @@ def _grounding(workdir: Path, data_dir: Path, zt_start, sets: dict | None = None
     t0 = time.time()
     curves = {}
     for view, stage, start in (("zt", "zt", zt_start), ("zm", "zm", None)):
-        cfg = _stage_config(stage, data_dir, None, None, sets)
+        cfg = _stage_config(stage, data_dir, None, None, sets, variant)
         model, _, _ = build_model(cfg)
         dcfg = grounding.view_data_config(cfg.data, view)
 
@@ -274,14 +291,14 @@ def _grounding(workdir: Path, data_dir: Path, zt_start, sets: dict | None = None
     print(f"[quickstart] grounding curves: {png} ({time.time() - t0:.0f} s)")
 
 
-def _evaluate(workdir: Path, data_dir: Path, sets: dict | None = None) -> None:
+def _evaluate(workdir: Path, data_dir: Path, sets: dict | None = None, variant: str = "tiny") -> None:
     # A guarded local import: the quickstart still finishes (and says so) where the steering protocol is missing.
     try:
         from amc_jax.eval.steering import run_quick
     except ImportError as e:
         print(f"[quickstart] steering evaluation skipped: amc_jax.eval.steering is not available ({e})")
         return
-    cfg = _stage_config("zm", data_dir, None, None, sets)
+    cfg = _stage_config("zm", data_dir, None, None, sets, variant)
     params, _ = load_params(workdir / "zm")
     policy = _inference_policy(cfg, params)
     run_quick(policy, str(data_dir), str(workdir / "eval"))
@@ -325,6 +342,18 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     p.add_argument("--workers", type=int, default=2, help="simulation processes for the dataset (default 2)")
     p.add_argument(
+        "--variant", choices=VARIANTS, default="tiny",
+        help="model variant: tiny (the CPU default) or small (a GPU; the small tier's stage configs)",
+    )  # fmt: skip
+    p.add_argument(
+        "--last-stage", choices=STAGES, default=STAGES[-1],
+        help="train up to this stage (zm: the grounding and steering lines need only z_T and z_M; default b2)",
+    )  # fmt: skip
+    p.add_argument(
+        "--image-mode", choices=("video", "png"), default="video",
+        help="how a generated dataset stores its cameras (png: no PyAV needed to read them; default video)",
+    )  # fmt: skip
+    p.add_argument(
         "--set", dest="sets", action="append", default=[], metavar="[STAGE.]KEY=VALUE",
         help="stage-config override, e.g. zt.batch_size=32 (no STAGE prefix: every stage); repeatable",
     )  # fmt: skip
@@ -342,23 +371,29 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--heldout-task-episodes must be >= 1, got {args.heldout_task_episodes}")
     sets = split_sets(args.sets)
     for stage in STAGES:  # every override is checked before minutes of data generation (a ConfigError: exit 2)
-        load_config(f"{stage}.py:tiny", sets[stage])
+        load_config(f"{stage}.py:{args.variant}", sets[stage])
 
     t_start = time.time()
     workdir = Path(args.workdir).absolute()
     data_dir = workdir / "data"
     workdir.mkdir(parents=True, exist_ok=True)
     _dataset(
-        data_dir, args.regenerate, args.atomic_episodes, args.workers, args.task_episodes, args.heldout_task_episodes
+        data_dir,
+        args.regenerate,
+        args.atomic_episodes,
+        args.workers,
+        args.task_episodes,
+        args.heldout_task_episodes,
+        args.image_mode,
     )
     _labels(data_dir)
     _norm_stats(data_dir)
     prev = None
     results = {}
     first_init = None  # z_T's random init: what the codebook is compared against after each stage
-    for stage in STAGES:
+    for stage in STAGES[: STAGES.index(args.last_stage) + 1]:
         t0 = time.time()
-        cfg = _stage_config(stage, data_dir, prev, args.steps, sets)
+        cfg = _stage_config(stage, data_dir, prev, args.steps, sets, args.variant)
         start = _start_params(cfg, prev)
         first_init = start if first_init is None else first_init
         t1 = time.time()
@@ -386,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
             _imitation(cfg, res.state.params)
             _closed_loop(workdir, data_dir, cfg, res.state.params)
     if args.eval:
-        _grounding(workdir, data_dir, first_init, sets)
+        _grounding(workdir, data_dir, first_init, sets, args.variant)
     print("\n[quickstart] done in %.0f s. Outputs:" % (time.time() - t_start))
     for stage, (res, dt, before, after) in results.items():
         plot = res.workdir / "loss_curves.png"
@@ -397,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
             f"loss curves {plot if plot.exists() else '-'}  ({dt:.0f} s)"
         )
     if args.eval:
-        _evaluate(workdir, data_dir, sets)
+        _evaluate(workdir, data_dir, sets, args.variant)
     print(f"[quickstart] total {time.time() - t_start:.0f} s")
     return 0
 

@@ -167,3 +167,24 @@ def test_episode_counts_reach_the_generator(tmp_path, monkeypatch):
     added = [j for j in three if j not in one]
     assert added and all(split == "heldout" and fam != "atomic" for fam, split, _ in added)
     assert len(added) == 2 * len({fam for fam, _, _ in added})  # two more per task family
+
+
+def test_small_variant_keeps_its_tier_configs(tmp_path):
+    data = tmp_path / "data"
+    for stage in quickstart.STAGES:
+        small = quickstart._stage_config(stage, data, None, None, variant="small")
+        assert small.model_variant == "small" and small.data.image_size == (112, 112)
+        assert small.xla_opt_level is None  # compiled as usual, not the tiny CPU model's fast-compiling level
+    zt, zm = (quickstart._stage_config(s, data, None, None, variant="small") for s in ("zt", "zm"))
+    # the small tier's counts (configs/common.py), not the tiny quickstart's 600 / 2400; the quickstart's z_M EMA
+    assert (zt.num_steps, zm.num_steps, zm.ema_decay, zm.batch_size) == (3000, 3000, 0.99, 32)
+    assert zm.cf_from_frac == zm.stabilize_from_frac == 0.8
+
+
+def test_cli_rejects_an_unknown_variant_and_stage(capsys):
+    import pytest
+
+    for argv in (["--variant", "huge"], ["--last-stage", "z9"]):
+        with pytest.raises(SystemExit) as e:
+            quickstart.main(argv)
+        assert e.value.code == 2 and "invalid choice" in capsys.readouterr().err

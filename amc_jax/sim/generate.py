@@ -251,13 +251,14 @@ def generate(
 def quickstart_dataset(
     out_dir: str | Path, *, workers: int = 2, seed: int = 0, image_size=(96, 96), overwrite: bool = True,
     progress_bar: bool = False, atomic_episodes: int | None = None, task_episodes: int | None = None,
-    heldout_task_episodes: int | None = None,
+    heldout_task_episodes: int | None = None, image_mode: str = "video",
 ) -> Path:  # fmt: skip
     """The default small dataset: 72 atomic + 6 per task family (train), 1 per family (OOD, atomic included: the
     quickstart evaluates no OOD split) and 4 atomic + 1 per family held out (split "heldout", training layouts), 96x96.
     `atomic_episodes` replaces the 72, `task_episodes` the 6 per task family (the held-out and OOD episodes stay),
     `heldout_task_episodes` the 1 held-out episode per task family (an episode's layout depends only on its family,
     split and index, so the training episodes and the first held-out ones stay the same: runs stay paired).
+    `image_mode` "png" stores the cameras as PNG frames instead of mp4 (no PyAV needed to read them: lent GPUs).
 
     72 atomic episodes are three cycles of the balanced schedule (`sim.tasks.atomic_schedule`: one cycle of 24 runs
     every atom of each arm once as a single and in duals), so z_T sees each atom from three start poses. With one
@@ -277,7 +278,7 @@ def quickstart_dataset(
     n_task_heldout = QUICKSTART["task_heldout"] if heldout_task_episodes is None else int(heldout_task_episodes)
     heldout = {f: QUICKSTART["atomic_heldout"] if f == "atomic" else n_task_heldout for f in fams}
     jobs = make_jobs(fams, train, ood, seed=seed, image_size=image_size, render=True, heldout_episodes=heldout)
-    generate(out_dir, jobs, workers=workers, overwrite=overwrite, progress_bar=progress_bar)
+    generate(out_dir, jobs, workers=workers, overwrite=overwrite, progress_bar=progress_bar, image_mode=image_mode)
     return Path(out_dir)
 
 
