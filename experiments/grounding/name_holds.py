@@ -9,6 +9,10 @@ variants on the same steering interventions, and the same test pooled over seeds
 seeds' policies are independent, their interventions the same).
 
     python experiments/grounding/name_holds.py --runs experiments/grounding/results/name_holds
+
+Another switch run on the same data and seeds is compared the same way: `--runs` is repeatable and `--treatment`
+names the variant tested against `default` (the continuous state token: `--runs results/name_holds --runs
+results/state_token --treatment statetoken`).
 """
 
 from __future__ import annotations
@@ -23,15 +27,14 @@ from amc_jax.eval import records as rec_lib
 from amc_jax.eval import stats
 from amc_jax.eval import steering_table as ST
 
-VARIANTS = ("default", "nameholds")
 
-
-def _run_dirs(root: Path) -> dict[tuple[str, int], Path]:
+def _run_dirs(roots: list[Path]) -> dict[tuple[str, int], Path]:
     out = {}
-    for d in sorted(root.iterdir()):
-        m = re.fullmatch(r"(\w+?)_s(\d+)", d.name)
-        if m and m.group(1) in VARIANTS:
-            out[(m.group(1), int(m.group(2)))] = d
+    for root in roots:
+        for d in sorted(root.iterdir()):
+            m = re.fullmatch(r"([a-z0-9]+)_s(\d+)", d.name)
+            if m and d.is_dir() and (d / "latent").is_dir():
+                out[(m.group(1), int(m.group(2)))] = d
     return out
 
 
@@ -70,16 +73,21 @@ def _paired_dm(a: dict, b: dict, arm: str) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--runs", type=Path, default=Path(__file__).parent / "results" / "name_holds")
+    p.add_argument("--runs", type=Path, action="append", default=None, help="a folder of <variant>_s<seed>/ runs")
+    p.add_argument("--treatment", default="nameholds", help="the variant tested against `default`")
     args = p.parse_args(argv)
-    runs = _run_dirs(args.runs)
+    roots = args.runs or [Path(__file__).parent / "results" / "name_holds"]
+    runs = _run_dirs(roots)
     if not runs:
-        raise SystemExit(f"no <variant>_s<seed> run directories under {args.runs}")
+        raise SystemExit(f"no <variant>_s<seed> run directories under {[str(r) for r in roots]}")
+    t = args.treatment
+    runs = {k: d for k, d in runs.items() if k[0] in ("default", t)}
+    variants = ("default", t)
     rows = {k: run_row(d) for k, d in runs.items()}
     print("| seed | variant | d_M right | d_M left | task-episode rows R / L (episodes) | codebook sep. R / L (deg) | "
           "single pair sep. | single Vs. Empty vs Empty endpoint (p) |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|")
-    for (v, seed), r in sorted(rows.items(), key=lambda kv: (kv[0][1], VARIANTS.index(kv[0][0]))):
+    for (v, seed), r in sorted(rows.items(), key=lambda kv: (kv[0][1], variants.index(kv[0][0]))):
         arms = [f"{_pct(r[a]['acc'])}% {_ci(r[a]['ci'])} ({r[a]['angle']:.0f} deg)" for a in ("right", "left")]
         task = " / ".join(
             "-" if r[a]["task"] is None else f"{_pct(r[a]['task']['acc'])}% of {r[a]['task']['n']} "
@@ -94,9 +102,9 @@ def main(argv=None) -> int:
     print()
     pooled = {m: [0, 0] for m in ("vs_empty", "pair_sep")}
     for seed in sorted({s for _, s in rows}):
-        if ("default", seed) not in rows or ("nameholds", seed) not in rows:
+        if ("default", seed) not in rows or (t, seed) not in rows:
             continue
-        cmp = ST.compare(rows[("nameholds", seed)]["steering_records"], rows[("default", seed)]["steering_records"])
+        cmp = ST.compare(rows[(t, seed)]["steering_records"], rows[("default", seed)]["steering_records"])
         c = cmp["all"]["Single"]
         parts = []
         for m, name in (("vs_empty", "Vs. Empty"), ("pair_sep", "pair separation")):
@@ -104,10 +112,10 @@ def main(argv=None) -> int:
             pooled[m][1] += c[m]["b01"]
             parts.append(f"{name} {c[m]['k_a']} vs {c[m]['k_b']} of {c[m]['n']} (p {ST.pval(c[m]['p'])})")
         dm = [f"{arm} {c['k_a']} vs {c['k_b']} of {c['n']} rows (p {ST.pval(c['p'])})" for arm, c in
-              ((arm, _paired_dm(rows[("nameholds", seed)]["direction_hits"], rows[("default", seed)]["direction_hits"],
-                                arm)) for arm in ("right", "left"))]  # fmt: skip
+              ((arm, _paired_dm(rows[(t, seed)]["direction_hits"], rows[("default", seed)]["direction_hits"], arm))
+               for arm in ("right", "left"))]  # fmt: skip
         print(
-            f"seed {seed}, single, name_holding_arms vs default on the same interventions: "
+            f"seed {seed}, single, {t} vs default on the same interventions: "
             + "; ".join(parts)
             + "; held-out d_M hits "
             + ", ".join(dm)
@@ -115,7 +123,7 @@ def main(argv=None) -> int:
     if any(sum(v) for v in pooled.values()):
         parts = [f"{name}: {b10} better, {b01} worse (p {ST.pval(stats.mcnemar_exact(b10, b01))})"
                  for (m, (b10, b01)), name in zip(pooled.items(), ("Vs. Empty", "pair separation"))]  # fmt: skip
-        print("pooled over seeds (discordant units, name_holding_arms against default): " + "; ".join(parts))
+        print(f"pooled over seeds (discordant units, {t} against default): " + "; ".join(parts))
     return 0
 
 
