@@ -48,6 +48,7 @@ from amc_jax.atoms import HOLD
 from amc_jax.conventions import LabelKind
 from amc_jax.data.labels import load_labels
 from amc_jax.data.source import LeRobotSource
+from amc_jax.eval import records as rec_lib
 from amc_jax.eval.stats import wilson_interval as wilson
 from amc_jax.lerobot import LeRobotDataset
 from amc_jax.lerobot import episode_family
@@ -157,17 +158,11 @@ def knn_codes(train_x, train_codes, query_x, k: int) -> np.ndarray:
     return out
 
 
-def _policy_hits(path: str | None) -> dict:
-    """(arm, frame) -> hit of the latent protocol's single-atom direction records."""
-    if not path:
-        return {}
-    out = {}
-    with gzip.open(path, "rt") as fh:
-        for line in fh:
-            r = json.loads(line)
-            if r.get("record") == "direction" and r.get("kind") == "single":
-                out[(r["arm"], int(r["frame"]))] = bool(r["hit"])
-    return out
+def _policy_hits(path: str) -> dict:
+    """(arm, frame) -> hit of the latent protocol's single-atom direction records (a file, or its directory)."""
+    _, recs = rec_lib.read_records(path, "latent")
+    return {(r["arm"], int(r["frame"])): bool(r["hit"]) for r in recs
+            if r.get("record") == "direction" and r.get("kind") == "single"}  # fmt: skip
 
 
 def probe(dataset: str, *, k: int = 5, lag: int = 5, images: bool = True, latent: dict | None = None) -> dict:
