@@ -9,7 +9,8 @@ served request, for
 
 Both use the committed example specs (`examples/robots/`) and MJCF models written by
 `tools/example_robot_models.py` (via `tests/kinematics/third_party.py`).
-The README section "Using your own robot and data" is these commands. Tiny model, 2 updates per stage.
+The README section "Using your own robot and data" is these commands. Tiny model, 2 updates per stage; `long`
+(CI's second stage): the two take about 4 minutes on a 2-core CPU, nearly all of it compiling every stage's program.
 """
 
 from __future__ import annotations
@@ -170,7 +171,7 @@ def _check_common(r: dict, present: tuple[bool, bool], wrench: bool = False) -> 
         assert r["spec"].channels == 6 + lay.state_dim
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_single_arm_panda_end_to_end(tmp_path, caplog):
     lay_cols = 8
     # joint 2 (shoulder) and joint 4 (elbow) ramps move the hand; joint 1 yaws it
@@ -181,7 +182,7 @@ def test_single_arm_panda_end_to_end(tmp_path, caplog):
     assert r["assets"]["config"]["loss"]["arm_joints"] == [list(range(7)), []]
 
 
-@pytest.mark.slow
+@pytest.mark.long
 def test_bimanual_aloha_14d_no_wrench_end_to_end(tmp_path, caplog):
     # both waists turn +: in each arm's own base frame the TCP moves the same way, although the arms face each other
     r = _pipeline(tmp_path, "aloha", "aloha_like", [(0, 0.01), (7, 0.01), (1, 0.01)], caplog)
