@@ -10,7 +10,7 @@ steering lines need), `--image-mode png` stores a generated dataset's cameras as
 
 1. generates the built-in simulation dataset (`amc_jax.sim.generate.quickstart_dataset`) into WORKDIR/data,
 2. writes its FK atomic labels (`amc_jax.labels`) and quantile norm stats (train split),
-3. trains z_T -> z_M -> B1 -> B2 with the tiny model (about 3,200 updates in all: z_T's 600, `ZT_DEFAULTS`, z_M's
+3. trains z_T -> z_M -> B1 -> B2 with the tiny model (about 3,400 updates in all: z_T's 800, `ZT_DEFAULTS`, z_M's
    2400 with an EMA of the parameters, `ZM_DEFAULTS`; each stage starts from the
    previous stage's params), in WORKDIR/{zt,zm,b1,b2}, and prints each stage's objective on one fixed batch
    (training episodes, no augmentation, fixed flow noise and time) before and after the stage, so that a falling
@@ -79,12 +79,14 @@ from amc_jax.training.model_view import LinenPolicy
 # 84%, left 57% -> 45% (README "The quickstart's numbers"; 2026-12-17, 2400 updates at teacher weight 0.05: 76.9%,
 # p 5e-4, 3.6x). `--set zm.num_steps=800 --set zm.ema_decay=null` restores the tiny config's.
 ZM_DEFAULTS = ("num_steps=2400", "ema_decay=0.99")
-# The quickstart's z_T: 600 updates (the tiny config keeps 300). In its first 100 updates the codes drift together
+# The quickstart's z_T: 800 updates (the tiny config keeps 300). In its first 100 updates the codes drift together
 # and then spread; 300 stop mid-recovery (separation 89.8 -> 83.9 deg, opposite pairs 52-64 deg), 600 carry it past
-# the draw (91.9 / 91.9 deg), and on the default data single Vs. Empty rises 53.7% -> 68.5% against its Empty-endpoint
-# reference (p 4.1e-10), the oracle coordinate separates 26 of 26 pairs (was 23), pair separation stays 24 of 26
-# (experiments/grounding, "the codebook's geometry"; one seed, 2026-12-24). `--set zt.num_steps=300` restores it.
-ZT_DEFAULTS = ("num_steps=600",)
+# the draw (91.9 / 91.9 deg on seed 0: short of issue 27's 92), 800 past 92 on three seeds (93.2-94.4 deg), and with
+# the same z_M recipe on the same data, paired by seed against 600: held-out d_M right / left 84 / 83% vs 83 / 70%
+# (seed 0), 86 / 87% vs 75 / 84% (seed 1), 86 / 81% vs 86 / 85% (seed 2); steering pooled over the seeds unchanged
+# (single Vs. Empty 50 better / 42 worse, p 0.47) (experiments/grounding, "z_T of 800 updates"; 2026-12-25). It costs
+# 50-70 s on an idle 2-core CPU. `--set zt.num_steps=600` restores the previous quickstart, 300 the tiny config.
+ZT_DEFAULTS = ("num_steps=800",)
 STAGE_DEFAULTS = {"zt": ZT_DEFAULTS, "zm": ZM_DEFAULTS}
 # `--variant small` (a GPU: 112-pixel images, ~80M parameters) keeps the small tier's stage configs (3,000 z_T and
 # z_M updates at batch 32, configs/common.py) and takes only the quickstart's z_M EMA: the counts above are tuned to
@@ -354,6 +356,11 @@ def main(argv: list[str] | None = None) -> int:
         help="how a generated dataset stores its cameras (png: no PyAV needed to read them; default video)",
     )  # fmt: skip
     p.add_argument(
+        "--allow-config-change", action="store_true",
+        help="resume a stage whose checkpoint was trained under another config or dataset (e.g. the same training "
+             "episodes with more held-out ones: re-score a finished run on them); default: refuse",
+    )  # fmt: skip
+    p.add_argument(
         "--set", dest="sets", action="append", default=[], metavar="[STAGE.]KEY=VALUE",
         help="stage-config override, e.g. zt.batch_size=32 (no STAGE prefix: every stage); repeatable",
     )  # fmt: skip
@@ -397,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
         start = _start_params(cfg, prev)
         first_init = start if first_init is None else first_init
         t1 = time.time()
-        res = train(cfg, workdir / stage)
+        res = train(cfg, workdir / stage, allow_config_change=args.allow_config_change)
         t2 = time.time()
         # between (and after) the stages' loops a signal again ends the run at once, rc 75, saying what is kept
         from amc_jax import entry

@@ -7,6 +7,7 @@ compile for z_M's final phases) and that the steering hook is skipped with a mes
 from __future__ import annotations
 
 import builtins
+from pathlib import Path
 
 from amc_jax import quickstart
 
@@ -28,10 +29,10 @@ def test_stage_configs_chain(tmp_path):
     zm = quickstart._stage_config("zm", data, None, None)
     assert zm.cf_from_frac == zm.stabilize_from_frac == 0.8
     assert (zm.num_steps, zm.ema_decay) == (2400, 0.99)  # quickstart.ZM_DEFAULTS, on top of the tiny config
-    assert quickstart._stage_config("zt", data, None, None).num_steps == 600  # quickstart.ZT_DEFAULTS
+    assert quickstart._stage_config("zt", data, None, None).num_steps == 800  # quickstart.ZT_DEFAULTS
     total = sum(quickstart._stage_config(s, data, None, None).num_steps for s in quickstart.STAGES)
-    # about three thousand updates in all, 2400 of them z_M's, 600 z_T's (the 15-minute budget)
-    assert 1000 <= total <= 3200
+    # about 3,400 updates in all, 2400 of them z_M's, 800 z_T's (the 15-minute budget)
+    assert 1000 <= total <= 3400
     assert quickstart._stage_config("zt", data, None, 50).num_steps == 50
     assert (
         quickstart._stage_config("zt", data, None, None, quickstart.split_sets(["zt.num_steps=300"])).num_steps == 300
@@ -176,7 +177,7 @@ def test_small_variant_keeps_its_tier_configs(tmp_path):
         assert small.model_variant == "small" and small.data.image_size == (112, 112)
         assert small.xla_opt_level is None  # compiled as usual, not the tiny CPU model's fast-compiling level
     zt, zm = (quickstart._stage_config(s, data, None, None, variant="small") for s in ("zt", "zm"))
-    # the small tier's counts (configs/common.py), not the tiny quickstart's 600 / 2400; the quickstart's z_M EMA
+    # the small tier's counts (configs/common.py), not the tiny quickstart's 800 / 2400; the quickstart's z_M EMA
     assert (zt.num_steps, zm.num_steps, zm.ema_decay, zm.batch_size) == (3000, 3000, 0.99, 32)
     assert zm.cf_from_frac == zm.stabilize_from_frac == 0.8
 
@@ -188,3 +189,24 @@ def test_cli_rejects_an_unknown_variant_and_stage(capsys):
         with pytest.raises(SystemExit) as e:
             quickstart.main(argv)
         assert e.value.code == 2 and "invalid choice" in capsys.readouterr().err
+
+
+def test_allow_config_change_reaches_train(tmp_path, monkeypatch):
+    """The resume check's own advice ("pass --allow-config-change") works on the quickstart: the flag reaches
+    `train`, and without it `train` is told to refuse a changed config or dataset."""
+    import pytest
+
+    for name in ("_dataset", "_labels", "_norm_stats"):
+        monkeypatch.setattr(quickstart, name, lambda *a, **k: None)
+    monkeypatch.setattr(quickstart, "_start_params", lambda cfg, prev: None)
+    seen = []
+
+    def fake_train(cfg, workdir, *, allow_config_change=False):
+        seen.append((Path(workdir).name, allow_config_change))
+        raise SystemExit(0)
+
+    monkeypatch.setattr(quickstart, "train", fake_train)
+    for flag, want in (([], False), (["--allow-config-change"], True)):
+        with pytest.raises(SystemExit):
+            quickstart.main(["--workdir", str(tmp_path), "--no-eval", *flag])
+        assert seen.pop() == ("zt", want)
