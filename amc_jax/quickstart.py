@@ -6,7 +6,8 @@ default 6), `--heldout-task-episodes N` (held-out episodes per task family for t
 `--set [STAGE.]key=value` (a stage-config override, `zt.batch_size=32`, `zm.peak_lr=1e-3`; without a stage prefix it
 applies to all four stages; unknown keys are refused before any work). `--variant small` trains the small model
 (112-pixel images; the small tier's stage configs) on a GPU, `--last-stage zm` stops after z_M (all the grounding and
-steering lines need), `--image-mode png` stores a generated dataset's cameras as PNG frames (no PyAV to read them).
+steering lines need), `--image-mode png` stores a generated dataset's cameras as PNG frames (no PyAV to read them),
+`--allow-config-change` resumes stages trained under another config or dataset (re-scoring a finished run).
 
 1. generates the built-in simulation dataset (`amc_jax.sim.generate.quickstart_dataset`) into WORKDIR/data,
 2. writes its FK atomic labels (`amc_jax.labels`) and quantile norm stats (train split),
