@@ -7,6 +7,7 @@ its step once per session, not once per process.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -40,8 +41,23 @@ def run_py(args, env, timeout=300, **kw) -> subprocess.CompletedProcess:
                           timeout=timeout, **kw)  # fmt: skip
 
 
+# tensorstore's late write callbacks: when one write of an orbax commit fails (a full disk), orbax's asyncio loop
+# closes while the commit's other writes are in flight, and as each finishes, tensorstore's C++ thread calls
+# `loop.call_soon_threadsafe` on the closed loop and prints the RuntimeError itself (PyErr_Print, no logging record
+# to hold, so `checkpoints._HeldLibraryErrors` cannot keep it back). Seen on CI's machine (2026-12-25), timing-
+# dependent. Exactly that block is tolerated; any other traceback fails.
+_LATE_TENSORSTORE_CALLBACK = re.compile(
+    r"Traceback \(most recent call last\):\n"
+    r'\s*File "[^"\n]*asyncio/base_events\.py", line \d+, in call_soon_threadsafe\n\s*self\._check_closed\(\)\n'
+    r'\s*File "[^"\n]*asyncio/base_events\.py", line \d+, in _check_closed\n'
+    r"\s*raise RuntimeError\('Event loop is closed'\)\n\s*RuntimeError: Event loop is closed\n?"
+)
+
+
 def error_line(stderr: str) -> str:
-    """The command's one error line; fails on a traceback or on more than one error line."""
+    """The command's one error line; fails on a traceback (other than tensorstore's late callbacks, above) or on
+    more than one error line."""
+    stderr = _LATE_TENSORSTORE_CALLBACK.sub("", stderr)
     assert "Traceback" not in stderr, stderr[-3000:]
     lines = [ln for ln in stderr.splitlines() if ": error: " in ln or ln.startswith("error: ")]
     assert len(lines) == 1, stderr[-3000:]

@@ -104,6 +104,7 @@ def test_sigterm_then_sigint_save_the_current_step_and_resume_to_the_same_state(
     same_npz(wd / "final.npz", reference)
 
 
+@pytest.mark.long  # about 110 s of ten killed processes: CI's second stage
 def test_ten_kills_during_saves_always_resume_to_the_same_state(tmp_path, sub_env, reference):
     """SIGKILL while orbax writes a step (its temporary directory exists): the run restarts from the newest
     committed step every time, never from a half-written one, and ends bitwise equal to the uninterrupted run."""

@@ -57,7 +57,7 @@ def _dataset(root):
     )
 
 
-@pytest.mark.slow
+@pytest.mark.long  # about 75 s of z_T updates: CI's second stage
 def test_zt_moves_every_code_and_records_the_initial_codebook(tmp_path):
     from amc_jax.config import load_config
     from amc_jax.eval.latent import latent_report

@@ -70,7 +70,7 @@ def test_table_is_one_compiled_batch_shape_padded_at_the_end(monkeypatch):
         np.testing.assert_array_equal(table.valid[b["frame_index"]], np.isin(b["label_kind"], (1, 2, 4)))
 
 
-@pytest.mark.slow
+@pytest.mark.long  # about 140 s, three training runs compiled: CI's second stage
 def test_zm_teacher_is_frozen_zt_on_atomic_prompts(tmp_path):
     import jax
 
