@@ -41,11 +41,12 @@ def run_py(args, env, timeout=300, **kw) -> subprocess.CompletedProcess:
                           timeout=timeout, **kw)  # fmt: skip
 
 
-# tensorstore's late write callbacks: when one write of an orbax commit fails (a full disk), orbax's asyncio loop
-# closes while the commit's other writes are in flight, and as each finishes, tensorstore's C++ thread calls
-# `loop.call_soon_threadsafe` on the closed loop and prints the RuntimeError itself (PyErr_Print, no logging record
-# to hold, so `checkpoints._HeldLibraryErrors` cannot keep it back). Seen on CI's machine (2026-12-25), timing-
-# dependent. Exactly that block is tolerated; any other traceback fails.
+# Late write callbacks on a full disk: when one write of an orbax commit fails, orbax's asyncio loop closes while the
+# commit's other writes are in flight, and as each finishes something calls `loop.call_soon_threadsafe` on the
+# closed loop. The traceback has no Python frame above that call, so it is printed from native code (most likely
+# tensorstore's completion thread), not through logging: `checkpoints._HeldLibraryErrors` cannot hold it back. Seen
+# three times in one run on CI's machine (2026-12-25), never here: timing-dependent. Exactly that block is
+# tolerated; any other traceback fails.
 _LATE_TENSORSTORE_CALLBACK = re.compile(
     r"Traceback \(most recent call last\):\n"
     r'\s*File "[^"\n]*asyncio/base_events\.py", line \d+, in call_soon_threadsafe\n\s*self\._check_closed\(\)\n'
@@ -55,7 +56,7 @@ _LATE_TENSORSTORE_CALLBACK = re.compile(
 
 
 def error_line(stderr: str) -> str:
-    """The command's one error line; fails on a traceback (other than tensorstore's late callbacks, above) or on
+    """The command's one error line; fails on a traceback (other than the late write callbacks above) or on
     more than one error line."""
     stderr = _LATE_TENSORSTORE_CALLBACK.sub("", stderr)
     assert "Traceback" not in stderr, stderr[-3000:]
