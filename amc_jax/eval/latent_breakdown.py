@@ -20,13 +20,20 @@ from amc_jax.atoms import ARMS
 from amc_jax.atoms import ATOM_NAMES
 from amc_jax.eval import stats
 
-__all__ = ["TASK", "by_family", "breakdown_markdown", "per_atom"]
+__all__ = ["TASK", "by_family", "breakdown_markdown", "direction_hits", "per_atom"]
 
 TASK = "task episodes"  # the pooled row of every non-atomic family
 
 
 def _directions(records: Sequence[dict], arm: str, kind: str) -> list[dict]:
     return [r for r in records if r.get("record") == "direction" and r["arm"] == arm and r["kind"] == kind]
+
+
+def direction_hits(records: Sequence[dict], kind: str = "single") -> dict[tuple[str, int], bool]:
+    """(arm, frame) -> hit of every direction record of `kind`: the key that pairs two checkpoints' records on the
+    same held-out rows (exact McNemar tests across runs or against another reader)."""
+    return {(r["arm"], int(r["frame"])): bool(r["hit"]) for r in records
+            if r.get("record") == "direction" and r["kind"] == kind}  # fmt: skip
 
 
 def _cell(rs: list[dict]) -> dict:

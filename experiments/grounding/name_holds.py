@@ -59,15 +59,14 @@ def run_row(d: Path) -> dict:
     single = next(x for x in ST.slice_rows(st)["all"] if x["type"] == "Single")
     row["steering"] = single
     row["steering_records"] = st
-    row["direction_hits"] = {(r["frame"], r["arm"]): bool(r["hit"]) for r in recs
-                             if r.get("record") == "direction" and r["kind"] == "single"}  # fmt: skip
+    row["direction_hits"] = bd.direction_hits(recs)
     return row
 
 
 def _paired_dm(a: dict, b: dict, arm: str) -> dict:
     """Exact McNemar of two checkpoints' d_M hits on the same held-out single rows of one arm (rows of an episode
     are not independent: a small p here is weaker evidence than it reads)."""
-    keys = sorted(k for k in set(a) & set(b) if k[1] == arm)
+    keys = sorted(k for k in set(a) & set(b) if k[0] == arm)
     return stats.paired_binary([a[k] for k in keys], [b[k] for k in keys])
 
 

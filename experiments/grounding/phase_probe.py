@@ -48,6 +48,7 @@ from amc_jax.atoms import HOLD
 from amc_jax.conventions import LabelKind
 from amc_jax.data.labels import load_labels
 from amc_jax.data.source import LeRobotSource
+from amc_jax.eval import latent_breakdown as bd
 from amc_jax.eval import records as rec_lib
 from amc_jax.eval.stats import wilson_interval as wilson
 from amc_jax.lerobot import LeRobotDataset
@@ -161,8 +162,7 @@ def knn_codes(train_x, train_codes, query_x, k: int) -> np.ndarray:
 def _policy_hits(path: str) -> dict:
     """(arm, frame) -> hit of the latent protocol's single-atom direction records (a file, or its directory)."""
     _, recs = rec_lib.read_records(path, "latent")
-    return {(r["arm"], int(r["frame"])): bool(r["hit"]) for r in recs
-            if r.get("record") == "direction" and r.get("kind") == "single"}  # fmt: skip
+    return bd.direction_hits(recs)
 
 
 def probe(dataset: str, *, k: int = 5, lag: int = 5, images: bool = True, latent: dict | None = None) -> dict:

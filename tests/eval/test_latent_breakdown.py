@@ -94,3 +94,21 @@ def test_summary_and_markdown_carry_the_breakdown():
     assert "#### By episode family, single" in md and "#### By atom, single" in md and f"| right | {bd.TASK} |" in md
     c = s["by_family"]["left"]["atomic"]
     assert f"| left | atomic | {c['n']} | {c['episodes']} | {100 * c['acc']:.1f} |" in md
+
+
+def test_direction_hits_pairs_rows_by_arm_and_frame():
+    """The (arm, frame) -> hit map the grounding experiments pair runs with: one entry per record of the kind, each
+    single hit recomputed by brute force (the code nearest to d, cb @ d, is the labelled atom)."""
+    recs, cb = _records()
+    hits = bd.direction_hits(recs)
+    singles = [r for r in recs if r.get("record") == "direction" and r["kind"] == "single"]
+    assert len(hits) == len(singles) > 0 and {a for a, _ in hits} == set(ARMS)
+    n_hit = 0
+    for r in singles:
+        nearest = int(np.argmax(r["cos"]))
+        assert hits[(r["arm"], int(r["frame"]))] == (nearest == r["atoms"][0])
+        n_hit += nearest == r["atoms"][0]
+    assert 0 < n_hit < len(singles)  # both outcomes occur, so a constant map would fail
+    duals = bd.direction_hits(recs, kind="dual")
+    assert len(duals) == sum(r.get("record") == "direction" and r["kind"] == "dual" for r in recs) > 0
+    assert not set(duals) & set(hits)  # one label kind per (arm, frame)
